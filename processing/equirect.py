@@ -1,0 +1,133 @@
+"""Equirect (lat-long) conventions, written once.
+
+World frame: right-handed, +Y up, -Z forward. An equirect map is H x 2H pixels with
+
+    u = 0.5 + atan2(x, -z) / (2 pi),   v = acos(y) / pi,
+
+v = 0 the top row (+Y), u = 0.5 the image centre (-Z), pixel centres at (i + 0.5) / N.
+See ``docs/conventions.md`` for a worked example.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from processing.errors import InputError
+
+
+def check_shape(h: int, w: int) -> None:
+    if h < 2 or w != 2 * h:
+        raise InputError(f"an equirect map must be H x 2H with H >= 2, got {h} x {w}")
+
+
+@lru_cache(maxsize=16)
+def _dirs_cached(h: int, w: int) -> np.ndarray:
+    v = (np.arange(h, dtype=np.float64) + 0.5) / h
+    u = (np.arange(w, dtype=np.float64) + 0.5) / w
+    theta = v * np.pi
+    phi = (u - 0.5) * 2.0 * np.pi
+    st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]
+    d = np.empty((h, w, 3), dtype=np.float64)
+    d[..., 0] = st * np.sin(phi)[None, :]
+    d[..., 1] = ct
+    d[..., 2] = -st * np.cos(phi)[None, :]
+    d.setflags(write=False)
+    return d
+
+
+def directions(h: int, w: int | None = None) -> np.ndarray:
+    """Unit direction (H, W, 3) float64 of every pixel centre (read-only, cached)."""
+    w = 2 * h if w is None else w
+    return _dirs_cached(int(h), int(w))
+
+
+@lru_cache(maxsize=16)
+def _row_solid_angle(h: int, w: int) -> np.ndarray:
+    edges = np.arange(h + 1, dtype=np.float64) / h * np.pi
+    band = (np.cos(edges[:-1]) - np.cos(edges[1:])) * (2.0 * np.pi / w)
+    band.setflags(write=False)
+    return band
+
+
+def row_solid_angle(h: int, w: int | None = None) -> np.ndarray:
+    """Exact solid angle (sr) of one pixel in each row, shape (H,); rows x W sum to 4 pi."""
+    w = 2 * h if w is None else w
+    return _row_solid_angle(int(h), int(w))
+
+
+def solid_angle(h: int, w: int | None = None) -> np.ndarray:
+    """Exact per-pixel solid angle (H, W) in steradians."""
+    w = 2 * h if w is None else w
+    return np.broadcast_to(row_solid_angle(h, w)[:, None], (h, w))
+
+
+def dir_to_uv(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised (u, v) in [0, 1] of directions (..., 3); zero vectors map to the top pole."""
+    d = np.asarray(d, dtype=np.float64)
+    n = np.linalg.norm(d, axis=-1)
+    safe = np.where(n > 0, n, 1.0)
+    x, y, z = d[..., 0] / safe, np.where(n > 0, d[..., 1] / safe, 1.0), d[..., 2] / safe
+    u = 0.5 + np.arctan2(x, -z) / (2.0 * np.pi)
+    v = np.arccos(np.clip(y, -1.0, 1.0)) / np.pi
+    return u, v
+
+
+def uv_to_dir(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Unit directions for normalised (u, v)."""
+    theta = np.asarray(v, dtype=np.float64) * np.pi
+    phi = (np.asarray(u, dtype=np.float64) - 0.5) * 2.0 * np.pi
+    st = np.sin(theta)
+    return np.stack([st * np.sin(phi), np.cos(theta), -st * np.cos(phi)], axis=-1)
+
+
+def sample(img: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of an equirect map at directions (..., 3): wraps in u, clamps in v."""
+    h, w = img.shape[:2]
+    u, v = dir_to_uv(d)
+    x = u * w - 0.5
+    y = np.clip(v * h - 0.5, 0.0, h - 1.0)
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.floor(y).astype(np.int64)
+    fx = x - x0
+    fy = y - y0
+    y1 = np.minimum(y0 + 1, h - 1)
+    x0w, x1w = x0 % w, (x0 + 1) % w
+    if img.ndim == 3:
+        fx, fy = fx[..., None], fy[..., None]
+    a = img[y0, x0w] * (1 - fx) + img[y0, x1w] * fx
+    b = img[y1, x0w] * (1 - fx) + img[y1, x1w] * fx
+    return a * (1 - fy) + b * fy
+
+
+def area_downsample(img: np.ndarray, factor: int) -> np.ndarray:
+    """Box-average by an integer factor; on equirect rows this keeps each cell's mean radiance.
+
+    Weighted by solid angle within each block so the flux of every output cell is preserved.
+    """
+    if factor <= 1:
+        return img
+    h, w = img.shape[:2]
+    if h % factor or w % factor:
+        raise InputError(f"cannot downsample {h} x {w} by {factor}")
+    sa = row_solid_angle(h, w)
+    c = img.shape[2] if img.ndim == 3 else 1
+    x = img.reshape(h, w, c).astype(np.float64)
+    wrow = sa.reshape(h // factor, factor)
+    blocks = x.reshape(h // factor, factor, w // factor, factor, c)
+    num = np.einsum("ibjkc,ib->ijc", blocks, wrow)
+    den = wrow.sum(axis=1)[:, None, None] * factor
+    out = num / den
+    return out.astype(img.dtype) if img.ndim == 3 else out[..., 0].astype(img.dtype)
+
+
+def luminance(img: np.ndarray) -> np.ndarray:
+    """Rec. 709 luminance of an RGB array (..., 3)."""
+    return img @ np.array([0.2126, 0.7152, 0.0722], dtype=img.dtype if img.dtype.kind == "f" else np.float64)
+
+
+def rotate(img: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """Resample an equirect map so that out(d) = in(R^T d), i.e. the content is rotated by R."""
+    h, w = img.shape[:2]
+    d = directions(h, w) @ np.asarray(rotation, dtype=np.float64)  # rows: R^T d
+    return sample(img, d).astype(img.dtype)

@@ -1,0 +1,301 @@
+"""The take format: a directory with ``manifest.json`` and frame files (see docs/take-format.md).
+
+This module is the one piece that ``rig``, ``drivers.sim`` playback and ``processing`` all share, so
+it depends only on the standard library and numpy (OpenCV is imported lazily to read and write
+images). Reading validates everything once; writing goes to a temporary directory that is renamed
+into place, and never replaces an existing take.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from processing.errors import TakeError
+
+FORMAT = "lightrig-take"
+VERSION = 1
+ROLES = ("probe", "scene")
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".exr", ".jpg", ".jpeg")
+
+
+@dataclass(frozen=True)
+class FrameMetadata:
+    """What a camera reports for one frame: the values actually used, never the ones requested.
+
+    exposure_us: exposure time in integer microseconds. gain: analogue gain as a multiplier (1 = base
+    sensitivity). sequence: the camera's frame counter. timestamp_ns: exposure start on the host's
+    monotonic clock, in nanoseconds.
+    """
+
+    exposure_us: int
+    gain: float
+    sequence: int
+    timestamp_ns: int
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One captured image (H, W, 3) RGB (uint8, uint16 or float32) with its metadata."""
+
+    image: np.ndarray
+    meta: FrameMetadata
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """A frame as listed in a manifest."""
+
+    role: str
+    file: str
+    exposure_us: int
+    gain: float
+    sequence: int
+    timestamp_ns: int
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        d = {
+            "role": self.role,
+            "file": self.file,
+            "exposure_us": int(self.exposure_us),
+            "gain": float(self.gain),
+            "sequence": int(self.sequence),
+            "timestamp_ns": int(self.timestamp_ns),
+        }
+        d.update(self.extra)
+        return d
+
+
+@dataclass
+class Take:
+    """A take read and validated once: manifest, frame records and (when loaded) their images."""
+
+    root: Path
+    manifest: dict
+    frames: list[FrameRecord]
+    images: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return self.root.name
+
+    def role(self, role: str) -> list[FrameRecord]:
+        return [f for f in self.frames if f.role == role]
+
+    def image(self, rec: FrameRecord) -> np.ndarray:
+        if rec.file not in self.images:
+            self.images[rec.file] = read_image(self.root / rec.file)
+        return self.images[rec.file]
+
+    @property
+    def probe(self) -> dict:
+        return self.manifest["probe"]
+
+    @property
+    def probe_to_world(self) -> np.ndarray:
+        return np.asarray(self.manifest.get("probe_to_world", np.eye(3).tolist()), dtype=np.float64)
+
+    def camera(self, role: str) -> dict:
+        return self.manifest.get("cameras", {}).get(role, {})
+
+
+def _fail(root: Path, msg: str) -> TakeError:
+    return TakeError(f"take {root}: {msg}")
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _safe_member(root: Path, name: Any) -> Path:
+    if not isinstance(name, str) or not name:
+        raise _fail(root, f"frame file name {name!r} is not a non-empty string")
+    p = Path(name)
+    if p.is_absolute() or ".." in p.parts or "\\" in name:
+        raise _fail(root, f"frame file {name!r} leaves the take directory")
+    full = (root / p).resolve()
+    if root.resolve() not in full.parents:
+        raise _fail(root, f"frame file {name!r} leaves the take directory")
+    return full
+
+
+def _rotation(root: Path, m: Any, key: str) -> None:
+    try:
+        r = np.asarray(m, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise _fail(root, f"'{key}' is not a 3x3 matrix") from None
+    if r.shape != (3, 3) or not np.isfinite(r).all():
+        raise _fail(root, f"'{key}' is not a finite 3x3 matrix")
+    if np.abs(r @ r.T - np.eye(3)).max() > 1e-4 or np.linalg.det(r) < 0:
+        raise _fail(root, f"'{key}' is not a rotation (orthonormal, det +1)")
+
+
+def validate_probe(root: Path, probe: Any) -> None:
+    if not isinstance(probe, dict):
+        raise _fail(root, "'probe' must be an object")
+    kind = probe.get("type")
+    if kind == "mirror_ball":
+        c = probe.get("center_px")
+        if not (isinstance(c, list) and len(c) == 2 and all(_is_num(v) for v in c)):
+            raise _fail(root, "probe 'center_px' must be [u, v] in pixels")
+        if not (_is_num(probe.get("radius_px")) and probe["radius_px"] > 0):
+            raise _fail(root, "probe 'radius_px' must be a positive number")
+        dist = probe.get("distance")
+        if dist is not None and not (_is_num(dist) and dist > 1.0):
+            raise _fail(root, "probe 'distance' (camera to ball centre, in ball radii) must be > 1, or null for orthographic")
+    elif kind == "fisheye":
+        if probe.get("model", "equidistant") not in ("equidistant",):
+            raise _fail(root, f"unknown fisheye model {probe.get('model')!r} (known: equidistant)")
+        c = probe.get("center_px")
+        if not (isinstance(c, list) and len(c) == 2 and all(_is_num(v) for v in c)):
+            raise _fail(root, "fisheye 'center_px' must be [u, v] in pixels")
+        if not (_is_num(probe.get("focal_px")) and probe["focal_px"] > 0):
+            raise _fail(root, "fisheye 'focal_px' must be a positive number (pixels per radian)")
+        if not (_is_num(probe.get("fov_deg")) and 0 < probe["fov_deg"] <= 360):
+            raise _fail(root, "fisheye 'fov_deg' must be in (0, 360]")
+    else:
+        raise _fail(root, f"unknown probe type {kind!r} (known: mirror_ball, fisheye)")
+
+
+def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
+    """Validate a manifest dict; return its frame records. Raises TakeError with one line."""
+    if not isinstance(m, dict):
+        raise _fail(root, "manifest is not a JSON object")
+    if m.get("format") != FORMAT:
+        raise _fail(root, f"manifest format is {m.get('format')!r}, expected {FORMAT!r}")
+    v = m.get("version")
+    if v != VERSION:
+        raise _fail(root, f"unsupported take version {v!r} (this lightrig reads version {VERSION})")
+    validate_probe(root, m.get("probe"))
+    if "probe_to_world" in m:
+        _rotation(root, m["probe_to_world"], "probe_to_world")
+    frames = m.get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise _fail(root, "manifest has no 'frames' list")
+    out: list[FrameRecord] = []
+    seen: set[str] = set()
+    for i, f in enumerate(frames):
+        if not isinstance(f, dict):
+            raise _fail(root, f"frame {i} is not an object")
+        role = f.get("role")
+        if role not in ROLES:
+            raise _fail(root, f"frame {i}: role {role!r} is not one of {', '.join(ROLES)}")
+        _safe_member(root, f.get("file"))
+        if f["file"] in seen:
+            raise _fail(root, f"frame {i}: file {f['file']!r} is listed twice")
+        seen.add(f["file"])
+        if not (_is_int(f.get("exposure_us")) and f["exposure_us"] > 0):
+            raise _fail(root, f"frame {i}: 'exposure_us' must be a positive integer (microseconds)")
+        if not (_is_num(f.get("gain")) and f["gain"] > 0):
+            raise _fail(root, f"frame {i}: 'gain' must be a positive number (multiplier)")
+        for k in ("sequence", "timestamp_ns"):
+            if not _is_int(f.get(k)):
+                raise _fail(root, f"frame {i}: '{k}' must be an integer")
+        known = {"role", "file", "exposure_us", "gain", "sequence", "timestamp_ns"}
+        out.append(
+            FrameRecord(role, f["file"], f["exposure_us"], float(f["gain"]), f["sequence"], f["timestamp_ns"],
+                        {k: f[k] for k in f if k not in known})
+        )
+    if not any(r.role == "probe" for r in out):
+        raise _fail(root, "take has no probe frames")
+    return out
+
+
+def read_image(path: Path) -> np.ndarray:
+    """Read a frame as RGB (uint8, uint16 or float32). Raises TakeError if missing or unreadable."""
+    import cv2
+
+    if not path.is_file():
+        raise TakeError(f"frame file {path} is missing")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise TakeError(f"frame file {path} is unreadable or not an image")
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    elif img.shape[2] == 4:
+        img = img[..., :3]
+    return np.ascontiguousarray(img[..., ::-1])
+
+
+def read_take(path: str | os.PathLike, load_images: bool = True) -> Take:
+    """Read and validate a take directory. With ``load_images`` every frame is decoded now."""
+    root = Path(path)
+    if not root.is_dir():
+        raise TakeError(f"take {root}: not a directory")
+    mpath = root / "manifest.json"
+    if not mpath.is_file():
+        raise _fail(root, "no manifest.json")
+    try:
+        m = json.loads(mpath.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise _fail(root, f"manifest.json is not valid JSON ({exc})") from None
+    frames = parse_manifest(root, m)
+    take = Take(root, m, frames)
+    for rec in frames:
+        p = root / rec.file
+        if not p.is_file():
+            raise _fail(root, f"frame file {rec.file!r} is missing")
+        if load_images:
+            take.image(rec)
+    return take
+
+
+def _write_image(path: Path, img: np.ndarray) -> None:
+    import cv2
+
+    arr = np.asarray(img)
+    if arr.ndim == 3:
+        arr = arr[..., ::-1]
+    if not cv2.imwrite(str(path), np.ascontiguousarray(arr)):
+        raise TakeError(f"could not write frame {path}")
+
+
+def write_take(path: str | os.PathLike, manifest: dict, frames: Sequence[tuple[FrameRecord, np.ndarray]]) -> Path:
+    """Write a take atomically: into a temporary sibling directory, then renamed to ``path``.
+
+    ``manifest`` holds everything but ``format``, ``version`` and ``frames``. Refuses to replace an
+    existing path: nothing a user captured is ever overwritten.
+    """
+    root = Path(path)
+    if root.exists():
+        raise TakeError(f"take {root} already exists; choose another --out (existing takes are never overwritten)")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    full = {"format": FORMAT, "version": VERSION, **manifest, "frames": [r.to_json() for r, _ in frames]}
+    parse_manifest(root, full)  # never write what we could not read back
+    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
+    try:
+        for rec, img in frames:
+            _write_image(tmp / rec.file, img)
+        with open(tmp / "manifest.json", "w", encoding="utf-8") as fh:
+            json.dump(full, fh, indent=1)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.rename(tmp, root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return root
+
+
+def frame_records(role: str, frames: Iterable[Frame], prefix: str | None = None) -> list[tuple[FrameRecord, np.ndarray]]:
+    """Name a camera's frames ``{prefix}_{i:03d}.png`` and turn their metadata into records."""
+    out = []
+    prefix = prefix or role
+    for i, fr in enumerate(frames):
+        m = fr.meta
+        out.append((FrameRecord(role, f"{prefix}_{i:03d}.png", int(m.exposure_us), float(m.gain), int(m.sequence),
+                                int(m.timestamp_ns), dict(m.extra)), fr.image))
+    return out
