@@ -131,3 +131,73 @@ def rotate(img: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     h, w = img.shape[:2]
     d = directions(h, w) @ np.asarray(rotation, dtype=np.float64)  # rows: R^T d
     return sample(img, d).astype(img.dtype)
+
+
+def _overlap_matrix(edges_out: np.ndarray, edges_in: np.ndarray) -> np.ndarray:
+    """Overlap length of every output interval with every input interval (monotonic edges)."""
+    lo = np.maximum(edges_out[:-1, None], edges_in[None, :-1])
+    hi = np.minimum(edges_out[1:, None], edges_in[None, 1:])
+    return np.maximum(hi - lo, 0.0)
+
+
+@lru_cache(maxsize=32)
+def _area_weights(h_in: int, h_out: int) -> tuple[np.ndarray, np.ndarray]:
+    # Rows: overlap measured in cos(theta), i.e. in solid angle; columns: in azimuth.
+    ci = -np.cos(np.arange(h_in + 1) / h_in * np.pi)
+    co = -np.cos(np.arange(h_out + 1) / h_out * np.pi)
+    r = _overlap_matrix(co, ci)
+    r /= r.sum(axis=1, keepdims=True)
+    c = _overlap_matrix(np.arange(2 * h_out + 1) / (2 * h_out), np.arange(2 * h_in + 1) / (2 * h_in))
+    c /= c.sum(axis=1, keepdims=True)
+    return r.astype(np.float32), c.astype(np.float32)
+
+
+def resample_area(img: np.ndarray, h_out: int) -> np.ndarray:
+    """Flux-preserving (area-weighted) resampling of an equirect map to h_out x 2 h_out.
+
+    Each output cell is the solid-angle-weighted mean of the input over its footprint, so the
+    integral of the map over any output cell, and over the sphere, is unchanged. Use it to go
+    coarser; for going finer, use bilinear ``sample``.
+    """
+    h = img.shape[0]
+    if h_out == h:
+        return img
+    r, c = _area_weights(h, int(h_out))
+    x = img.astype(np.float32)
+    if x.ndim == 2:
+        return r @ x @ c.T
+    out = np.einsum("ik,kwc->iwc", r, x)
+    return np.einsum("jw,iwc->ijc", c, out)
+
+
+def upsample(img: np.ndarray, h_out: int) -> np.ndarray:
+    """Bilinear resampling (wrap in u) to h_out x 2 h_out, for smooth maps."""
+    if img.shape[0] == h_out:
+        return img
+    return sample(img, directions(h_out)).astype(np.float32)
+
+
+def splat(d: np.ndarray, flux: np.ndarray, h: int) -> np.ndarray:
+    """Deposit point fluxes (N, C) at directions (N, 3) onto an h x 2h grid as radiance.
+
+    Bilinear weights in pixel coordinates (wrapping in u, clamping in v) keep the total flux exactly
+    and the centroid of each point to first order; the result is flux / pixel solid angle.
+    """
+    w = 2 * h
+    u, v = dir_to_uv(d)
+    x = u * w - 0.5
+    y = np.clip(v * h - 0.5, 0.0, h - 1.0)
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.floor(y).astype(np.int64)
+    fx = (x - x0)[:, None]
+    fy = (y - y0)[:, None]
+    y1 = np.minimum(y0 + 1, h - 1)
+    acc = np.zeros((h, w, flux.shape[1]), dtype=np.float64)
+    for yy, xx, wt in (
+        (y0, x0 % w, (1 - fx) * (1 - fy)),
+        (y0, (x0 + 1) % w, fx * (1 - fy)),
+        (y1, x0 % w, (1 - fx) * fy),
+        (y1, (x0 + 1) % w, fx * fy),
+    ):
+        np.add.at(acc, (yy, xx), flux * wt)
+    return acc / row_solid_angle(h)[:, None, None]

@@ -1,9 +1,176 @@
-"""lightrig command line (thin layer over library calls)."""
+"""lightrig command line: a thin layer over library calls.
+
+Each command parses its arguments, configures logging and progress, calls one library function,
+and turns expected errors (``LightrigError``) into a one-line message and a non-zero exit code.
+"""
 from __future__ import annotations
 
+import argparse
+import logging
 import sys
+import time
+from pathlib import Path
+
+from processing.errors import LightrigError
+
+log = logging.getLogger("lightrig")
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def _bake_options(args):
+    from processing.bake import BakeOptions
+
+    kw = {}
+    if getattr(args, "roughness", None) is not None:
+        kw["roughness"] = args.roughness
+    if getattr(args, "sh_window", None):
+        kw["sh_window"] = args.sh_window
+    return BakeOptions(**kw)
+
+
+def cmd_bake(args) -> int:
+    from processing import envmap, io
+    from processing.bake import bake, write_products
+
+    t0 = time.perf_counter()
+    env = envmap.from_array(io.read_hdr_image(args.env), str(args.env))
+    products = bake(env, _bake_options(args))
+    products.meta["source"] = {"map": str(args.env)}
+    write_products(products, args.out, overwrite=args.overwrite)
+    _report_products(products, args.out, time.perf_counter() - t0)
+    return 0
+
+
+def cmd_process(args) -> int:
+    from processing.bake import write_products
+    from processing.pipeline import process_take
+    from processing.take import read_take
+
+    t0 = time.perf_counter()
+    take = read_take(args.take)
+    products = process_take(take, _bake_options(args), env_height=args.env_height)
+    write_products(products, args.out, overwrite=args.overwrite)
+    _report_products(products, args.out, time.perf_counter() - t0)
+    return 0
+
+
+def _report_products(products, out, seconds: float) -> None:
+    lights = products.extraction.lights
+    print(f"wrote {out}/maps.json: {len(products.specular)} specular levels, {len(lights)} lights, {seconds:.2f} s")
+    for note in products.env.repairs:
+        print(f"  repaired: {note}")
+    if lights:
+        L = lights[0]
+        d = ", ".join(f"{v:+.3f}" for v in L.direction)
+        print(f"  main light: direction ({d}), {L.angular_radius_deg:.2f} deg radius, "
+              f"irradiance {L.luminance:.4g}{' (clipped: lower bound)' if L.clipped else ''}")
+
+
+def cmd_render(args) -> int:
+    from processing.render import render_composite, save_result
+    from processing.render.scene import load_scene
+
+    scene = load_scene(args.scene) if args.scene else None
+    res = render_composite(args.products, args.background, scene)
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise LightrigError(f"{out} already exists (choose another --out, or pass --overwrite)")
+    save_result(res, out)
+    if args.exr:
+        save_result(res, out.with_suffix(".exr"))
+    print(f"wrote {out} ({res.composite_srgb.shape[1]}x{res.composite_srgb.shape[0]}), frame time {res.frame_time_s * 1e3:.1f} ms")
+    return 0
+
+
+def cmd_sim_record(args) -> int:
+    from rig.record import record_sim_take
+
+    t0 = time.perf_counter()
+    path = record_sim_take(args.out, seed=args.seed, world=args.world, rig=args.rig, probe=args.probe)
+    print(f"wrote take {path} in {time.perf_counter() - t0:.2f} s")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from rig.demo import run_demo
+
+    return run_demo(args.out, seed=args.seed, world=args.world, overwrite=args.overwrite)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="lightrig", description="Light-probe capture and image-based lighting.")
+    ap.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def roughness_opts(p):
+        p.add_argument("--roughness", type=_floats, help="specular roughness levels, e.g. 0,0.25,0.5,0.75,1")
+        p.add_argument("--sh-window", choices=["none", "hanning"], help="SH9 band window (default none)")
+        p.add_argument("--overwrite", action="store_true", help="replace an existing products directory")
+
+    p = sub.add_parser("demo", help="simulated capture, processing and render, compared with ground truth")
+    p.add_argument("--out", default="demo-out", help="output directory (default demo-out)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--world", help="world TOML (default: the packaged world)")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier demo's outputs")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("bake", help="bake products from an equirect .hdr or .exr map")
+    p.add_argument("env")
+    p.add_argument("--out", required=True)
+    roughness_opts(p)
+    p.set_defaults(func=cmd_bake)
+
+    p = sub.add_parser("process", help="bake products from a take directory")
+    p.add_argument("take")
+    p.add_argument("--out", required=True)
+    p.add_argument("--env-height", type=int, help="equirect height of the unwrapped map (default from the probe size)")
+    roughness_opts(p)
+    p.set_defaults(func=cmd_process)
+
+    p = sub.add_parser("render", help="composite a virtual object lit by products over a scene frame")
+    p.add_argument("products")
+    p.add_argument("--background", required=True, help="scene frame (8-bit sRGB PNG or linear EXR)")
+    p.add_argument("--out", required=True, help="composite PNG (or .exr)")
+    p.add_argument("--scene", help="scene TOML (objects, materials, camera); default: a sphere on the ground")
+    p.add_argument("--exr", action="store_true", help="also write the linear composite as EXR")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("sim", help="the simulated rig")
+    ss = p.add_subparsers(dest="sim_command", required=True, metavar="SUBCOMMAND")
+    q = ss.add_parser("record", help="record a take from the simulated rig")
+    q.add_argument("--out", required=True)
+    q.add_argument("--seed", type=int, default=1)
+    q.add_argument("--world", help="world TOML (default: the packaged world)")
+    q.add_argument("--rig", help="simulated rig TOML (default: the packaged rig)")
+    q.add_argument("--probe", choices=["mirror_ball", "fisheye"], help="override the rig's probe type")
+    q.set_defaults(func=cmd_sim_record)
+    return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("lightrig: under construction", file=sys.stderr)
-    return 1
+    args = build_parser().parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except LightrigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (OSError, MemoryError) as exc:
+        # Disk full, permission denied and the like are the user's environment, not a bug.
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

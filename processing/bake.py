@@ -1,0 +1,164 @@
+"""Bake an environment map into the products a renderer needs (see docs/products.md).
+
+``bake(env)`` is a pure function from an EnvMap to a Products value; ``write_products`` is the
+edge that puts it on disk, into a temporary directory renamed into place.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from processing import irradiance, lights, sh, specular
+from processing.envmap import EnvMap
+from processing.errors import InputError
+from processing.io import write_exr, write_json, write_png
+
+PRODUCTS_FORMAT = "lightrig-products"
+PRODUCTS_VERSION = 1
+
+
+@dataclass
+class BakeOptions:
+    roughness: tuple[float, ...] = specular.DEFAULT_ROUGHNESS
+    irradiance_height: int = 64
+    specular_max_height: int = 256
+    sh_window: str = "none"
+    light_threshold: float = 8.0
+    max_lights: int = 16
+
+    def __post_init__(self) -> None:
+        r = tuple(float(x) for x in self.roughness)
+        if any(not (0.0 <= x <= 1.0) for x in r):
+            raise InputError(f"roughness values must lie in [0, 1], got {list(r)}")
+        if len(set(r)) != len(r):
+            raise InputError("roughness values must be distinct")
+        self.roughness = tuple(sorted(r))
+        if self.irradiance_height < 4:
+            raise InputError("irradiance height must be at least 4")
+
+
+@dataclass
+class Products:
+    env: EnvMap
+    irradiance: np.ndarray  # E/pi, equirect
+    specular: list[tuple[float, np.ndarray]]
+    sh_radiance: np.ndarray  # (9, 3)
+    sh_irradiance_over_pi: np.ndarray  # (9, 3)
+    extraction: lights.Extraction
+    dfg: np.ndarray
+    timings_s: dict = field(default_factory=dict)
+    skipped: dict = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)
+    preview_inputs: dict = field(default_factory=dict)  # brackets, merged camera image
+
+
+def bake(env: EnvMap, options: BakeOptions | None = None) -> Products:
+    """Lights, SH9, irradiance (E/pi) and the GGX specular levels of an environment map."""
+    o = options or BakeOptions()
+    t: dict[str, float] = {}
+    t0 = time.perf_counter()
+    ex = lights.extract(env, threshold_factor=o.light_threshold, max_lights=o.max_lights)
+    t["lights"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    coeffs = sh.project(env.radiance)
+    irr_sh = sh.irradiance_over_pi(coeffs, sh.window(o.sh_window))
+    t["sh"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    irr = irradiance.irradiance_map(ex, out_h=o.irradiance_height)
+    t["irradiance"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    spec = [(r, specular.prefilter_level(ex, r, o.specular_max_height)) for r in o.roughness]
+    t["specular"] = time.perf_counter() - t0
+    dfg = specular.dfg_lut()
+    return Products(env, irr, spec, coeffs, irr_sh, ex, dfg, t)
+
+
+def _level_name(r: float) -> str:
+    return f"specular_r{int(round(r * 1000)):04d}.exr"
+
+
+def products_manifest(p: Products) -> dict:
+    ex = p.extraction
+    return {
+        "format": PRODUCTS_FORMAT,
+        "version": PRODUCTS_VERSION,
+        "conventions": {
+            "world": "right-handed, +Y up, -Z forward",
+            "equirect": "u = 0.5 + atan2(x, -z) / 2pi, v = acos(y) / pi, v = 0 top row, pixel centres at (i + 0.5) / N",
+            "radiance": "scene-linear",
+            "irradiance": "E / pi (outgoing radiance of a white Lambertian)",
+            "specular": "GGX split-sum prefilter, alpha = roughness^2, N = V = R",
+            "sh": "real orthonormal basis on world x, y, z; order Y00 Y1-1 Y10 Y11 Y2-2 Y2-1 Y20 Y21 Y22",
+        },
+        "radiance": "radiance.exr",
+        "irradiance": "irradiance.exr",
+        "specular": [{"roughness": r, "file": _level_name(r), "height": int(img.shape[0])} for r, img in p.specular],
+        "dfg": "dfg.exr",
+        "sh": "sh.json",
+        "lights": "lights.json",
+        "preview": "preview.png",
+        "skipped": p.skipped,
+        "repairs": list(p.env.repairs),
+        "unobserved_solid_angle_sr": float(4 * np.pi - p.env.observed_solid_angle()),
+        "clipped_pixels": int(p.env.clipped.sum()),
+        "light_threshold": float(ex.threshold),
+        "timings_s": {k: round(v, 6) for k, v in p.timings_s.items()},
+        **p.meta,
+    }
+
+
+def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Write every product into ``out`` atomically (a temporary sibling directory, then rename).
+
+    An existing ``out`` is refused unless ``overwrite``; even then it is replaced only after the
+    new directory is complete.
+    """
+    from processing.preview import contact_sheet
+
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise InputError(f"{out} already exists (choose another --out, or pass --overwrite)")
+    if out.exists() and not (out / "maps.json").is_file():
+        raise InputError(f"{out} exists and is not a lightrig products directory; refusing to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        t0 = time.perf_counter()
+        write_exr(tmp / "radiance.exr", p.env.radiance)
+        write_exr(tmp / "irradiance.exr", p.irradiance)
+        for r, img in p.specular:
+            write_exr(tmp / _level_name(r), img)
+        write_exr(tmp / "dfg.exr", p.dfg)
+        write_json(tmp / "sh.json", {
+            "order": sh.ORDER,
+            "radiance": p.sh_radiance.tolist(),
+            "irradiance_over_pi": p.sh_irradiance_over_pi.tolist(),
+            "webxr": sh.webxr(p.sh_radiance),
+            "webxr_convention": "radiance coefficients, RGB interleaved; multiply band l by A_l (pi, 2pi/3, pi/4) for irradiance",
+            "window": "none" if np.allclose(p.sh_irradiance_over_pi, sh.irradiance_over_pi(p.sh_radiance)) else "windowed",
+        })
+        write_json(tmp / "lights.json", {
+            "lights": [L.to_json() for L in p.extraction.lights],
+            "threshold_luminance": float(p.extraction.threshold),
+            "notes": p.extraction.notes,
+        })
+        write_png(tmp / "preview.png", contact_sheet(p))
+        p.timings_s["write"] = time.perf_counter() - t0
+        write_json(tmp / "maps.json", products_manifest(p))
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            os.rename(out, old)
+            os.rename(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out

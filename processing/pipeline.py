@@ -1,0 +1,91 @@
+"""From a take to products: merge the probe bracket, unwrap, bake."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from processing import envmap, merge, probe, response
+from processing.bake import BakeOptions, Products, bake
+from processing.envmap import EnvMap
+from processing.errors import TakeError
+from processing.take import Take
+
+
+def default_env_height(take: Take) -> int:
+    """A power of two near the probe's angular resolution (ball radius or fisheye focal length)."""
+    p = take.probe
+    size = float(p.get("radius_px") or p.get("focal_px", 256) * 1.57)
+    h = 64
+    while h * 2 <= size and h < 1024:
+        h *= 2
+    return h
+
+
+def merge_role(take: Take, role: str = "probe") -> merge.Merged:
+    recs = take.role(role)
+    if not recs:
+        raise TakeError(f"take {take.root}: no {role} frames")
+    imgs = [take.image(r) for r in recs]
+    cam = take.camera(role)
+    bits = 16 if imgs[0].dtype == np.uint16 else 8
+    if imgs[0].dtype not in (np.uint8, np.uint16):
+        raise TakeError(f"take {take.root}: {role} frames must be 8- or 16-bit images")
+    inv = response.inverse_table(cam.get("response"), bits)
+    return merge.merge(imgs, [r.exposure_us * 1e-6 for r in recs], [r.gain for r in recs], inv,
+                       float(cam.get("radiance_per_unit", 1.0)))
+
+
+def env_from_take(take: Take, env_height: int | None = None, supersample: int = 2) -> tuple[EnvMap, dict]:
+    """Merge the probe bracket and unwrap it into the world-frame equirect map."""
+    t0 = time.perf_counter()
+    m = merge_role(take, "probe")
+    t_merge = time.perf_counter() - t0
+    h = env_height or default_env_height(take)
+    p = take.probe
+    rot = take.probe_to_world
+    img_h, img_w = m.radiance.shape[:2]
+    t0 = time.perf_counter()
+    if p["type"] == "mirror_ball":
+        intr_json = take.camera("probe").get("intrinsics")
+        intr = probe.Intrinsics.from_json(intr_json, img_w, img_h) if intr_json else None
+        cu, cv = p["center_px"]
+        r = p["radius_px"]
+        if cu - r < -0.5 or cv - r < -0.5 or cu + r > img_w - 0.5 or cv + r > img_h - 0.5:
+            raise TakeError(f"take {take.root}: the ball (centre {cu:.1f},{cv:.1f}, radius {r:.1f} px) leaves the {img_w}x{img_h} frame")
+        table = probe.ball_table(p, intr, rot, h, supersample)
+    else:
+        table = probe.fisheye_table(p, rot, h, supersample)
+    rad, valid = probe.apply(table, m.radiance, h)
+    clip, _ = probe.apply(table, m.clipped.astype(np.float32)[..., None], h)
+    rad, filled = probe.fill_unobserved(rad, valid)
+    t_unwrap = time.perf_counter() - t0
+    env = envmap.from_array(rad, f"take {take.name}")
+    env.valid = valid
+    env.clipped = clip[..., 0] > 0
+    info = {"merge": t_merge, "unwrap": t_unwrap, "filled_sr": filled, "merged": m}
+    return env, info
+
+
+def scene_exposure(take: Take) -> dict | None:
+    recs = take.role("scene")
+    if not recs:
+        return None
+    cam = take.camera("scene")
+    r = recs[0]
+    return {"file": r.file, "exposure_us": r.exposure_us, "gain": r.gain,
+            "radiance_per_unit": float(cam.get("radiance_per_unit", 1.0)),
+            "response": cam.get("response", {"model": "srgb"})}
+
+
+def process_take(take: Take, options: BakeOptions | None = None, env_height: int | None = None) -> Products:
+    env, info = env_from_take(take, env_height)
+    products = bake(env, options)
+    products.timings_s = {"merge": info["merge"], "unwrap": info["unwrap"], **products.timings_s}
+    products.meta["source"] = {"take": str(take.root), "probe": take.probe.get("type")}
+    se = scene_exposure(take)
+    if se is not None:
+        products.meta["scene_exposure"] = se
+    brackets = [(f"{r.exposure_us} us", take.image(r)) for r in take.role("probe")]
+    products.preview_inputs = {"brackets": brackets, "merged": info["merged"].radiance}
+    return products

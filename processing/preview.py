@@ -1,0 +1,90 @@
+"""The operator's contact sheet: brackets, merged HDR, environment with lights marked, irradiance,
+specular levels. One PNG to glance at on set."""
+from __future__ import annotations
+
+import numpy as np
+
+from processing import equirect
+
+
+def tonemap(img: np.ndarray, key: float | None = None) -> np.ndarray:
+    """Scene-linear RGB -> sRGB uint8: exposure to a mid-grey key, Reinhard, sRGB encoding."""
+    x = np.nan_to_num(np.asarray(img, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    x = np.maximum(x, 0.0)
+    lum = equirect.luminance(x)
+    if key is None:
+        pos = lum[lum > 0]
+        key = float(np.exp(np.mean(np.log(pos)))) if pos.size else 1.0
+    x = x * (0.18 / max(key, 1e-30))
+    x = x / (1.0 + x)
+    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    return np.clip(srgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _fit(img: np.ndarray, w: int, h: int) -> np.ndarray:
+    import cv2
+
+    ih, iw = img.shape[:2]
+    s = min(w / iw, h / ih)
+    nw, nh = max(1, int(iw * s)), max(1, int(ih * s))
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_NEAREST
+    small = cv2.resize(img, (nw, nh), interpolation=interp)
+    tile = np.full((h, w, 3), 24, np.uint8)
+    y0, x0 = (h - nh) // 2, (w - nw) // 2
+    tile[y0 : y0 + nh, x0 : x0 + nw] = small
+    return tile
+
+
+def _label(tile: np.ndarray, text: str) -> np.ndarray:
+    import cv2
+
+    cv2.putText(tile, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(tile, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
+    return tile
+
+
+def contact_sheet(p, tile_w: int = 256) -> np.ndarray:
+    """Compose the preview (uint8 RGB) for a Products value."""
+    import cv2
+
+    rows: list[list[np.ndarray]] = []
+    th = tile_w // 2
+    brackets = p.preview_inputs.get("brackets") or []
+    if brackets:
+        row = []
+        for label, img in brackets[:6]:
+            im = np.asarray(img)
+            if im.dtype != np.uint8:
+                im = (im.astype(np.float64) / max(float(im.max()), 1.0) * 255).astype(np.uint8)
+            row.append(_label(_fit(im, th, th), label))
+        merged = p.preview_inputs.get("merged")
+        if merged is not None:
+            row.append(_label(_fit(tonemap(merged), th, th), "merged HDR"))
+        rows.append(row)
+    env = p.env.radiance
+    key = None
+    lum = equirect.luminance(env.astype(np.float64))
+    if lum.size:
+        key = float(np.median(lum[lum > 0])) if (lum > 0).any() else 1.0
+    big = _fit(tonemap(env, key), tile_w * 2, tile_w)
+    scale = big.shape[1] / env.shape[1]
+    for i, L in enumerate(p.extraction.lights[:8]):
+        u, v = equirect.dir_to_uv(np.asarray(L.direction))
+        cx, cy = int(u * env.shape[1] * scale), int(v * env.shape[0] * scale) + (big.shape[0] - int(env.shape[0] * scale)) // 2
+        r = max(4, int(np.radians(L.angular_radius_deg) / np.pi * env.shape[0] * scale) + 3)
+        colour = (255, 64, 64) if L.clipped else (64, 255, 64)
+        cv2.circle(big, (cx, cy), r, colour, 1, cv2.LINE_AA)
+        cv2.putText(big, str(i), (cx + r + 2, cy), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
+    rows.append([_label(big, "environment (lights circled; red = clipped)"),
+                 _label(_fit(tonemap(p.irradiance, key), tile_w * 2, tile_w), "irradiance E/pi")])
+    spec_row = [_label(_fit(tonemap(img, key), tile_w, th), f"specular r={r:.2f}") for r, img in p.specular]
+    if spec_row:
+        rows.append(spec_row)
+    width = max(sum(t.shape[1] for t in r) for r in rows)
+    out = []
+    for r in rows:
+        strip = np.concatenate(r, axis=1)
+        if strip.shape[1] < width:
+            strip = np.concatenate([strip, np.full((strip.shape[0], width - strip.shape[1], 3), 24, np.uint8)], axis=1)
+        out.append(strip)
+    return np.concatenate(out, axis=0)

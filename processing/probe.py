@@ -1,0 +1,210 @@
+"""Unwrap a probe image (mirror ball or fisheye) into an equirect environment map.
+
+Mirror ball at a finite distance: for each output direction we solve for the point on the sphere
+whose reflection of the real camera ray leaves in that direction (the reflection law in the plane
+of the camera, the ball centre and the direction), then project it through the camera
+intrinsics. Directions inside the blind cone behind the ball (half-angle asin(1/D)) are masked.
+The orthographic formula (pixel at radius r reflects 2 asin(r) from the view axis) is used only
+when the distance is unknown (``distance: null``). Camera frame: OpenCV (x right, y down, z forward).
+The probe-to-world rotation is applied to the output directions once, exactly.
+
+Remap tables depend only on the geometry and are cached, so a repeated unwrap is one
+``cv2.remap`` per map.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from processing import equirect
+from processing.errors import InputError
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    distortion: tuple[float, ...] = ()
+
+    @classmethod
+    def from_json(cls, d: dict, width: int, height: int) -> "Intrinsics":
+        try:
+            return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d.get("width", width)),
+                       int(d.get("height", height)), tuple(float(v) for v in d.get("distortion", ()) or ()))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"camera intrinsics need fx, fy, cx, cy: {exc}") from None
+
+
+@dataclass(frozen=True)
+class RemapTable:
+    map_x: np.ndarray  # (H', W') float32 pixel x for each output sample
+    map_y: np.ndarray
+    valid: np.ndarray  # (H', W') bool
+    supersample: int
+
+
+_TABLES: "OrderedDict[tuple, RemapTable]" = OrderedDict()
+
+
+def _cached(key: tuple, build) -> RemapTable:
+    t = _TABLES.get(key)
+    if t is None:
+        t = build()
+        _TABLES[key] = t
+        if len(_TABLES) > 8:
+            _TABLES.popitem(last=False)
+    else:
+        _TABLES.move_to_end(key)
+    return t
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+def _project(p: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    if any(k.distortion):
+        import cv2
+
+        pts = p.reshape(-1, 1, 3).astype(np.float64)
+        kmat = np.array([[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1]], dtype=np.float64)
+        uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), kmat, np.asarray(k.distortion, dtype=np.float64))
+        uv = uv.reshape(p.shape[:-1] + (2,))
+        return uv[..., 0], uv[..., 1]
+    z = np.where(p[..., 2] > 1e-12, p[..., 2], 1e-12)
+    return k.fx * p[..., 0] / z + k.cx, k.fy * p[..., 1] / z + k.cy
+
+
+def _ball_points(d: np.ndarray, c: np.ndarray, iters: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """Sphere points (unit radius, centre c, camera at the origin) reflecting the camera ray to d."""
+    dist = float(np.linalg.norm(c))
+    a = -c / dist  # from the ball centre towards the camera
+    cos_a = d @ a
+    e = d - cos_a[..., None] * a
+    sin_a = np.linalg.norm(e, axis=-1)
+    # Where d is along a the normal is a itself; any perpendicular serves as e.
+    perp = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    perp /= np.linalg.norm(perp)
+    e = np.where(sin_a[..., None] > 1e-12, e / np.maximum(sin_a, 1e-12)[..., None], perp)
+    theta_rim = np.arccos(1.0 / dist)
+    lo = np.zeros(d.shape[:-1])
+    hi = np.full(d.shape[:-1], theta_rim)
+    for _ in range(iters):
+        th = 0.5 * (lo + hi)
+        n = np.cos(th)[..., None] * a + np.sin(th)[..., None] * e
+        w = _unit(dist * a - n)
+        # Reflection law: the normal makes equal angles with the ray back to the camera and with d.
+        pos = (n * d).sum(-1) - (n * w).sum(-1) > 0
+        hi = np.where(pos, th, hi)
+        lo = np.where(pos, lo, th)
+    th = 0.5 * (lo + hi)
+    n = np.cos(th)[..., None] * a + np.sin(th)[..., None] * e
+    # Blind cone: directions within asin(1/D) of straight behind the ball are never reflected.
+    valid = np.arccos(np.clip(cos_a, -1, 1)) < np.pi - np.arcsin(1.0 / dist)
+    return c + n, valid
+
+
+def ball_table(probe: dict, intr: Intrinsics | None, probe_to_world: np.ndarray, out_h: int, supersample: int = 2) -> RemapTable:
+    """Remap table from equirect directions (world) to pixels of a mirror-ball image."""
+    cu, cv = (float(v) for v in probe["center_px"])
+    rpx = float(probe["radius_px"])
+    dist = probe.get("distance")
+    if dist is not None and intr is None:
+        # No calibration: an on-axis ball of apparent radius r px at distance D implies f.
+        f = rpx / np.tan(np.arcsin(1.0 / float(dist)))
+        intr = Intrinsics(f, f, cu, cv, 0, 0)
+    rot = np.asarray(probe_to_world, dtype=np.float64)
+    key = ("ball", cu, cv, rpx, dist, intr, rot.tobytes(), out_h, supersample)
+
+    def build() -> RemapTable:
+        hs = out_h * supersample
+        d = equirect.directions(hs) @ rot  # world -> camera: R^T d for row vectors
+        if dist is None:
+            n = _unit(d + np.array([0.0, 0.0, -1.0]))
+            valid = (d[..., 2] < 1.0 - 1e-9)
+            mx, my = cu + rpx * n[..., 0], cv + rpx * n[..., 1]
+        else:
+            if not float(dist) > 1.0:
+                raise InputError(f"ball distance must exceed 1 ball radius, got {dist}")
+            ray = np.array([(cu - intr.cx) / intr.fx, (cv - intr.cy) / intr.fy, 1.0])
+            c = float(dist) * ray / np.linalg.norm(ray)
+            p, valid = _ball_points(d, c)
+            mx, my = _project(p, intr)
+        return RemapTable(mx.astype(np.float32), my.astype(np.float32), valid, supersample)
+
+    return _cached(key, build)
+
+
+def fisheye_table(probe: dict, probe_to_world: np.ndarray, out_h: int, supersample: int = 2) -> RemapTable:
+    """Remap table for an equidistant fisheye (r = f theta), any field of view up to 360 deg."""
+    cu, cv = (float(v) for v in probe["center_px"])
+    f = float(probe["focal_px"])
+    half = np.radians(float(probe["fov_deg"])) / 2.0
+    rot = np.asarray(probe_to_world, dtype=np.float64)
+    key = ("fisheye", cu, cv, f, half, rot.tobytes(), out_h, supersample)
+
+    def build() -> RemapTable:
+        d = equirect.directions(out_h * supersample) @ rot
+        theta = np.arccos(np.clip(d[..., 2], -1.0, 1.0))
+        phi = np.arctan2(d[..., 1], d[..., 0])
+        r = f * theta
+        return RemapTable((cu + r * np.cos(phi)).astype(np.float32), (cv + r * np.sin(phi)).astype(np.float32),
+                          theta <= half, supersample)
+
+    return _cached(key, build)
+
+
+def apply(table: RemapTable, image: np.ndarray, out_h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Resample ``image`` (H, W, C) through ``table``; returns (map, valid) at out_h x 2 out_h."""
+    import cv2
+
+    h, w = image.shape[:2]
+    inside = table.valid & (table.map_x >= -0.5) & (table.map_x <= w - 0.5) & (table.map_y >= -0.5) & (table.map_y <= h - 0.5)
+    img = np.ascontiguousarray(image, dtype=np.float32)
+    out = cv2.remap(img, table.map_x, table.map_y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    if out.ndim == 2:
+        out = out[..., None]
+    out = out * inside[..., None]
+    if table.supersample > 1:
+        # Area-average the supersamples, counting only those that saw the probe.
+        cov = equirect.resample_area(inside.astype(np.float32), out_h)
+        acc = equirect.resample_area(out, out_h)
+        out = np.divide(acc, cov[..., None], out=np.zeros_like(acc), where=cov[..., None] > 1e-6)
+        valid = cov > 0.5
+    else:
+        valid = inside
+    return out.astype(np.float32), valid
+
+
+def fill_unobserved(rad: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, float]:
+    """Fill each unobserved region with the solid-angle-weighted mean of the ring around it.
+
+    Returns the filled map and the solid angle (sr) that was filled in.
+    """
+    import cv2
+
+    hole = ~valid
+    if not hole.any():
+        return rad, 0.0
+    h, w = valid.shape
+    sa = equirect.solid_angle(h, w)
+    out = rad.copy()
+    n, lab = cv2.connectedComponents(hole.astype(np.uint8), connectivity=8)
+    k = np.ones((3, 3), np.uint8)
+    for i in range(1, n):
+        comp = (lab == i).astype(np.uint8)
+        ring = cv2.dilate(comp, k, iterations=2).astype(bool) & valid
+        if ring.any():
+            wgt = sa[ring]
+            out[comp.astype(bool)] = (rad[ring] * wgt[:, None]).sum(0) / wgt.sum()
+        elif valid.any():
+            wgt = sa[valid]
+            out[comp.astype(bool)] = (rad[valid] * wgt[:, None]).sum(0) / wgt.sum()
+    return out, float(sa[hole].sum())

@@ -1,0 +1,254 @@
+"""Scene description: camera (OpenCV axes), objects with transforms and materials, shadows; TOML loader."""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from processing.errors import InputError
+from processing.render import mesh as meshes
+
+
+def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """camera_to_world 4x4 with OpenCV camera axes: x right, y down, z forward (towards target)."""
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    f = target - eye
+    if np.linalg.norm(f) < 1e-12:
+        raise InputError("look_at: eye and target coincide")
+    f /= np.linalg.norm(f)
+    r = np.cross(f, up)
+    if np.linalg.norm(r) < 1e-9:
+        raise InputError("look_at: up is parallel to the viewing direction")
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = r, d, f, eye
+    return m
+
+
+def euler_deg(rx: float, ry: float, rz: float) -> np.ndarray:
+    """Rotation R = Rz @ Ry @ Rx (about world X first, then Y, then Z), angles in degrees."""
+    x, y, z = (math.radians(a) for a in (rx, ry, rz))
+    cx, sx, cy, sy, cz, sz = math.cos(x), math.sin(x), math.cos(y), math.sin(y), math.cos(z), math.sin(z)
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+@dataclass
+class Material:
+    albedo: tuple = (0.8, 0.8, 0.8)
+    roughness: float = 0.3
+    metalness: float = 0.0
+
+    def validate(self, what: str = "material") -> None:
+        a = np.asarray(self.albedo, dtype=np.float64)
+        if a.shape != (3,) or not np.isfinite(a).all() or (a < 0).any() or (a > 1).any():
+            raise InputError(f"{what}: albedo must be 3 numbers in [0, 1]")
+        for k in ("roughness", "metalness"):
+            v = getattr(self, k)
+            if not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+                raise InputError(f"{what}: {k} must be a number in [0, 1]")
+
+
+@dataclass
+class Camera:
+    camera_to_world: np.ndarray = field(default_factory=lambda: look_at((0, 1, 3), (0, 0, 0)))
+    width: int | None = None
+    height: int | None = None
+    fov_y_deg: float | None = 50.0
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+
+    def intrinsics(self, width: int, height: int) -> tuple[float, float, float, float]:
+        """(fx, fy, cx, cy) in pixels, OpenCV convention (pixel centres at integer coordinates)."""
+        if self.fx is not None:
+            return float(self.fx), float(self.fy), float(self.cx), float(self.cy)
+        fy = (height / 2.0) / math.tan(math.radians(self.fov_y_deg) / 2.0)
+        return fy, fy, (width - 1) / 2.0, (height - 1) / 2.0
+
+    def validate(self) -> None:
+        m = np.asarray(self.camera_to_world, dtype=np.float64)
+        if m.shape != (4, 4) or not np.isfinite(m).all():
+            raise InputError("camera: camera_to_world must be a finite 4 x 4 matrix")
+        r = m[:3, :3]
+        if not np.allclose(r.T @ r, np.eye(3), atol=1e-4) or np.linalg.det(r) < 0:
+            raise InputError("camera: camera_to_world rotation must be orthonormal and right-handed")
+        if (self.width is None) != (self.height is None):
+            raise InputError("camera: give both width and height, or neither")
+        if self.width is not None and not (isinstance(self.width, int) and isinstance(self.height, int)
+                                           and self.width > 0 and self.height > 0):
+            raise InputError("camera: width and height must be positive integers")
+        intr = [self.fx, self.fy, self.cx, self.cy]
+        if any(v is not None for v in intr):
+            if any(v is None for v in intr):
+                raise InputError("camera: give all of fx, fy, cx, cy, or use fov_y_deg")
+            if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in intr) or self.fx <= 0 or self.fy <= 0:
+                raise InputError("camera: fx, fy must be positive and cx, cy finite")
+        elif not (isinstance(self.fov_y_deg, (int, float)) and 0 < self.fov_y_deg < 180):
+            raise InputError("camera: fov_y_deg must be in (0, 180)")
+
+
+KINDS = ("sphere", "box", "plane", "obj")
+
+
+@dataclass
+class SceneObject:
+    kind: str = "sphere"
+    radius: float = 0.5                 # sphere
+    size: tuple = (1.0, 1.0, 1.0)       # box (x, y, z) or plane (x, z)
+    path: str | None = None             # obj
+    position: tuple = (0.0, 0.5, 0.0)
+    rotation_deg: tuple = (0.0, 0.0, 0.0)
+    scale: float | tuple = 1.0
+    material: Material = field(default_factory=Material)
+
+    def mesh(self) -> meshes.Mesh:
+        if self.kind == "sphere":
+            return meshes.sphere(self.radius)
+        if self.kind == "box":
+            return meshes.box(self.size)
+        if self.kind == "plane":
+            return meshes.plane(self.size[:2])
+        return meshes.load_obj(self.path)
+
+    def model_matrix(self) -> np.ndarray:
+        s = np.broadcast_to(np.asarray(self.scale, dtype=np.float64), (3,))
+        m = np.eye(4)
+        m[:3, :3] = euler_deg(*self.rotation_deg) @ np.diag(s)
+        m[:3, 3] = self.position
+        return m
+
+    def validate(self, what: str) -> None:
+        if self.kind not in KINDS:
+            raise InputError(f"{what}: unknown object type {self.kind!r} (expected one of {', '.join(KINDS)})")
+        for name, n in (("position", 3), ("rotation_deg", 3)):
+            v = np.asarray(getattr(self, name), dtype=np.float64)
+            if v.shape != (n,) or not np.isfinite(v).all():
+                raise InputError(f"{what}: {name} must be {n} finite numbers")
+        s = np.asarray(self.scale, dtype=np.float64)
+        if s.shape not in ((), (3,)) or not np.isfinite(s).all() or (s <= 0).any():
+            raise InputError(f"{what}: scale must be a positive number or 3 positive numbers")
+        if self.kind == "sphere" and not (isinstance(self.radius, (int, float)) and self.radius > 0):
+            raise InputError(f"{what}: radius must be positive")
+        if self.kind in ("box", "plane"):
+            n = 3 if self.kind == "box" else 2
+            v = np.asarray(self.size, dtype=np.float64)
+            if v.ndim != 1 or v.shape[0] < n or not np.isfinite(v[:n]).all() or not (v[:n] > 0).all():
+                raise InputError(f"{what}: size must be {n} positive numbers")
+        if self.kind == "obj" and not self.path:
+            raise InputError(f"{what}: an obj object needs a path")
+        self.material.validate(f"{what} material")
+
+
+@dataclass
+class Scene:
+    camera: Camera = field(default_factory=Camera)
+    objects: list = field(default_factory=lambda: [SceneObject()])
+    shadow_casters: int = 1             # K strongest lights casting shadows
+    shadow_map_size: int = 1024         # per light
+    ground: bool = True                 # shadow catcher on y = 0
+    ground_albedo: float = 0.18         # assumed, only for the gray-world exposure estimate
+
+    def validate(self) -> None:
+        self.camera.validate()
+        for i, o in enumerate(self.objects):
+            o.validate(f"object {i}")
+        if not isinstance(self.shadow_casters, int) or not 0 <= self.shadow_casters <= 16:
+            raise InputError("shadows: casters must be an integer in [0, 16]")
+        if not isinstance(self.shadow_map_size, int) or not 64 <= self.shadow_map_size <= 4096:
+            raise InputError("shadows: map_size must be an integer in [64, 4096]")
+        if not (isinstance(self.ground_albedo, (int, float)) and 0 < self.ground_albedo <= 1):
+            raise InputError("ground: albedo must be in (0, 1]")
+
+
+def default_scene() -> Scene:
+    """A 1 m sphere resting on the ground at the origin, camera at (0, 1, 3) looking at the origin."""
+    return Scene()
+
+
+# ---------------------------------------------------------------- TOML
+_TOP = {"camera", "objects", "shadows", "ground"}
+_CAMERA = {"width", "height", "fov_y_deg", "fx", "fy", "cx", "cy", "eye", "target", "up", "camera_to_world"}
+_OBJECT = {"type", "radius", "size", "path", "position", "rotation_deg", "scale", "material"}
+_MATERIAL = {"albedo", "roughness", "metalness"}
+_SHADOWS = {"casters", "map_size"}
+_GROUND = {"enabled", "albedo"}
+
+
+def _check_keys(table, allowed: set, where: str, path: Path) -> dict:
+    if not isinstance(table, dict):
+        raise InputError(f"{path}: [{where}] must be a table")
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise InputError(f"{path}: unknown key {where + '.' if where else ''}{unknown[0]} "
+                         f"(allowed: {', '.join(sorted(allowed))})")
+    return table
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Load a scene TOML file (format in docs/rendering.md); unknown keys are rejected by name."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"scene file not found: {path}")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read scene {path}: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: invalid TOML ({str(exc).splitlines()[0]})") from None
+    _check_keys(doc, _TOP, "", path)
+    scene = Scene(objects=[])
+    try:
+        cam = _check_keys(doc.get("camera", {}), _CAMERA, "camera", path)
+        c = Camera()
+        if "camera_to_world" in cam:
+            if any(k in cam for k in ("eye", "target", "up")):
+                raise InputError(f"{path}: camera: give camera_to_world or eye/target/up, not both")
+            c.camera_to_world = np.asarray(cam["camera_to_world"], dtype=np.float64)
+        else:
+            c.camera_to_world = look_at(cam.get("eye", (0, 1, 3)), cam.get("target", (0, 0, 0)), cam.get("up", (0, 1, 0)))
+        for k in ("width", "height", "fov_y_deg", "fx", "fy", "cx", "cy"):
+            if k in cam:
+                setattr(c, k, cam[k])
+        scene.camera = c
+        objs = doc.get("objects", [{}] if "objects" not in doc else [])
+        if not isinstance(objs, list):
+            raise InputError(f"{path}: objects must be an array of tables ([[objects]])")
+        for i, ot in enumerate(objs):
+            _check_keys(ot, _OBJECT, f"objects[{i}]", path)
+            o = SceneObject(kind=ot.get("type", "sphere"))
+            for k in ("radius", "position", "rotation_deg", "scale"):
+                if k in ot:
+                    setattr(o, k, ot[k])
+            if "size" in ot:
+                o.size = tuple(ot["size"])
+            if "path" in ot:
+                p = Path(ot["path"])
+                o.path = str(p if p.is_absolute() else path.parent / p)
+            m = _check_keys(ot.get("material", {}), _MATERIAL, f"objects[{i}].material", path)
+            m = dict(m)
+            if "albedo" in m:
+                a = m["albedo"]
+                m["albedo"] = (float(a),) * 3 if isinstance(a, (int, float)) else tuple(a)
+            o.material = Material(**m)
+            scene.objects.append(o)
+        sh = _check_keys(doc.get("shadows", {}), _SHADOWS, "shadows", path)
+        scene.shadow_casters = sh.get("casters", scene.shadow_casters)
+        scene.shadow_map_size = sh.get("map_size", scene.shadow_map_size)
+        gr = _check_keys(doc.get("ground", {}), _GROUND, "ground", path)
+        scene.ground = bool(gr.get("enabled", True))
+        scene.ground_albedo = gr.get("albedo", scene.ground_albedo)
+        scene.validate()
+    except InputError as exc:
+        msg = str(exc)
+        raise InputError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from None
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{path}: bad value ({exc})") from None
+    return scene

@@ -1,0 +1,93 @@
+"""Order-2 (nine coefficient) real spherical harmonics and the irradiance they give.
+
+Basis (real, orthonormal, evaluated on world x, y, z; the order three.js and WebXR use):
+    Y00 = 0.282095, Y1-1 = 0.488603 y, Y10 = 0.488603 z, Y11 = 0.488603 x,
+    Y2-2 = 1.092548 xy, Y2-1 = 1.092548 yz, Y20 = 0.315392 (3 z^2 - 1),
+    Y21 = 1.092548 xz, Y22 = 0.546274 (x^2 - y^2).
+Irradiance by Ramamoorthi & Hanrahan (2001), "An efficient representation for irradiance
+environment maps": E_lm = A_l L_lm with A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from processing import equirect
+
+ORDER = ["Y00", "Y1-1", "Y10", "Y11", "Y2-2", "Y2-1", "Y20", "Y21", "Y22"]
+BAND = np.array([0, 1, 1, 1, 2, 2, 2, 2, 2])
+A_BAND = np.array([np.pi, 2.0 * np.pi / 3.0, np.pi / 4.0])
+
+
+def basis(d: np.ndarray) -> np.ndarray:
+    """The nine basis functions at unit directions (..., 3) -> (..., 9)."""
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    return np.stack(
+        [
+            np.full_like(x, 0.282095),
+            0.488603 * y,
+            0.488603 * z,
+            0.488603 * x,
+            1.092548 * x * y,
+            1.092548 * y * z,
+            0.315392 * (3.0 * z * z - 1.0),
+            1.092548 * x * z,
+            0.546274 * (x * x - y * y),
+        ],
+        axis=-1,
+    )
+
+
+def _weighted_basis(h: int, w: int) -> np.ndarray:
+    # Y_i(d) * solid angle, flattened to (H*W, 9): projection becomes one matrix product.
+    return (basis(equirect.directions(h, w)) * equirect.solid_angle(h, w)[..., None]).reshape(-1, 9)
+
+
+_CACHE: dict[tuple[int, int], np.ndarray] = {}
+
+
+def project(radiance: np.ndarray) -> np.ndarray:
+    """Radiance SH coefficients (9, 3) of an equirect map, with exact per-pixel solid angles."""
+    h, w = radiance.shape[:2]
+    key = (h, w)
+    if key not in _CACHE:
+        _CACHE.clear() if len(_CACHE) > 8 else None
+        _CACHE[key] = _weighted_basis(h, w).astype(np.float32)
+    yw = _CACHE[key]
+    return (yw.T @ radiance.reshape(-1, 3).astype(np.float32)).astype(np.float64)
+
+
+def window(kind: str = "none", strength: float = 1.0) -> np.ndarray:
+    """Per-band factors (3,) applied to whole bands l (never to orders m).
+
+    ``hanning``: (1 + cos(pi l / (L + 1))) / 2 with L = 2 scaled by ``strength``; ``none``: ones.
+    Windowing trades the ringing of a bright source (negative irradiance on the far side) for blur.
+    """
+    l = np.arange(3, dtype=np.float64)
+    if kind == "none":
+        return np.ones(3)
+    if kind == "hanning":
+        width = 3.0 / max(strength, 1e-6)
+        return np.where(l < width, 0.5 * (1 + np.cos(np.pi * l / width)), 0.0)
+    raise ValueError(f"unknown SH window {kind!r} (known: none, hanning)")
+
+
+def irradiance_over_pi(coeffs: np.ndarray, band_window: np.ndarray | None = None) -> np.ndarray:
+    """E/pi coefficients (9, 3) from radiance coefficients: multiply by A_l / pi per band."""
+    f = A_BAND / np.pi
+    if band_window is not None:
+        f = f * band_window
+    return coeffs * f[BAND][:, None]
+
+
+def evaluate(coeffs: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Sum of coeffs (9, C) times the basis at directions (..., 3) -> (..., C)."""
+    return basis(d) @ coeffs
+
+
+def webxr(radiance_coeffs: np.ndarray) -> list[float]:
+    """27 floats, RGB interleaved per coefficient (the WebXR XRLightEstimate layout).
+
+    These are the radiance coefficients: consumers such as three.js' LightProbe apply the cosine
+    convolution themselves (their irradiance evaluation multiplies by pi * A_l-style constants).
+    """
+    return [float(v) for v in np.asarray(radiance_coeffs, dtype=np.float64).reshape(-1)]

@@ -1,0 +1,119 @@
+"""Specular products: GGX split-sum prefiltered equirect maps per roughness, and the DFG table.
+
+Karis (2013), "Real Shading in Unreal Engine 4": with N = V = R the prefiltered radiance is
+
+    P(R) = integral L(l) D(h) max(0, R.l) dl / integral D(h) max(0, R.l) dl,  alpha = roughness^2.
+
+The residual map (lights removed) is integrated exactly on a grid fine enough for the lobe, by
+FFT along azimuth (``processing.zonal``); the extracted lights are added as exact pixel sums. Hot
+spots therefore never become sampling noise (the failure of importance sampling on such probes).
+Roughness 0 is the mirror: the radiance map itself.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from processing import equirect, zonal
+from processing.lights import Extraction
+
+DEFAULT_ROUGHNESS = (0.0, 0.25, 0.5, 0.75, 1.0)
+
+
+def level_height(roughness: float, src_h: int, max_h: int = 256) -> int:
+    """Grid rows for a level: about 6 cells across the lobe's width (2 alpha radians), a power of 2."""
+    alpha = max(roughness, 1e-3) ** 2
+    rows = int(np.ceil(10.0 / alpha))
+    h = 32
+    while h < rows and h < max_h:
+        h *= 2
+    return int(min(h, src_h, max_h))
+
+
+def _filtered(img: np.ndarray, roughness: float, h: int) -> np.ndarray:
+    """Exact split-sum integral of an equirect map on an h-row grid (normalised on that grid)."""
+    kern = zonal.ggx_split_sum_kernel(roughness)
+    spec, sums = zonal.kernel_spectrum(("ggx", round(float(roughness), 6)), h, h, 2 * h, kern)
+    return zonal.convolve(img, spec, h) / np.maximum(sums, 1e-300)[:, None, None]
+
+
+def prefilter_level(ex: Extraction, roughness: float, max_h: int = 256, exact_budget: float = 1e8) -> np.ndarray:
+    """One prefiltered level (float32 RGB equirect); its size follows the lobe width.
+
+    The residual is integrated on a grid sized for the lobe, then interpolated to an output grid
+    twice as fine; the lights' excess flux is deposited straight onto the output grid from its exact
+    directions and integrated there, so sharp highlights are not blurred by interpolation.
+    """
+    src = ex.residual
+    src_h = src.shape[0]
+    if roughness <= 0.0:
+        # The mirror level is the radiance itself (lights added back).
+        out = src.astype(np.float64).copy()
+        p = ex.pixels
+        if len(p):
+            sa = equirect.row_solid_angle(src_h)[p.rows]
+            np.add.at(out, (p.rows, p.cols), p.flux / sa[:, None])
+        return out.astype(np.float32)
+    h = level_height(roughness, src_h, max_h)
+    oh = max(h, min(2 * h, max_h))
+    out = equirect.upsample(_filtered(equirect.resample_area(src, h), roughness, h).astype(np.float32), oh)
+    out = out.astype(np.float64)
+    p = ex.pixels
+    if len(p) and roughness < 0.4 and len(p) * 2 * oh * oh <= exact_budget:
+        # Sharp lobe and few light pixels: sum them exactly at every output direction (a deposit on
+        # the grid would blur the highlight by a fraction of a cell, which matters only here).
+        kern = zonal.ggx_split_sum_kernel(roughness)
+        _, sums = zonal.kernel_spectrum(("ggx", round(float(roughness), 6)), oh, oh, 2 * oh, kern)
+        d = equirect.directions(oh).reshape(-1, 3).astype(np.float32)
+        pd = p.directions.astype(np.float32).T
+        acc = np.empty((len(d), 3))
+        for i in range(0, len(d), 8192):
+            acc[i : i + 8192] = kern(np.clip(d[i : i + 8192] @ pd, -1.0, 1.0)) @ p.flux
+        out += acc.reshape(oh, 2 * oh, 3) / np.maximum(sums, 1e-300)[:, None, None]
+    elif len(p):
+        # Many light pixels: deposit them on the output grid and integrate there (cost independent of N).
+        out += _filtered(equirect.splat(p.directions, p.flux, oh), roughness, oh)
+    return np.maximum(out, 0.0).astype(np.float32)
+
+
+def prefilter(ex: Extraction, roughness: tuple[float, ...] = DEFAULT_ROUGHNESS, max_h: int = 256) -> list[tuple[float, np.ndarray]]:
+    return [(float(r), prefilter_level(ex, float(r), max_h)) for r in roughness]
+
+
+@lru_cache(maxsize=4)
+def dfg_lut(size: int = 32, samples: int = 4096) -> np.ndarray:
+    """Split-sum DFG table (size x size x 3, float32): R = scale, G = bias of F0, B = 0.
+
+    x = N.V in (0, 1], y = roughness in [0, 1]; GGX D, height-correlated Smith G, Schlick Fresnel,
+    integrated by a deterministic stratified rule over the half-vector distribution.
+    """
+    nv = (np.arange(size) + 0.5) / size
+    rough = (np.arange(size) + 0.5) / size
+    # Stratified samples of (u1, u2) over the GGX half-vector pdf.
+    k = int(np.sqrt(samples))
+    u1 = ((np.arange(k) + 0.5) / k)[:, None]
+    u2 = ((np.arange(k) + 0.5) / k)[None, :]
+    out = np.zeros((size, size, 3), dtype=np.float32)
+    for j, r in enumerate(rough):
+        a = max(r * r, 1e-4)
+        cos_h = np.sqrt((1 - u1) / (1 + (a * a - 1) * u1))
+        sin_h = np.sqrt(np.maximum(0.0, 1 - cos_h * cos_h))
+        phi = 2 * np.pi * u2
+        hx = sin_h * np.cos(phi)
+        hz = np.broadcast_to(cos_h, hx.shape)
+        for i, c in enumerate(nv):
+            v = np.array([np.sqrt(1 - c * c), 0.0, c])
+            vh = v[0] * hx + v[2] * hz
+            lz = 2 * vh * hz - v[2]
+            ok = (lz > 0) & (vh > 0)
+            a2 = a * a
+            gv = lz * np.sqrt(c * c * (1 - a2) + a2)
+            gl = c * np.sqrt(lz * lz * (1 - a2) + a2)
+            vis = 0.5 / np.maximum(gv + gl, 1e-12)
+            # Weight of a half-vector sample: G_vis * 4 (v.h) L.N / (N.H) (the pdf's D cancels).
+            g = np.where(ok, vis * 4 * lz * vh / np.maximum(hz, 1e-12), 0.0)
+            fc = (1 - np.clip(vh, 0, 1)) ** 5
+            out[j, i, 0] = np.mean(g * (1 - fc))
+            out[j, i, 1] = np.mean(g * fc)
+    return out

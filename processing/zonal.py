@@ -1,0 +1,89 @@
+"""Exact quadrature of isotropic (zonal) kernels over an equirect map, by FFT along azimuth.
+
+For a kernel that depends only on the cosine between an output direction R and a source
+direction l, k(R . l), the integral
+
+    out(R) = sum_l k(R . l) f(l) dOmega(l)
+
+over every source pixel is, on the equirect grid, a circular convolution along each row: R . l
+depends on the two rows and on the azimuth difference only. So out = sum over source rows of a 1-D
+circular convolution, done for all rows at once in the Fourier domain: for each azimuthal
+frequency m, OUT[:, m] = K[:, :, m] @ F[:, m]. The cost is H_out x H_src x (W/2 + 1) per channel;
+it is the same sum a brute-force integral computes, not an approximation of it.
+
+The irradiance (cosine) kernel and the GGX split-sum kernel both have this form.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from typing import Callable
+
+import numpy as np
+
+from processing import equirect
+
+_KERNELS: "OrderedDict[tuple, tuple[np.ndarray, np.ndarray]]" = OrderedDict()
+_MAX_CACHED = 24
+
+
+def _row_angles(h: int) -> np.ndarray:
+    return (np.arange(h, dtype=np.float64) + 0.5) / h * np.pi
+
+
+def kernel_spectrum(key: tuple, h_out: int, h_src: int, w: int, k: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Real spectra (h_out, h_src, w//2+1) of k(cos) * dOmega, and the row sums (h_out,), cached."""
+    full = (key, h_out, h_src, w)
+    hit = _KERNELS.get(full)
+    if hit is not None:
+        _KERNELS.move_to_end(full)
+        return hit
+    to = _row_angles(h_out)
+    ts = _row_angles(h_src)
+    dphi = np.arange(w, dtype=np.float64) * (2.0 * np.pi / w)
+    sa = equirect.row_solid_angle(h_src, w)
+    spec = np.empty((h_out, h_src, w // 2 + 1), dtype=np.float64)
+    sums = np.empty(h_out, dtype=np.float64)
+    for i in range(h_out):
+        c = np.sin(to[i]) * np.sin(ts)[:, None] * np.cos(dphi)[None, :] + np.cos(to[i]) * np.cos(ts)[:, None]
+        kv = k(np.clip(c, -1.0, 1.0)) * sa[:, None]
+        sums[i] = kv.sum()
+        # The kernel is even in the azimuth difference, so its spectrum is real.
+        spec[i] = np.fft.rfft(kv, axis=1).real
+    out = (spec.astype(np.float32), sums)
+    _KERNELS[full] = out
+    if len(_KERNELS) > _MAX_CACHED:
+        _KERNELS.popitem(last=False)
+    return out
+
+
+def convolve(f: np.ndarray, spec: np.ndarray, h_out: int) -> np.ndarray:
+    """out[i, j] = sum_{k,l} K[i, k, j - l] f[k, l] for f (H_src, W, C); returns (h_out, W, C) float64."""
+    h_src, w, c = f.shape
+    F = np.fft.rfft(f.astype(np.float64), axis=1)  # (H_src, M, C)
+    Fm = np.ascontiguousarray(F.transpose(1, 0, 2))  # (M, H_src, C)
+    Km = np.ascontiguousarray(spec.transpose(2, 0, 1))  # (M, H_out, H_src)
+    re = np.matmul(Km, Fm.real.astype(np.float32))
+    im = np.matmul(Km, Fm.imag.astype(np.float32))
+    out_hat = (re.astype(np.float64) + 1j * im.astype(np.float64)).transpose(1, 0, 2)  # (H_out, M, C)
+    return np.fft.irfft(out_hat, n=w, axis=1)
+
+
+def cosine_kernel(c: np.ndarray) -> np.ndarray:
+    return np.maximum(c, 0.0)
+
+
+def ggx_split_sum_kernel(roughness: float) -> Callable[[np.ndarray], np.ndarray]:
+    """D(h) max(0, R.l) with N = V = R (Karis 2013), as a function of R.l; alpha = roughness^2."""
+    a2 = max(float(roughness), 1e-3) ** 4
+
+    def k(c: np.ndarray) -> np.ndarray:
+        # (N.H)^2 = (1 + c) / 2 for the half vector of R and l; D = a2 / (pi (nh2 (a2 - 1) + 1)^2).
+        t = c * (0.5 * (a2 - 1.0)) + (0.5 * (a2 - 1.0) + 1.0)
+        return (a2 / np.pi) * np.maximum(c, 0.0) / (t * t)
+
+    return k
+
+
+def ggx_weight(dots: np.ndarray, roughness: float) -> np.ndarray:
+    """The split-sum kernel at given R.l values (for point sums such as extracted lights)."""
+    return ggx_split_sum_kernel(roughness)(dots)
