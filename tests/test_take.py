@@ -1,0 +1,70 @@
+import json
+
+import numpy as np
+import pytest
+
+from processing.errors import TakeError
+from processing.take import FrameRecord, read_take, write_take
+
+PROBE = {"type": "mirror_ball", "center_px": [16.0, 16.0], "radius_px": 14.0, "distance": 12.0}
+
+
+def _frames(n=3):
+    rng = np.random.default_rng(0)
+    return [(FrameRecord("probe", f"probe_{i:03d}.png", 100 * 10**i, 1.0, i, 1000 * i), rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)) for i in range(n)]
+
+
+def test_roundtrip(tmp_path):
+    fr = _frames()
+    write_take(tmp_path / "t", {"probe": PROBE}, fr)
+    take = read_take(tmp_path / "t")
+    assert [f.exposure_us for f in take.frames] == [100, 1000, 10000]
+    assert np.array_equal(take.image(take.frames[1]), fr[1][1])
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir())
+
+
+def test_existing_take_never_overwritten(tmp_path):
+    write_take(tmp_path / "t", {"probe": PROBE}, _frames())
+    before = (tmp_path / "t" / "manifest.json").read_bytes()
+    with pytest.raises(TakeError, match="already exists"):
+        write_take(tmp_path / "t", {"probe": PROBE}, _frames(2))
+    assert (tmp_path / "t" / "manifest.json").read_bytes() == before
+
+
+def _edit(tmp_path, fn):
+    write_take(tmp_path / "t", {"probe": PROBE}, _frames())
+    p = tmp_path / "t" / "manifest.json"
+    m = json.loads(p.read_text())
+    fn(m)
+    p.write_text(json.dumps(m))
+    return tmp_path / "t"
+
+
+@pytest.mark.parametrize("edit,match", [
+    (lambda m: m.update(version=2), "unsupported take version 2"),
+    (lambda m: m.update(format="other"), "format"),
+    (lambda m: m["frames"][0].update(file="../escape.png"), "leaves the take directory"),
+    (lambda m: m["frames"][0].update(file="/etc/passwd"), "leaves the take directory"),
+    (lambda m: m["frames"][0].update(exposure_us=1.5), "exposure_us"),
+    (lambda m: m["frames"][0].update(gain=-1), "gain"),
+    (lambda m: m["frames"][0].update(role="side"), "role"),
+    (lambda m: m["frames"][1].update(file="probe_000.png"), "listed twice"),
+    (lambda m: m["frames"][0].update(file="nothere.png"), "missing"),
+    (lambda m: m.update(probe={"type": "cube"}), "unknown probe type"),
+    (lambda m: m.update(probe_to_world=[[2, 0, 0], [0, 1, 0], [0, 0, 1]]), "rotation"),
+])
+def test_malformed_manifests_rejected_in_one_line(tmp_path, edit, match):
+    root = _edit(tmp_path, edit)
+    with pytest.raises(TakeError, match=match) as ei:
+        read_take(root)
+    assert "\n" not in str(ei.value)
+
+
+def test_unreadable_frame_and_bad_json(tmp_path):
+    root = _edit(tmp_path, lambda m: None)
+    (root / "probe_001.png").write_bytes(b"not a png")
+    with pytest.raises(TakeError, match="unreadable"):
+        read_take(root)
+    (root / "manifest.json").write_text("{truncated")
+    with pytest.raises(TakeError, match="not valid JSON"):
+        read_take(root)
