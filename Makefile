@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/lightrig demo --out demo-out
+	$(BIN)/lightrig demo --out demo-out --overwrite
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

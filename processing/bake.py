@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +16,7 @@ import numpy as np
 from processing import irradiance, lights, sh, specular
 from processing.envmap import EnvMap
 from processing.errors import InputError
-from processing.io import write_exr, write_json, write_png
+from processing.io import temp_dir_beside, write_exr, write_json, write_png
 
 PRODUCTS_FORMAT = "lightrig-products"
 PRODUCTS_VERSION = 1
@@ -127,7 +126,7 @@ def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False)
     if out.exists() and not (out / "maps.json").is_file():
         raise InputError(f"{out} exists and is not a lightrig products directory; refusing to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    tmp = temp_dir_beside(out)
     try:
         t0 = time.perf_counter()
         write_exr(tmp / "radiance.exr", p.env.radiance)

@@ -18,10 +18,24 @@ from processing.errors import InputError
 HDR_SUFFIXES = (".hdr", ".exr", ".pic")
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _tmp_path(path: Path) -> Path:
     fd, name = tempfile.mkstemp(prefix=f".{path.name}.tmp-", suffix=path.suffix, dir=path.parent)
     os.close(fd)
+    os.chmod(name, 0o666 & ~_umask())  # mkstemp makes 0600; the final file gets ordinary permissions
     return Path(name)
+
+
+def temp_dir_beside(path: Path) -> Path:
+    """A hidden temporary directory next to ``path`` (same filesystem, so a rename is atomic)."""
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    os.chmod(tmp, 0o777 & ~_umask())
+    return tmp
 
 
 def read_exr(path: Path) -> np.ndarray:

@@ -199,7 +199,16 @@ def extract(env: EnvMap, threshold_factor: float = 8.0, max_lights: int = 16, mi
         norm = np.linalg.norm(cdir)
         if norm <= 0:
             continue
+        # Optics and resampling blur a source but keep its flux and its interior radiance, so the
+        # size is flux / (flux-weighted median excess luminance), never more than the pixels covered.
+        ex_lum = equirect.luminance(excess)[member]
+        wts = wl[member]
+        order = np.argsort(ex_lum)
+        cw = np.cumsum(wts[order])
+        l_med = float(ex_lum[order][np.searchsorted(cw, 0.5 * cw[-1])])
         omega = float((ssa * member).sum())
+        if l_med > 0:
+            omega = min(omega, e_lum / l_med)
         ang = float(np.degrees(np.arccos(np.clip(1.0 - omega / (2.0 * np.pi), -1.0, 1.0))))
         light = Light(cdir / norm, e_rgb, omega, ang, bool(clipped[y0:y1, x0:x1][member].any()), int(member.sum()), bg)
         yy, xx = np.nonzero(member)

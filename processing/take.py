@@ -11,7 +11,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -19,6 +18,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from processing.errors import TakeError
+from processing.io import temp_dir_beside
 
 FORMAT = "lightrig-take"
 VERSION = 1
@@ -263,11 +263,13 @@ def _write_image(path: Path, img: np.ndarray) -> None:
         raise TakeError(f"could not write frame {path}")
 
 
-def write_take(path: str | os.PathLike, manifest: dict, frames: Sequence[tuple[FrameRecord, np.ndarray]]) -> Path:
+def write_take(path: str | os.PathLike, manifest: dict, frames: Sequence[tuple[FrameRecord, np.ndarray]],
+               extras=None) -> Path:
     """Write a take atomically: into a temporary sibling directory, then renamed to ``path``.
 
-    ``manifest`` holds everything but ``format``, ``version`` and ``frames``. Refuses to replace an
-    existing path: nothing a user captured is ever overwritten.
+    ``manifest`` holds everything but ``format``, ``version`` and ``frames``. ``extras``, if given,
+    is called with the temporary directory to add files (ground truth, logs) before the rename.
+    Refuses to replace an existing path: nothing a user captured is ever overwritten.
     """
     root = Path(path)
     if root.exists():
@@ -275,7 +277,7 @@ def write_take(path: str | os.PathLike, manifest: dict, frames: Sequence[tuple[F
     root.parent.mkdir(parents=True, exist_ok=True)
     full = {"format": FORMAT, "version": VERSION, **manifest, "frames": [r.to_json() for r, _ in frames]}
     parse_manifest(root, full)  # never write what we could not read back
-    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
+    tmp = temp_dir_beside(root)
     try:
         for rec, img in frames:
             _write_image(tmp / rec.file, img)
@@ -283,6 +285,8 @@ def write_take(path: str | os.PathLike, manifest: dict, frames: Sequence[tuple[F
             json.dump(full, fh, indent=1)
             fh.flush()
             os.fsync(fh.fileno())
+        if extras is not None:
+            extras(tmp)
         os.rename(tmp, root)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

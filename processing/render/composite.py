@@ -60,7 +60,8 @@ def gray_world_exposure(bg: np.ndarray, b: Buffers, s: int, ground_albedo: float
     if w.sum() < 1.0:
         return None
     num = float((bg.astype(np.float64) @ LUM * w).sum())
-    den = float((box_mean(b.ground_without, s).astype(np.float64) @ LUM * w).sum()) * ground_albedo
+    den = float((box_mean(b.ground_without * b.ground_hit[..., None], s).astype(np.float64) @ LUM).sum())
+    den *= ground_albedo
     if den <= 0 or num <= 0:
         return None
     return num / den

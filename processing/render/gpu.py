@@ -73,6 +73,17 @@ def _light_basis(L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(L, e1)
 
 
+def pole_values(img: np.ndarray) -> np.ndarray:
+    """(2, 3) values at the +Y and -Y poles: ring means of the two edge rows extrapolated to
+    polar angle 0 (m = f0 + c theta^2 with theta = 1/2 and 3/2 rows gives f0 = (9 m0 - m1) / 8)."""
+    rows = img.astype(np.float64).mean(axis=1)
+    if len(rows) < 4:
+        return np.maximum(np.stack([rows[0], rows[-1]]), 0.0)
+    top = (9 * rows[0] - rows[1]) / 8
+    bottom = (9 * rows[-1] - rows[-2]) / 8
+    return np.maximum(np.stack([top, bottom]), 0.0)
+
+
 def _equirect_texture(ctx, img: np.ndarray):
     h, w = img.shape[:2]
     t = ctx.texture((w, h), 3, np.ascontiguousarray(img, dtype=np.float32).tobytes(), dtype="f4")
@@ -199,6 +210,12 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
         _set(gprog, "u_cam_rot", c2w[:3, :3])
         _set(gprog, "u_intr", (fx, fy, cx, cy))
         _set(gprog, "u_ground", int(bool(scene.ground)))
+        spec_poles = [pole_values(img) for _, img in products.specular]
+        if "u_irr_poles" in oprog or "u_irr_poles" in gprog:
+            ip = pole_values(products.irradiance).astype(np.float32).tobytes()
+            for prog in (oprog, gprog):
+                if "u_irr_poles" in prog:
+                    prog["u_irr_poles"].write(ip)
         _set(oprog, "u_spec_a", 2)
         _set(oprog, "u_spec_b", 3)
         _set(oprog, "u_dfg", 4)
@@ -234,6 +251,8 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
                 spec_tex[a].use(2)
                 spec_tex[b].use(3)
                 _set(oprog, "u_spec_t", t)
+                if "u_spec_poles" in oprog:
+                    oprog["u_spec_poles"].write(np.concatenate([spec_poles[a], spec_poles[b]]).astype(np.float32).tobytes())
                 _set(oprog, "u_model", model)
                 _set(oprog, "u_normal_mat", np.linalg.inv(model[:3, :3]).T)
                 _set(oprog, "u_albedo", tuple(float(x) for x in o.material.albedo))
@@ -241,18 +260,23 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
                 _set(oprog, "u_metalness", float(o.material.metalness))
                 va.render(moderngl.TRIANGLES)
 
-        times, timer = [], "gl_time_elapsed"
+        renderer = str(ctx.info.get("GL_RENDERER", "")).lower()
+        software = any(w in renderer for w in ("llvmpipe", "softpipe", "swiftshader", "software"))
+        times, timer = [], "wall_clock_after_finish" if software else "gl_time_elapsed"
         for _ in range(max(1, timing_frames)):
             ctx.finish()
             q = ctx.query(time=True)
             t0 = time.perf_counter()
             with q:
                 draw()
+                fbo.read(viewport=(0, 0, 1, 1), components=4, attachment=0, dtype="f4")  # forces completion
             ctx.finish()
             wall = time.perf_counter() - t0
             gpu = q.elapsed * 1e-9
 
-            if not 0 < gpu <= wall * 1.5 + 1e-3:  # llvmpipe reports 2^32 - 1 ns: not a real timer
+            # llvmpipe's GL_TIME_ELAPSED is not a timer (2^32 - 1 ns or ~0): there the CPU does the
+            # rendering, so the wall time from submit to glFinish is the frame time.
+            if software or not 0 < gpu <= wall * 1.5 + 1e-3:
                 gpu, timer = wall, "wall_clock_after_finish"
             times.append(gpu)
         bufs = [np.frombuffer(t.read(), dtype=np.float32).reshape(H, W, 4) for t in targets]

@@ -13,12 +13,20 @@ vec2 dir_to_uv(vec3 d) {
 }
 
 // Explicit lod 0: no derivatives, so no seam artefact where u wraps from 1 to 0.
-vec3 sample_equirect(sampler2D tex, vec3 d) {
-    return textureLod(tex, dir_to_uv(d), 0.0).rgb;
+// Above the first (below the last) row centre, blend linearly in polar angle towards the pole
+// value (ring average of the edge rows, extrapolated on the CPU): first-order exact at the poles.
+vec3 sample_equirect(sampler2D tex, vec3 d, vec3 pole_top, vec3 pole_bottom) {
+    vec2 uv = dir_to_uv(d);
+    float half_row = 0.5 / float(textureSize(tex, 0).y);
+    vec3 c = textureLod(tex, uv, 0.0).rgb;
+    if (uv.y < half_row) return mix(pole_top, c, uv.y / half_row);
+    if (uv.y > 1.0 - half_row) return mix(pole_bottom, c, (1.0 - uv.y) / half_row);
+    return c;
 }
 
 // ---- diffuse: E / pi from the irradiance map or from SH9 (real orthonormal basis on world x, y, z).
 uniform sampler2D u_irr;
+uniform vec3 u_irr_poles[2];
 uniform int u_use_sh;
 uniform vec3 u_sh[9];
 
@@ -32,7 +40,7 @@ vec3 sh_e_over_pi(vec3 n) {
 }
 
 vec3 diffuse_e_over_pi(vec3 n) {
-    return (u_use_sh != 0) ? sh_e_over_pi(n) : sample_equirect(u_irr, n);
+    return (u_use_sh != 0) ? sh_e_over_pi(n) : sample_equirect(u_irr, n, u_irr_poles[0], u_irr_poles[1]);
 }
 
 // ---- shadows: one orthographic tile per caster light in an R32F atlas storing light-space depth

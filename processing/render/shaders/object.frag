@@ -9,6 +9,7 @@ uniform float u_metalness;
 uniform sampler2D u_spec_a;     // the two baked levels bracketing u_roughness
 uniform sampler2D u_spec_b;
 uniform float u_spec_t;
+uniform vec3 u_spec_poles[4];  // top, bottom of level a; top, bottom of level b
 uniform sampler2D u_dfg;        // x = NdotV, y = roughness: (scale, bias)
 layout(location = 0) out vec4 o_obj;
 layout(location = 1) out vec4 o_gwith;
@@ -26,7 +27,8 @@ void main() {
     vec3 R = reflect(-V, N);
     vec3 e = shadowed_e_over_pi(v_pos, N, diffuse_e_over_pi(N));
     vec3 diffuse = u_albedo * (1.0 - u_metalness) * e;
-    vec3 pre = mix(sample_equirect(u_spec_a, R), sample_equirect(u_spec_b, R), u_spec_t);
+    vec3 pre = mix(sample_equirect(u_spec_a, R, u_spec_poles[0], u_spec_poles[1]),
+                   sample_equirect(u_spec_b, R, u_spec_poles[2], u_spec_poles[3]), u_spec_t);
     vec2 ab = textureLod(u_dfg, vec2(nv, u_roughness), 0.0).rg;
     vec3 f0 = mix(vec3(0.04), u_albedo, u_metalness);
     o_obj = vec4(diffuse + pre * (f0 * ab.x + ab.y), 1.0);

@@ -1,0 +1,133 @@
+"""``lightrig demo``: the whole IBL cycle on the simulated rig, compared with its ground truth."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from processing import equirect, reference
+from processing.errors import InputError
+from processing.io import read_exr, temp_dir_beside, write_json
+
+
+def _truth_main_light(take: Path) -> dict | None:
+    lights = json.loads((take / "truth" / "lights.json").read_text())
+    lights = lights["lights"] if isinstance(lights, dict) else lights
+    if not lights:
+        return None
+    return max(lights, key=lambda L: float(np.asarray(L["irradiance"]) @ reference.LUMA))
+
+
+def compare_with_truth(take: Path, products) -> dict:
+    """Recovered main light and maps against the simulator's ground truth (independent references)."""
+    out: dict = {}
+    truth = _truth_main_light(take)
+    if truth is not None and products.extraction.lights:
+        L = products.extraction.lights[0]
+        e_true = float(np.asarray(truth["irradiance"]) @ reference.LUMA)
+        out["main_light"] = {
+            "direction": [float(v) for v in L.direction],
+            "true_direction": [float(v) for v in truth["direction"]],
+            "direction_error_deg": reference.angle_deg(L.direction, truth["direction"]),
+            "irradiance_luminance": L.luminance,
+            "true_irradiance_luminance": e_true,
+            "irradiance_error_rel": (L.luminance - e_true) / e_true if e_true > 0 else None,
+            "angular_radius_deg": L.angular_radius_deg,
+            "true_angular_radius_deg": float(truth["angular_radius_deg"]),
+            "clipped": L.clipped,
+        }
+    env_true = read_exr(take / "truth" / "environment.exr").astype(np.float64)
+    n = reference.fibonacci_sphere(200)
+    e_ref = reference.irradiance(env_true, n) / np.pi
+    out["irradiance_rel_rms_vs_truth"] = reference.rel_rms(equirect.sample(products.irradiance.astype(np.float64), n), e_ref)
+    half = equirect.resample_area(env_true.astype(np.float32), env_true.shape[0] // 2).astype(np.float64)
+    for r, lvl in products.specular:
+        if r >= 0.5:
+            p_ref = reference.ggx_prefilter(half, n[:40], r)
+            out[f"specular_r{r:.2f}_rel_rms_vs_truth"] = reference.rel_rms(equirect.sample(lvl.astype(np.float64), n[:40]), p_ref)
+    return out
+
+
+def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, overwrite: bool = False,
+             console=None) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from processing.bake import write_products
+    from processing.pipeline import process_take
+    from processing.render import render_composite, save_result
+    from processing.take import read_take
+    from rig.record import record_sim_take
+
+    console = console or Console(stderr=False)
+    out = Path(out)
+    if out.exists():
+        if not overwrite:
+            raise InputError(f"{out} already exists (pass --overwrite to replace an earlier demo)")
+        if not (out / "summary.json").is_file():
+            raise InputError(f"{out} exists and is not a lightrig demo directory; refusing to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_dir_beside(out)
+    t_all = time.perf_counter()
+    timings: dict[str, float] = {}
+    try:
+        with console.status("recording a take from the simulated rig...") as status:
+            t0 = time.perf_counter()
+            take_dir = record_sim_take(tmp / "take", seed=seed, world=world,
+                                       progress=lambda what, i, n: status.update(f"capturing {what} {i}/{n}..."))
+            timings["capture"] = time.perf_counter() - t0
+            status.update("merging, unwrapping and baking...")
+            t0 = time.perf_counter()
+            take = read_take(take_dir)
+            products = process_take(take)
+            write_products(products, tmp / "products")
+            timings["process"] = time.perf_counter() - t0
+            status.update("rendering the composite...")
+            t0 = time.perf_counter()
+            scene_rec = take.role("scene")[0]
+            res = render_composite(tmp / "products", take_dir / scene_rec.file)
+            save_result(res, tmp / "composite.png")
+            save_result(res, tmp / "composite.exr")
+            timings["render"] = time.perf_counter() - t0
+            status.update("comparing with ground truth...")
+            cmp = compare_with_truth(take_dir, products)
+        timings["total"] = time.perf_counter() - t_all
+        summary = {"seed": seed, "timings_s": timings, "stage_timings_s": products.timings_s,
+                   "frame_time_s": res.frame_time_s, "comparison": cmp,
+                   "outputs": {"take": "take", "products": "products", "composite": "composite.png"}}
+        write_json(tmp / "summary.json", summary)
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            os.rename(out, old)
+            os.rename(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    table = Table(title=f"lightrig demo (seed {seed}) vs simulator ground truth")
+    table.add_column("quantity")
+    table.add_column("recovered", justify="right")
+    table.add_column("truth", justify="right")
+    table.add_column("error", justify="right")
+    ml = cmp.get("main_light")
+    if ml:
+        fmt = lambda v: "(" + ", ".join(f"{x:+.3f}" for x in v) + ")"  # noqa: E731
+        table.add_row("main light direction", fmt(ml["direction"]), fmt(ml["true_direction"]), f"{ml['direction_error_deg']:.3f} deg")
+        table.add_row("main light irradiance (lum.)", f"{ml['irradiance_luminance']:.4g}", f"{ml['true_irradiance_luminance']:.4g}",
+                      f"{100 * ml['irradiance_error_rel']:+.2f} %")
+        table.add_row("main light angular radius", f"{ml['angular_radius_deg']:.2f} deg", f"{ml['true_angular_radius_deg']:.2f} deg", "")
+    table.add_row("irradiance map (rel. RMS)", "", "", f"{100 * cmp['irradiance_rel_rms_vs_truth']:.2f} %")
+    for k, v in cmp.items():
+        if k.startswith("specular_"):
+            table.add_row(k.replace("_rel_rms_vs_truth", "").replace("_", " ") + " (rel. RMS)", "", "", f"{100 * v:.2f} %")
+    console.print(table)
+    console.print(f"capture {timings['capture']:.2f} s, process {timings['process']:.2f} s, render {timings['render']:.2f} s "
+                  f"(frame {1e3 * res.frame_time_s:.0f} ms), total {timings['total']:.2f} s")
+    console.print(f"outputs in {out}/: take/, products/maps.json, products/preview.png, composite.png, summary.json")
+    return 0
