@@ -38,8 +38,9 @@ def _fit(img: np.ndarray, w: int, h: int) -> np.ndarray:
 def _label(tile: np.ndarray, text: str) -> np.ndarray:
     import cv2
 
-    cv2.putText(tile, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(tile, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+    tile[2 : 2 + h + base + 4, 2 : 2 + w + 6] //= 3  # a darkened band keeps the text readable
+    cv2.putText(tile, text, (5, 4 + h), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
     return tile
 
 

@@ -183,10 +183,13 @@ def apply(table: RemapTable, image: np.ndarray, out_h: int) -> tuple[np.ndarray,
     return out.astype(np.float32), valid
 
 
-def fill_unobserved(rad: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, float]:
-    """Fill each unobserved region with the solid-angle-weighted mean of the ring around it.
+def fill_unobserved(rad: np.ndarray, valid: np.ndarray, small_sr: float = 0.1) -> tuple[np.ndarray, float]:
+    """Fill unobserved regions so every stage gets a finite, plausible map.
 
-    Returns the filled map and the solid angle (sr) that was filled in.
+    A small hole (the mirror ball's blind cone) takes the solid-angle-weighted mean of the ring
+    around it; a large one (the back of a fisheye) takes, row by row, the median of the observed
+    pixels at the same elevation, which keeps sky above and ground below. Returns the filled map and
+    the solid angle (sr) that was filled in.
     """
     import cv2
 
@@ -198,13 +201,19 @@ def fill_unobserved(rad: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, flo
     out = rad.copy()
     n, lab = cv2.connectedComponents(hole.astype(np.uint8), connectivity=8)
     k = np.ones((3, 3), np.uint8)
+    cnt = valid.sum(axis=1)
+    # The median, not the mean: a sun in the row must not be smeared into an invented light.
+    row_med = np.zeros((h, rad.shape[2]), dtype=rad.dtype)
+    for y in np.nonzero(cnt)[0]:
+        row_med[y] = np.median(rad[y, valid[y]], axis=0)
+    glob = (rad[valid] * sa[valid][:, None]).sum(0) / sa[valid].sum() if valid.any() else np.zeros(3)
     for i in range(1, n):
-        comp = (lab == i).astype(np.uint8)
-        ring = cv2.dilate(comp, k, iterations=2).astype(bool) & valid
-        if ring.any():
-            wgt = sa[ring]
-            out[comp.astype(bool)] = (rad[ring] * wgt[:, None]).sum(0) / wgt.sum()
-        elif valid.any():
-            wgt = sa[valid]
-            out[comp.astype(bool)] = (rad[valid] * wgt[:, None]).sum(0) / wgt.sum()
+        comp = lab == i
+        ring = cv2.dilate(comp.astype(np.uint8), k, iterations=2).astype(bool) & valid
+        ring_mean = (rad[ring] * sa[ring][:, None]).sum(0) / sa[ring].sum() if ring.any() else glob
+        if sa[comp].sum() < small_sr:
+            out[comp] = ring_mean
+        else:
+            ys, xs = np.nonzero(comp)
+            out[ys, xs] = np.where((cnt[ys] > 0)[:, None], row_med[ys], ring_mean)
     return out, float(sa[hole].sum())

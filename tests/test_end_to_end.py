@@ -1,0 +1,57 @@
+"""The whole cycle on the simulated rig, judged against the simulator's ground truth."""
+import json
+
+import numpy as np
+import pytest
+
+from processing import equirect, reference
+from processing.io import read_exr
+from processing.pipeline import process_take
+from processing.take import read_take
+from rig.cli import main
+from rig.record import record_sim_take
+
+
+def test_demo_recovers_the_sun(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--seed", "3"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    ml = s["comparison"]["main_light"]
+    assert ml["direction_error_deg"] < 1.0
+    assert abs(ml["irradiance_error_rel"]) < 0.05
+    assert s["comparison"]["irradiance_rel_rms_vs_truth"] < 0.05
+    maps = json.loads((out / "products" / "maps.json").read_text())
+    for k in ("radiance", "irradiance", "sh", "lights", "preview"):
+        assert (out / "products" / maps[k]).is_file()
+    assert len(maps["specular"]) == 5 and "scene_exposure" in maps
+    assert (out / "composite.png").is_file() and (out / "composite.exr").is_file()
+    # a second demo into the same place is refused unless asked for
+    assert main(["demo", "--out", str(out)]) != 0
+    assert "already exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", ["mirror_ball", "fisheye"])
+def test_record_and_process_small_takes(tmp_path, kind):
+    take_dir = record_sim_take(tmp_path / "take", seed=5, probe=kind, probe_size=256, scene_size=(160, 90))
+    take = read_take(take_dir)
+    assert [f.exposure_us for f in take.role("probe")] == [10, 100, 1000, 10000, 100000]
+    assert all(f.extra["verified"] == "metadata" for f in take.role("probe"))
+    p = process_take(take)
+    truth = json.loads((take_dir / "truth" / "lights.json").read_text())
+    sun = max(truth, key=lambda L: L["irradiance"][1])
+    assert reference.angle_deg(p.extraction.lights[0].direction, sun["direction"]) < 1.0
+    # the environment matches the truth away from the lights (median per-pixel ratio)
+    env_t = read_exr(take_dir / "truth" / "environment.exr")
+    env_t = equirect.resample_area(env_t, p.env.height)
+    lum_t = equirect.luminance(env_t.astype(np.float64))
+    ok = p.env.valid & (lum_t < 50)
+    ratio = equirect.luminance(p.env.radiance.astype(np.float64))[ok] / lum_t[ok]
+    assert abs(np.median(ratio) - 1) < 0.02
+    assert np.isfinite(p.irradiance).all() and (p.irradiance >= 0).all()
+
+
+def test_render_command_errors_are_one_line(tmp_path, capsys):
+    rc = main(["render", str(tmp_path / "none"), "--background", str(tmp_path / "bg.png"), "--out", str(tmp_path / "c.png")])
+    err = capsys.readouterr().err
+    assert rc != 0 and err.startswith("error: ") and err.count("\n") == 1
+    assert not (tmp_path / "c.png").exists()

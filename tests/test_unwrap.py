@@ -1,0 +1,123 @@
+"""The unwrap against the simulator: images rendered by sim/probe_render.py (real ray tracing,
+no code shared with processing/probe.py), unwrapped, compared with the world they came from."""
+import math
+
+import numpy as np
+import pytest
+
+from processing import equirect, probe
+from processing.reference import angle_deg
+from sim.camera_model import Intrinsics
+from sim.probe_render import fisheye_geometry, mirror_ball_geometry, render_fisheye, render_mirror_ball
+from sim.world import World
+
+R_PW = np.diag([1.0, -1.0, -1.0])  # camera looks along world -Z, image up = world +Y
+
+
+def _world(sun_dir):
+    return World.from_dict({
+        "sky": {"zenith": [0.5, 1.0, 3.0], "horizon": [3.0, 2.0, 1.0]},
+        "ground": {"radiance": [0.3, 0.2, 0.1]},
+        "sun": [{"direction": list(sun_dir), "angular_radius_deg": 3.0, "radiance": [500.0, 500.0, 500.0]}],
+    })
+
+
+def _ball(n, dist, center_off=(0.0, 0.0)):
+    f = 0.9 * (n / 2) / math.tan(math.asin(1 / dist))
+    intr = Intrinsics(f, f, (n - 1) / 2, (n - 1) / 2, n, n)
+    c = np.array([center_off[0], center_off[1], 1.0])
+    c = dist * c / np.linalg.norm(c)
+    return intr, c
+
+
+def _unwrap(img, geo, intr, out_h, rot=R_PW):
+    intr_p = probe.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    t = probe.ball_table(geo, intr_p, rot, out_h)
+    return probe.apply(t, img, out_h)
+
+
+def _sun_dir(env):
+    lum = equirect.luminance(env.astype(np.float64))
+    w = np.where(lum > 50, lum, 0) * equirect.solid_angle(env.shape[0])
+    v = (equirect.directions(env.shape[0]) * w[..., None]).reshape(-1, 3).sum(0)
+    return v / np.linalg.norm(v)
+
+
+@pytest.mark.parametrize("center_off", [(0.0, 0.0), (0.006, -0.004)])  # off-axis: an ellipse, still inside the frame
+def test_ball_unwrap_matches_the_world(center_off):
+    sun = np.array([0.5, 0.45, -0.74])  # in front of the camera: imaged near the rim
+    world = _world(sun / np.linalg.norm(sun))
+    intr, c = _ball(192, 12.0, center_off)
+    img = render_mirror_ball(world, intr, c, 1.0, R_PW, supersample=3)
+    geo = mirror_ball_geometry(intr, c, 1.0)
+    r = geo["radius_px"] * 1.01
+    assert r < geo["center_px"][0] < intr.width - r and r < geo["center_px"][1] < intr.height - r
+    env, valid = _unwrap(img, geo, intr, 48)
+    truth = world.render_equirect(48, supersample=4)
+    # away from the sun's edge and the blind cone, radiance agrees pixel for pixel
+    d = equirect.directions(48)
+    far = (d @ (sun / np.linalg.norm(sun)) < math.cos(math.radians(12))) & valid
+    behind = np.degrees(np.arccos(np.clip(d @ (R_PW @ [0, 0, -1.0]), -1, 1))) < 25  # rim region
+    sel = far & ~behind
+    rel = np.abs(env[sel] - truth[sel]) / truth[sel]
+    assert np.median(rel) < 0.01 and np.percentile(rel, 95) < 0.06
+    assert angle_deg(_sun_dir(env), sun) < 0.3
+    # the blind cone (half-angle asin(1/D) around the far side of the ball) is masked
+    cone = np.degrees(np.arccos(np.clip(d @ (R_PW @ [0, 0, 1.0]), -1, 1))) < math.degrees(math.asin(1 / 12)) - 1
+    assert not valid[cone].any()
+
+
+def test_orthographic_shortcut_is_measurably_wrong_at_finite_distance():
+    sun = np.array([0.55, 0.5, -0.67])
+    sun /= np.linalg.norm(sun)
+    world = _world(sun)
+    intr, c = _ball(192, 6.0)
+    img = render_mirror_ball(world, intr, c, 1.0, R_PW, supersample=3)
+    geo = mirror_ball_geometry(intr, c, 1.0)
+    env, _ = _unwrap(img, geo, intr, 64)
+    env_o, _ = _unwrap(img, {**geo, "distance": None}, intr, 64)
+    assert angle_deg(_sun_dir(env), sun) < 0.3
+    assert angle_deg(_sun_dir(env_o), sun) > 1.5
+
+
+def test_rotation_is_applied_once():
+    # Turn the rig 90 degrees about +Y: the unwrapped map must still put the sun where it is.
+    sun = np.array([-0.3, 0.6, -0.74])
+    sun /= np.linalg.norm(sun)
+    world = _world(sun)
+    ry = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    rot = ry @ R_PW
+    intr, c = _ball(160, 12.0)
+    img = render_mirror_ball(world, intr, c, 1.0, rot, supersample=3)
+    env, _ = _unwrap(img, mirror_ball_geometry(intr, c, 1.0), intr, 48, rot)
+    assert angle_deg(_sun_dir(env), sun) < 0.5
+
+
+def test_fisheye_past_180_degrees():
+    sun = np.array([0.2, 0.3, -0.93])
+    sun /= np.linalg.norm(sun)
+    world = _world(sun)
+    n, fov = 160, 200.0
+    f = 0.95 * (n / 2) / math.radians(fov / 2)
+    rot = R_PW
+    img = render_fisheye(world, n, n, f, ((n - 1) / 2, (n - 1) / 2), fov, rot, supersample=3)
+    geo = fisheye_geometry(f, ((n - 1) / 2, (n - 1) / 2), fov)
+    t = probe.fisheye_table(geo, rot, 48)
+    env, valid = probe.apply(t, img, 48)
+    truth = world.render_equirect(48, supersample=4)
+    d = equirect.directions(48)
+    off_axis = np.degrees(np.arccos(np.clip(d @ (rot @ [0, 0, 1.0]), -1, 1)))
+    assert valid[off_axis < 98].all() and not valid[off_axis > 101].any()  # 200 deg: 10 deg past the side
+    sel = valid & (off_axis < 95) & (d @ sun < math.cos(math.radians(12)))
+    rel = np.abs(env[sel] - truth[sel]) / truth[sel]
+    assert np.median(rel) < 0.01
+    assert angle_deg(_sun_dir(env), _sun_dir(truth)) < 0.3
+
+
+def test_fill_unobserved_is_finite_and_reports_solid_angle():
+    env = np.ones((16, 32, 3), np.float32)
+    valid = np.ones((16, 32), bool)
+    valid[6:9, 10:13] = False
+    env[~valid] = 0
+    out, sr = probe.fill_unobserved(env, valid)
+    assert np.allclose(out, 1.0) and sr == pytest.approx(equirect.solid_angle(16)[~valid].sum())
