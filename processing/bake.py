@@ -16,7 +16,7 @@ import numpy as np
 from processing import irradiance, lights, sh, specular
 from processing.envmap import EnvMap
 from processing.errors import InputError
-from processing.io import temp_dir_beside, write_exr, write_json, write_png
+from processing.io import publish_dir, temp_dir_beside, write_exr, write_json, write_png
 
 PRODUCTS_FORMAT = "lightrig-products"
 PRODUCTS_VERSION = 1
@@ -150,13 +150,7 @@ def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False)
         write_png(tmp / "preview.png", contact_sheet(p))
         p.timings_s["write"] = time.perf_counter() - t0
         write_json(tmp / "maps.json", products_manifest(p))
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.rename(out, old)
-            os.rename(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, out)
+        publish_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

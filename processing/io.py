@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -38,27 +39,46 @@ def temp_dir_beside(path: Path) -> Path:
     return tmp
 
 
-def read_exr(path: Path) -> np.ndarray:
+def read_exr(path: str | os.PathLike, require_finite: bool = False) -> np.ndarray:
+    """Read an EXR as float32 (H, W, 3): RGB, RGBA, R/G/B, two-channel RG (as R, G, 0) or Y (grey)."""
     import OpenEXR
 
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
     try:
         with OpenEXR.File(str(path)) as f:
             ch = f.channels()
+
+            def px(name: str) -> np.ndarray:
+                return np.asarray(ch[name].pixels, dtype=np.float32)
+
             if "RGB" in ch:
-                img = np.asarray(ch["RGB"].pixels)
+                img = px("RGB")
             elif "RGBA" in ch:
-                img = np.asarray(ch["RGBA"].pixels)[..., :3]
+                img = px("RGBA")[..., :3]
             elif all(c in ch for c in ("R", "G", "B")):
-                img = np.stack([np.asarray(ch[c].pixels) for c in ("R", "G", "B")], axis=-1)
+                img = np.stack([px(c) for c in ("R", "G", "B")], axis=-1)
+            elif "R" in ch and "G" in ch:  # two-channel data such as a DFG table
+                r, g = px("R"), px("G")
+                img = np.stack([r, g, np.zeros_like(r)], axis=-1)
+            elif "RG" in ch:
+                rg = px("RG")
+                img = np.concatenate([rg, np.zeros_like(rg[..., :1])], axis=-1)
             elif len(ch) == 1:
-                img = np.asarray(next(iter(ch.values())).pixels)
-                img = np.repeat(img[..., None], 3, axis=-1) if img.ndim == 2 else img
+                y = px(next(iter(ch)))
+                img = np.repeat(y[..., None], 3, axis=-1) if y.ndim == 2 else y
             else:
                 raise InputError(f"{path}: EXR has no RGB channels (has {', '.join(sorted(ch))})")
     except InputError:
         raise
     except Exception as exc:  # OpenEXR raises plain exceptions for truncated or foreign files
-        raise InputError(f"{path}: not a readable OpenEXR file ({exc})") from None
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(f"{path}: not a readable OpenEXR file ({msg})") from None
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise InputError(f"{path}: expected an H x W x 3 image, got shape {img.shape}")
+    if require_finite and not np.isfinite(img).all():
+        raise InputError(f"{path}: contains NaN or Inf values")
     return np.ascontiguousarray(img, dtype=np.float32)
 
 
@@ -140,16 +160,40 @@ def write_png(path: str | os.PathLike, rgb: np.ndarray) -> Path:
     return p
 
 
-def read_ldr_image(path: str | os.PathLike) -> np.ndarray:
-    """Read an 8- or 16-bit image as RGB. Raises InputError if missing or unreadable."""
+def decode_image(path: str | os.PathLike) -> np.ndarray | None:
+    """Decode any image OpenCV reads as RGB (grey expanded, alpha dropped); None if it cannot."""
     import cv2
 
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        return None
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    elif img.shape[2] == 4:
+        img = img[..., :3]
+    return np.ascontiguousarray(img[..., 2::-1])
+
+
+def read_ldr_image(path: str | os.PathLike) -> np.ndarray:
+    """Read an 8- or 16-bit image as RGB codes. Raises InputError if missing, unreadable or float."""
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: no such file")
-    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-    if img is None or img.size == 0:
+    img = decode_image(p)
+    if img is None:
         raise InputError(f"{p}: unreadable or not an image")
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    return np.ascontiguousarray(img[..., 2::-1])
+    if img.dtype not in (np.uint8, np.uint16):
+        raise InputError(f"{p}: unsupported pixel type {img.dtype} (expected 8- or 16-bit)")
+    return img
+
+
+def publish_dir(tmp: Path, out: Path) -> Path:
+    """Move a finished temporary directory to ``out``; an existing ``out`` is swapped out only then."""
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        os.rename(out, old)
+        os.rename(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(tmp, out)
+    return out

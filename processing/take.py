@@ -18,7 +18,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from processing.errors import TakeError
-from processing.io import temp_dir_beside
+from processing.io import decode_image, temp_dir_beside
 
 FORMAT = "lightrig-take"
 VERSION = 1
@@ -216,18 +216,12 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
 
 def read_image(path: Path) -> np.ndarray:
     """Read a frame as RGB (uint8, uint16 or float32). Raises TakeError if missing or unreadable."""
-    import cv2
-
     if not path.is_file():
         raise TakeError(f"frame file {path} is missing")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None or img.size == 0:
+    img = decode_image(path)
+    if img is None:
         raise TakeError(f"frame file {path} is unreadable or not an image")
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    elif img.shape[2] == 4:
-        img = img[..., :3]
-    return np.ascontiguousarray(img[..., ::-1])
+    return img
 
 
 def read_take(path: str | os.PathLike, load_images: bool = True) -> Take:

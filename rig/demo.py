@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 from pathlib import Path
@@ -11,7 +10,7 @@ import numpy as np
 
 from processing import equirect, reference
 from processing.errors import InputError
-from processing.io import read_exr, temp_dir_beside, write_json
+from processing.io import publish_dir, read_exr, temp_dir_beside, write_json
 
 
 def _truth_main_light(take: Path) -> dict | None:
@@ -100,13 +99,7 @@ def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, ov
                    "frame_time_s": res.frame_time_s, "comparison": cmp,
                    "outputs": {"take": "take", "products": "products", "composite": "composite.png"}}
         write_json(tmp / "summary.json", summary)
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.rename(out, old)
-            os.rename(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, out)
+        publish_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

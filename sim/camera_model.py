@@ -12,6 +12,7 @@ from typing import Iterator
 import numpy as np
 
 from processing.errors import InputError
+from processing.poses import look_at  # noqa: F401  (re-exported for the simulator)
 
 
 @dataclass(frozen=True)
@@ -85,18 +86,3 @@ def pixel_chunks(width: int, height: int, offsets: np.ndarray, max_samples: int 
         yield slice(r0, r1), np.broadcast_to(u, (r1 - r0, width, s)), np.broadcast_to(v, (r1 - r0, width, s))
 
 
-def look_at(position, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
-    """camera_to_world 4x4 for an OpenCV camera at ``position`` looking at ``target`` (world frame)."""
-    p, t, u = (np.asarray(x, dtype=np.float64) for x in (position, target, up))
-    fwd = t - p
-    if np.linalg.norm(fwd) < 1e-12:
-        raise InputError("camera position and look-at target coincide")
-    fwd /= np.linalg.norm(fwd)
-    right = np.cross(fwd, u)
-    if np.linalg.norm(right) < 1e-9:
-        raise InputError("camera 'up' is parallel to the viewing direction")
-    right /= np.linalg.norm(right)
-    down = np.cross(fwd, right)  # right x down = forward: a right-handed OpenCV frame
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, down, fwd, p
-    return m

@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from processing.render import Material, Scene, SceneObject, look_at, render_composite
-from processing.render.dfg import dfg_lut
 from test_render_helpers import (UNIT_EXPOSURE, camera_rays, dirs, ray_sphere, save_exr, sh_basis,
                                  write_products)
 
@@ -78,25 +77,3 @@ def test_specular_levels_bracketed_and_dfg_file_used(tmp_path):
         np.testing.assert_allclose(v, pre * 0.75, rtol=1e-4)
 
 
-def test_dfg_lut_matches_quadrature():
-    lut = dfg_lut()
-    n = lut.shape[0]
-    th = (np.arange(400) + 0.5) / 400 * (np.pi / 2)
-    ph = (np.arange(400) + 0.5) / 400 * 2 * np.pi
-    T, P = np.meshgrid(th, ph, indexing="ij")
-    l = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], -1)
-    dw = np.sin(T) * (np.pi / 2 / 400) * (2 * np.pi / 400)
-    for i, j in ((8, 12), (20, 16), (28, 28), (4, 30)):
-        nv, r = (i + 0.5) / n, (j + 0.5) / n
-        a = r * r
-        v = np.array([np.sqrt(1 - nv * nv), 0, nv])
-        hv = l + v
-        hv /= np.linalg.norm(hv, axis=-1, keepdims=True)
-        nh, vh, nl = hv[..., 2], hv @ v, l[..., 2]
-        D = a * a / (np.pi * (nh * nh * (a * a - 1) + 1) ** 2)
-        k = a / 2
-        G = nv / (nv * (1 - k) + k) * nl / (nl * (1 - k) + k)
-        f = D * G / (4 * nv * nl) * nl * dw
-        fc = (1 - vh) ** 5
-        ref = np.array([((1 - fc) * f).sum(), (fc * f).sum()])
-        np.testing.assert_allclose(lut[j, i], ref, atol=0.02)

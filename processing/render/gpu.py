@@ -13,7 +13,7 @@ import numpy as np
 
 from processing.errors import InputError
 from processing.render.context import get_context
-from processing.render.dfg import dfg_lut
+from processing.specular import dfg_lut
 from processing.render.products import Products, specular_bracket
 from processing.render.scene import Scene
 

@@ -1,111 +1,22 @@
 """Image I/O for the renderer: EXR and PNG reading/writing, sRGB and tabulated camera responses."""
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from processing import io as _io
 from processing.errors import InputError
 
 
 def read_exr(path: str | Path) -> np.ndarray:
-    """Read an RGB(A) or R,G,B EXR as float32 (H, W, 3); one-line InputError on failure."""
-    import OpenEXR
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"missing image file: {path}")
-    try:
-        with OpenEXR.File(str(path)) as f:
-            ch = f.channels()
-            if "RGB" in ch:
-                img = np.asarray(ch["RGB"].pixels, dtype=np.float32)
-            elif "RGBA" in ch:
-                img = np.asarray(ch["RGBA"].pixels, dtype=np.float32)[..., :3]
-            elif all(c in ch for c in ("R", "G", "B")):
-                img = np.stack([np.asarray(ch[c].pixels, dtype=np.float32) for c in ("R", "G", "B")], axis=-1)
-            elif "R" in ch and "G" in ch:  # two-channel data such as a DFG LUT
-                r, g = (np.asarray(ch[c].pixels, dtype=np.float32) for c in ("R", "G"))
-                img = np.stack([r, g, np.zeros_like(r)], axis=-1)
-            elif "RG" in ch:
-                rg = np.asarray(ch["RG"].pixels, dtype=np.float32)
-                img = np.concatenate([rg, np.zeros_like(rg[..., :1])], axis=-1)
-            elif "Y" in ch:
-                y = np.asarray(ch["Y"].pixels, dtype=np.float32)
-                img = np.stack([y, y, y], axis=-1)
-            else:
-                raise InputError(f"{path}: no RGB channels (found {sorted(ch)})")
-    except InputError:
-        raise
-    except Exception as exc:  # OpenEXR raises plain RuntimeError/ValueError
-        raise InputError(f"cannot read EXR {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
-    if img.ndim != 3 or img.shape[2] != 3:
-        raise InputError(f"{path}: expected an H x W x 3 image, got shape {img.shape}")
-    if not np.isfinite(img).all():
-        raise InputError(f"{path}: contains NaN or Inf values")
-    return np.ascontiguousarray(img)
+    """Read an EXR as float32 (H, W, 3), refusing NaN or Inf (one-line InputError)."""
+    return _io.read_exr(path, require_finite=True)
 
 
-def _atomic_write(out_path: Path, write) -> None:
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out_path.stem}.", suffix=out_path.suffix, dir=out_path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, out_path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def write_exr(path: str | Path, img: np.ndarray) -> None:
-    """Write float32 RGB EXR (ZIP) via a temporary name then rename."""
-    import OpenEXR
-
-    arr = np.ascontiguousarray(img, dtype=np.float32)
-    if arr.ndim != 3 or arr.shape[2] != 3:
-        raise InputError(f"write_exr: expected H x W x 3, got {arr.shape}")
-    hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-
-    def w(tmp: str) -> None:
-        with OpenEXR.File(hdr, {"RGB": arr}) as f:
-            f.write(tmp)
-
-    _atomic_write(Path(path), w)
-
-
-def write_png(path: str | Path, rgb8: np.ndarray) -> None:
-    import cv2
-
-    arr = np.ascontiguousarray(rgb8[..., ::-1])
-
-    def w(tmp: str) -> None:
-        if not cv2.imwrite(tmp, arr):
-            raise InputError(f"cannot write PNG {path}")
-
-    _atomic_write(Path(path), w)
-
-
-def read_ldr(path: str | Path) -> np.ndarray:
-    """Read an 8- or 16-bit image as RGB integer codes (H, W, 3)."""
-    import cv2
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"missing image file: {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(f"cannot decode image {path}")
-    if img.ndim == 2:
-        img = np.stack([img] * 3, axis=-1)
-    elif img.shape[2] == 4:
-        img = img[..., :3]
-    if img.dtype not in (np.uint8, np.uint16):
-        raise InputError(f"{path}: unsupported pixel type {img.dtype}")
-    return np.ascontiguousarray(img[..., ::-1])
+read_ldr = _io.read_ldr_image
+write_exr = _io.write_exr
+write_png = _io.write_png
 
 
 # ---------------------------------------------------------------- transfer curves

@@ -9,24 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from processing.errors import InputError
+from processing.poses import look_at
 from processing.render import mesh as meshes
-
-
-def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
-    """camera_to_world 4x4 with OpenCV camera axes: x right, y down, z forward (towards target)."""
-    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
-    f = target - eye
-    if np.linalg.norm(f) < 1e-12:
-        raise InputError("look_at: eye and target coincide")
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    if np.linalg.norm(r) < 1e-9:
-        raise InputError("look_at: up is parallel to the viewing direction")
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = r, d, f, eye
-    return m
 
 
 def euler_deg(rx: float, ry: float, rz: float) -> np.ndarray:
