@@ -31,7 +31,7 @@ def _source(name: str) -> str:
 def _program(ctx, name: str):
     key = (id(ctx), name)
     if key not in _programs:
-        _programs[key] = ctx.program(vertex_shader=_source(f"{name}.vert"), fragment_shader=_source(f"{name}.frag"))
+        _programs[key] = ctx.program(vertex_shader=_source(f"{name}.vert.glsl"), fragment_shader=_source(f"{name}.frag.glsl"))
     return _programs[key]
 
 
