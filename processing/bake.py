@@ -73,9 +73,13 @@ def bake(env: EnvMap, options: BakeOptions | None = None) -> Products:
     t["irradiance"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     spec = [(r, specular.prefilter_level(ex, r, o.specular_max_height)) for r in o.roughness]
-    t["specular"] = time.perf_counter() - t0
+    skipped = {}
+    if spec:
+        t["specular"] = time.perf_counter() - t0
+    else:
+        skipped["specular"] = "no roughness levels requested"
     dfg = specular.dfg_lut()
-    return Products(env, irr, spec, coeffs, irr_sh, ex, dfg, t)
+    return Products(env, irr, spec, coeffs, irr_sh, ex, dfg, t, skipped)
 
 
 def _level_name(r: float) -> str:

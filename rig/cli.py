@@ -16,6 +16,11 @@ from processing.errors import LightrigError
 log = logging.getLogger("lightrig")
 
 
+# Command groups that live in their own modules: each exposes add_parser(subparsers), which adds
+# its sub-command(s) with ``set_defaults(func=...)``.
+COMMAND_MODULES: tuple[str, ...] = ()
+
+
 def _floats(text: str) -> tuple[float, ...]:
     try:
         return tuple(float(v) for v in text.split(",") if v.strip())
@@ -151,6 +156,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--rig", help="simulated rig TOML (default: the packaged rig)")
     q.add_argument("--probe", choices=["mirror_ball", "fisheye"], help="override the rig's probe type")
     q.set_defaults(func=cmd_sim_record)
+    import importlib
+
+    for name in COMMAND_MODULES:
+        # each module adds its commands; ``ss`` lets it add `lightrig sim ...` sub-commands too
+        importlib.import_module(name).add_parser(sub, ss)
     return ap
 
 
