@@ -162,12 +162,21 @@ def resample_area(img: np.ndarray, h_out: int) -> np.ndarray:
     h = img.shape[0]
     if h_out == h:
         return img
-    r, c = _area_weights(h, int(h_out))
     x = img.astype(np.float32)
+    if h % h_out == 0:
+        # Integer factor: block means, rows weighted by their solid angle.
+        f = h // h_out
+        sa = row_solid_angle(h).reshape(h_out, f)
+        wr = (sa / sa.sum(axis=1, keepdims=True)).astype(np.float32)
+        x3 = x.reshape(h, 2 * h, -1)
+        blocks = x3.reshape(h_out, f, 2 * h_out, f, x3.shape[2]).mean(axis=3)
+        out = np.einsum("ifjc,if->ijc", blocks, wr, optimize=True)
+        return out if x.ndim == 3 else out[..., 0]
+    r, c = _area_weights(h, int(h_out))
     if x.ndim == 2:
         return r @ x @ c.T
-    out = np.einsum("ik,kwc->iwc", r, x)
-    return np.einsum("jw,iwc->ijc", c, out)
+    out = np.tensordot(r, x, axes=(1, 0))  # (h_out, W, C)
+    return np.tensordot(out, c, axes=(1, 1)).transpose(0, 2, 1)
 
 
 def upsample(img: np.ndarray, h_out: int) -> np.ndarray:

@@ -13,7 +13,7 @@ from processing import equirect, zonal
 from processing.lights import Extraction, irradiance_from_pixels
 
 
-def irradiance_map(ex: Extraction, out_h: int = 64, work_h: int = 32, max_light_pixels: int = 4096) -> np.ndarray:
+def irradiance_map(ex: Extraction, out_h: int = 64, work_h: int = 32, max_light_pixels: int = 1024) -> np.ndarray:
     """E/pi on an out_h x 2 out_h equirect grid (float32, RGB)."""
     src_h = ex.residual.shape[0]
     wh = min(work_h, src_h)

@@ -36,7 +36,7 @@ def merge_role(take: Take, role: str = "probe") -> merge.Merged:
                        float(cam.get("radiance_per_unit", 1.0)))
 
 
-def env_from_take(take: Take, env_height: int | None = None, supersample: int = 2) -> tuple[EnvMap, dict]:
+def env_from_take(take: Take, env_height: int | None = None, supersample: int | None = None) -> tuple[EnvMap, dict]:
     """Merge the probe bracket and unwrap it into the world-frame equirect map."""
     t0 = time.perf_counter()
     m = merge_role(take, "probe")
@@ -46,6 +46,9 @@ def env_from_take(take: Take, env_height: int | None = None, supersample: int = 
     rot = take.probe_to_world
     img_h, img_w = m.radiance.shape[:2]
     t0 = time.perf_counter()
+    if supersample is None:
+        density = p["radius_px"] ** 2 / 4.0 if p["type"] == "mirror_ball" else p["focal_px"] ** 2
+        supersample = probe.auto_supersample(density, h)
     if p["type"] == "mirror_ball":
         intr_json = take.camera("probe").get("intrinsics")
         intr = probe.Intrinsics.from_json(intr_json, img_w, img_h) if intr_json else None

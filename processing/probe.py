@@ -14,7 +14,7 @@ Remap tables depend only on the geometry and are cached, so a repeated unwrap is
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -47,6 +47,29 @@ class RemapTable:
     map_y: np.ndarray
     valid: np.ndarray  # (H', W') bool
     supersample: int
+    _prepared: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def prepared(self, width: int, height: int) -> tuple:
+        """Fixed-point maps for cv2.remap and the mask of samples inside the image, per image size.
+
+        Samples that see nothing (blind cone, outside the frame) are pointed off the image so that
+        remap's constant border writes 0 there: one remap call then does the whole job.
+        """
+        key = (width, height)
+        hit = self._prepared.get(key)
+        if hit is None:
+            import cv2
+
+            inside = self.valid & (self.map_x >= -0.5) & (self.map_x <= width - 0.5) & (self.map_y >= -0.5) & (self.map_y <= height - 0.5)
+            mx = np.where(inside, np.clip(self.map_x, 0, width - 1), -8.0).astype(np.float32)
+            my = np.where(inside, np.clip(self.map_y, 0, height - 1), -8.0).astype(np.float32)
+            m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+            cov = None
+            if self.supersample > 1:
+                cov = equirect.resample_area(inside.astype(np.float32), inside.shape[0] // self.supersample)
+            hit = (m1, m2, inside, cov)
+            self._prepared[key] = hit
+        return hit
 
 
 _TABLES: "OrderedDict[tuple, RemapTable]" = OrderedDict()
@@ -166,21 +189,31 @@ def apply(table: RemapTable, image: np.ndarray, out_h: int) -> tuple[np.ndarray,
     import cv2
 
     h, w = image.shape[:2]
-    inside = table.valid & (table.map_x >= -0.5) & (table.map_x <= w - 0.5) & (table.map_y >= -0.5) & (table.map_y <= h - 0.5)
+    m1, m2, inside, cov = table.prepared(w, h)
     img = np.ascontiguousarray(image, dtype=np.float32)
-    out = cv2.remap(img, table.map_x, table.map_y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out = cv2.remap(img, m1, m2, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     if out.ndim == 2:
         out = out[..., None]
-    out = out * inside[..., None]
     if table.supersample > 1:
         # Area-average the supersamples, counting only those that saw the probe.
-        cov = equirect.resample_area(inside.astype(np.float32), out_h)
         acc = equirect.resample_area(out, out_h)
         out = np.divide(acc, cov[..., None], out=np.zeros_like(acc), where=cov[..., None] > 1e-6)
         valid = cov > 0.5
     else:
         valid = inside
-    return out.astype(np.float32), valid
+    return out, valid
+
+
+def auto_supersample(pixels_per_sr: float, out_h: int, max_ss: int = 4) -> int:
+    """Supersampling needed so each output pixel averages the input pixels it covers.
+
+    ``pixels_per_sr``: the probe image's sampling density (a mirror ball of radius r px covers
+    4 pi sr with pi r^2 pixels). Where the output is coarser than the input we take enough
+    sub-samples per output pixel (area resampling, against aliasing); otherwise one.
+    """
+    out_px_sr = (np.pi / out_h) ** 2  # an equator pixel of the equirect map
+    ratio = pixels_per_sr * out_px_sr
+    return int(np.clip(np.round(np.sqrt(max(ratio, 1.0))), 1, max_ss))
 
 
 def fill_unobserved(rad: np.ndarray, valid: np.ndarray, small_sr: float = 0.1) -> tuple[np.ndarray, float]:

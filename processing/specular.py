@@ -57,10 +57,15 @@ def prefilter_level(ex: Extraction, roughness: float, max_h: int = 256, exact_bu
         return out.astype(np.float32)
     h = level_height(roughness, src_h, max_h)
     oh = max(h, min(2 * h, max_h))
-    out = equirect.upsample(_filtered(equirect.resample_area(src, h), roughness, h).astype(np.float32), oh)
-    out = out.astype(np.float64)
     p = ex.pixels
-    if len(p) and roughness < 0.4 and len(p) * 2 * oh * oh <= exact_budget:
+    exact = len(p) and roughness < 0.4 and len(p) * 2 * oh * oh <= exact_budget
+    res = equirect.resample_area(src, h)
+    if len(p) and not exact and oh == h:
+        # Same grid: deposit the lights into the residual and integrate both in one pass.
+        res = res + equirect.splat(p.directions, p.flux, h)
+        return np.maximum(_filtered(res, roughness, h), 0.0).astype(np.float32)
+    out = equirect.upsample(_filtered(res, roughness, h).astype(np.float32), oh).astype(np.float64)
+    if exact:
         # Sharp lobe and few light pixels: sum them exactly at every output direction (a deposit on
         # the grid would blur the highlight by a fraction of a cell, which matters only here).
         kern = zonal.ggx_split_sum_kernel(roughness)

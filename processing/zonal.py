@@ -31,7 +31,10 @@ def _row_angles(h: int) -> np.ndarray:
 
 
 def kernel_spectrum(key: tuple, h_out: int, h_src: int, w: int, k: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Real spectra (h_out, h_src, w//2+1) of k(cos) * dOmega, and the row sums (h_out,), cached."""
+    """Real spectra (w//2+1, h_out, h_src) float32 of k(cos) * dOmega, and the row sums (h_out,), cached.
+
+    Stored frequency-major so that ``convolve`` is one batched matrix product without copies.
+    """
     full = (key, h_out, h_src, w)
     hit = _KERNELS.get(full)
     if hit is not None:
@@ -40,16 +43,17 @@ def kernel_spectrum(key: tuple, h_out: int, h_src: int, w: int, k: Callable[[np.
     to = _row_angles(h_out)
     ts = _row_angles(h_src)
     dphi = np.arange(w, dtype=np.float64) * (2.0 * np.pi / w)
-    sa = equirect.row_solid_angle(h_src, w)
-    spec = np.empty((h_out, h_src, w // 2 + 1), dtype=np.float64)
+    cos_dphi = np.cos(dphi)[None, :]
+    sa = equirect.row_solid_angle(h_src, w)[:, None]
+    spec = np.empty((w // 2 + 1, h_out, h_src), dtype=np.float32)
     sums = np.empty(h_out, dtype=np.float64)
     for i in range(h_out):
-        c = np.sin(to[i]) * np.sin(ts)[:, None] * np.cos(dphi)[None, :] + np.cos(to[i]) * np.cos(ts)[:, None]
-        kv = k(np.clip(c, -1.0, 1.0)) * sa[:, None]
+        c = (np.sin(to[i]) * np.sin(ts))[:, None] * cos_dphi + (np.cos(to[i]) * np.cos(ts))[:, None]
+        kv = k(np.clip(c, -1.0, 1.0)) * sa
         sums[i] = kv.sum()
         # The kernel is even in the azimuth difference, so its spectrum is real.
-        spec[i] = np.fft.rfft(kv, axis=1).real
-    out = (spec.astype(np.float32), sums)
+        spec[:, i, :] = np.fft.rfft(kv, axis=1).real.T
+    out = (spec, sums)
     _KERNELS[full] = out
     if len(_KERNELS) > _MAX_CACHED:
         _KERNELS.popitem(last=False)
@@ -60,11 +64,10 @@ def convolve(f: np.ndarray, spec: np.ndarray, h_out: int) -> np.ndarray:
     """out[i, j] = sum_{k,l} K[i, k, j - l] f[k, l] for f (H_src, W, C); returns (h_out, W, C) float64."""
     h_src, w, c = f.shape
     F = np.fft.rfft(f.astype(np.float64), axis=1)  # (H_src, M, C)
-    Fm = np.ascontiguousarray(F.transpose(1, 0, 2))  # (M, H_src, C)
-    Km = np.ascontiguousarray(spec.transpose(2, 0, 1))  # (M, H_out, H_src)
-    re = np.matmul(Km, Fm.real.astype(np.float32))
-    im = np.matmul(Km, Fm.imag.astype(np.float32))
-    out_hat = (re.astype(np.float64) + 1j * im.astype(np.float64)).transpose(1, 0, 2)  # (H_out, M, C)
+    # Real and imaginary parts side by side: one batched product (M, H_out, H_src) @ (M, H_src, 2C).
+    Fm = np.concatenate([F.real, F.imag], axis=2).transpose(1, 0, 2).astype(np.float32)
+    out = np.matmul(spec, Fm)  # (M, H_out, 2C)
+    out_hat = (out[..., :c].astype(np.float64) + 1j * out[..., c:].astype(np.float64)).transpose(1, 0, 2)
     return np.fft.irfft(out_hat, n=w, axis=1)
 
 
