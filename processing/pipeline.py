@@ -15,11 +15,19 @@ from processing.take import Take
 def default_env_height(take: Take) -> int:
     """A power of two near the probe's angular resolution (ball radius or fisheye focal length)."""
     p = take.probe
-    size = float(p.get("radius_px") or p.get("focal_px", 256) * 1.57)
+    size = float(p.get("radius_px") or _fisheye_focal(p) * 1.57)
     h = 64
     while h * 2 <= size and h < 1024:
         h *= 2
     return h
+
+
+def _fisheye_focal(p: dict) -> float:
+    """Pixels per radian near the axis, whatever the fisheye model."""
+    if "focal_px" in p:
+        return float(p["focal_px"])
+    k = p.get("K", {})
+    return float(np.sqrt(float(k.get("fx", 256.0)) * float(k.get("fy", 256.0))))
 
 
 def merge_role(take: Take, role: str = "probe") -> merge.Merged:
@@ -47,7 +55,7 @@ def env_from_take(take: Take, env_height: int | None = None, supersample: int | 
     img_h, img_w = m.radiance.shape[:2]
     t0 = time.perf_counter()
     if supersample is None:
-        density = p["radius_px"] ** 2 / 4.0 if p["type"] == "mirror_ball" else p["focal_px"] ** 2
+        density = p["radius_px"] ** 2 / 4.0 if p["type"] == "mirror_ball" else _fisheye_focal(p) ** 2
         supersample = probe.auto_supersample(density, h)
     if p["type"] == "mirror_ball":
         intr_json = take.camera("probe").get("intrinsics")

@@ -165,21 +165,75 @@ def ball_table(probe: dict, intr: Intrinsics | None, probe_to_world: np.ndarray,
     return _cached(key, build)
 
 
+FISHEYE_MODELS = ("equidistant", "opencv_fisheye", "omnidir")
+
+
+def fisheye_project(d: np.ndarray, probe: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel coordinates (u, v) of camera-frame directions through a fisheye model, and validity.
+
+    - ``equidistant``: r = focal_px * theta about ``center_px`` (any field of view up to 360 deg).
+    - ``opencv_fisheye``: the Kannala-Brandt model of ``cv2.fisheye`` (K = fx, fy, cx, cy, skew
+      ``alpha``; D = k1..k4): theta_d = theta (1 + k1 theta^2 + ... + k4 theta^8). Evaluated from
+      theta itself, so it also serves lenses past 180 deg, where cv2.fisheye cannot go.
+    - ``omnidir``: the unified (Mei) model of ``cv2.omnidir``: the unit ray is shifted by ``xi``
+      along the axis, projected, then radial-tangential distortion D = (k1, k2, p1, p2) and K with
+      skew ``s``.
+    Directions beyond ``fov_deg`` / 2 from the optical axis are invalid.
+    """
+    model = probe.get("model", "equidistant")
+    n = np.linalg.norm(d, axis=-1)
+    d = d / np.where(n > 0, n, 1.0)[..., None]
+    theta = np.arccos(np.clip(d[..., 2], -1.0, 1.0))
+    valid = theta <= np.radians(float(probe["fov_deg"])) / 2.0
+    rxy = np.hypot(d[..., 0], d[..., 1])
+    cphi = np.where(rxy > 1e-12, d[..., 0] / np.maximum(rxy, 1e-12), 1.0)
+    sphi = np.where(rxy > 1e-12, d[..., 1] / np.maximum(rxy, 1e-12), 0.0)
+    if model == "equidistant":
+        cu, cv = (float(v) for v in probe["center_px"])
+        r = float(probe["focal_px"]) * theta
+        return cu + r * cphi, cv + r * sphi, valid
+    k = probe["K"]
+    fx, fy, cx, cy = (float(k[key]) for key in ("fx", "fy", "cx", "cy"))
+    if model == "opencv_fisheye":
+        k1, k2, k3, k4 = (list(probe.get("D", [])) + [0.0] * 4)[:4]
+        t2 = theta * theta
+        td = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+        x, y = td * cphi, td * sphi
+        alpha = float(k.get("alpha", 0.0))
+        return fx * (x + alpha * y) + cx, fy * y + cy, valid
+    if model == "omnidir":
+        xi = float(probe["xi"])
+        k1, k2, p1, p2 = (list(probe.get("D", [])) + [0.0] * 4)[:4]
+        den = d[..., 2] + xi
+        valid = valid & (den > 1e-9)
+        den = np.where(den > 1e-9, den, 1.0)
+        x, y = d[..., 0] / den, d[..., 1] / den
+        r2 = x * x + y * y
+        rad = 1 + k1 * r2 + k2 * r2 * r2
+        xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        skew = float(k.get("s", 0.0))
+        return fx * xd + skew * yd + cx, fy * yd + cy, valid
+    raise InputError(f"unknown fisheye model {model!r} (known: {', '.join(FISHEYE_MODELS)})")
+
+
+def _freeze(obj):
+    if isinstance(obj, dict):
+        return tuple(sorted((k, _freeze(v)) for k, v in obj.items()))
+    if isinstance(obj, (list, tuple)):
+        return tuple(_freeze(v) for v in obj)
+    return obj
+
+
 def fisheye_table(probe: dict, probe_to_world: np.ndarray, out_h: int, supersample: int = 2) -> RemapTable:
-    """Remap table for an equidistant fisheye (r = f theta), any field of view up to 360 deg."""
-    cu, cv = (float(v) for v in probe["center_px"])
-    f = float(probe["focal_px"])
-    half = np.radians(float(probe["fov_deg"])) / 2.0
+    """Remap table for a fisheye probe (see ``fisheye_project`` for the models)."""
     rot = np.asarray(probe_to_world, dtype=np.float64)
-    key = ("fisheye", cu, cv, f, half, rot.tobytes(), out_h, supersample)
+    key = ("fisheye", _freeze(probe), rot.tobytes(), out_h, supersample)
 
     def build() -> RemapTable:
         d = equirect.directions(out_h * supersample) @ rot
-        theta = np.arccos(np.clip(d[..., 2], -1.0, 1.0))
-        phi = np.arctan2(d[..., 1], d[..., 0])
-        r = f * theta
-        return RemapTable((cu + r * np.cos(phi)).astype(np.float32), (cv + r * np.sin(phi)).astype(np.float32),
-                          theta <= half, supersample)
+        u, v, valid = fisheye_project(d, probe)
+        return RemapTable(u.astype(np.float32), v.astype(np.float32), valid, supersample)
 
     return _cached(key, build)
 

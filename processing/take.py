@@ -157,15 +157,26 @@ def validate_probe(root: Path, probe: Any) -> None:
         if dist is not None and not (_is_num(dist) and dist > 1.0):
             raise _fail(root, "probe 'distance' (camera to ball centre, in ball radii) must be > 1, or null for orthographic")
     elif kind == "fisheye":
-        if probe.get("model", "equidistant") not in ("equidistant",):
-            raise _fail(root, f"unknown fisheye model {probe.get('model')!r} (known: equidistant)")
-        c = probe.get("center_px")
-        if not (isinstance(c, list) and len(c) == 2 and all(_is_num(v) for v in c)):
-            raise _fail(root, "fisheye 'center_px' must be [u, v] in pixels")
-        if not (_is_num(probe.get("focal_px")) and probe["focal_px"] > 0):
-            raise _fail(root, "fisheye 'focal_px' must be a positive number (pixels per radian)")
+        model = probe.get("model", "equidistant")
+        if model not in ("equidistant", "opencv_fisheye", "omnidir"):
+            raise _fail(root, f"unknown fisheye model {model!r} (known: equidistant, opencv_fisheye, omnidir)")
         if not (_is_num(probe.get("fov_deg")) and 0 < probe["fov_deg"] <= 360):
             raise _fail(root, "fisheye 'fov_deg' must be in (0, 360]")
+        if model == "equidistant":
+            c = probe.get("center_px")
+            if not (isinstance(c, list) and len(c) == 2 and all(_is_num(v) for v in c)):
+                raise _fail(root, "fisheye 'center_px' must be [u, v] in pixels")
+            if not (_is_num(probe.get("focal_px")) and probe["focal_px"] > 0):
+                raise _fail(root, "fisheye 'focal_px' must be a positive number (pixels per radian)")
+        else:
+            k = probe.get("K")
+            if not (isinstance(k, dict) and all(_is_num(k.get(n)) for n in ("fx", "fy", "cx", "cy"))):
+                raise _fail(root, f"fisheye model {model} needs 'K' with fx, fy, cx, cy")
+            dist = probe.get("D", [])
+            if not (isinstance(dist, list) and len(dist) <= 4 and all(_is_num(v) for v in dist)):
+                raise _fail(root, f"fisheye model {model}: 'D' must be a list of up to 4 numbers")
+            if model == "omnidir" and not (_is_num(probe.get("xi")) and probe["xi"] >= 0):
+                raise _fail(root, "fisheye model omnidir needs a non-negative 'xi'")
     else:
         raise _fail(root, f"unknown probe type {kind!r} (known: mirror_ball, fisheye)")
 

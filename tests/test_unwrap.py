@@ -121,3 +121,60 @@ def test_fill_unobserved_is_finite_and_reports_solid_angle():
     env[~valid] = 0
     out, sr = probe.fill_unobserved(env, valid)
     assert np.allclose(out, 1.0) and sr == pytest.approx(equirect.solid_angle(16)[~valid].sum())
+
+
+def _directions(n=400, seed=0, max_deg=85):
+    rng = np.random.default_rng(seed)
+    th = np.radians(rng.uniform(0, max_deg, n))
+    ph = rng.uniform(0, 2 * np.pi, n)
+    return np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1)
+
+
+def test_opencv_fisheye_model_matches_cv2_fisheye():
+    import cv2
+
+    K = {"fx": 310.0, "fy": 305.0, "cx": 320.5, "cy": 240.2, "alpha": 0.001}
+    D = [0.05, -0.01, 0.002, -0.0005]
+    d = _directions()
+    u, v, ok = probe.fisheye_project(d, {"model": "opencv_fisheye", "K": K, "D": D, "fov_deg": 180})
+    km = np.array([[K["fx"], K["alpha"] * K["fx"], K["cx"]], [0, K["fy"], K["cy"]], [0, 0, 1]])
+    ref, _ = cv2.fisheye.projectPoints(d.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), km, np.array(D), alpha=K["alpha"])
+    assert ok.all() and np.abs(np.stack([u, v], -1) - ref.reshape(-1, 2)).max() < 1e-6
+
+
+def test_omnidir_model_matches_cv2_omnidir():
+    import cv2
+
+    K = {"fx": 250.0, "fy": 252.0, "cx": 300.0, "cy": 310.0, "s": 0.5}
+    D = [-0.1, 0.02, 0.001, -0.002]
+    xi = 0.9
+    d = _directions(max_deg=120)
+    u, v, ok = probe.fisheye_project(d, {"model": "omnidir", "K": K, "D": D, "xi": xi, "fov_deg": 250})
+    km = np.array([[K["fx"], K["s"], K["cx"]], [0, K["fy"], K["cy"]], [0, 0, 1]])
+    ref, _ = cv2.omnidir.projectPoints(d.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), km, xi, np.array([D]))
+    assert ok.all() and np.abs(np.stack([u, v], -1) - ref.reshape(-1, 2)).max() < 1e-6
+
+
+def test_calibrated_fisheye_unwrap_against_the_world():
+    # An image made through cv2.fisheye's own inverse (undistortPoints), unwrapped by our forward model.
+    import cv2
+
+    sun = np.array([0.2, 0.35, -0.915])
+    sun /= np.linalg.norm(sun)
+    world = _world(sun)
+    n = 200
+    K = {"fx": 70.0, "fy": 70.0, "cx": 99.5, "cy": 99.5}
+    D = [0.02, -0.004, 0.0, 0.0]
+    km = np.array([[70.0, 0, 99.5], [0, 70.0, 99.5], [0, 0, 1]])
+    uu, vv = np.meshgrid(np.arange(n, dtype=np.float64), np.arange(n, dtype=np.float64))
+    und = cv2.fisheye.undistortPoints(np.stack([uu, vv], -1).reshape(-1, 1, 2), km, np.array(D)).reshape(n, n, 2)
+    rays = np.concatenate([und, np.ones((n, n, 1))], -1)
+    img = world.radiance((rays / np.linalg.norm(rays, axis=-1, keepdims=True)) @ R_PW.T).astype(np.float32)
+    geo = {"type": "fisheye", "model": "opencv_fisheye", "K": K, "D": D, "fov_deg": 150.0}
+    env, valid = probe.apply(probe.fisheye_table(geo, R_PW, 48, 1), img, 48)
+    truth = world.render_equirect(48, supersample=4)
+    d = equirect.directions(48)
+    sel = valid & (d @ sun < math.cos(math.radians(12)))
+    assert valid.sum() > 0.25 * valid.size
+    rel = np.abs(env[sel] - truth[sel]) / truth[sel]
+    assert np.median(rel) < 0.02
