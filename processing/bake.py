@@ -27,9 +27,12 @@ class BakeOptions:
     roughness: tuple[float, ...] = specular.DEFAULT_ROUGHNESS
     irradiance_height: int = 64
     specular_max_height: int = 256
-    sh_window: str = "none"
+    sh_window: str = "auto"  # none | hanning | auto (weakest window with no negative irradiance)
     light_threshold: float = 8.0
     max_lights: int = 16
+    lights_method: str = "threshold"  # threshold | median_cut (lights.json only; maps stay exact)
+    median_cut_iterations: int = 4  # 2^n median-cut lights
+    specular_method: str = "ggx"  # ggx (split sum) | phong (the seed paper's Phong lobes)
 
     def __post_init__(self) -> None:
         r = tuple(float(x) for x in self.roughness)
@@ -40,6 +43,13 @@ class BakeOptions:
         self.roughness = tuple(sorted(r))
         if self.irradiance_height < 4:
             raise InputError("irradiance height must be at least 4")
+        choices = {"sh_window": ("none", "hanning", "auto"), "lights_method": ("threshold", "median_cut"),
+                   "specular_method": ("ggx", "phong")}
+        for key, allowed in choices.items():
+            if getattr(self, key) not in allowed:
+                raise InputError(f"{key} must be one of {', '.join(allowed)}, got {getattr(self, key)!r}")
+        if not 0 <= self.median_cut_iterations <= 12:
+            raise InputError("median cut iterations must be between 0 and 12")
 
 
 @dataclass
@@ -55,6 +65,11 @@ class Products:
     skipped: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
     preview_inputs: dict = field(default_factory=dict)  # brackets, merged camera image
+    listed_lights: list | None = None  # what lights.json lists (the extraction's, or median cut's)
+
+    @property
+    def lights(self) -> list:
+        return self.extraction.lights if self.listed_lights is None else self.listed_lights
 
 
 def bake(env: EnvMap, options: BakeOptions | None = None) -> Products:
@@ -66,20 +81,33 @@ def bake(env: EnvMap, options: BakeOptions | None = None) -> Products:
     t["lights"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     coeffs = sh.project(env.radiance)
-    irr_sh = sh.irradiance_over_pi(coeffs, sh.window(o.sh_window))
+    if o.sh_window == "auto":
+        band_window, strength = sh.auto_window(coeffs)
+    else:
+        band_window, strength = sh.window(o.sh_window), (1.0 if o.sh_window == "hanning" else 0.0)
+    irr_sh = sh.irradiance_over_pi(coeffs, band_window)
     t["sh"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     irr = irradiance.irradiance_map(ex, out_h=o.irradiance_height)
     t["irradiance"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    spec = [(r, specular.prefilter_level(ex, r, o.specular_max_height)) for r in o.roughness]
+    spec = [(r, specular.prefilter_level(ex, r, o.specular_max_height, method=o.specular_method)) for r in o.roughness]
     skipped = {}
     if spec:
         t["specular"] = time.perf_counter() - t0
     else:
         skipped["specular"] = "no roughness levels requested"
     dfg = specular.dfg_lut()
-    return Products(env, irr, spec, coeffs, irr_sh, ex, dfg, t, skipped)
+    listed = ex.lights
+    if o.lights_method == "median_cut":
+        from processing.median_cut import median_cut
+
+        t0 = time.perf_counter()
+        listed = median_cut(env, o.median_cut_iterations)
+        t["median_cut"] = time.perf_counter() - t0
+    meta = {"sh_window": {"kind": o.sh_window, "strength": strength, "band_factors": [float(v) for v in band_window]},
+            "lights_method": o.lights_method, "specular_method": o.specular_method}
+    return Products(env, irr, spec, coeffs, irr_sh, ex, dfg, t, skipped, meta, listed_lights=listed)
 
 
 def _level_name(r: float) -> str:
@@ -144,10 +172,11 @@ def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False)
             "irradiance_over_pi": p.sh_irradiance_over_pi.tolist(),
             "webxr": sh.webxr(p.sh_radiance),
             "webxr_convention": "radiance coefficients, RGB interleaved; multiply band l by A_l (pi, 2pi/3, pi/4) for irradiance",
-            "window": "none" if np.allclose(p.sh_irradiance_over_pi, sh.irradiance_over_pi(p.sh_radiance)) else "windowed",
+            "window": p.meta.get("sh_window", {"kind": "none"}),
         })
         write_json(tmp / "lights.json", {
-            "lights": [L.to_json() for L in p.extraction.lights],
+            "method": p.meta.get("lights_method", "threshold"),
+            "lights": [L.to_json() for L in p.lights],
             "threshold_luminance": float(p.extraction.threshold),
             "notes": p.extraction.notes,
         })

@@ -5,45 +5,137 @@ through the inverse response) at exposures t_i and gains g_i is
 
     L = sum_i x_i / g_i / sum_i t_i          over the unsaturated, non-black samples
 
-(Granados et al. 2010; Hasinoff et al. 2010), which weights long exposures by their larger photon
-counts instead of a hat function. A pixel saturated in every frame gets the physical lower bound
-(saturation over the shortest exposure) and is flagged in the clipped mask, never darkened; a pixel
-black in every frame gets half the detection threshold of the longest exposure.
+(Granados et al. 2010, "Optimal HDR reconstruction with linear digital cameras"; Hasinoff et al.
+2010, "Noise-optimal capture for high dynamic range photography"), which weights long exposures by
+their larger photon counts instead of a hat function.
+
+A pixel (per channel) with no usable sample gets a value it provably is not below, and is flagged:
+
+- clipped in every frame: the largest ``inverse[code] / (t g)`` over the frames, i.e. the
+  saturation level over the shortest exposure (the physical lower bound), never darkened;
+- black in every frame: half the smallest detectable signal of the longest exposure
+  (``inverse[1] / 2 / (t g)``), the centre of the interval the pixel lies in;
+- black in some frames and clipped in the others (motion, noise): the clipped frames' bound, and
+  flagged as clipped.
+
+Speed: with 8-bit frames each exposure is one 256-entry float lookup (``cv2.LUT``), one add, and one
+8-bit lookup that records which frames a pixel was usable in as a bit mask; the denominator is a
+final lookup of that mask, so the merge is a few passes over memory. 16-bit frames take the same
+path with numpy gathers of 65536-entry tables.
+
+Bad input (see docs/hdr.md): mismatched sizes or bit depths, zero, negative or non-finite
+exposures or gains, float frames, and brackets with no usable pixel at all (all black or all clipped)
+raise ``InputError``. Duplicate and unsorted exposures are merged (the estimate does not depend on the
+order, and frames of equal exposure are averaged) with a recorded warning. A frame whose brightness
+does not follow its exposure (a camera that ignored the request) is found from the data, reported
+with its index, and left out (``on_mismatch``).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import logging
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from processing.errors import InputError
 
+log = logging.getLogger(__name__)
+
+MISMATCH_ACTIONS = ("exclude", "warn", "error")
+
 
 @dataclass
 class Merged:
     radiance: np.ndarray  # (H, W, 3) float32, scene-linear (radiance_per_unit units)
-    clipped: np.ndarray  # (H, W) bool: saturated in every frame in some channel
+    clipped: np.ndarray  # (H, W) bool: no unclipped sample (a lower bound) in some channel
     black: np.ndarray  # (H, W) bool: below the first code in every frame in some channel
+    warnings: list[str] = field(default_factory=list)  # recorded problems with the bracket
+    meta: dict = field(default_factory=dict)  # frames used, white level, response source ...
 
 
-def _check(images: list[np.ndarray], exposures_s: np.ndarray, gains: np.ndarray) -> int:
+@dataclass
+class Bracket:
+    """A validated bracket: exposure times (s), gains, bit depth, white level (code) and warnings."""
+
+    exposures_s: np.ndarray
+    gains: np.ndarray
+    bits: int
+    white: int
+    warnings: list[str]
+
+    def usable_range(self, saturation_margin: float = 3) -> tuple[int, int]:
+        """(lo, hi): codes lo..hi carry a measurement; the margin is in 8-bit codes, scaled to the depth."""
+        margin = int(round(float(saturation_margin) * self.white / 255.0))
+        return 1, max(1, self.white - margin)
+
+
+def check_bracket(images: list[np.ndarray], exposures_s, gains=None) -> Bracket:
+    """Validate a bracket; raise ``InputError`` for what cannot be merged, warn for what is odd.
+
+    Parameters
+    ----------
+    images : frames, each (H, W, 3) uint8 or uint16 RGB codes, all the same size and depth.
+    exposures_s : exposure time of each frame in seconds (positive, finite).
+    gains : analogue gain multiplier of each frame (default 1).
+    """
     if len(images) == 0:
         raise InputError("no frames to merge")
-    if len(exposures_s) != len(images) or len(gains) != len(images):
-        raise InputError("need one exposure time and gain per frame")
+    try:
+        t = np.asarray(exposures_s, dtype=np.float64).reshape(-1)
+        g = np.ones_like(t) if gains is None else np.asarray(gains, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError("exposure times and gains must be numbers") from None
+    if len(t) != len(images) or len(g) != len(images):
+        raise InputError(f"need one exposure time and gain per frame: {len(images)} frames, "
+                         f"{len(t)} exposures, {len(g)} gains")
+    for i, im in enumerate(images):
+        if not isinstance(im, np.ndarray) or im.ndim != 3 or im.shape[2] != 3 or im.size == 0:
+            raise InputError(f"frame {i}: expected an H x W x 3 RGB image, got shape {getattr(im, 'shape', None)}")
     shapes = {im.shape for im in images}
     if len(shapes) != 1:
-        raise InputError(f"frames differ in size: {sorted(shapes)}")
-    if not (np.isfinite(exposures_s).all() and (exposures_s > 0).all()):
-        raise InputError("exposure times must be positive")
-    if not (np.isfinite(gains).all() and (gains > 0).all()):
-        raise InputError("gains must be positive")
+        raise InputError(f"frames differ in size: {', '.join(f'{s[1]}x{s[0]}' for s in sorted(shapes))}")
+    dtypes = {im.dtype for im in images}
+    if len(dtypes) != 1:
+        raise InputError(f"frames differ in bit depth: {', '.join(sorted(str(d) for d in dtypes))}")
     dt = images[0].dtype
-    if dt == np.uint8:
-        return 8
-    if dt == np.uint16:
-        return 16
-    raise InputError(f"frames must be 8- or 16-bit integers, got {dt}")
+    if dt not in (np.uint8, np.uint16):
+        raise InputError(f"frames must be 8- or 16-bit integers, got {dt}")
+    if not np.isfinite(t).all() or (t <= 0).any():
+        bad = [i for i, v in enumerate(t) if not (math.isfinite(v) and v > 0)]
+        raise InputError(f"exposure times must be positive and finite (frame {bad[0]}: {t[bad[0]]!r})")
+    if not np.isfinite(g).all() or (g <= 0).any():
+        raise InputError("gains must be positive and finite")
+    warnings: list[str] = []
+    eff = t * g
+    if (np.diff(t) < 0).any():
+        warnings.append("exposure times are not in increasing order; each frame keeps the time given at "
+                        "its position (the merge does not depend on the order)")
+    order = np.argsort(eff, kind="stable")
+    e = eff[order]
+    dup = np.flatnonzero(np.abs(np.diff(e)) <= 1e-9 * e[1:])
+    if len(dup):
+        pairs = ", ".join(f"{order[k]} and {order[k + 1]}" for k in dup)
+        warnings.append(f"frames {pairs} have the same exposure x gain; they are averaged")
+    bits = 8 if dt == np.uint8 else 16
+    white = 255 if bits == 8 else _white_level_16(images, eff)
+    if white != (1 << bits) - 1:
+        warnings.append(f"the 16-bit frames saturate at code {white}, not 65535 (a sensor of fewer bits, "
+                        "scaled?): that code is taken as the white level")
+    return Bracket(t, g, bits, white, warnings)
+
+
+def _white_level_16(images: list[np.ndarray], eff: np.ndarray) -> int:
+    """The clipping code of 16-bit frames: 65535, or a lower maximum that many pixels pile up at."""
+    longest = images[int(np.argmax(eff))]
+    top = int(max(int(im.max()) for im in images))
+    if top >= 65535 or top < 1:
+        return 65535
+    at_top = int(np.count_nonzero(longest == top))
+    # A real white level collects a spike of pixels; a bracket that never clips has a thin tail.
+    if at_top >= max(16, longest.size // 10000):
+        return top
+    return 65535
 
 
 def merge(
@@ -52,55 +144,266 @@ def merge(
     gains=None,
     inverse: np.ndarray | None = None,
     radiance_per_unit: float = 1.0,
-    saturation_margin: int = 3,
+    saturation_margin: float = 3,
+    on_mismatch: str = "exclude",
+    exposure_tolerance: float = 1.5,
 ) -> Merged:
     """Merge frames (each H x W x 3, uint8 or uint16) into radiance.
 
     Parameters
     ----------
+    images : frames of RGB codes, all the same size and bit depth.
     exposures_s : exposure time of each frame in seconds.
     gains : analogue gain multiplier of each frame (default 1).
-    inverse : (3, 2**bits) inverse response table (``processing.response.inverse_table``).
+    inverse : (3, 2**bits) inverse response table (``processing.response.inverse_table``); sRGB if None.
     radiance_per_unit : absolute calibration: radiance of a normalised value of 1 at 1 s, gain 1.
-    saturation_margin : codes within this margin of the top are treated as saturated.
+    saturation_margin : codes within this margin of the white level are treated as saturated, in
+        8-bit codes (scaled by white / 255 for 16-bit frames).
+    on_mismatch : what to do with a frame whose brightness does not follow its exposure by more than
+        ``exposure_tolerance`` (a factor): ``"exclude"`` it (with a warning), only ``"warn"``, or
+        raise (``"error"``). Frames are judged against the others, so at least 3 are needed to tell
+        which one is wrong and at most half of them are ever left out.
+
+    Returns
+    -------
+    Merged
+        radiance (float32), the clipped and black masks, warnings, and ``meta`` with the frames used
+        and each frame's apparent exposure factor (apparent / stated).
     """
-    t = np.asarray(exposures_s, dtype=np.float64).reshape(-1)
-    g = np.ones_like(t) if gains is None else np.asarray(gains, dtype=np.float64).reshape(-1)
-    bits = _check(images, t, g)
-    top = (1 << bits) - 1
+    if on_mismatch not in MISMATCH_ACTIONS:
+        raise InputError(f"on_mismatch must be one of {', '.join(MISMATCH_ACTIONS)}, got {on_mismatch!r}")
+    if not (math.isfinite(radiance_per_unit) and radiance_per_unit > 0):
+        raise InputError(f"radiance_per_unit must be positive, got {radiance_per_unit}")
+    br = check_bracket(images, exposures_s, gains)
+    top = (1 << br.bits) - 1
     if inverse is None:
         from processing.response import inverse_table
 
-        inverse = inverse_table(None, bits)
+        inverse = inverse_table(None, br.bits)
     inverse = np.asarray(inverse, dtype=np.float64)
     if inverse.shape != (3, top + 1):
-        raise InputError(f"inverse response must be 3 x {top + 1}")
-    hi = top - saturation_margin
-    shape = images[0].shape
-    num = np.zeros(shape, dtype=np.float64)
-    den = np.zeros(shape, dtype=np.float64)
-    sat_all = np.ones(shape, dtype=bool)
-    black_all = np.ones(shape, dtype=bool)
-    lut = inverse.astype(np.float32)
-    for im, ti, gi in zip(images, t, g):
-        for c in range(3):
-            code = im[..., c]
-            ok = (code > 0) & (code <= hi)
-            x = lut[c][code]
-            num[..., c] += np.where(ok, x / gi, 0.0)
-            den[..., c] += np.where(ok, ti, 0.0)
-            sat_all[..., c] &= code > hi
-            black_all[..., c] &= code == 0
-    rad = np.divide(num, den, out=np.zeros_like(num), where=den > 0)
-    # Saturated everywhere: at least the saturation level over the shortest exposure.
-    i_min = int(np.argmin(t * g))
-    bound = inverse[:, hi][None, None, :] / (t[i_min] * g[i_min])
-    rad = np.where(sat_all, bound, rad)
-    # Black everywhere: half the smallest detectable signal of the longest exposure.
-    i_max = int(np.argmax(t * g))
-    floor = 0.5 * inverse[:, 1][None, None, :] / (t[i_max] * g[i_max])
-    rad = np.where(black_all, floor, rad)
-    rad *= float(radiance_per_unit)
+        raise InputError(f"inverse response must be 3 x {top + 1} for {br.bits}-bit frames, got {inverse.shape}")
+    if not np.isfinite(inverse).all() or (np.diff(inverse, axis=1) < 0).any() or inverse[:, br.white].min() <= 0:
+        raise InputError("inverse response must be finite, non-decreasing and positive at the white level")
+    lo, hi = br.usable_range(saturation_margin)
+    warnings = list(br.warnings)
+    images = [np.ascontiguousarray(im) for im in images]
+    keep = list(range(len(images)))
+    factors = [float("nan")] * len(images)
+    if len(images) >= 2:
+        keep, factors = _screen_exposures(images, br, inverse, lo, hi, on_mismatch, exposure_tolerance, warnings)
+    ims = [images[i] for i in keep]
+    t, g = br.exposures_s[keep], br.gains[keep]
+    if br.bits == 8:
+        rad, zero = _accumulate_u8(ims, t, g, inverse, lo, hi)
+    else:
+        rad, zero = _accumulate_np(ims, t, g, inverse, lo, hi)
+    clipped, black = _fill_unmeasured(rad, zero, ims, t, g, inverse, hi)
+    if zero.all():
+        if black.all():
+            raise InputError("every frame is black: the bracket is under-exposed (lengthen the exposures)")
+        shortest = float(np.min(t * g)) * 1e6
+        raise InputError("no pixel has an unclipped sample: the bracket is over-exposed "
+                         f"(shortest exposure {shortest:.0f} us; shorten the exposures)")
+    if radiance_per_unit != 1.0:
+        rad *= np.float32(radiance_per_unit)
     if not np.isfinite(rad).all():
         raise InputError("merge produced non-finite radiance (check exposures and response)")
-    return Merged(rad.astype(np.float32), sat_all.any(axis=2), black_all.any(axis=2))
+    for w in warnings:
+        log.warning("%s", w)
+    meta = {"frames_used": keep, "exposure_factors": factors, "white_level": br.white,
+            "usable_codes": [lo, hi], "clipped_pixels": int(clipped.sum()), "black_pixels": int(black.sum())}
+    return Merged(rad, clipped, black, warnings, meta)
+
+
+def _u8_tables(t, g, inv, lo, hi):
+    """Per-frame float value tables, per-frame usable-bit tables, and per-group 1/den or den tables."""
+    codes = np.arange(256)
+    usable = (codes >= lo) & (codes <= hi)
+    vts = [np.where(usable[:, None], inv.T / gj, 0.0).astype(np.float32).reshape(256, 1, 3) for gj in g]
+    bts = [(usable * (1 << (j % 8))).astype(np.uint8) for j in range(len(t))]
+    masks = np.arange(256)
+    dens = []
+    for k in range(0, len(t), 8):
+        tk = t[k:k + 8]
+        dens.append(np.array([sum(tk[b] for b in range(len(tk)) if m >> b & 1) for m in masks], np.float64))
+    if len(dens) == 1:
+        d = dens[0]
+        dens = [np.divide(1.0, d, out=np.zeros_like(d), where=d > 0).astype(np.float32)]
+    else:
+        dens = [d.astype(np.float32) for d in dens]
+    for tab in vts + dens:
+        if not np.isfinite(tab).all():
+            raise InputError("exposures, gains and response give non-finite radiance (values out of range)")
+    return vts, bts, dens
+
+
+def _u8_rows(images, tables, num, zero, r0, r1):
+    """Merge rows r0:r1 into num (float32) and zero (bool); sized to stay in cache."""
+    import cv2
+
+    vts, bts, dens = tables
+    acc = num[r0:r1]
+    tmp = np.empty_like(acc)
+    groups: list[np.ndarray] = []  # one uint8 mask per 8 frames: bit j set where frame j was usable
+    for j, im in enumerate(images):
+        rows = im[r0:r1]
+        if j == 0:
+            cv2.LUT(rows, vts[j], dst=acc)
+        else:
+            cv2.LUT(rows, vts[j], dst=tmp)
+            cv2.add(acc, tmp, dst=acc)
+        bit = cv2.LUT(rows, bts[j])
+        if j % 8 == 0:
+            groups.append(bit)
+        else:
+            cv2.bitwise_or(groups[-1], bit, dst=groups[-1])
+    z = zero[r0:r1]
+    np.equal(groups[0], 0, out=z)
+    if len(groups) == 1:
+        cv2.multiply(acc, cv2.LUT(groups[0], dens[0]), dst=acc)
+        return
+    den = cv2.LUT(groups[0], dens[0])
+    for k in range(1, len(groups)):
+        cv2.add(den, cv2.LUT(groups[k], dens[k]), dst=den)
+        z &= groups[k] == 0
+    np.divide(acc, den, out=acc, where=~z)
+    acc[z] = 0.0
+
+
+_POOL = None
+
+
+def _pool():
+    global _POOL
+    if _POOL is None:
+        import os
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)), thread_name_prefix="merge")
+    return _POOL
+
+
+def _accumulate_u8(images, t, g, inv, lo, hi, tile_bytes: int = 1 << 19):
+    """8-bit fast path: radiance (H, W, 3) float32 (0 where unmeasured) and the unmeasured mask.
+
+    Rows are merged in tiles of about ``tile_bytes`` of float output so the accumulator stays in
+    cache across the frames; tiles run on a small thread pool (OpenCV and numpy release the GIL).
+    """
+    tables = _u8_tables(t, g, inv, lo, hi)
+    h, w, _ = images[0].shape
+    num = np.empty((h, w, 3), np.float32)
+    zero = np.empty((h, w, 3), bool)
+    step = max(1, tile_bytes // (w * 12))
+    spans = [(r, min(h, r + step)) for r in range(0, h, step)]
+    if len(spans) == 1:
+        _u8_rows(images, tables, num, zero, 0, h)
+    else:
+        for f in [_pool().submit(_u8_rows, images, tables, num, zero, a, b) for a, b in spans]:
+            f.result()
+    return num, zero
+
+
+def _accumulate_np(images, t, g, inv, lo, hi):
+    """Any depth: radiance (H, W, 3) float32 (0 where unmeasured) and the unmeasured mask."""
+    shape = images[0].shape
+    num = np.zeros(shape, np.float32)
+    den = np.zeros(shape, np.float32)
+    n = inv.shape[1]
+    usable = (np.arange(n) >= lo) & (np.arange(n) <= hi)
+    for im, ti, gi in zip(images, t, g):
+        for c in range(3):
+            vt = np.where(usable, inv[c] / gi, 0.0).astype(np.float32)
+            tt = np.where(usable, ti, 0.0).astype(np.float32)
+            code = im[..., c]
+            num[..., c] += np.take(vt, code)
+            den[..., c] += np.take(tt, code)
+    zero = den <= 0
+    np.divide(num, den, out=num, where=~zero)
+    num[zero] = 0.0
+    return num, zero
+
+
+def _fill_unmeasured(rad, zero, images, t, g, inv, hi):
+    """Give pixels without a usable sample their bound (in place); return the clipped and black masks."""
+    h, w, _ = rad.shape
+    if not zero.any():
+        return np.zeros((h, w), bool), np.zeros((h, w), bool)
+    ys, xs, cs = np.nonzero(zero)
+    bound = np.zeros(len(ys), np.float64)
+    clipped_any = np.zeros(len(ys), bool)
+    for im, ti, gi in zip(images, t, g):
+        code = im[ys, xs, cs]
+        over = code > hi
+        # a clipped sample says the radiance is at least its code's value over its exposure
+        np.maximum(bound, np.where(over, inv[cs, code] / (ti * gi), 0.0), out=bound)
+        clipped_any |= over
+    i_long = int(np.argmax(t * g))
+    floor = 0.5 * inv[cs, 1] / (t[i_long] * g[i_long])
+    rad[ys, xs, cs] = np.where(clipped_any, bound, floor).astype(np.float32)
+    clipped = np.zeros((h, w), bool)
+    black = np.zeros((h, w), bool)
+    clipped[ys[clipped_any], xs[clipped_any]] = True
+    black[ys[~clipped_any], xs[~clipped_any]] = True
+    return clipped, black
+
+
+def exposure_factors(images, exposures_s, gains, inverse, lo: int, hi: int, max_pixels: int = 40000) -> np.ndarray:
+    """Each frame's apparent exposure over its stated one, judged against the other frames.
+
+    For the pixels usable both in frame j and in some other frame, the ratio of frame j's radiance
+    to the maximum-likelihood radiance of the other frames; the factor is that ratio's median (on a
+    regular subsample of at most ``max_pixels`` pixels). NaN where fewer than 50 pixels qualify.
+    """
+    t = np.asarray(exposures_s, np.float64)
+    g = np.asarray(gains, np.float64)
+    h, w, _ = images[0].shape
+    step = max(1, int(math.ceil(math.sqrt(h * w / max_pixels))))
+    sub = np.stack([im[step // 2::step, step // 2::step].reshape(-1, 3) for im in images])  # (J, N, 3)
+    ch = np.broadcast_to(np.arange(3), sub.shape)
+    x = inverse[ch, sub] / g[:, None, None]
+    ok = (sub >= lo) & (sub <= hi) & (x > 0)
+    num = np.where(ok, x, 0.0).sum(axis=0)
+    den = np.where(ok, t[:, None, None], 0.0).sum(axis=0)
+    out = np.full(len(images), np.nan)
+    for j in range(len(images)):
+        rest_den = den - t[j]
+        sel = ok[j] & (rest_den > 0)
+        if np.count_nonzero(sel) < 50:
+            continue
+        others = (num[sel] - x[j][sel]) / rest_den[sel]
+        good = others > 0
+        if np.count_nonzero(good) < 50:
+            continue
+        r = np.log(x[j][sel][good] / t[j]) - np.log(others[good])
+        out[j] = float(np.exp(np.median(r)))
+    return out
+
+
+def _screen_exposures(images, br: Bracket, inverse, lo, hi, action, tol, warnings):
+    """Leave out (or report) frames whose brightness contradicts their stated exposure."""
+    if not (math.isfinite(tol) and tol > 1):
+        raise InputError(f"exposure_tolerance must be a factor above 1, got {tol}")
+    keep = list(range(len(images)))
+    factors = [float("nan")] * len(images)
+    for _ in range(len(images) // 2 + 1):
+        f = exposure_factors([images[i] for i in keep], br.exposures_s[keep], br.gains[keep], inverse, lo, hi)
+        for i, fi in zip(keep, f):
+            factors[i] = float(fi)
+        dev = np.where(np.isfinite(f), np.abs(np.log(np.where(np.isfinite(f), f, 1.0))), 0.0)
+        k = int(np.argmax(dev))
+        if dev[k] <= math.log(tol):
+            break
+        i = keep[k]
+        stated = br.exposures_s[i] * 1e6
+        msg = (f"frame {i} (exposure {stated:.0f} us) is exposed like {stated * f[k]:.0f} us (x{f[k]:.2f} against "
+               "the other frames): the camera may have ignored the exposure request, or the response is wrong")
+        if action == "error":
+            raise InputError(msg)
+        excluded = len(images) - len(keep)
+        if action == "warn" or len(keep) < 3 or excluded + 1 > len(images) // 2:
+            warnings.append(msg + "; kept")
+            break
+        warnings.append(msg + "; left out of the merge")
+        keep.pop(k)
+    return keep, factors

@@ -69,7 +69,7 @@ def contact_sheet(p, tile_w: int = 256) -> np.ndarray:
         key = float(np.median(lum[lum > 0])) if (lum > 0).any() else 1.0
     big = _fit(tonemap(env, key), tile_w * 2, tile_w)
     scale = big.shape[1] / env.shape[1]
-    for i, L in enumerate(p.extraction.lights[:8]):
+    for i, L in enumerate(p.lights[:8]):
         u, v = equirect.dir_to_uv(np.asarray(L.direction))
         cx, cy = int(u * env.shape[1] * scale), int(v * env.shape[0] * scale) + (big.shape[0] - int(env.shape[0] * scale)) // 2
         r = max(4, int(np.radians(L.angular_radius_deg) / np.pi * env.shape[0] * scale) + 3)

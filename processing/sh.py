@@ -71,6 +71,34 @@ def window(kind: str = "none", strength: float = 1.0) -> np.ndarray:
     raise ValueError(f"unknown SH window {kind!r} (known: none, hanning)")
 
 
+def auto_window(coeffs: np.ndarray, samples: int = 400) -> tuple[np.ndarray, float]:
+    """The weakest Hanning band window under which SH9 irradiance is nowhere negative.
+
+    Ringing from a bright source makes unwindowed SH9 irradiance negative on the far side; this
+    searches the window strength by bisection between 0 (no window) and 1.5, where band 2 is gone
+    and band 1 is halved: E = E_0 (1 + cos) / 2 for a point light, which no positive sum of lights
+    can make negative. Returns the band factors and the strength used.
+    """
+    i = np.arange(samples) + 0.5
+    y = 1 - 2 * i / samples
+    r = np.sqrt(1 - y * y)
+    ph = i * np.pi * (3 - np.sqrt(5))
+    d = np.stack([r * np.cos(ph), y, r * np.sin(ph)], axis=-1)
+    yb = basis(d)
+
+    def ok(strength: float) -> bool:
+        lum = (yb @ irradiance_over_pi(coeffs, window("hanning", strength) if strength > 0 else None)) @ np.array([0.2126, 0.7152, 0.0722])
+        return bool(lum.min() >= 0)
+
+    if ok(0.0):
+        return np.ones(3), 0.0
+    lo, hi = 0.0, 1.5
+    for _ in range(20):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if ok(mid) else (mid, hi)
+    return window("hanning", hi), hi
+
+
 def irradiance_over_pi(coeffs: np.ndarray, band_window: np.ndarray | None = None) -> np.ndarray:
     """E/pi coefficients (9, 3) from radiance coefficients: multiply by A_l / pi per band."""
     f = A_BAND / np.pi

@@ -21,25 +21,33 @@ from processing.lights import Extraction
 DEFAULT_ROUGHNESS = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 
-def level_height(roughness: float, src_h: int, max_h: int = 256) -> int:
-    """Grid rows for a level: about 6 cells across the lobe's width (2 alpha radians), a power of 2."""
+def level_height(roughness: float, src_h: int, max_h: int = 256, method: str = "ggx") -> int:
+    """Grid rows for a level: about 6 cells across the lobe's width, a power of 2.
+
+    The GGX lobe's half-width at half maximum is about 1.3 alpha; the matched Phong lobe's is about
+    0.83 alpha, so it gets proportionally more rows.
+    """
     alpha = max(roughness, 1e-3) ** 2
-    rows = int(np.ceil(10.0 / alpha))
+    rows = int(np.ceil((10.0 if method == "ggx" else 16.0) / alpha))
     h = 32
     while h < rows and h < max_h:
         h *= 2
     return int(min(h, src_h, max_h))
 
 
-def _filtered(img: np.ndarray, roughness: float, h: int) -> np.ndarray:
-    """Exact split-sum integral of an equirect map on an h-row grid (normalised on that grid)."""
-    kern = zonal.ggx_split_sum_kernel(roughness)
-    spec, sums = zonal.kernel_spectrum(("ggx", round(float(roughness), 6)), h, h, 2 * h, kern)
+def _filtered(img: np.ndarray, roughness: float, h: int, method: str = "ggx") -> np.ndarray:
+    """Exact lobe integral of an equirect map on an h-row grid (normalised on that grid)."""
+    kern = zonal.KERNELS[method](roughness)
+    spec, sums = zonal.kernel_spectrum((method, round(float(roughness), 6)), h, h, 2 * h, kern)
     return zonal.convolve(img, spec, h) / np.maximum(sums, 1e-300)[:, None, None]
 
 
-def prefilter_level(ex: Extraction, roughness: float, max_h: int = 256, exact_budget: float = 1e8) -> np.ndarray:
+def prefilter_level(ex: Extraction, roughness: float, max_h: int = 256, exact_budget: float = 1e8,
+                    method: str = "ggx") -> np.ndarray:
     """One prefiltered level (float32 RGB equirect); its size follows the lobe width.
+
+    ``method``: ``ggx`` (split sum, the default) or ``phong`` (the seed paper's Phong lobe with the
+    exponent matched to the GGX peak, ``zonal.phong_exponent``).
 
     The residual is integrated on a grid sized for the lobe, then interpolated to an output grid
     twice as fine; the lights' excess flux is deposited straight onto the output grid from its exact
@@ -55,7 +63,7 @@ def prefilter_level(ex: Extraction, roughness: float, max_h: int = 256, exact_bu
             sa = equirect.row_solid_angle(src_h)[p.rows]
             np.add.at(out, (p.rows, p.cols), p.flux / sa[:, None])
         return out.astype(np.float32)
-    h = level_height(roughness, src_h, max_h)
+    h = level_height(roughness, src_h, max_h, method)
     oh = max(h, min(2 * h, max_h))
     p = ex.pixels
     exact = len(p) and roughness < 0.4 and len(p) * 2 * oh * oh <= exact_budget
@@ -63,13 +71,13 @@ def prefilter_level(ex: Extraction, roughness: float, max_h: int = 256, exact_bu
     if len(p) and not exact and oh == h:
         # Same grid: deposit the lights into the residual and integrate both in one pass.
         res = res + equirect.splat(p.directions, p.flux, h)
-        return np.maximum(_filtered(res, roughness, h), 0.0).astype(np.float32)
-    out = equirect.upsample(_filtered(res, roughness, h).astype(np.float32), oh).astype(np.float64)
+        return np.maximum(_filtered(res, roughness, h, method), 0.0).astype(np.float32)
+    out = equirect.upsample(_filtered(res, roughness, h, method).astype(np.float32), oh).astype(np.float64)
     if exact:
         # Sharp lobe and few light pixels: sum them exactly at every output direction (a deposit on
         # the grid would blur the highlight by a fraction of a cell, which matters only here).
-        kern = zonal.ggx_split_sum_kernel(roughness)
-        _, sums = zonal.kernel_spectrum(("ggx", round(float(roughness), 6)), oh, oh, 2 * oh, kern)
+        kern = zonal.KERNELS[method](roughness)
+        _, sums = zonal.kernel_spectrum((method, round(float(roughness), 6)), oh, oh, 2 * oh, kern)
         d = equirect.directions(oh).reshape(-1, 3).astype(np.float32)
         pd = p.directions.astype(np.float32).T
         acc = np.empty((len(d), 3))
@@ -78,7 +86,7 @@ def prefilter_level(ex: Extraction, roughness: float, max_h: int = 256, exact_bu
         out += acc.reshape(oh, 2 * oh, 3) / np.maximum(sums, 1e-300)[:, None, None]
     elif len(p):
         # Many light pixels: deposit them on the output grid and integrate there (cost independent of N).
-        out += _filtered(equirect.splat(p.directions, p.flux, oh), roughness, oh)
+        out += _filtered(equirect.splat(p.directions, p.flux, oh), roughness, oh, method)
     return np.maximum(out, 0.0).astype(np.float32)
 
 

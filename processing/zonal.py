@@ -87,6 +87,25 @@ def ggx_split_sum_kernel(roughness: float) -> Callable[[np.ndarray], np.ndarray]
     return k
 
 
+def phong_exponent(roughness: float) -> float:
+    """Phong exponent matching GGX at the lobe peak (Walter et al. 2007): n = 2 / alpha^2 - 2."""
+    a = max(float(roughness), 1e-3) ** 2
+    return max(2.0 / (a * a) - 2.0, 0.0)
+
+
+def phong_kernel(roughness: float) -> Callable[[np.ndarray], np.ndarray]:
+    """The seed paper's Phong-lobe prefilter: (n + 1) / (2 pi) max(0, R.l)^n (normalised lobe)."""
+    n = phong_exponent(roughness)
+
+    def k(c: np.ndarray) -> np.ndarray:
+        return (n + 1.0) / (2.0 * np.pi) * np.maximum(c, 0.0) ** n
+
+    return k
+
+
+KERNELS = {"ggx": ggx_split_sum_kernel, "phong": phong_kernel}
+
+
 def ggx_weight(dots: np.ndarray, roughness: float) -> np.ndarray:
     """The split-sum kernel at given R.l values (for point sums such as extracted lights)."""
     return ggx_split_sum_kernel(roughness)(dots)

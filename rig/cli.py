@@ -18,7 +18,7 @@ log = logging.getLogger("lightrig")
 
 # Command groups that live in their own modules: each exposes add_parser(subparsers), which adds
 # its sub-command(s) with ``set_defaults(func=...)``.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("rig.daemon_cli",)
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -34,9 +34,20 @@ def _bake_options(args):
     kw = {}
     if getattr(args, "roughness", None) is not None:
         kw["roughness"] = args.roughness
-    if getattr(args, "sh_window", None):
-        kw["sh_window"] = args.sh_window
+    for key in ("sh_window", "specular_method"):
+        if getattr(args, key, None):
+            kw[key] = args[key] if isinstance(args, dict) else getattr(args, key)
+    if getattr(args, "median_cut", None):
+        kw["lights_method"] = "median_cut"
+        kw["median_cut_iterations"] = _log2_lights(args.median_cut)
     return BakeOptions(**kw)
+
+
+def _log2_lights(n: int) -> int:
+    k = int(n).bit_length() - 1
+    if n < 1 or 1 << k != n:
+        raise LightrigError(f"--median-cut takes a power of two number of lights (1, 2, 4, ... 4096), got {n}")
+    return k
 
 
 def cmd_bake(args) -> int:
@@ -66,7 +77,7 @@ def cmd_process(args) -> int:
 
 
 def _report_products(products, out, seconds: float) -> None:
-    lights = products.extraction.lights
+    lights = products.lights
     print(f"wrote {out}/maps.json: {len(products.specular)} specular levels, {len(lights)} lights, {seconds:.2f} s")
     for note in products.env.repairs:
         print(f"  repaired: {note}")
@@ -115,7 +126,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     def roughness_opts(p):
         p.add_argument("--roughness", type=_floats, help="specular roughness levels, e.g. 0,0.25,0.5,0.75,1")
-        p.add_argument("--sh-window", choices=["none", "hanning"], help="SH9 band window (default none)")
+        p.add_argument("--sh-window", choices=["none", "hanning", "auto"],
+                       help="SH9 band window (default auto: the weakest window with no negative irradiance)")
+        p.add_argument("--specular-method", choices=["ggx", "phong"], help="prefilter lobe (default ggx split sum)")
+        p.add_argument("--median-cut", type=int, metavar="N",
+                       help="list N median-cut lights (Debevec 2005) in lights.json instead of the extracted lights")
         p.add_argument("--overwrite", action="store_true", help="replace an existing products directory")
 
     p = sub.add_parser("demo", help="simulated capture, processing and render, compared with ground truth")

@@ -76,3 +76,16 @@ def test_no_traceback_from_the_installed_command(tmp_path):
                        capture_output=True, text=True)
     assert r.returncode != 0
     assert "Traceback" not in r.stderr and r.stderr.startswith("error: ")
+
+
+def test_bake_median_cut_and_phong_options(tmp_path, capsys):
+    src = str(_map(tmp_path, value=2.0))
+    rc, out, err = _run(capsys, "bake", src, "--out", str(tmp_path / "p"), "--median-cut", "8",
+                        "--specular-method", "phong", "--roughness", "0.5", "--sh-window", "hanning")
+    assert rc == 0, err
+    lights = json.loads((tmp_path / "p" / "lights.json").read_text())
+    assert lights["method"] == "median_cut" and len(lights["lights"]) == 8
+    maps = json.loads((tmp_path / "p" / "maps.json").read_text())
+    assert maps["specular_method"] == "phong" and maps["sh_window"]["kind"] == "hanning"
+    rc, _, err = _run(capsys, "bake", src, "--out", str(tmp_path / "q"), "--median-cut", "12")
+    assert rc != 0 and "power of two" in err

@@ -111,3 +111,34 @@ def test_dfg_against_direct_integration():
         fc = (1 - vh) ** 5
         assert lut[j, i, 0] == pytest.approx((f * (1 - fc)).sum(), rel=0.02)
         assert lut[j, i, 1] == pytest.approx((f * fc).sum(), rel=0.05, abs=1e-4)
+
+
+def test_phong_option_matches_a_brute_force_phong_lobe():
+    h = 96
+    env, _ = disc_env(h, [0.2, 0.6, -0.77], 4.0, (800.0,) * 3)
+    ex = lights.extract(envmap.from_array(env))
+    r = 0.5
+    lvl = specular.prefilter_level(ex, r, method="phong")
+    dirs = fibonacci(60)
+    d = equirect.directions(h).reshape(-1, 3)
+    sa = equirect.solid_angle(h).reshape(-1)
+    n = zonal.phong_exponent(r)
+    w = np.maximum(dirs @ d.T, 0) ** n * sa
+    ref = (w @ env.reshape(-1, 3)) / w.sum(1, keepdims=True)
+    assert rel_rms(equirect.sample(lvl.astype(np.float64), dirs), ref) < 0.03
+
+
+def test_auto_sh_window_removes_negative_irradiance():
+    from processing import sh
+
+    env, _ = disc_env(64, [0.0, 0.9, 0.3], 1.0, (1e5,) * 3, sky=(0.1, 0.1, 0.1), ground=(0.05,) * 3)
+    c = sh.project(env)
+    d = fibonacci(500)
+    raw = sh.evaluate(sh.irradiance_over_pi(c), d)
+    assert raw.min() < 0  # SH9 rings below zero on the far side of a sun
+    win, strength = sh.auto_window(c)
+    fixed = sh.evaluate(sh.irradiance_over_pi(c, win), d)
+    assert 0 < strength <= 1.5 and fixed @ np.array([0.2126, 0.7152, 0.0722]) is not None
+    assert (fixed @ np.array([0.2126, 0.7152, 0.0722])).min() >= -1e-9
+    # the window scales whole bands: band-0 (the mean) is untouched
+    assert np.allclose(sh.irradiance_over_pi(c, win)[0], sh.irradiance_over_pi(c)[0])

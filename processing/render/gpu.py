@@ -12,14 +12,15 @@ from importlib import resources
 import numpy as np
 
 from processing.errors import InputError
+from processing.render import ambient, highlights
 from processing.render.context import get_context
+from processing.render.imageio import read_exr
 from processing.specular import dfg_lut
 from processing.render.products import Products, specular_bracket
 from processing.render.scene import Scene
 
 log = logging.getLogger(__name__)
 
-MAX_CASTERS = 16
 _programs: dict = {}
 
 
@@ -84,6 +85,26 @@ def pole_values(img: np.ndarray) -> np.ndarray:
     return np.maximum(np.stack([top, bottom]), 0.0)
 
 
+def _atlas_layout(n: int, tile: int) -> tuple[int, int, int]:
+    """(columns, rows, n) of a near-square atlas of n tiles."""
+    cols = max(1, math.ceil(math.sqrt(n)))
+    return cols, max(1, math.ceil(n / cols)), n
+
+
+def sky_sources(products: Products, casters: list, n: int) -> list:
+    """The sky regions (ambient.py) of the products' radiance with the caster lights taken out;
+    [] when n is 0 or the products have no radiance map."""
+    if n <= 0:
+        return []
+    if products.radiance_path is None:
+        log.info("no radiance map in the products: no sky occlusion")
+        return []
+    rad = read_exr(products.radiance_path)
+    if rad.shape[0] < 2 or rad.shape[1] != 2 * rad.shape[0]:
+        raise InputError(f"{products.radiance_path}: an equirect map must be H x 2H, got {rad.shape[0]} x {rad.shape[1]}")
+    return ambient.median_cut(ambient.residual_sky(np.maximum(rad, 0.0), casters), n)
+
+
 def _equirect_texture(ctx, img: np.ndarray):
     h, w = img.shape[:2]
     t = ctx.texture((w, h), 3, np.ascontiguousarray(img, dtype=np.float32).tobytes(), dtype="f4")
@@ -134,12 +155,14 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
     viewproj = projection(fx, fy, cx, cy, W, H, near, far) @ view
 
     lights = products.lights[: scene.shadow_casters] if items else []
-    k = len(lights)
-    tile = scene.shadow_map_size
-    cols = max(1, math.ceil(math.sqrt(k)))
-    rows = max(1, math.ceil(k / cols))
+    sky = sky_sources(products, lights, scene.ambient_samples) if items else []
+    k, m = len(lights), len(sky)
     R = radius * 1.05 + 1e-3
-    texel = 2 * R / tile
+    tile, amb_tile = scene.shadow_map_size, scene.ambient_map_size
+    lay, amb_lay = _atlas_layout(k, tile), _atlas_layout(m, amb_tile)
+    # the specular levels each object interpolates (for the lights' highlight shares)
+    brackets = [specular_bracket(products.specular, o.material.roughness) for o, *_ in items]
+    used_levels = sorted({i for a, b, _ in brackets for i in (a, b)})
 
     res = []
     try:
@@ -153,12 +176,40 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
         dfg_t.repeat_x = dfg_t.repeat_y = False
         dfg_t.filter = (moderngl.LINEAR, moderngl.LINEAR)
         res.append(dfg_t)
-        atlas = ctx.texture((cols * tile, rows * tile), 1, dtype="f4")
-        atlas.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        atlas.repeat_x = atlas.repeat_y = False
-        atlas_depth = ctx.depth_renderbuffer((cols * tile, rows * tile))
-        shadow_fbo = ctx.framebuffer([atlas], atlas_depth)
-        res += [atlas, atlas_depth, shadow_fbo]
+        table = np.zeros((max(1, k + m), 5, 4), np.float32)
+        for i, lt in enumerate(lights + sky):
+            ly, tl = (lay, tile) if i < k else (amb_lay, amb_tile)
+            j = i if i < k else i - k
+            e1, e2 = _light_basis(lt.direction)
+            table[i, 0] = [*lt.direction, math.tan(math.radians(min(lt.angular_radius_deg, 45.0)))]
+            table[i, 1] = [*e1, 2 * R / tl]
+            table[i, 2, :3] = e2
+            table[i, 3, :3] = lt.irradiance
+            table[i, 4] = [(j % ly[0]) / ly[0], (j // ly[0]) / ly[1], 1.0 / ly[0], 1.0 / ly[1]]
+        src_t = ctx.texture((5, table.shape[0]), 4, table.tobytes(), dtype="f4")
+        src_t.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        res.append(src_t)
+        nlev = len(products.specular)
+        lobes = np.zeros((max(1, k * nlev), highlights.BINS), np.float32)
+        for i, lt in enumerate(lights):
+            for lv in used_levels:
+                r, img = products.specular[lv]
+                lobes[i * nlev + lv] = highlights.share_table(float(r), math.radians(lt.angular_radius_deg),
+                                                              math.pi / img.shape[0])
+        lobe_t = ctx.texture((lobes.shape[1], lobes.shape[0]), 1, lobes.tobytes(), dtype="f4")
+        lobe_t.filter = (moderngl.LINEAR, moderngl.LINEAR)   # rows are sampled at their centres
+        lobe_t.repeat_x = lobe_t.repeat_y = False
+        res.append(lobe_t)
+        shadow_fbos = []
+        for ly, tl in ((lay, tile), (amb_lay, amb_tile)):
+            size = (ly[0] * tl, ly[1] * tl) if ly[2] else (1, 1)
+            atlas = ctx.texture(size, 1, dtype="f4")
+            atlas.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            atlas.repeat_x = atlas.repeat_y = False
+            atlas_depth = ctx.depth_renderbuffer(size)
+            sfbo = ctx.framebuffer([atlas], atlas_depth)
+            res += [atlas, atlas_depth, sfbo]
+            shadow_fbos.append((atlas, sfbo))
         targets = [ctx.texture((W, H), 4, dtype="f4") for _ in range(3)]
         depth = ctx.depth_renderbuffer((W, H))
         fbo = ctx.framebuffer(targets, depth)
@@ -168,9 +219,9 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
         oprog = _program(ctx, "object")
         gprog = _program(ctx, "ground")
         vaos = []
-        for o, m, model, _ in items:
-            vbo_p = ctx.buffer(m.positions.tobytes())
-            vbo_n = ctx.buffer(m.normals.tobytes())
+        for o, m_, model, _ in items:
+            vbo_p = ctx.buffer(m_.positions.tobytes())
+            vbo_n = ctx.buffer(m_.normals.tobytes())
             va = ctx.vertex_array(oprog, [(vbo_p, "3f", "in_pos"), (vbo_n, "3f", "in_nrm")])
             vs = ctx.vertex_array(sprog, [(vbo_p, "3f", "in_pos")])
             res += [vbo_p, vbo_n, va, vs]
@@ -178,33 +229,18 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
         gvao = ctx.vertex_array(gprog, [])
         res.append(gvao)
 
-        # Per-light uniforms, padded to MAX_CASTERS.
-        ldir = np.zeros((MAX_CASTERS, 3))
-        le1, le2, lirr = ldir.copy(), ldir.copy(), ldir.copy()
-        ltan, ltile = np.zeros(MAX_CASTERS), np.zeros((MAX_CASTERS, 4))
-        for i, lt in enumerate(lights):
-            ldir[i] = lt.direction
-            le1[i], le2[i] = _light_basis(lt.direction)
-            lirr[i] = lt.irradiance
-            ltan[i] = math.tan(math.radians(min(lt.angular_radius_deg, 45.0)))
-            ltile[i] = [(i % cols) / cols, (i // cols) / rows, 1.0 / cols, 1.0 / rows]
         for prog in (oprog, gprog):
-            _set(prog, "u_ncasters", k)
-            for name, arr in (("u_ldir", ldir), ("u_le1", le1), ("u_le2", le2), ("u_lirr", lirr)):
-                if name in prog:
-                    prog[name].write(arr.astype(np.float32).tobytes())
-            if "u_ltan" in prog:
-                prog["u_ltan"].write(ltan.astype(np.float32).tobytes())
-            if "u_ltile" in prog:
-                prog["u_ltile"].write(ltile.astype(np.float32).tobytes())
+            _set(prog, "u_nlights", k)
+            _set(prog, "u_nambient", m)
             _set(prog, "u_bcentre", tuple(centre))
             _set(prog, "u_bradius", R)
-            _set(prog, "u_texel", texel)
             _set(prog, "u_use_sh", int(bool(use_sh)))
             if use_sh and "u_sh" in prog:
                 prog["u_sh"].write(products.sh_irradiance_over_pi.astype(np.float32).tobytes())
             _set(prog, "u_irr", 0)
             _set(prog, "u_atlas", 1)
+            _set(prog, "u_atlas_amb", 5)
+            _set(prog, "u_src", 6)
             _set(prog, "u_cam_pos", tuple(cam_pos))
             _set(prog, "u_viewproj", viewproj)
         _set(gprog, "u_cam_rot", c2w[:3, :3])
@@ -219,19 +255,25 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
         _set(oprog, "u_spec_a", 2)
         _set(oprog, "u_spec_b", 3)
         _set(oprog, "u_dfg", 4)
+        _set(oprog, "u_lobe", 7)
+        _set(oprog, "u_nlevels", nlev)
+        sources = [(lights, lay, tile, shadow_fbos[0][1]), (sky, amb_lay, amb_tile, shadow_fbos[1][1])]
 
         def draw() -> None:
             ctx.enable(moderngl.DEPTH_TEST)
             ctx.disable(moderngl.CULL_FACE)
-            if k:
-                shadow_fbo.use()
-                shadow_fbo.clear(1e30, 1e30, 1e30, 1e30, depth=1.0)
-                ctx.depth_func = "<"
-                for i, lt in enumerate(lights):
-                    shadow_fbo.viewport = ((i % cols) * tile, (i // cols) * tile, tile, tile)
-                    _set(sprog, "u_L", tuple(ldir[i]))
-                    _set(sprog, "u_e1", tuple(le1[i]))
-                    _set(sprog, "u_e2", tuple(le2[i]))
+            ctx.depth_func = "<"
+            for group, ly, tl, sfbo in sources:
+                if not group:
+                    continue
+                sfbo.use()
+                sfbo.clear(1e30, 1e30, 1e30, 1e30, depth=1.0)
+                for i, lt in enumerate(group):
+                    sfbo.viewport = ((i % ly[0]) * tl, (i // ly[0]) * tl, tl, tl)
+                    e1, e2 = _light_basis(lt.direction)
+                    _set(sprog, "u_L", tuple(lt.direction))
+                    _set(sprog, "u_e1", tuple(e1))
+                    _set(sprog, "u_e2", tuple(e2))
                     _set(sprog, "u_c", tuple(centre))
                     _set(sprog, "u_R", R)
                     for _, model, _, vs in vaos:
@@ -241,16 +283,20 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
             fbo.viewport = (0, 0, W, H)
             fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
             tex["irr"].use(0)
-            atlas.use(1)
+            shadow_fbos[0][0].use(1)
             dfg_t.use(4)
+            shadow_fbos[1][0].use(5)
+            src_t.use(6)
+            lobe_t.use(7)
             ctx.depth_func = "1"
             gvao.render(moderngl.TRIANGLES, vertices=3)
             ctx.depth_func = "<"
-            for o, model, va, _ in vaos:
-                a, b, t = specular_bracket(products.specular, o.material.roughness)
+            for (o, model, va, _), (a, b, t) in zip(vaos, brackets):
                 spec_tex[a].use(2)
                 spec_tex[b].use(3)
                 _set(oprog, "u_spec_t", t)
+                _set(oprog, "u_level_a", a)
+                _set(oprog, "u_level_b", b)
                 if "u_spec_poles" in oprog:
                     oprog["u_spec_poles"].write(np.concatenate([spec_poles[a], spec_poles[b]]).astype(np.float32).tobytes())
                 _set(oprog, "u_model", model)

@@ -80,6 +80,7 @@ class Camera:
 
 
 KINDS = ("sphere", "box", "plane", "obj")
+MAX_AMBIENT = 64
 
 
 @dataclass
@@ -137,6 +138,8 @@ class Scene:
     objects: list = field(default_factory=lambda: [SceneObject()])
     shadow_casters: int = 1             # K strongest lights casting shadows
     shadow_map_size: int = 1024         # per light
+    ambient_samples: int = 16           # sky regions casting soft occlusion (0 = none); see ambient.py
+    ambient_map_size: int = 256         # shadow-map tile per sky region
     ground: bool = True                 # shadow catcher on y = 0
     ground_albedo: float = 0.18         # assumed, only for the gray-world exposure estimate
 
@@ -148,6 +151,10 @@ class Scene:
             raise InputError("shadows: casters must be an integer in [0, 16]")
         if not isinstance(self.shadow_map_size, int) or not 64 <= self.shadow_map_size <= 4096:
             raise InputError("shadows: map_size must be an integer in [64, 4096]")
+        if not isinstance(self.ambient_samples, int) or not 0 <= self.ambient_samples <= MAX_AMBIENT:
+            raise InputError(f"ambient: samples must be an integer in [0, {MAX_AMBIENT}]")
+        if not isinstance(self.ambient_map_size, int) or not 32 <= self.ambient_map_size <= 2048:
+            raise InputError("ambient: map_size must be an integer in [32, 2048]")
         if not (isinstance(self.ground_albedo, (int, float)) and 0 < self.ground_albedo <= 1):
             raise InputError("ground: albedo must be in (0, 1]")
 
@@ -158,11 +165,12 @@ def default_scene() -> Scene:
 
 
 # ---------------------------------------------------------------- TOML
-_TOP = {"camera", "objects", "shadows", "ground"}
+_TOP = {"camera", "objects", "shadows", "ambient", "ground"}
 _CAMERA = {"width", "height", "fov_y_deg", "fx", "fy", "cx", "cy", "eye", "target", "up", "camera_to_world"}
 _OBJECT = {"type", "radius", "size", "path", "position", "rotation_deg", "scale", "material"}
 _MATERIAL = {"albedo", "roughness", "metalness"}
 _SHADOWS = {"casters", "map_size"}
+_AMBIENT = {"samples", "map_size"}
 _GROUND = {"enabled", "albedo"}
 
 
@@ -226,6 +234,9 @@ def load_scene(path: str | Path) -> Scene:
         sh = _check_keys(doc.get("shadows", {}), _SHADOWS, "shadows", path)
         scene.shadow_casters = sh.get("casters", scene.shadow_casters)
         scene.shadow_map_size = sh.get("map_size", scene.shadow_map_size)
+        am = _check_keys(doc.get("ambient", {}), _AMBIENT, "ambient", path)
+        scene.ambient_samples = am.get("samples", scene.ambient_samples)
+        scene.ambient_map_size = am.get("map_size", scene.ambient_map_size)
         gr = _check_keys(doc.get("ground", {}), _GROUND, "ground", path)
         scene.ground = bool(gr.get("enabled", True))
         scene.ground_albedo = gr.get("albedo", scene.ground_albedo)
