@@ -16,7 +16,7 @@ import numpy as np
 from processing import irradiance, lights, sh, specular
 from processing.envmap import EnvMap
 from processing.errors import InputError
-from processing.io import publish_dir, temp_dir_beside, write_exr, write_json, write_png
+from processing.io import publish_dir, temp_dir_beside, to_half, write_exr, write_json, write_png
 
 PRODUCTS_FORMAT = "lightrig-products"
 PRODUCTS_VERSION = 1
@@ -33,6 +33,7 @@ class BakeOptions:
     lights_method: str = "threshold"  # threshold | median_cut (lights.json only; maps stay exact)
     median_cut_iterations: int = 4  # 2^n median-cut lights
     specular_method: str = "ggx"  # ggx (split sum) | phong (the seed paper's Phong lobes)
+    half_float: bool = False  # write EXR maps as float16 (values past 65504 clamped and recorded)
 
     def __post_init__(self) -> None:
         r = tuple(float(x) for x in self.roughness)
@@ -106,7 +107,7 @@ def bake(env: EnvMap, options: BakeOptions | None = None) -> Products:
         listed = median_cut(env, o.median_cut_iterations)
         t["median_cut"] = time.perf_counter() - t0
     meta = {"sh_window": {"kind": o.sh_window, "strength": strength, "band_factors": [float(v) for v in band_window]},
-            "lights_method": o.lights_method, "specular_method": o.specular_method}
+            "lights_method": o.lights_method, "specular_method": o.specular_method, "half_float": o.half_float}
     return Products(env, irr, spec, coeffs, irr_sh, ex, dfg, t, skipped, meta, listed_lights=listed)
 
 
@@ -161,10 +162,14 @@ def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False)
     tmp = temp_dir_beside(out)
     try:
         t0 = time.perf_counter()
-        write_exr(tmp / "radiance.exr", p.env.radiance)
-        write_exr(tmp / "irradiance.exr", p.irradiance)
-        for r, img in p.specular:
-            write_exr(tmp / _level_name(r), img)
+        half = bool(p.meta.get("half_float"))
+        for name, img in [("radiance.exr", p.env.radiance), ("irradiance.exr", p.irradiance)] + \
+                [(_level_name(r), img) for r, img in p.specular]:
+            if half:
+                over = to_half(img)[1]
+                if over:
+                    p.env.repairs.append(f"{name}: {over} values above float16's 65504 clamped (half-float output)")
+            write_exr(tmp / name, img, half=half)
         write_exr(tmp / "dfg.exr", p.dfg)
         write_json(tmp / "sh.json", {
             "order": sh.ORDER,

@@ -99,12 +99,23 @@ def read_hdr_image(path: str | os.PathLike) -> np.ndarray:
     return np.ascontiguousarray(img[..., 2::-1], dtype=np.float32)
 
 
-def write_exr(path: str | os.PathLike, img: np.ndarray) -> Path:
-    """Write float32 RGB (H, W, 3) as ZIP-compressed OpenEXR, atomically."""
+HALF_MAX = 65504.0
+
+
+def to_half(img: np.ndarray) -> tuple[np.ndarray, int]:
+    """float16 copy of an image, values past float16's 65504 clamped (never Inf); and how many were."""
+    a = np.asarray(img, dtype=np.float32)
+    over = int(np.count_nonzero(a > HALF_MAX))
+    return np.minimum(a, HALF_MAX).astype(np.float16), over
+
+
+def write_exr(path: str | os.PathLike, img: np.ndarray, half: bool = False) -> Path:
+    """Write RGB (H, W, 3) as ZIP-compressed OpenEXR, atomically: float32, or float16 with ``half``
+    (values past 65504 clamped there, so a half-float file never holds Inf)."""
     import OpenEXR
 
     p = Path(path)
-    arr = np.ascontiguousarray(img, dtype=np.float32)
+    arr = np.ascontiguousarray(to_half(img)[0] if half else np.asarray(img, dtype=np.float32))
     if arr.ndim != 3 or arr.shape[2] != 3:
         raise ValueError(f"write_exr expects H x W x 3, got {arr.shape}")
     tmp = _tmp_path(p)

@@ -304,3 +304,44 @@ def fill_unobserved(rad: np.ndarray, valid: np.ndarray, small_sr: float = 0.1) -
             ys, xs = np.nonzero(comp)
             out[ys, xs] = np.where((cnt[ys] > 0)[:, None], row_med[ys], ring_mean)
     return out, float(sa[hole].sum())
+
+
+def ball_pixel_directions(probe: dict, intr: Intrinsics, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forward map: reflected directions (camera frame) of image points (u, v) on the ball, and hit mask."""
+    cu, cv = (float(x) for x in probe["center_px"])
+    dist = float(probe["distance"])
+    ray_c = np.array([(cu - intr.cx) / intr.fx, (cv - intr.cy) / intr.fy, 1.0])
+    c = dist * ray_c / np.linalg.norm(ray_c)
+    r = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, dtype=np.float64)], axis=-1)
+    r /= np.linalg.norm(r, axis=-1, keepdims=True)
+    b = r @ c
+    disc = b * b - (c @ c - 1.0)
+    hit = disc >= 0
+    t = b - np.sqrt(np.maximum(disc, 0.0))
+    n = t[..., None] * r - c
+    return r - 2.0 * (r * n).sum(-1, keepdims=True) * n, hit
+
+
+def _triangle_solid_angle(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    # Van Oosterom & Strackee (1983): tan(omega / 2) = a.(b x c) / (1 + a.b + b.c + c.a)
+    num = np.abs(np.einsum("...i,...i->...", a, np.cross(b, c)))
+    den = 1.0 + (a * b).sum(-1) + (b * c).sum(-1) + (c * a).sum(-1)
+    return 2.0 * np.arctan2(num, den)
+
+
+def ball_pixel_solid_angles(probe: dict, intr: Intrinsics) -> np.ndarray:
+    """Solid angle (sr) of the environment each pixel of a mirror-ball image sees, (H, W).
+
+    Exact for the finite-distance geometry: the pixel's four corners are reflected off the sphere
+    and the spherical quadrilateral they span is measured. Pixels not wholly on the ball get 0, so
+    the sum is the solid angle the image actually covers (4 pi less the blind cone and the thin
+    rim that only partial pixels see).
+    """
+    if probe.get("distance") is None:
+        raise InputError("per-pixel solid angles need the ball's distance")
+    uu, vv = np.meshgrid(np.arange(intr.width + 1) - 0.5, np.arange(intr.height + 1) - 0.5)
+    d, hit = ball_pixel_directions(probe, intr, uu, vv)
+    a, b, c, e = d[:-1, :-1], d[:-1, 1:], d[1:, 1:], d[1:, :-1]
+    sa = _triangle_solid_angle(a, b, c) + _triangle_solid_angle(a, c, e)
+    full = hit[:-1, :-1] & hit[:-1, 1:] & hit[1:, 1:] & hit[1:, :-1]
+    return np.where(full, sa, 0.0)

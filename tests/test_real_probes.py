@@ -20,8 +20,7 @@ def test_real_probe_products_meet_targets(shared_data, tmp_path, name):
     dirs = n[:40]
     for r, lvl in p.specular:
         if r >= 0.25:
-            src = img if r < 0.4 else equirect.resample_area(img, img.shape[0] // 2)
-            assert rel_rms(equirect.sample(lvl.astype(np.float64), dirs), brute_ggx(src.astype(np.float64), dirs, r)) <= 0.03
+            assert rel_rms(equirect.sample(lvl.astype(np.float64), dirs), brute_ggx(img.astype(np.float64), dirs, r)) <= 0.03
     out = write_products(p, tmp_path / "out")
     maps = json.loads((out / "maps.json").read_text())
     for key in ("radiance", "irradiance", "sh", "lights", "preview"):

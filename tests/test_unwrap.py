@@ -178,3 +178,22 @@ def test_calibrated_fisheye_unwrap_against_the_world():
     assert valid.sum() > 0.25 * valid.size
     rel = np.abs(env[sel] - truth[sel]) / truth[sel]
     assert np.median(rel) < 0.02
+
+
+@pytest.mark.parametrize("dist", [3.0, 12.0])
+def test_ball_pixel_solid_angles_sum_to_what_the_ball_covers(dist):
+    intr, c = _ball(241, dist)
+    geo = mirror_ball_geometry(intr, c, 1.0)
+    k = probe.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    sa = probe.ball_pixel_solid_angles(geo, k)
+    blind = 2 * np.pi * (1 - np.cos(np.arcsin(1 / dist)))
+    covered = 4 * np.pi - blind
+    # the rim's partial pixels see a sliver next to the blind cone: a little is lost, never gained
+    assert 0.93 * covered < sa.sum() <= covered
+    # and the forward map agrees with the simulator's independent ray tracer
+    from sim.probe_render import mirror_ball_rays
+
+    u, v = np.array([120.0, 150.3]), np.array([121.0, 80.7])
+    d_sim, hit = mirror_ball_rays(intr, u, v, c, 1.0)
+    d_ours, hit2 = probe.ball_pixel_directions(geo, k, u, v)
+    assert hit.all() and hit2.all() and np.allclose(d_ours, d_sim, atol=1e-9)

@@ -1,0 +1,279 @@
+"""Processing stages, run time against error, beside peers and naive baselines.
+
+Stages: ``unwrap`` (mirror ball to equirect: ours, cached and cold, against skylibs' orthographic
+sphere conversion), ``sh`` (projection: ours against pyshtools when installed; error of SH9
+irradiance, windowed or not), ``irradiance`` (our exact map against SH9 and the brute-force sum),
+``specular`` (our lobe integral against importance sampling without light removal), ``lights``
+(threshold + residual against median cut), ``scaling`` (cost against map width, fitted exponent).
+Errors are the acceptance metric: luminance RMS over the mean reference luminance, against
+brute-force integrals (processing.reference) on fixed directions.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .common import real_probes, row, sun_sky, timed
+from processing import equirect, envmap, irradiance, lights, reference, sh, specular
+
+METRIC = "rel_rms_luminance"
+
+
+def _scenes(quick: bool) -> dict[str, np.ndarray]:
+    s = {f"sun1e{k}": sun_sky(64 if quick else 128, 10.0**k) for k in ((2, 5) if quick else (2, 3, 4, 5))}
+    s.update(real_probes())
+    return s
+
+
+def bench_irradiance(quick: bool) -> list[dict]:
+    rows = []
+    n = reference.fibonacci_sphere(100 if quick else 200)
+    for name, img in _scenes(quick).items():
+        env = envmap.from_array(img)
+        ref = reference.irradiance(img, n) / np.pi
+        t, E = timed(lambda: irradiance.irradiance_map(lights.extract(env)), 3)
+        rows.append(row("irradiance", "lights+exact residual", {"map": name, "h": img.shape[0]}, t,
+                        reference.rel_rms(equirect.sample(E.astype(np.float64), n), ref), METRIC))
+        c = sh.project(env.radiance)
+        for win in ("none", "auto"):
+            bw = sh.auto_window(c)[0] if win == "auto" else None
+            t, c2 = timed(lambda: sh.irradiance_over_pi(sh.project(env.radiance), bw), 3)
+            rows.append(row("irradiance", f"SH9 window={win}", {"map": name, "h": img.shape[0]}, t,
+                            reference.rel_rms(sh.evaluate(c2, n), ref), METRIC, peer="SH9 (Ramamoorthi-Hanrahan)" if win == "none" else None))
+        t, _ = timed(lambda: reference.irradiance(img, equirect.directions(32).reshape(-1, 3)), 1, 0)
+        rows.append(row("irradiance", "brute force, 32x64 normals (the reference)", {"map": name, "h": img.shape[0]}, t,
+                        None, None, peer="brute force"))
+    return rows
+
+
+def _hammersley(samples: int) -> tuple[np.ndarray, np.ndarray]:
+    i = np.arange(samples)
+    b = i.astype(np.uint32)
+    b = ((b << 16) | (b >> 16)) & 0xFFFFFFFF
+    b = ((b & 0x55555555) << 1) | ((b & 0xAAAAAAAA) >> 1)
+    b = ((b & 0x33333333) << 2) | ((b & 0xCCCCCCCC) >> 2)
+    b = ((b & 0x0F0F0F0F) << 4) | ((b & 0xF0F0F0F0) >> 4)
+    b = ((b & 0x00FF00FF) << 8) | ((b & 0xFF00FF00) >> 8)
+    return (i + 0.5) / samples, b.astype(np.float64) / 2.0**32
+
+
+def _importance_sampled(img: np.ndarray, dirs: np.ndarray, roughness: float, samples: int) -> np.ndarray:
+    """Karis' reference prefilter: GGX half-vectors from a Hammersley set, no mip filtering, no light removal."""
+    a = max(roughness, 1e-3) ** 2
+    u1, u2 = _hammersley(samples)
+    ct = np.sqrt((1 - u1) / (1 + (a * a - 1) * u1))
+    st = np.sqrt(1 - ct * ct)
+    ph = 2 * np.pi * u2
+    up = np.where(np.abs(dirs[:, 1:2]) < 0.99, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
+    tx = np.cross(up, dirs)
+    tx /= np.linalg.norm(tx, axis=1, keepdims=True)
+    ty = np.cross(dirs, tx)
+    hv = ((st * np.cos(ph))[None, :, None] * tx[:, None] + (st * np.sin(ph))[None, :, None] * ty[:, None]
+          + ct[None, :, None] * dirs[:, None])
+    lv = 2 * np.einsum("nsk,nk->ns", hv, dirs)[..., None] * hv - dirs[:, None]
+    nl = np.maximum(np.einsum("nsk,nk->ns", lv, dirs), 0.0)
+    v = equirect.sample(img, lv.reshape(-1, 3)).reshape(len(dirs), samples, 3)
+    return (v * nl[..., None]).sum(1) / np.maximum(nl.sum(1), 1e-30)[:, None]
+
+
+def bench_specular(quick: bool) -> list[dict]:
+    rows = []
+    dirs = reference.fibonacci_sphere(200)[: 30 if quick else 60]
+    levels = (0.25, 0.5) if quick else (0.25, 0.5, 0.75, 1.0)
+    for name, img in _scenes(quick).items():
+        env = envmap.from_array(img)
+        ex = lights.extract(env)
+        for r in levels:
+            ref = reference.ggx_prefilter(img.astype(np.float64), dirs, r)
+            t, lv = timed(lambda: specular.prefilter_level(ex, r), 3)
+            rows.append(row("specular", "lights+exact residual", {"map": name, "roughness": r}, t,
+                            reference.rel_rms(equirect.sample(lv.astype(np.float64), dirs), ref), METRIC))
+            for ns in ((256,) if quick else (256, 1024)):
+                t, p = timed(lambda: _importance_sampled(img.astype(np.float64), dirs, r, ns), 1, 0)
+                # Seconds for a level of the same size as ours, from the per-direction cost in numpy.
+                rows.append(row("specular", f"importance sampling {ns} (no light removal)", {"map": name, "roughness": r},
+                                t / len(dirs) * 2 * (lv.shape[0] ** 2), reference.rel_rms(p, ref), METRIC,
+                                peer="importance sampling (Karis 2013)"))
+    return rows
+
+
+def bench_lights(quick: bool) -> list[dict]:
+    from processing.median_cut import median_cut
+
+    rows = []
+    n = reference.fibonacci_sphere(150)
+    for name, img in _scenes(quick).items():
+        env = envmap.from_array(img)
+        ref = reference.irradiance(img, n)
+        t, ex = timed(lambda: lights.extract(env), 3)
+        e_l = sum(np.maximum(n @ L.direction, 0)[:, None] * L.irradiance for L in ex.lights) if ex.lights else 0.0
+        res_sh = sh.evaluate(sh.irradiance_over_pi(sh.project(ex.residual)), n) * np.pi
+        rows.append(row("lights", "threshold + SH9 of residual", {"map": name, "lights": len(ex.lights)}, t,
+                        reference.rel_rms(e_l + res_sh, ref), METRIC))
+        rows.append(row("lights", "threshold, lights only (no residual)", {"map": name, "lights": len(ex.lights)}, t,
+                        reference.rel_rms(e_l + 0 * res_sh, ref), METRIC, peer="naive: residual dropped"))
+        for it in ((4,) if quick else (4, 6, 8)):
+            t, mc = timed(lambda: median_cut(env, it), 1 if quick else 3)
+            e_m = sum(np.maximum(n @ L.direction, 0)[:, None] * L.irradiance for L in mc)
+            rows.append(row("lights", f"median cut {2 ** it}", {"map": name, "lights": 2 ** it}, t,
+                            reference.rel_rms(e_m, ref), METRIC, peer="median cut (Debevec 2005)"))
+    return rows
+
+
+def bench_sh(quick: bool) -> list[dict]:
+    rows = []
+    n = reference.fibonacci_sphere(150)
+    img = sun_sky(256 if quick else 512, 1e3)
+    ref = reference.irradiance(img, n) / np.pi
+    t, c = timed(lambda: sh.project(img), 5)
+    rows.append(row("sh", "matrix product (exact solid angles)", {"h": img.shape[0]}, t,
+                    reference.rel_rms(sh.evaluate(sh.irradiance_over_pi(c), n), ref), METRIC))
+    try:
+        import pyshtools  # noqa: F401
+    except ImportError:
+        return rows
+    import pyshtools as pysh
+
+    lum = equirect.luminance(img.astype(np.float64))
+    grid = lum[:, ::2] if lum.shape[1] == 2 * lum.shape[0] else lum
+    t, _ = timed(lambda: pysh.expand.SHExpandDH(grid, sampling=1, lmax_calc=2), 3)
+    rows.append(row("sh", "pyshtools SHExpandDH lmax=2", {"h": img.shape[0]}, t, None, None, peer="pyshtools"))
+    return rows
+
+
+def _ball_image(n: int, world, dist: float = 12.0):
+    from sim.camera_model import Intrinsics
+    from sim.probe_render import mirror_ball_geometry, render_mirror_ball
+
+    f = 0.95 * (n / 2) / math.tan(math.asin(1 / dist))
+    intr = Intrinsics(f, f, (n - 1) / 2, (n - 1) / 2, n, n)
+    c = np.array([0.0, 0.0, dist])
+    img = render_mirror_ball(world, intr, c, 1.0, np.diag([1.0, -1.0, -1.0]), supersample=2)
+    return img, mirror_ball_geometry(intr, c, 1.0), intr
+
+
+def bench_unwrap(quick: bool) -> list[dict]:
+    from processing import probe
+    from sim.world import World
+
+    rows = []
+    n = 256 if quick else 1024
+    out_h = n // 2
+    world = World.from_dict({"sky": {"zenith": [0.6, 0.9, 1.8], "horizon": [1.5, 1.6, 1.8]},
+                             "ground": {"radiance": [0.35, 0.3, 0.25]}})
+    img, geo, intr = _ball_image(n, world)
+    truth = world.render_equirect(out_h, supersample=2)
+    rot = np.diag([1.0, -1.0, -1.0])
+    k = probe.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, n, n)
+
+    def err(env, valid):
+        d = equirect.directions(out_h)
+        keep = valid & (d @ (rot @ [0, 0, 1.0]) < math.cos(math.radians(20)))  # away from the blind cone
+        rel = np.abs(equirect.luminance(env[keep].astype(np.float64)) / equirect.luminance(truth[keep].astype(np.float64)) - 1)
+        return float(np.sqrt(np.mean(rel**2)))
+
+    table = probe.ball_table(geo, k, rot, out_h, 1)
+    t, (env, valid) = timed(lambda: probe.apply(table, img, out_h), 7)
+    rows.append(row("unwrap", "finite-distance ball, cached table", {"ball_px": n, "out": f"{2 * out_h}x{out_h}"}, t,
+                    err(env, valid), "rel_rms_radiance"))
+    t, _ = timed(lambda: probe.ball_table(geo, k, rot, out_h + 1, 1), 1, 0)  # a size not cached
+    rows.append(row("unwrap", "finite-distance ball, building the table", {"ball_px": n}, t, None, None))
+    t_o, (env_o, valid_o) = timed(lambda: probe.apply(probe.ball_table({**geo, "distance": None}, k, rot, out_h, 1), img, out_h), 5)
+    rows.append(row("unwrap", "orthographic ball, cached table", {"ball_px": n}, t_o, err(env_o, valid_o), "rel_rms_radiance",
+                    peer="orthographic approximation"))
+    try:
+        import envmap as skylibs
+    except ImportError:
+        return rows
+    # skylibs' 'sphere' format is the orthographic mirror ball; crop to the ball's bounding square.
+    r = geo["radius_px"]
+    c0 = int(round(geo["center_px"][0] - r))
+    crop = np.ascontiguousarray(img[c0 : c0 + int(round(2 * r)), c0 : c0 + int(round(2 * r))]).astype(np.float64)
+
+    def sky():
+        e = skylibs.EnvironmentMap(crop.copy(), "sphere")
+        return e.convertTo("latlong", out_h).data
+
+    t, lat = timed(sky, 3, 1)
+    lat = np.nan_to_num(lat.astype(np.float32))
+    rows.append(row("unwrap", "skylibs EnvironmentMap sphere->latlong", {"ball_px": n}, t,
+                    err(lat, equirect.luminance(lat.astype(np.float64)) > 0), "rel_rms_radiance", peer="skylibs"))
+    return rows
+
+
+def bench_scaling(quick: bool) -> list[dict]:
+    rows = []
+    widths = (256, 512, 1024) if quick else (256, 512, 1024, 2048, 4096)
+    times = {"diffuse+lights": [], "specular (all default levels)": []}
+    base = sun_sky(128, 1e4)
+    for wdt in widths:
+        img = equirect.upsample(base, wdt // 2)
+        env = envmap.from_array(img)
+
+        def diffuse():
+            ex = lights.extract(env)
+            irradiance.irradiance_map(ex)
+            sh.project(env.radiance)
+            return ex
+
+        t, ex = timed(diffuse, 3)
+        times["diffuse+lights"].append(t)
+        rows.append(row("scaling", "diffuse+lights", {"width": wdt}, t, None, None))
+        t, _ = timed(lambda: [specular.prefilter_level(ex, r) for r in specular.DEFAULT_ROUGHNESS], 3)
+        times["specular (all default levels)"].append(t)
+        rows.append(row("scaling", "specular (all default levels)", {"width": wdt}, t, None, None))
+    px = np.array(widths, float) ** 2 / 2
+    for name, ts in times.items():
+        slope = float(np.polyfit(np.log(px), np.log(ts), 1)[0])
+        rows.append(row("scaling", f"{name}: fitted exponent of time vs pixels", {"widths": list(widths)}, 0.0, None, None,
+                        exponent=slope))
+    return rows
+
+
+STAGES = {"unwrap": bench_unwrap, "sh": bench_sh, "irradiance": bench_irradiance, "specular": bench_specular,
+          "lights": bench_lights, "scaling": bench_scaling}
+
+
+def run(quick: bool = False, stages: tuple[str, ...] | None = None) -> list[dict]:
+    out = []
+    for name, fn in STAGES.items():
+        if stages is None or name in stages:
+            out += fn(quick)
+    return out
+
+
+def bench_end_to_end(quick: bool) -> list[dict]:
+    """A simulated take (probe bracket + scene frame) to published products, and its accuracy."""
+    import tempfile
+    from pathlib import Path
+
+    from processing.bake import BakeOptions, write_products
+    from processing.io import read_exr
+    from processing.pipeline import process_take
+    from processing.take import read_take
+    from rig.record import record_sim_take
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        size = 256 if quick else 1024
+        take_dir = record_sim_take(Path(tmp) / "take", seed=11, probe_size=size, scene_size=(160, 90))
+        truth = read_exr(take_dir / "truth" / "environment.exr").astype(np.float64)
+        n = reference.fibonacci_sphere(150)
+        e_ref = reference.irradiance(truth, n) / np.pi
+        counter = iter(range(1_000_000))
+        for label, opts in (("full product set", BakeOptions()), ("diffuse + lights only", BakeOptions(roughness=()))):
+
+            def once():
+                p = process_take(read_take(take_dir), opts)
+                write_products(p, Path(tmp) / f"out{next(counter)}")
+                return p
+
+            t, p = timed(once, 3 if quick else 5)
+            err = reference.rel_rms(equirect.sample(p.irradiance.astype(np.float64), n), e_ref)
+            rows.append(row("end_to_end", f"take -> products ({label})", {"probe_px": size, "brackets": 5}, t, err,
+                            "irradiance rel_rms vs simulator truth"))
+    return rows
+
+
+STAGES["end_to_end"] = bench_end_to_end
