@@ -34,6 +34,7 @@ class BakeOptions:
     median_cut_iterations: int = 4  # 2^n median-cut lights
     specular_method: str = "ggx"  # ggx (split sum) | phong (the seed paper's Phong lobes)
     half_float: bool = False  # write EXR maps as float16 (values past 65504 clamped and recorded)
+    exr_compression: str = "zip"  # zip | none | rle | piz (none: fastest writes, for latency)
 
     def __post_init__(self) -> None:
         r = tuple(float(x) for x in self.roughness)
@@ -107,7 +108,8 @@ def bake(env: EnvMap, options: BakeOptions | None = None) -> Products:
         listed = median_cut(env, o.median_cut_iterations)
         t["median_cut"] = time.perf_counter() - t0
     meta = {"sh_window": {"kind": o.sh_window, "strength": strength, "band_factors": [float(v) for v in band_window]},
-            "lights_method": o.lights_method, "specular_method": o.specular_method, "half_float": o.half_float}
+            "lights_method": o.lights_method, "specular_method": o.specular_method, "half_float": o.half_float,
+            "exr_compression": o.exr_compression}
     return Products(env, irr, spec, coeffs, irr_sh, ex, dfg, t, skipped, meta, listed_lights=listed)
 
 
@@ -169,7 +171,7 @@ def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False)
                 over = to_half(img)[1]
                 if over:
                     p.env.repairs.append(f"{name}: {over} values above float16's 65504 clamped (half-float output)")
-            write_exr(tmp / name, img, half=half)
+            write_exr(tmp / name, img, half=half, compression=p.meta.get("exr_compression", "zip"))
         write_exr(tmp / "dfg.exr", p.dfg)
         write_json(tmp / "sh.json", {
             "order": sh.ORDER,

@@ -163,8 +163,20 @@ def resample_area(img: np.ndarray, h_out: int) -> np.ndarray:
     if h_out == h:
         return img
     x = img.astype(np.float32)
+    if h % h_out == 0 and x.ndim == 3 and x.shape[2] <= 4:
+        # Integer factor: block means of rows weighted by their solid angle (cv2's area resize is an
+        # exact block mean for integer factors), divided by each block's mean weight.
+        import cv2
+
+        f = h // h_out
+        sa = row_solid_angle(h).astype(np.float32)
+        wx = np.ascontiguousarray(x * sa[:, None, None])
+        num = cv2.resize(wx, (2 * h_out, h_out), interpolation=cv2.INTER_AREA)
+        if num.ndim == 2:
+            num = num[..., None]
+        den = sa.reshape(h_out, f).mean(axis=1)
+        return num / den[:, None, None]
     if h % h_out == 0:
-        # Integer factor: block means, rows weighted by their solid angle.
         f = h // h_out
         sa = row_solid_angle(h).reshape(h_out, f)
         wr = (sa / sa.sum(axis=1, keepdims=True)).astype(np.float32)

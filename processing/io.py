@@ -109,10 +109,19 @@ def to_half(img: np.ndarray) -> tuple[np.ndarray, int]:
     return np.minimum(a, HALF_MAX).astype(np.float16), over
 
 
-def write_exr(path: str | os.PathLike, img: np.ndarray, half: bool = False) -> Path:
-    """Write RGB (H, W, 3) as ZIP-compressed OpenEXR, atomically: float32, or float16 with ``half``
-    (values past 65504 clamped there, so a half-float file never holds Inf)."""
+EXR_COMPRESSION = ("zip", "none", "rle", "piz")
+
+
+def write_exr(path: str | os.PathLike, img: np.ndarray, half: bool = False, compression: str = "zip") -> Path:
+    """Write RGB (H, W, 3) as OpenEXR, atomically: float32, or float16 with ``half`` (values past
+    65504 clamped there, so a half-float file never holds Inf). ``compression``: zip (default,
+    lossless, smallest), none (fastest: for a latency-bound daemon), rle or piz."""
     import OpenEXR
+
+    if compression not in EXR_COMPRESSION:
+        raise InputError(f"unknown EXR compression {compression!r} (known: {', '.join(EXR_COMPRESSION)})")
+    comp = {"zip": OpenEXR.ZIP_COMPRESSION, "none": OpenEXR.NO_COMPRESSION, "rle": OpenEXR.RLE_COMPRESSION,
+            "piz": OpenEXR.PIZ_COMPRESSION}[compression]
 
     p = Path(path)
     arr = np.ascontiguousarray(to_half(img)[0] if half else np.asarray(img, dtype=np.float32))
@@ -120,7 +129,7 @@ def write_exr(path: str | os.PathLike, img: np.ndarray, half: bool = False) -> P
         raise ValueError(f"write_exr expects H x W x 3, got {arr.shape}")
     tmp = _tmp_path(p)
     try:
-        hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+        hdr = {"compression": comp, "type": OpenEXR.scanlineimage}
         with OpenEXR.File(hdr, {"RGB": arr}) as f:
             f.write(str(tmp))
         os.replace(tmp, p)

@@ -39,9 +39,30 @@ def merge_role(take: Take, role: str = "probe") -> merge.Merged:
     bits = 16 if imgs[0].dtype == np.uint16 else 8
     if imgs[0].dtype not in (np.uint8, np.uint16):
         raise TakeError(f"take {take.root}: {role} frames must be 8- or 16-bit images")
-    inv = response.inverse_table(cam.get("response"), bits)
-    return merge.merge(imgs, [r.exposure_us * 1e-6 for r in recs], [r.gain for r in recs], inv,
-                       float(cam.get("radiance_per_unit", 1.0)))
+    times = [r.exposure_us * 1e-6 for r in recs]
+    gains = [r.gain for r in recs]
+    spec = cam.get("response")
+    source: dict = {"source": "manifest"}
+    if spec is None:
+        # No response recorded for this camera: recover it from the bracket itself (relative
+        # radiance), falling back to sRGB only when the bracket cannot be calibrated.
+        from processing import debevec1997
+        from processing.errors import InputError
+
+        try:
+            spec = debevec1997.calibrate(imgs, times, gains)
+            source = {"source": "calibrated from the bracket", "method": spec["method"],
+                      "frames_used": spec["frames_used"], "residual_rms": spec["residual_rms"],
+                      "warnings": spec["warnings"]}
+        except InputError as exc:
+            spec = None
+            source = {"source": "srgb assumed", "reason": f"the bracket could not be calibrated: {exc}"}
+    inv = response.inverse_table(spec, bits)
+    m = merge.merge(imgs, times, gains, inv, float(cam.get("radiance_per_unit", 1.0)))
+    m.meta["response"] = source
+    if source.get("warnings"):
+        m.warnings[:0] = [f"response calibration: {w}" for w in source["warnings"]]
+    return m
 
 
 def env_from_take(take: Take, env_height: int | None = None, supersample: int | None = None) -> tuple[EnvMap, dict]:
@@ -68,7 +89,10 @@ def env_from_take(take: Take, env_height: int | None = None, supersample: int | 
     else:
         table = probe.fisheye_table(p, rot, h, supersample)
     rad, valid = probe.apply(table, m.radiance, h)
-    clip, _ = probe.apply(table, m.clipped.astype(np.float32)[..., None], h)
+    if m.clipped.any():
+        clip, _ = probe.apply(table, m.clipped.astype(np.float32)[..., None], h)
+    else:
+        clip = np.zeros((h, 2 * h, 1), np.float32)
     rad, filled = probe.fill_unobserved(rad, valid)
     t_unwrap = time.perf_counter() - t0
     env = envmap.from_array(rad, f"take {take.name}")

@@ -21,6 +21,18 @@ def tonemap(img: np.ndarray, key: float | None = None) -> np.ndarray:
     return np.clip(srgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
+def _shrink(img: np.ndarray, w: int, h: int) -> np.ndarray:
+    """Area-downsample (float or int) so it fits in w x h: tonemapping a thumbnail is cheap."""
+    import cv2
+
+    ih, iw = img.shape[:2]
+    s = min(w / iw, h / ih)
+    if s >= 1:
+        return img
+    a = np.ascontiguousarray(img, dtype=np.float32 if img.dtype.kind == "f" else img.dtype)
+    return cv2.resize(a, (max(1, int(iw * s)), max(1, int(ih * s))), interpolation=cv2.INTER_AREA)
+
+
 def _fit(img: np.ndarray, w: int, h: int) -> np.ndarray:
     import cv2
 
@@ -54,19 +66,17 @@ def contact_sheet(p, tile_w: int = 256) -> np.ndarray:
     if brackets:
         row = []
         for label, img in brackets[:6]:
-            im = np.asarray(img)
+            im = _shrink(np.asarray(img), th, th)
             if im.dtype != np.uint8:
                 im = (im.astype(np.float64) / max(float(im.max()), 1.0) * 255).astype(np.uint8)
             row.append(_label(_fit(im, th, th), label))
         merged = p.preview_inputs.get("merged")
         if merged is not None:
-            row.append(_label(_fit(tonemap(merged), th, th), "merged HDR"))
+            row.append(_label(_fit(tonemap(_shrink(merged, th, th)), th, th), "merged HDR"))
         rows.append(row)
-    env = p.env.radiance
-    key = None
+    env = _shrink(p.env.radiance, tile_w * 2, tile_w)
     lum = equirect.luminance(env.astype(np.float64))
-    if lum.size:
-        key = float(np.median(lum[lum > 0])) if (lum > 0).any() else 1.0
+    key = float(np.median(lum[lum > 0])) if (lum > 0).any() else 1.0
     big = _fit(tonemap(env, key), tile_w * 2, tile_w)
     scale = big.shape[1] / env.shape[1]
     for i, L in enumerate(p.lights[:8]):
@@ -77,8 +87,8 @@ def contact_sheet(p, tile_w: int = 256) -> np.ndarray:
         cv2.circle(big, (cx, cy), r, colour, 1, cv2.LINE_AA)
         cv2.putText(big, str(i), (cx + r + 2, cy), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
     rows.append([_label(big, "environment (lights circled; red = clipped)"),
-                 _label(_fit(tonemap(p.irradiance, key), tile_w * 2, tile_w), "irradiance E/pi")])
-    spec_row = [_label(_fit(tonemap(img, key), tile_w, th), f"specular r={r:.2f}") for r, img in p.specular]
+                 _label(_fit(tonemap(_shrink(p.irradiance, tile_w * 2, tile_w), key), tile_w * 2, tile_w), "irradiance E/pi")])
+    spec_row = [_label(_fit(tonemap(_shrink(img, tile_w, th), key), tile_w, th), f"specular r={r:.2f}") for r, img in p.specular]
     if spec_row:
         rows.append(spec_row)
     width = max(sum(t.shape[1] for t in r) for r in rows)

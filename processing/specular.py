@@ -76,18 +76,46 @@ def prefilter_level(ex: Extraction, roughness: float, max_h: int = 256, exact_bu
     if exact:
         # Sharp lobe and few light pixels: sum them exactly at every output direction (a deposit on
         # the grid would blur the highlight by a fraction of a cell, which matters only here).
-        kern = zonal.KERNELS[method](roughness)
-        _, sums = zonal.kernel_spectrum((method, round(float(roughness), 6)), oh, oh, 2 * oh, kern)
-        d = equirect.directions(oh).reshape(-1, 3).astype(np.float32)
-        pd = p.directions.astype(np.float32).T
-        acc = np.empty((len(d), 3))
-        for i in range(0, len(d), 8192):
-            acc[i : i + 8192] = kern(np.clip(d[i : i + 8192] @ pd, -1.0, 1.0)) @ p.flux
-        out += acc.reshape(oh, 2 * oh, 3) / np.maximum(sums, 1e-300)[:, None, None]
+        out += _exact_light_sum(p, roughness, oh, method)
     elif len(p):
         # Many light pixels: deposit them on the output grid and integrate there (cost independent of N).
         out += _filtered(equirect.splat(p.directions, p.flux, oh), roughness, oh, method)
     return np.maximum(out, 0.0).astype(np.float32)
+
+
+@lru_cache(maxsize=64)
+def lobe_normaliser(roughness: float, method: str = "ggx") -> float:
+    """Integral of the lobe kernel over the sphere, 2 pi int_0^1 k(c) dc, by fine 1-D quadrature."""
+    k = zonal.KERNELS[method](roughness)
+    n = 400_000
+    s = (np.arange(n) + 0.5) / n  # c = 1 - s^2 puts the nodes where the lobe lives
+    return float(2.0 * np.pi * np.sum(k(1.0 - s * s) * 2.0 * s) / n)
+
+
+def _exact_light_sum(p, roughness: float, oh: int, method: str) -> np.ndarray:
+    """sum_p flux_p k(R . d_p) / W at every texel of an oh-row grid (float32 in place, chunked)."""
+    norm = lobe_normaliser(round(float(roughness), 6), method)
+    d = equirect.directions(oh).reshape(-1, 3).astype(np.float32)
+    pd = p.directions.astype(np.float32).T
+    flux = (p.flux / norm).astype(np.float32)
+    acc = np.empty((len(d), 3), dtype=np.float32)
+    if method == "ggx":
+        a2 = max(float(roughness), 1e-3) ** 4
+        A, B = np.float32(0.5 * (a2 - 1.0)), np.float32(0.5 * (a2 - 1.0) + 1.0)
+    for i in range(0, len(d), 16384):
+        c = d[i : i + 16384] @ pd
+        np.clip(c, 0.0, 1.0, out=c)
+        if method == "ggx":
+            # D(h) max(0, R.l) with (N.H)^2 = (1 + c) / 2: (a2 / pi) c / (c A + B)^2
+            t = c * A
+            t += B
+            t *= t
+            np.divide(c, t, out=c)
+            c *= np.float32(a2 / np.pi)
+        else:
+            c = zonal.KERNELS[method](roughness)(c).astype(np.float32)
+        acc[i : i + 16384] = c @ flux
+    return acc.reshape(oh, 2 * oh, 3).astype(np.float64)
 
 
 def prefilter(ex: Extraction, roughness: tuple[float, ...] = DEFAULT_ROUGHNESS, max_h: int = 256) -> list[tuple[float, np.ndarray]]:

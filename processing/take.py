@@ -250,11 +250,15 @@ def read_take(path: str | os.PathLike, load_images: bool = True) -> Take:
     frames = parse_manifest(root, m)
     take = Take(root, m, frames)
     for rec in frames:
-        p = root / rec.file
-        if not p.is_file():
+        if not (root / rec.file).is_file():
             raise _fail(root, f"frame file {rec.file!r} is missing")
-        if load_images:
-            take.image(rec)
+    if load_images and frames:
+        # Decoding dominates reading a take; OpenCV releases the GIL, so decode frames in parallel.
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=min(len(frames), os.cpu_count() or 2)) as pool:
+            for rec, img in zip(frames, pool.map(lambda r: read_image(root / r.file), frames)):
+                take.images[rec.file] = img
     return take
 
 
