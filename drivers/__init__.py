@@ -2,8 +2,10 @@
 
     with drivers.open_camera("sim", role="probe") as cam: ...
 
-To add a backend: ``register_backend("v4l2", "drivers.v4l2:V4L2Camera", pip="opencv-contrib-python-headless")``
-or add a line to ``_BACKENDS`` below. Importing this package imports no backend.
+Registered: "sim" and "playback" (drivers.sim), "v4l2" (UVC through OpenCV, drivers.v4l2) and
+"depthai" (Luxonis OAK, drivers.depthai_camera). To add one:
+``register_backend("name", "module:Class", pip="package")`` or a line in ``_BACKENDS`` below.
+Importing this package imports no backend; ``drivers.discovery`` lists attached devices.
 """
 from __future__ import annotations
 
@@ -15,6 +17,8 @@ from processing.errors import DeviceError
 _BACKENDS: dict[str, tuple[str, str | None]] = {
     "sim": ("drivers.sim:SimCamera", None),
     "playback": ("drivers.sim:PlaybackCamera", None),
+    "v4l2": ("drivers.v4l2:V4L2Camera", "opencv-contrib-python-headless"),
+    "depthai": ("drivers.depthai_camera:DepthAICamera", "depthai"),
 }
 
 
@@ -48,11 +52,26 @@ def backend_class(name: str) -> type:
         raise DeviceError(f"camera backend {name!r}: {module} has no class {cls}") from None
 
 
+def backend_options(name: str) -> list[str]:
+    """The keyword options backend ``name`` accepts (its constructor's parameters)."""
+    import inspect
+
+    params = inspect.signature(backend_class(name).__init__).parameters
+    return [p for p in params if p != "self" and params[p].kind in (params[p].POSITIONAL_OR_KEYWORD, params[p].KEYWORD_ONLY)]
+
+
 def open_camera(name: str, **options):
-    """Construct backend ``name`` with ``options`` and open it; use the result as a context manager."""
+    """Construct backend ``name`` with ``options`` and open it; use the result as a context manager.
+
+    An option the backend does not take is refused by name (DeviceError, one line).
+    """
+    known = backend_options(name)
+    for k in options:
+        if k not in known:
+            raise DeviceError(f"camera backend {name!r} has no option {k!r} (known: {', '.join(known)})")
     cam = backend_class(name)(**options)
     cam.open()
     return cam
 
 
-__all__ = ["available_backends", "backend_class", "open_camera", "register_backend"]
+__all__ = ["available_backends", "backend_class", "backend_options", "open_camera", "register_backend"]

@@ -23,6 +23,15 @@ class Capabilities:
     request to its step). gain_min/gain_max: multipliers. width/height: pixels. bit_depth: bits per
     channel of captured frames. has_frame_metadata: the device reports per-frame exposure/gain (if
     False the driver can only infer them, e.g. UVC).
+
+    The remaining fields have defaults so that older backends need not set them:
+    exposure_tolerance_us / exposure_tolerance_rel: how far a frame's reported exposure may sit
+    from the (quantised) request and still count as that request (sensors quantise to a line time
+    the host does not know; the larger of the two bounds applies). gain_tolerance_rel: the same for
+    gain (ISO steps). settle_frames: matching frames to drop after a change before one is kept
+    (DepthAI: one, since the first matching frame may have started exposing before the change).
+    drain_frames: frames a driver without per-frame metadata discards after a change (its queued
+    buffers plus the control latency).
     """
 
     exposure_min_us: int
@@ -34,6 +43,20 @@ class Capabilities:
     height: int
     bit_depth: int
     has_frame_metadata: bool
+    exposure_tolerance_us: int = 0
+    exposure_tolerance_rel: float = 0.0
+    gain_tolerance_rel: float = 1e-3
+    settle_frames: int = 0
+    drain_frames: int = 0
+
+    def exposure_matches(self, requested_us: int, reported_us: int) -> bool:
+        """True when a frame reporting ``reported_us`` counts as the request ``requested_us``."""
+        tol = max(float(self.exposure_tolerance_us), self.exposure_tolerance_rel * abs(requested_us))
+        return abs(int(reported_us) - int(requested_us)) <= tol
+
+    def gain_matches(self, requested: float, reported: float) -> bool:
+        """True when a reported gain counts as the requested one (relative tolerance)."""
+        return abs(float(reported) - float(requested)) <= max(self.gain_tolerance_rel, 1e-9) * max(1.0, abs(requested))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -95,6 +118,13 @@ class Camera(ABC):
     def describe(self) -> dict:
         """backend, model, id, role, and the manifest entries this camera can supply:
         ``camera`` (for manifest cameras.<role>) and, for a probe, ``probe`` and ``probe_to_world``."""
+
+    def prepare_bracket(self, exposures_us) -> None:
+        """Get ready for a bracket of these exposures (integer us); by default nothing to do.
+
+        Backends whose longest exposure is capped by the frame interval lower their frame rate
+        here (DepthAI, V4L2), so the whole bracket is captured at one rate.
+        """
 
     def __enter__(self) -> "Camera":
         self.open()

@@ -33,11 +33,18 @@ class SimCamera(Camera):
     exposure_step_us: exposure quantisation (None: the rig's, 10 us by default).
     stale_first_frame: the first frame after open() was exposed with the settings from before.
     width, height, supersample: override the rig (tests use small images).
+    frame_metadata: False makes the camera behave like a UVC camera: frames carry the last
+    *requested* (quantised) exposure and gain, not the ones the pixels got, and capabilities say
+    ``has_frame_metadata=False`` (so a bracket must verify itself by brightness).
+    ignore_exposure_requests: a fault: requests are accepted and validated but never applied (the
+    camera keeps exposing with its earlier setting); frames still report what they really got
+    unless ``frame_metadata`` is False.
     """
 
     def __init__(self, role: str = "probe", world=None, rig=None, seed: int | None = None,
                  latency_frames: int = 2, exposure_step_us: int | None = None, stale_first_frame: bool = True,
-                 width: int | None = None, height: int | None = None, supersample: int | None = None):
+                 width: int | None = None, height: int | None = None, supersample: int | None = None,
+                 frame_metadata: bool = True, ignore_exposure_requests: bool = False):
         from sim.rig import SimRig, load_sim_rig
         from sim.world import World
 
@@ -66,8 +73,10 @@ class SimCamera(Camera):
         self.latency_frames, self.stale_first_frame = latency_frames, bool(stale_first_frame)
         lim = rig.camera
         w, h = (rig.probe.width, rig.probe.height) if role == "probe" else (rig.scene.width, rig.scene.height)
+        self.frame_metadata, self.ignore_exposure_requests = bool(frame_metadata), bool(ignore_exposure_requests)
         self._caps = Capabilities(lim.exposure_min_us, lim.exposure_max_us, step, lim.gain_min, lim.gain_max,
-                                  w, h, self.sensor.bit_depth, True)
+                                  w, h, self.sensor.bit_depth, self.frame_metadata,
+                                  drain_frames=0 if self.frame_metadata else latency_frames + 1)
         self._rng = np.random.default_rng([self.seed, _ROLES.index(role)])
         self._rate: np.ndarray | None = None
         self._radiance: np.ndarray | None = None
@@ -78,6 +87,7 @@ class SimCamera(Camera):
         self._stale_setting: tuple[int, float] = (self._quantise(lim.default_exposure_us), float(lim.gain_min))
         # (first sequence number it applies to, exposure_us, gain), in request order
         self._settings: list[tuple[int, int, float]] = [(0, *self._stale_setting)]
+        self._requested: tuple[int, float] = self._stale_setting  # what a UVC-like readback would say
 
     # ------------------------------------------------------------------ protocol
     def open(self) -> None:
@@ -105,6 +115,9 @@ class SimCamera(Camera):
         """Request exposure (integer us, rounded to the step) and gain; applies ``latency_frames``
         frames later while streaming, or from the first frame when set before open()."""
         e, g = check_exposure(self._caps, exposure_us, gain)
+        self._requested = (self._quantise(e), g)
+        if self.ignore_exposure_requests:
+            return
         start = self._seq + (self.latency_frames if self._open else 0)
         self._settings = [s for s in self._settings if s[0] < start] + [(start, self._quantise(e), g)]
 
@@ -123,6 +136,8 @@ class SimCamera(Camera):
         while len(self._settings) > 1 and self._settings[1][0] <= seq:  # forget superseded settings
             self._settings.pop(0)
         self._seq += 1
+        if not self.frame_metadata:
+            e, g = self._requested
         return Frame(img, FrameMetadata(exposure_us=e, gain=g, sequence=seq, timestamp_ns=ts))
 
     def describe(self) -> dict:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from processing import sh
 from processing.plan import ChangeTolerance
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -29,7 +30,7 @@ MAIN_SHARE = 0.1
 
 @dataclass
 class Signature:
-    """What change detection compares: SH9 irradiance (9, 3) and lights as (direction, RGB irradiance)."""
+    """What change detection compares: unwindowed SH9 E/pi (9, 3) and lights as (direction, RGB irradiance)."""
 
     sh_irradiance_over_pi: np.ndarray
     lights: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
@@ -47,7 +48,8 @@ class Signature:
         root = Path(path)
         try:
             sh_doc = json.loads((root / "sh.json").read_text(encoding="utf-8"))
-            irr = np.asarray(sh_doc["irradiance_over_pi"], dtype=np.float64)
+            # From the radiance coefficients: the stored irradiance may be windowed, the signature is not.
+            irr = sh.irradiance_over_pi(np.asarray(sh_doc["radiance"], dtype=np.float64))
             light_doc = json.loads((root / "lights.json").read_text(encoding="utf-8"))
             lights = [(np.asarray(L["direction"], float), np.asarray(L["irradiance"], float))
                       for L in light_doc.get("lights", [])]

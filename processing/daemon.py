@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import functools
 import http.server
 import json
 import logging
@@ -42,7 +43,7 @@ import numpy as np
 from processing import change, plan
 from processing.bake import write_products
 from processing.errors import InputError, LightrigError, TakeError
-from processing.io import temp_dir_beside, write_json
+from processing.io import read_exr, temp_dir_beside, write_json
 from processing.pipeline import env_from_take, scene_exposure
 from processing.take import Take, read_take
 
@@ -173,14 +174,30 @@ def classify(message: str) -> str:
     return "other"
 
 
+@functools.lru_cache(maxsize=8)
+def _disc(h: int, w: int, cu: float, cv: float, r: float) -> np.ndarray:
+    yy = (np.arange(h, dtype=np.float32) - cv)[:, None] ** 2
+    xx = (np.arange(w, dtype=np.float32) - cu)[None, :] ** 2
+    mask = xx + yy <= r * r
+    mask.setflags(write=False)
+    return mask
+
+
+def _channel_max(img: np.ndarray) -> np.ndarray:
+    # Elementwise maxima of the channel planes: much faster than a reduction over the last axis.
+    out = img[..., 0].copy()
+    for c in range(1, img.shape[-1]):
+        np.maximum(out, img[..., c], out=out)
+    return out
+
+
 def probe_footprint(take: Take, shape: tuple[int, int]) -> np.ndarray:
-    """Pixels of the probe image that see the environment: the ball's disc or the fisheye circle."""
+    """Pixels of the probe image that see the environment: the ball's disc or the fisheye circle (cached)."""
     h, w = shape
     p = take.probe
     cu, cv = (float(v) for v in p["center_px"])
     r = float(p["radius_px"]) if p["type"] == "mirror_ball" else float(p["focal_px"]) * math.radians(float(p["fov_deg"])) / 2
-    yy, xx = np.mgrid[0:h, 0:w]
-    mask = (xx - cu) ** 2 + (yy - cv) ** 2 <= r * r
+    mask = _disc(int(h), int(w), cu, cv, r)
     return mask if mask.any() else np.ones((h, w), dtype=bool)
 
 
@@ -203,16 +220,32 @@ def check_frames(take: Take, dark_fraction: float = 0.99, saturated_fraction: fl
         return  # the merge refuses these with its own message
     top = float(np.iinfo(imgs[0].dtype).max)
     fp = probe_footprint(take, imgs[0].shape[:2])
+    n_fp = max(int(np.count_nonzero(fp)), 1)
     ev = [r.exposure_us * r.gain for r in probe]
-    longest, shortest = imgs[int(np.argmax(ev))][fp], imgs[int(np.argmin(ev))][fp]
-    dark = (longest <= 0.02 * top).all(axis=-1).mean()
+    longest, shortest = imgs[int(np.argmax(ev))], imgs[int(np.argmin(ev))]
+    # Channel max <= dark level means every channel is dark; channel max >= the top means one is saturated.
+    dark = np.count_nonzero((_channel_max(longest) <= 0.02 * top) & fp) / n_fp
     if dark >= dark_fraction:
         raise BadTake("all_black", f"take {take.name}: the bracket is black ({100 * dark:.1f}% of the probe dark even "
                                    f"at the longest exposure {max(ev):g} us x gain): lens cap, or lights off?")
-    sat = (shortest >= 0.98 * top).any(axis=-1).mean()
+    sat = np.count_nonzero((_channel_max(shortest) >= 0.98 * top) & fp) / n_fp
     if sat >= saturated_fraction:
         raise BadTake("all_white", f"take {take.name}: the bracket is white ({100 * sat:.1f}% of the probe saturated even "
                                    f"at the shortest exposure {min(ev):g} us x gain): no radiance can be measured")
+
+
+def load_take(path: str | os.PathLike) -> Take:
+    """``read_take`` with every frame decoded; float EXR frames are read too, so NaN/Inf can be named."""
+    take = read_take(path, load_images=False)
+    for rec in take.frames:
+        if rec.file.lower().endswith(".exr"):
+            try:
+                take.images[rec.file] = read_exr(take.root / rec.file)
+            except InputError as exc:
+                raise TakeError(f"take {take.root}: frame {rec.file} is unreadable ({exc})") from None
+        else:
+            take.image(rec)
+    return take
 
 
 class Journal:
@@ -380,6 +413,8 @@ class Daemon:
             self.reference = change.Signature.from_products_dir(self.out / self.status["latest"])
 
     def close(self) -> None:
+        if self.journal is not None and self.status["state"] != "stopped":
+            self._set_state("stopped")
         if self.http_server is not None:
             self.http_server.shutdown()
             self.http_server.server_close()
@@ -495,10 +530,7 @@ class Daemon:
             return self._quarantine(name, item.path, "output_occupied",
                                     f"take {name}: {dest} exists and is not a products directory; move it away or rename the take")
 
-        def load() -> Take:
-            return read_take(item.path)
-
-        return self.handle_take(name, load, item.arrived, source_path=item.path)
+        return self.handle_take(name, lambda: load_take(item.path), item.arrived, source_path=item.path)
 
     def handle_take(self, name: str, load: Callable[[], Take] | Take, arrived: float | None = None,
                     source_path: Path | None = None) -> Outcome:
@@ -538,6 +570,11 @@ class Daemon:
                 outcome = self._publish(name, result, stages, run_id, attempt)
             except OSError as exc:
                 return self._defer(name, exc)
+            except Exception as exc:  # a bug while writing: the temporary is gone, the daemon goes on
+                log.exception("internal error publishing take %s", name)
+                self.status["errors"]["internal"] += 1
+                return self._quarantine(name, source_path, "internal", f"take {name}: internal error while publishing "
+                                                                       f"{type(exc).__name__}: {exc}")
         finally:
             self.status["in_hand"] = None
         total = time.time() - t_start
@@ -551,6 +588,7 @@ class Daemon:
             "arrival_to_publish_ms": round(1e3 * (time.time() - arrived), 3), "finished": _now_iso(),
         }
         outcome.stages_s = stages
+        log.info("%s: %s in %.0f ms (%s)", name, outcome.outcome, 1e3 * total, outcome.detail)
         self._set_state("processing", force_write=True)
         return outcome
 
@@ -563,32 +601,32 @@ class Daemon:
         stages["validate"] = time.perf_counter() - t0
         env, info = env_from_take(take, self.plan.env_height)
         stages["merge"], stages["unwrap"] = info["merge"], info["unwrap"]
-        s1 = plan.run_lights_and_sh(env, self.plan, self.profile.diffuse_target)
-        stages.update(s1.timings_s)
         t0 = time.perf_counter()
-        sig = change.Signature.from_lights(s1.sh_irradiance_over_pi, s1.extraction.lights, name)
-        cmp = None
+        decision = plan.decide_lights(env, self.plan, self.profile.diffuse_target)
+        stages["plan"] = time.perf_counter() - t0
         if self.reference is not None and not (self.out / self.reference.take / "maps.json").is_file():
             self.reference = None  # the reference products were removed: compute in full
-        if self.profile.change.enabled:
+        cmp = None
+        if self.profile.change.enabled and self.reference is not None:
+            # Lights and SH first: if the lighting has not changed, nothing else is computed.
+            t0 = time.perf_counter()
+            ex = plan.extraction(env, self.plan, decision)
+            sig = change.Signature.from_lights(plan.sh_irradiance(env), ex.lights, name)
             cmp = change.compare(self.reference, sig, self.profile.change)
-        stages["change"] = time.perf_counter() - t0
-        result = {"take": take, "signature": sig, "comparison": cmp}
-        if cmp is not None and not cmp.changed:
-            return result
-        products = plan.finish(s1, self.plan)
-        stages.update({k: v for k, v in products.timings_s.items() if k not in stages})
-        products.timings_s = {k: v for k, v in stages.items()}
+            stages["change"] = time.perf_counter() - t0
+            if not cmp.changed:
+                return {"take": take, "comparison": cmp}
+        products = plan.bake_planned(env, self.plan, decision)
+        stages.update(products.timings_s)
+        products.timings_s = dict(stages)
         products.meta["source"] = {"take": str(take.root), "probe": take.probe.get("type")}
         se = scene_exposure(take)
         if se is not None:
             products.meta["scene_exposure"] = se
-        if cmp is not None:
-            products.meta["change"] = cmp.to_json()
+        products.meta["change"] = cmp.to_json() if cmp is not None else {"changed": True, "reason": "no earlier products to compare with" if self.profile.change.enabled else "change detection disabled"}
         products.preview_inputs = {"brackets": [(f"{r.exposure_us} us", take.image(r)) for r in take.role("probe")],
                                    "merged": info["merged"].radiance}
-        result["products"] = products
-        return result
+        return {"take": take, "comparison": cmp, "products": products}
 
     def _publish(self, name: str, result: dict, stages: dict, run_id: str, attempt: int) -> Outcome:
         dest = self.out / name
@@ -604,17 +642,17 @@ class Daemon:
             t0 = time.perf_counter()
             self.journal.append({"event": "published", "take": name, "outcome": "products", "run_id": run_id})
             self._point_latest(name)
-            self.reference = result["signature"]
+            self.reference = change.Signature.from_products_dir(dest)
             stages["publish"] = time.perf_counter() - t0
             return Outcome(name, "products", f"{len(p.specular)} specular levels, {len(p.extraction.lights)} lights")
         cmp: change.Comparison = result["comparison"]
-        self._publish_unchanged(dest, result["take"], cmp, daemon_meta)
+        self._publish_unchanged(dest, result["take"], cmp, daemon_meta, stages)
         stages["write"] = time.perf_counter() - t0
         self.journal.append({"event": "published", "take": name, "outcome": "unchanged", "run_id": run_id,
                              "reference": self.reference.take})
         return Outcome(name, "unchanged", cmp.reason)
 
-    def _publish_unchanged(self, dest: Path, take: Take, cmp: change.Comparison, daemon_meta: dict) -> None:
+    def _publish_unchanged(self, dest: Path, take: Take, cmp: change.Comparison, daemon_meta: dict, stages: dict) -> None:
         """A complete products directory holding the reference's files (hard links) and a new maps.json."""
         ref_dir = self.out / self.reference.take
         maps = json.loads((ref_dir / "maps.json").read_text(encoding="utf-8"))
@@ -635,8 +673,10 @@ class Daemon:
                 maps["scene_exposure"] = se
             maps["unchanged"] = {"products_of": self.reference.take, **cmp.to_json()}
             maps["skipped"] = {**maps.get("skipped", {}),
-                               "reprocessing": f"lighting unchanged within tolerance: {cmp.reason}; the product files are "
-                                               f"those of {self.reference.take}"}
+                               "reprocessing": f"lighting {cmp.reason} (SH irradiance {100 * cmp.sh_rel:.3g}%, main lights "
+                                               f"{cmp.light_angle_deg:.3g} deg / {100 * cmp.light_rel:.3g}%); the product "
+                                               f"files are those of {self.reference.take}"}
+            maps["timings_s"] = {k: round(v, 6) for k, v in stages.items()}  # this take's stages, not the reference's
             maps["daemon"] = daemon_meta
             write_json(tmp / "maps.json", maps)
             os.rename(tmp, dest)

@@ -195,11 +195,11 @@ def merge(
     ims = [images[i] for i in keep]
     t, g = br.exposures_s[keep], br.gains[keep]
     if br.bits == 8:
-        rad, zero = _accumulate_u8(ims, t, g, inverse, lo, hi)
+        rad, zero, idx = _accumulate_u8(ims, t, g, inverse, lo, hi)
     else:
-        rad, zero = _accumulate_np(ims, t, g, inverse, lo, hi)
-    clipped, black = _fill_unmeasured(rad, zero, ims, t, g, inverse, hi)
-    if zero.all():
+        rad, zero, idx = _accumulate_np(ims, t, g, inverse, lo, hi)
+    clipped, black = _fill_unmeasured(rad, idx, ims, t, g, inverse, hi)
+    if len(idx) == zero.size:
         if black.all():
             raise InputError("every frame is black: the bracket is under-exposed (lengthen the exposures)")
         shortest = float(np.min(t * g)) * 1e6
@@ -207,7 +207,9 @@ def merge(
                          f"(shortest exposure {shortest:.0f} us; shorten the exposures)")
     if radiance_per_unit != 1.0:
         rad *= np.float32(radiance_per_unit)
-    if not np.isfinite(rad).all():
+        if not np.isfinite(rad).all():
+            raise InputError("merge produced non-finite radiance (radiance_per_unit out of range)")
+    elif br.bits != 8 and not np.isfinite(rad).all():  # the 8-bit tables are bounded up front
         raise InputError("merge produced non-finite radiance (check exposures and response)")
     for w in warnings:
         log.warning("%s", w)
@@ -232,9 +234,11 @@ def _u8_tables(t, g, inv, lo, hi):
         dens = [np.divide(1.0, d, out=np.zeros_like(d), where=d > 0).astype(np.float32)]
     else:
         dens = [d.astype(np.float32) for d in dens]
-    for tab in vts + dens:
-        if not np.isfinite(tab).all():
-            raise InputError("exposures, gains and response give non-finite radiance (values out of range)")
+    # Bounds the products too, so the merged values are finite without checking every pixel.
+    vmax = max(float(np.abs(v).max()) for v in vts)
+    dmax = max(float(np.abs(d).max()) for d in dens)
+    if not (np.isfinite(vmax) and np.isfinite(dmax) and vmax * max(dmax, 1.0) * len(t) < 1e37):
+        raise InputError("exposures, gains and response give radiance out of the float32 range")
     return vts, bts, dens
 
 
@@ -262,13 +266,14 @@ def _u8_rows(images, tables, num, zero, r0, r1):
     np.equal(groups[0], 0, out=z)
     if len(groups) == 1:
         cv2.multiply(acc, cv2.LUT(groups[0], dens[0]), dst=acc)
-        return
+        return np.flatnonzero(z) + r0 * z[0].size
     den = cv2.LUT(groups[0], dens[0])
     for k in range(1, len(groups)):
         cv2.add(den, cv2.LUT(groups[k], dens[k]), dst=den)
         z &= groups[k] == 0
     np.divide(acc, den, out=acc, where=~z)
     acc[z] = 0.0
+    return np.flatnonzero(z) + r0 * z[0].size
 
 
 _POOL = None
@@ -297,11 +302,10 @@ def _accumulate_u8(images, t, g, inv, lo, hi, tile_bytes: int = 1 << 19):
     step = max(1, tile_bytes // (w * 12))
     spans = [(r, min(h, r + step)) for r in range(0, h, step)]
     if len(spans) == 1:
-        _u8_rows(images, tables, num, zero, 0, h)
+        idx = [_u8_rows(images, tables, num, zero, 0, h)]
     else:
-        for f in [_pool().submit(_u8_rows, images, tables, num, zero, a, b) for a, b in spans]:
-            f.result()
-    return num, zero
+        idx = [f.result() for f in [_pool().submit(_u8_rows, images, tables, num, zero, a, b) for a, b in spans]]
+    return num, zero, np.concatenate(idx)
 
 
 def _accumulate_np(images, t, g, inv, lo, hi):
@@ -321,34 +325,39 @@ def _accumulate_np(images, t, g, inv, lo, hi):
     zero = den <= 0
     np.divide(num, den, out=num, where=~zero)
     num[zero] = 0.0
-    return num, zero
+    return num, zero, np.flatnonzero(zero)
 
 
-def _fill_unmeasured(rad, zero, images, t, g, inv, hi):
-    """Give pixels without a usable sample their bound (in place); return the clipped and black masks."""
+def _fill_unmeasured(rad, idx, images, t, g, inv, hi):
+    """Give the samples at flat (pixel, channel) indices ``idx``, which have no usable sample, their
+    bound (in place); return the clipped and black masks."""
     h, w, _ = rad.shape
-    if not zero.any():
+    if len(idx) == 0:
         return np.zeros((h, w), bool), np.zeros((h, w), bool)
-    ys, xs, cs = np.nonzero(zero)
-    bound = np.zeros(len(ys), np.float64)
-    clipped_any = np.zeros(len(ys), bool)
+    cs = idx % 3
+    bound = np.zeros(len(idx), np.float64)
+    clipped_any = np.zeros(len(idx), bool)
     for im, ti, gi in zip(images, t, g):
-        code = im[ys, xs, cs]
+        code = im.reshape(-1)[idx]
         over = code > hi
         # a clipped sample says the radiance is at least its code's value over its exposure
         np.maximum(bound, np.where(over, inv[cs, code] / (ti * gi), 0.0), out=bound)
         clipped_any |= over
     i_long = int(np.argmax(t * g))
     floor = 0.5 * inv[cs, 1] / (t[i_long] * g[i_long])
-    rad[ys, xs, cs] = np.where(clipped_any, bound, floor).astype(np.float32)
-    clipped = np.zeros((h, w), bool)
-    black = np.zeros((h, w), bool)
-    clipped[ys[clipped_any], xs[clipped_any]] = True
-    black[ys[~clipped_any], xs[~clipped_any]] = True
-    return clipped, black
+    fill = np.where(clipped_any, bound, floor)
+    if not (np.isfinite(fill).all() and (np.abs(fill) < 3e38).all()):
+        raise InputError("exposures and response give clipped-pixel bounds out of the float32 range")
+    rad.reshape(-1)[idx] = fill.astype(np.float32)
+    clipped = np.zeros(h * w, bool)
+    black = np.zeros(h * w, bool)
+    pix = idx // 3
+    clipped[pix[clipped_any]] = True
+    black[pix[~clipped_any]] = True
+    return clipped.reshape(h, w), black.reshape(h, w)
 
 
-def exposure_factors(images, exposures_s, gains, inverse, lo: int, hi: int, max_pixels: int = 40000) -> np.ndarray:
+def exposure_factors(images, exposures_s, gains, inverse, lo: int, hi: int, max_pixels: int = 8000) -> np.ndarray:
     """Each frame's apparent exposure over its stated one, judged against the other frames.
 
     For the pixels usable both in frame j and in some other frame, the ratio of frame j's radiance
@@ -363,12 +372,15 @@ def exposure_factors(images, exposures_s, gains, inverse, lo: int, hi: int, max_
     ch = np.broadcast_to(np.arange(3), sub.shape)
     x = inverse[ch, sub] / g[:, None, None]
     ok = (sub >= lo) & (sub <= hi) & (x > 0)
+    # judge frame j only where it is well exposed: the darkest codes carry black-level offsets,
+    # flare and quantisation that say nothing about the exposure
+    judged = ok & (sub >= max(lo, (hi + 1) // 10))
     num = np.where(ok, x, 0.0).sum(axis=0)
     den = np.where(ok, t[:, None, None], 0.0).sum(axis=0)
     out = np.full(len(images), np.nan)
     for j in range(len(images)):
         rest_den = den - t[j]
-        sel = ok[j] & (rest_den > 0)
+        sel = judged[j] & (rest_den > 0)
         if np.count_nonzero(sel) < 50:
             continue
         others = (num[sel] - x[j][sel]) / rest_den[sel]
@@ -390,7 +402,10 @@ def _screen_exposures(images, br: Bracket, inverse, lo, hi, action, tol, warning
         f = exposure_factors([images[i] for i in keep], br.exposures_s[keep], br.gains[keep], inverse, lo, hi)
         for i, fi in zip(keep, f):
             factors[i] = float(fi)
-        dev = np.where(np.isfinite(f), np.abs(np.log(np.where(np.isfinite(f), f, 1.0))), 0.0)
+        # only departures from the others count: a factor shared by every frame is the scale
+        fin = np.isfinite(f) & (f > 0)
+        f = f / float(np.exp(np.median(np.log(f[fin])))) if fin.sum() >= 3 else f
+        dev = np.where(fin, np.abs(np.log(np.where(fin, f, 1.0))), 0.0)
         k = int(np.argmax(dev))
         if dev[k] <= math.log(tol):
             break

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import logging
 import math
-import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
-from processing import equirect, irradiance, lights, sh, specular
-from processing.bake import BakeOptions, Products
+from processing import equirect, lights, sh, specular
+from processing.bake import BakeOptions, Products, bake
 from processing.envmap import EnvMap
 from processing.errors import InputError
 
@@ -43,7 +42,7 @@ _TYPES: dict[str, dict[str, type | tuple[type, ...]]] = {
 
 SCENE_SECTIONS = tuple(_TYPES)
 
-# Error of the coarse irradiance path per unit of hot flux left in the map (see diffuse_error_bound).
+# Rows of the grid on which processing.irradiance integrates the residual (its work_h default).
 _WORK_H = 32
 
 
@@ -182,93 +181,81 @@ def diffuse_error_bound(share: float, work_h: int = _WORK_H) -> float:
     return 4.0 * share * (h / math.sqrt(2.0) + h / 4.0)
 
 
-def _no_lights(env: EnvMap, threshold: float, note: str) -> lights.Extraction:
-    z = np.zeros(0, dtype=np.int64)
-    empty = lights.LightPixels(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), z, z, z)
-    return lights.Extraction([], env.radiance, empty, threshold, [note])
-
-
 def _specular_needs_lights(options: BakeOptions, src_h: int) -> float | None:
     """The smallest requested roughness whose level grid is too coarse for unextracted hot spots."""
     for r in options.roughness:
         if r <= 0.0:
             continue  # the mirror level is the radiance itself: exact with or without extraction
-        alpha = r * r
-        if specular.level_height(r, src_h, options.specular_max_height) < 10.0 / alpha:
+        if specular.level_height(r, src_h, options.specular_max_height) < 10.0 / (r * r):
             return r
     return None
 
 
-@dataclass
-class Stage1:
-    """Result of the stages every take runs: lights (or not) and SH9, enough for change detection."""
+@dataclass(frozen=True)
+class LightsDecision:
+    """Whether light extraction runs for this map, and why (``reason`` is set when it is skipped)."""
 
-    env: EnvMap
-    extraction: lights.Extraction
-    sh_radiance: np.ndarray
-    sh_irradiance_over_pi: np.ndarray
-    timings_s: dict
-    skipped: dict
+    extract: bool
+    reason: str | None
     notes: dict
 
 
-def run_lights_and_sh(env: EnvMap, plan: Plan, diffuse_target: float) -> Stage1:
-    """Decide on and run light extraction, then project SH9."""
-    o = plan.options
-    t: dict[str, float] = {}
-    skipped = dict(plan.skipped)
-    notes: dict[str, Any] = {}
-    t0 = time.perf_counter()
-    share = hot_flux_share(env.radiance, o.light_threshold)
+def decide_lights(env: EnvMap, p: Plan, diffuse_target: float) -> LightsDecision:
+    """Skip extraction only when no shadows are wanted and the diffuse (and specular) targets hold without it.
+
+    Half the diffuse budget is kept for the smooth part of the map, which the full pipeline
+    integrates the same way; the other half must cover ``diffuse_error_bound`` of the hot pixels.
+    Sharp specular levels whose grid is capped below the lobe's needs also keep extraction.
+    """
+    share = hot_flux_share(env.radiance, p.options.light_threshold)
     bound = diffuse_error_bound(share)
-    notes["hot_flux_share"] = round(share, 6)
-    notes["diffuse_error_bound_without_lights"] = round(bound, 6)
-    mean = float((equirect.luminance(env.radiance.astype(np.float64)) * env.solid_angle()).sum()) / (4 * np.pi)
-    thr = o.light_threshold * mean
-    reason = None
-    if not plan.lights_required:
-        rough = _specular_needs_lights(o, env.height)
-        # Half the diffuse budget is kept for the smooth part the full pipeline also has.
-        if share == 0.0:
-            reason = "no shadows wanted and no pixel above the light threshold"
-        elif bound <= 0.5 * diffuse_target and (rough is None or share < 1e-4):
-            reason = (f"no shadows wanted; hot pixels carry {100 * share:.3g}% of the flux, so the diffuse error "
-                      f"bound without extraction is {100 * bound:.3g}% (target {100 * diffuse_target:.3g}%)")
-    if reason is not None:
-        ex = _no_lights(env, thr, f"light extraction skipped: {reason}")
-        skipped["lights"] = reason
-    else:
-        ex = lights.extract(env, threshold_factor=o.light_threshold, max_lights=o.max_lights)
-        if not plan.lights_required:
-            notes["lights_extracted_for"] = "diffuse accuracy (bound without extraction above half the target)"
-    t["lights"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    coeffs = sh.project(env.radiance)
-    irr_sh = sh.irradiance_over_pi(coeffs, sh.window(o.sh_window))
-    t["sh"] = time.perf_counter() - t0
-    return Stage1(env, ex, coeffs, irr_sh, t, skipped, notes)
+    notes = {"hot_flux_share": round(share, 6), "diffuse_error_bound_without_lights": round(bound, 6)}
+    if p.lights_required:
+        return LightsDecision(True, None, notes)
+    rough = _specular_needs_lights(p.options, env.height)
+    if share == 0.0:
+        return LightsDecision(False, "no shadows wanted and no pixel above the light threshold", notes)
+    if bound <= 0.5 * diffuse_target and (rough is None or share < 1e-4):
+        return LightsDecision(False, f"no shadows wanted; hot pixels carry {100 * share:.3g}% of the flux, so the "
+                                     f"diffuse error bound without extraction is {100 * bound:.3g}% "
+                                     f"(target {100 * diffuse_target:.3g}%)", notes)
+    why = (f"diffuse accuracy: the bound without extraction, {100 * bound:.3g}%, exceeds half the target" if rough is None
+           else f"specular accuracy: the roughness {rough:g} level's grid is too coarse for unextracted hot spots")
+    return LightsDecision(True, None, {**notes, "lights_extracted_for": why})
 
 
-def finish(stage: Stage1, plan: Plan) -> Products:
-    """Run the remaining stages (irradiance map, the requested specular levels, DFG)."""
-    o = plan.options
-    t = dict(stage.timings_s)
-    t0 = time.perf_counter()
-    irr = irradiance.irradiance_map(stage.extraction, out_h=o.irradiance_height)
-    t["irradiance"] = time.perf_counter() - t0
-    spec = []
-    if o.roughness:
-        t0 = time.perf_counter()
-        spec = [(r, specular.prefilter_level(stage.extraction, r, o.specular_max_height)) for r in o.roughness]
-        t["specular"] = time.perf_counter() - t0
-    dfg = specular.dfg_lut()
-    p = Products(stage.env, irr, spec, stage.sh_radiance, stage.sh_irradiance_over_pi, stage.extraction, dfg, t,
-                 dict(stage.skipped))
-    p.meta["plan"] = {"shadow_casters": plan.casters, "roughness": list(o.roughness), **stage.notes}
-    return p
+# A threshold no pixel reaches: ``lights.extract`` then returns the map as its residual, untouched.
+_NO_LIGHTS_FACTOR = 1e30
+
+
+def extraction(env: EnvMap, p: Plan, decision: LightsDecision) -> lights.Extraction:
+    """The light extraction the decision calls for (an empty one, residual = map, when skipped)."""
+    o = p.options
+    factor = o.light_threshold if decision.extract else _NO_LIGHTS_FACTOR
+    return lights.extract(env, threshold_factor=factor, max_lights=o.max_lights)
+
+
+def sh_irradiance(env: EnvMap) -> np.ndarray:
+    """Unwindowed SH9 E/pi coefficients (9, 3) of a map (the signature change detection compares)."""
+    return sh.irradiance_over_pi(sh.project(env.radiance))
+
+
+def bake_planned(env: EnvMap, p: Plan, decision: LightsDecision) -> Products:
+    """``processing.bake.bake`` with the planned options; skipped stages recorded in ``skipped``."""
+    o = p.options if decision.extract else replace(p.options, light_threshold=_NO_LIGHTS_FACTOR)
+    products = bake(env, o)
+    products.skipped.update(p.skipped)
+    if not decision.extract:
+        products.skipped["lights"] = decision.reason
+        ex = products.extraction
+        mean = float((equirect.luminance(env.radiance.astype(np.float64)) * env.solid_angle()).sum()) / (4 * np.pi)
+        ex.threshold = p.options.light_threshold * mean  # the threshold the lights would have used
+        ex.notes.append(f"light extraction skipped: {decision.reason}")
+    products.meta["plan"] = {"shadow_casters": p.casters, "roughness": list(p.options.roughness), **decision.notes}
+    return products
 
 
 def execute(env: EnvMap, profile: SceneProfile) -> Products:
     """Every planned stage on one map (no change detection): the planner's products."""
-    plan = plan_stages(profile)
-    return finish(run_lights_and_sh(env, plan, profile.diffuse_target), plan)
+    p = plan_stages(profile)
+    return bake_planned(env, p, decide_lights(env, p, profile.diffuse_target))

@@ -105,7 +105,7 @@ def _project(p: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     return k.fx * p[..., 0] / z + k.cx, k.fy * p[..., 1] / z + k.cy
 
 
-def _ball_points(d: np.ndarray, c: np.ndarray, iters: int = 40) -> tuple[np.ndarray, np.ndarray]:
+def _ball_points(d: np.ndarray, c: np.ndarray, iters: int = 24) -> tuple[np.ndarray, np.ndarray]:
     """Sphere points (unit radius, centre c, camera at the origin) reflecting the camera ray to d."""
     dist = float(np.linalg.norm(c))
     a = -c / dist  # from the ball centre towards the camera
@@ -116,7 +116,7 @@ def _ball_points(d: np.ndarray, c: np.ndarray, iters: int = 40) -> tuple[np.ndar
     perp = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
     perp /= np.linalg.norm(perp)
     e = np.where(sin_a[..., None] > 1e-12, e / np.maximum(sin_a, 1e-12)[..., None], perp)
-    theta_rim = np.arccos(1.0 / dist)
+    theta_rim = np.arccos(1.0 / dist)  # 24 halvings of this bracket: under 1e-7 rad
     lo = np.zeros(d.shape[:-1])
     hi = np.full(d.shape[:-1], theta_rim)
     for _ in range(iters):

@@ -18,7 +18,7 @@ log = logging.getLogger("lightrig")
 
 # Command groups that live in their own modules: each exposes add_parser(subparsers), which adds
 # its sub-command(s) with ``set_defaults(func=...)``.
-COMMAND_MODULES: tuple[str, ...] = ("rig.daemon_cli",)
+COMMAND_MODULES: tuple[str, ...] = ("rig.daemon_cli", "rig.capture", "rig.devices", "rig.bench", "rig.hdr_cli", "rig.calibrate_cli")
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -37,6 +37,8 @@ def _bake_options(args):
     for key in ("sh_window", "specular_method"):
         if getattr(args, key, None):
             kw[key] = args[key] if isinstance(args, dict) else getattr(args, key)
+    if getattr(args, "half", False):
+        kw["half_float"] = True
     if getattr(args, "median_cut", None):
         kw["lights_method"] = "median_cut"
         kw["median_cut_iterations"] = _log2_lights(args.median_cut)
@@ -131,6 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--specular-method", choices=["ggx", "phong"], help="prefilter lobe (default ggx split sum)")
         p.add_argument("--median-cut", type=int, metavar="N",
                        help="list N median-cut lights (Debevec 2005) in lights.json instead of the extracted lights")
+        p.add_argument("--half", action="store_true", help="write EXR maps as half floats (values past 65504 clamped, recorded)")
         p.add_argument("--overwrite", action="store_true", help="replace an existing products directory")
 
     p = sub.add_parser("demo", help="simulated capture, processing and render, compared with ground truth")

@@ -1,6 +1,12 @@
-"""Rig configuration (config/rig.toml): camera roles and the bracket plan, validated strictly."""
+"""Rig configuration (config/rig.toml): camera roles, the bracket plan and the gain policy.
+
+The packaged defaults are overlaid with the user's file one table at a time; every key is checked
+against ``SCHEMA`` so a misspelt key is refused by name rather than silently ignored. Units:
+exposure in integer microseconds, gain a multiplier (1 = base sensitivity). See docs/rig-config.md.
+"""
 from __future__ import annotations
 
+import math
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -8,12 +14,24 @@ from typing import Any
 
 from processing.errors import InputError
 
+_NUM = (int, float)
+_CAMERA = {"backend": str, "device": str, "options": dict}
+
 SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
-    "probe": {"backend": str, "device": str},
-    "scene": {"backend": str, "device": str},
-    "bracket": {"count": int, "base_exposure_us": int, "ev_step": (int, float), "gain": (int, float)},
-    "scene_exposure": {"auto": bool, "exposure_us": int, "target": (int, float)},
+    "probe": dict(_CAMERA),
+    "scene": dict(_CAMERA),
+    "bracket": {"mode": str, "count": int, "base_exposure_us": int, "ev_step": _NUM, "max_count": int,
+                "highlight_headroom": _NUM, "shadow_target": _NUM, "shadow_percentile": _NUM,
+                "ignore_brightest_pixels": int, "meter_start_us": int, "on_verify_fail": str, "retries": int},
+    "gain": {"policy": str, "value": _NUM, "max": _NUM},
+    "scene_exposure": {"auto": bool, "exposure_us": int, "target": _NUM},
+    "one_camera": {"enabled": bool, "calibration": str, "center_px": list, "radius_px": _NUM, "distance": _NUM,
+                   "crop_margin": _NUM, "probe_to_world": list},
 }
+
+BRACKET_MODES = ("fixed", "auto")
+GAIN_POLICIES = ("fixed", "auto")
+VERIFY_FAIL = ("error", "warn")
 
 
 def _read(path: str | Path | None) -> tuple[dict, str]:
@@ -29,27 +47,95 @@ def _read(path: str | Path | None) -> tuple[dict, str]:
         raise InputError(f"{p}: not valid TOML ({exc})") from None
 
 
-def load_rig_config(path: str | Path | None = None) -> dict[str, Any]:
-    """The packaged defaults, overlaid with ``path`` (if given); unknown keys are rejected by name."""
-    base, _ = _read(None)
-    if path is not None:
-        user, name = _read(path)
-        for section, values in user.items():
-            if section not in SCHEMA:
-                raise InputError(f"{name}: unknown section [{section}] (known: {', '.join(SCHEMA)})")
-            if not isinstance(values, dict):
-                raise InputError(f"{name}: [{section}] must be a table")
-            base.setdefault(section, {}).update(values)
-    for section, values in base.items():
+def _fail(name: str, msg: str) -> InputError:
+    return InputError(f"{name}: {msg}")
+
+
+def _check_types(name: str, cfg: dict) -> None:
+    for section, values in cfg.items():
         if section not in SCHEMA:
-            raise InputError(f"rig config: unknown section [{section}]")
+            raise _fail(name, f"unknown section [{section}] (known: {', '.join(SCHEMA)})")
+        if not isinstance(values, dict):
+            raise _fail(name, f"[{section}] must be a table")
         for key, v in values.items():
             if key not in SCHEMA[section]:
-                raise InputError(f"rig config: unknown key '{key}' in [{section}] (known: {', '.join(SCHEMA[section])})")
+                raise _fail(name, f"unknown key '{key}' in [{section}] (known: {', '.join(SCHEMA[section])})")
             want = SCHEMA[section][key]
-            if isinstance(v, bool) and want is not bool or not isinstance(v, want):
-                raise InputError(f"rig config: [{section}] {key} = {v!r} has the wrong type")
-    b = base["bracket"]
-    if b["count"] < 1 or b["base_exposure_us"] < 1 or b["ev_step"] <= 0 or b["gain"] <= 0:
-        raise InputError("rig config: [bracket] needs count >= 1, base_exposure_us >= 1, ev_step > 0, gain > 0")
+            if (isinstance(v, bool) and want is not bool) or not isinstance(v, want):
+                raise _fail(name, f"[{section}] {key} = {v!r} has the wrong type")
+            if isinstance(v, float) and not math.isfinite(v):
+                raise _fail(name, f"[{section}] {key} must be finite")
+
+
+def _number_list(name: str, key: str, v: Any, n: int) -> list[float]:
+    if not (isinstance(v, list) and len(v) == n and all(isinstance(x, _NUM) and not isinstance(x, bool)
+                                                         and math.isfinite(x) for x in v)):
+        raise _fail(name, f"[one_camera] {key} must be a list of {n} finite numbers")
+    return [float(x) for x in v]
+
+
+def _check_values(name: str, cfg: dict) -> None:
+    import drivers
+
+    for role in ("probe", "scene"):
+        b = cfg[role]["backend"]
+        if b not in drivers.available_backends():
+            raise _fail(name, f"[{role}] backend {b!r} is unknown (known: {', '.join(drivers.available_backends())})")
+    b = cfg["bracket"]
+    if b["mode"] not in BRACKET_MODES:
+        raise _fail(name, f"[bracket] mode {b['mode']!r} is not one of {', '.join(BRACKET_MODES)}")
+    if b["on_verify_fail"] not in VERIFY_FAIL:
+        raise _fail(name, f"[bracket] on_verify_fail {b['on_verify_fail']!r} is not one of {', '.join(VERIFY_FAIL)}")
+    if b["count"] < 1 or b["base_exposure_us"] < 1 or b["ev_step"] <= 0:
+        raise _fail(name, "[bracket] needs count >= 1, base_exposure_us >= 1 and ev_step > 0")
+    if b["max_count"] < 1 or b["retries"] < 0 or b["ignore_brightest_pixels"] < 0 or b["meter_start_us"] < 0:
+        raise _fail(name, "[bracket] needs max_count >= 1, retries >= 0, ignore_brightest_pixels >= 0, meter_start_us >= 0")
+    if not 0 < b["highlight_headroom"] <= 1 or not 0 < b["shadow_target"] < 1 or not 0 <= b["shadow_percentile"] <= 50:
+        raise _fail(name, "[bracket] needs 0 < highlight_headroom <= 1, 0 < shadow_target < 1, 0 <= shadow_percentile <= 50")
+    g = cfg["gain"]
+    if g["policy"] not in GAIN_POLICIES:
+        raise _fail(name, f"[gain] policy {g['policy']!r} is not one of {', '.join(GAIN_POLICIES)}")
+    if not (g["value"] > 0 and g["max"] >= g["value"]):
+        raise _fail(name, "[gain] needs value > 0 and max >= value (multipliers)")
+    se = cfg["scene_exposure"]
+    if se["exposure_us"] < 1 or not 0 < se["target"] < 1:
+        raise _fail(name, "[scene_exposure] needs exposure_us >= 1 and 0 < target < 1")
+    oc = cfg["one_camera"]
+    if "center_px" in oc:
+        _number_list(name, "center_px", oc["center_px"], 2)
+    if "radius_px" in oc and not oc["radius_px"] > 0:
+        raise _fail(name, "[one_camera] radius_px must be positive (pixels)")
+    if "distance" in oc and not oc["distance"] > 1:
+        raise _fail(name, "[one_camera] distance (camera to ball centre, in ball radii) must exceed 1")
+    if oc["crop_margin"] < 1:
+        raise _fail(name, "[one_camera] crop_margin must be >= 1 (crop side / ball diameter)")
+    if "probe_to_world" in oc:
+        m = oc["probe_to_world"]
+        if not (isinstance(m, list) and len(m) == 3 and all(isinstance(r, list) for r in m)):
+            raise _fail(name, "[one_camera] probe_to_world must be a 3x3 matrix")
+        for r in m:
+            _number_list(name, "probe_to_world row", r, 3)
+    if oc["enabled"] and not oc["calibration"] and not ("center_px" in oc and "radius_px" in oc):
+        raise _fail(name, "[one_camera] enabled needs the ball: calibration = FILE, or center_px and radius_px")
+
+
+def load_rig_config(path: str | Path | None = None) -> dict[str, Any]:
+    """The packaged defaults overlaid with ``path`` (if given); unknown keys are rejected by name.
+
+    Returns a plain dict of tables. ``one_camera.calibration``, when relative, is resolved against
+    the directory of the file that names it; ``_source`` records where the configuration came from.
+    """
+    base, _ = _read(None)
+    _check_types("rig.toml (packaged default)", base)
+    name = "rig config"
+    if path is not None:
+        user, name = _read(path)
+        _check_types(name, user)
+        for section, values in user.items():
+            base.setdefault(section, {}).update(values)
+        cal = user.get("one_camera", {}).get("calibration")
+        if cal and not Path(cal).is_absolute():
+            base["one_camera"]["calibration"] = str(Path(path).resolve().parent / cal)
+    _check_values(name, base)
+    base["_source"] = name
     return base

@@ -20,7 +20,11 @@ log = logging.getLogger(__name__)
 
 
 def meter_scene(camera, start_us: int, target: float, inverse: np.ndarray, iterations: int = 4) -> Frame:
-    """Auto-expose: scale the exposure until the median pixel's linear value is near ``target``."""
+    """Auto-expose: scale the exposure until the median pixel's linear value is near ``target``.
+
+    ``inverse`` is the camera's (3, 2**bits) inverse response; each step is a verified capture, and
+    the factor per step is bounded to 16x so a wrong first guess cannot overshoot wildly.
+    """
     caps = camera.capabilities()
     e = int(start_us)
     frame = None
@@ -62,7 +66,7 @@ def record_sim_take(out: str | Path, seed: int = 1, world: str | Path | None = N
         simrig = simrig.with_size("scene", *scene_size)
     w = World.from_toml(world) if world is not None else simrig.load_world()
     b = cfg["bracket"]
-    plan = BracketPlan.geometric(b["base_exposure_us"], b["count"], b["ev_step"], b["gain"])
+    plan = BracketPlan.geometric(b["base_exposure_us"], b["count"], b["ev_step"], cfg["gain"]["value"])
     step = (lambda i, n: progress("probe bracket", i, n)) if progress else None
     with drivers.open_camera("sim", role="probe", world=w, rig=simrig, seed=seed) as cam:
         probe_frames = capture_bracket(cam, plan, step)

@@ -49,9 +49,14 @@ def test_clipped_pixels_get_the_physical_bound_and_are_flagged():
 
 
 def test_black_everywhere_is_not_zero_or_nan():
-    frames, inv = _bracket(np.zeros((3, 3, 3)), [1e-3, 1e-2])
+    rad = np.zeros((3, 3, 3))
+    rad[0, 0] = 20.0  # one lit pixel: the bracket is not empty
+    frames, inv = _bracket(rad, [1e-3, 1e-2])
     m = merge.merge(frames, [1e-3, 1e-2], inverse=inv)
-    assert np.isfinite(m.radiance).all() and (m.radiance > 0).all() and m.black.all()
+    assert np.isfinite(m.radiance).all() and (m.radiance > 0).all()
+    assert m.black.sum() == 8 and not m.black[0, 0]
+    # half the detection threshold of the longest exposure: the middle of the interval it lies in
+    assert m.radiance[1, 1] == pytest.approx(0.5 * inv[:, 1] / 1e-2, rel=1e-6)
 
 
 @pytest.mark.parametrize("bad", [
@@ -79,3 +84,142 @@ def test_response_tables_validated():
         response.inverse_table({"model": "magic"})
     t = response.inverse_table({"model": "gamma", "gamma": 2.2})
     assert t.shape == (3, 256) and t[0, -1] == pytest.approx(1.0)
+
+
+# ---------------------------------------------------------------- fast path, bounds, bad brackets
+from sim.sensor import Response, SensorModel  # noqa: E402
+
+
+def _brute_force(frames, t, g, inv, lo, hi):
+    """The ML merge written out per sample, independent of the lookup-table implementation."""
+    h, w, _ = frames[0].shape
+    out = np.zeros((h, w, 3))
+    for y in range(h):
+        for x in range(w):
+            for c in range(3):
+                num = den = 0.0
+                for f, ti, gi in zip(frames, t, g):
+                    z = int(f[y, x, c])
+                    if lo <= z <= hi:
+                        num += inv[c, z] / gi
+                        den += ti
+                out[y, x, c] = num / den if den > 0 else np.nan
+    return out
+
+
+@pytest.mark.parametrize("n_frames", [3, 11])  # 11: more frames than one 8-bit usable-mask holds
+def test_lookup_merge_equals_the_per_sample_formula(n_frames):
+    rng = np.random.default_rng(n_frames)
+    frames = [rng.integers(0, 256, (6, 7, 3), dtype=np.uint8) for _ in range(n_frames)]
+    t = np.geomspace(1e-4, 1e-1, n_frames)
+    g = rng.uniform(1, 4, n_frames)
+    inv = response.inverse_table({"model": "gamma", "gamma": 2.2})
+    m = merge.merge(frames, t, g, inverse=inv, on_mismatch="warn")
+    ref = _brute_force(frames, t, g, inv, 1, 252)
+    have = np.isfinite(ref)
+    np.testing.assert_allclose(m.radiance[have], ref[have], rtol=2e-5)
+    assert np.isfinite(m.radiance).all()
+
+
+def _scene(h=24, w=32, lo=5.0, hi=3000.0, seed=0):
+    rng = np.random.default_rng(seed)
+    f = np.linspace(0, 1, h * w).reshape(h, w)
+    rng.shuffle(f.reshape(-1))
+    return np.exp(np.log(lo) + f * np.log(hi / lo))[..., None] * np.array([1.0, 0.8, 0.6])
+
+
+def test_16_bit_linear_bracket_recovers_sim_radiance():
+    s = SensorModel(response=Response("linear"), bit_depth=16, shot_noise=False, read_noise_e=0.0)
+    L = _scene()
+    us = [50, 400, 3200]
+    frames = [s.expose(L, t, 1.0, None) for t in us]
+    m = merge.merge(frames, np.array(us) * 1e-6, inverse=s.inverse_table(), radiance_per_unit=s.radiance_per_unit)
+    np.testing.assert_allclose(m.radiance, L, rtol=2e-3)
+    assert not m.clipped.any() and not m.black.any()
+
+
+def test_pixels_clipped_everywhere_get_the_physical_bound():
+    s = SensorModel(response=Response("filmic", 2.2, 1.5))
+    L = _scene()
+    L[3, 4] = 1e7  # a sun
+    us = [100, 400, 1600]
+    frames = [s.expose(L, t, 1.0, np.random.default_rng(2)) for t in us]
+    m = merge.merge(frames, np.array(us) * 1e-6, inverse=s.inverse_table(), radiance_per_unit=s.radiance_per_unit)
+    assert m.clipped[3, 4]
+    physical = s.radiance_per_unit / 100e-6  # saturation over the shortest exposure
+    assert (m.radiance[3, 4] >= 0.95 * physical).all() and (m.radiance[3, 4] <= physical * 1.0001).all()
+
+
+def test_black_in_some_frames_clipped_in_others_is_a_flagged_lower_bound():
+    inv = response.inverse_table({"model": "linear"})
+    a = np.full((2, 2, 3), 100, np.uint8)
+    b = a.copy()
+    a[0, 0] = 0  # short frame: black
+    b[0, 0] = 255  # long frame: clipped (motion between frames)
+    m = merge.merge([a, b], [1e-3, 4e-3], inverse=inv, on_mismatch="warn")
+    assert m.clipped[0, 0] and not m.black[0, 0]
+    assert m.radiance[0, 0] == pytest.approx([1.0 / 4e-3] * 3, rel=1e-6)
+
+
+def test_all_black_and_all_clipped_brackets_are_refused():
+    zeros = [np.zeros((4, 4, 3), np.uint8)] * 2
+    with pytest.raises(InputError, match="black"):
+        merge.merge(zeros, [1e-3, 1e-2])
+    white = [np.full((4, 4, 3), 255, np.uint8)] * 2
+    with pytest.raises(InputError, match="over-exposed"):
+        merge.merge(white, [1e-3, 1e-2])
+
+
+def test_unsorted_and_duplicate_exposures_merge_with_warnings():
+    s = SensorModel(response=Response("srgb"))
+    L = _scene()
+    us = [1600, 100, 400, 400]
+    rng = np.random.default_rng(5)
+    frames = [s.expose(L, t, 1.0, rng) for t in us]
+    inv = s.inverse_table()
+    m = merge.merge(frames, np.array(us) * 1e-6, inverse=inv)
+    assert any("increasing order" in w for w in m.warnings)
+    assert any("same exposure" in w for w in m.warnings)
+    order = np.argsort(us, kind="stable")
+    m2 = merge.merge([frames[i] for i in order], np.array(us)[order] * 1e-6, inverse=inv)
+    np.testing.assert_allclose(m.radiance, m2.radiance, rtol=1e-6)
+
+
+def test_a_frame_that_ignored_its_exposure_is_found_and_left_out():
+    s = SensorModel(response=Response("filmic", 2.2, 1.3))
+    L = _scene(48, 64)
+    rng = np.random.default_rng(7)
+    us = [100, 400, 1600, 6400]
+    frames = [s.expose(L, t, 1.0, rng) for t in us]
+    frames[2] = s.expose(L, 400, 1.0, rng)  # the camera kept the previous exposure
+    t = np.array(us) * 1e-6
+    inv = s.inverse_table()
+    m = merge.merge(frames, t, inverse=inv, radiance_per_unit=s.radiance_per_unit)
+    assert m.meta["frames_used"] == [0, 1, 3]
+    assert any(w.startswith("frame 2 ") and "left out" in w for w in m.warnings)
+    assert m.meta["exposure_factors"][2] == pytest.approx(0.25, rel=0.1)
+    ok = ~m.clipped & ~m.black
+    assert np.median(np.abs(np.log(m.radiance[ok] / L[ok]))) < 0.02
+    with pytest.raises(InputError, match="frame 2"):
+        merge.merge(frames, t, inverse=inv, on_mismatch="error")
+    kept = merge.merge(frames, t, inverse=inv, on_mismatch="warn")
+    assert kept.meta["frames_used"] == [0, 1, 2, 3] and any("kept" in w for w in kept.warnings)
+
+
+def test_mismatched_bit_depths_and_grey_frames_rejected():
+    a = np.zeros((4, 4, 3), np.uint8)
+    with pytest.raises(InputError, match="bit depth"):
+        merge.merge([a, a.astype(np.uint16)], [1e-3, 1e-2])
+    with pytest.raises(InputError, match="H x W x 3"):
+        merge.merge([a[..., 0], a[..., 0]], [1e-3, 1e-2])
+
+
+def test_response_table_of_other_length_is_resampled_monotonically():
+    knots = np.linspace(0, 1, 1024) ** 2.2
+    inv = response.inverse_table({"model": "table", "inverse": [knots.tolist()] * 3}, 16)
+    assert inv.shape == (3, 65536) and response.is_monotonic(inv)
+    x = np.arange(65536) / 65535
+    # geometric between knots: a power law is matched closely once knots are close in ratio
+    hi = x[2048:] ** 2.2
+    assert np.max(np.abs(inv[0, 2048:] - hi) / hi) < 1e-3
+    assert inv[0, 0] == 0 and inv[0, -1] == pytest.approx(1.0)

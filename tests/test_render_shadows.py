@@ -17,8 +17,10 @@ SKY, SUN_E = 0.2, 10.0
 
 
 def _scene(casters=1) -> Scene:
+    # sky occlusion off: these tests isolate the caster light's shadow (test_render_ambient.py has the sky)
     sc = Scene(objects=[SceneObject("sphere", radius=RADIUS, position=tuple(CENTRE),
-                                    material=Material((1, 1, 1), 1.0, 0.0))], shadow_casters=casters)
+                                    material=Material((1, 1, 1), 1.0, 0.0))], shadow_casters=casters,
+               ambient_samples=0)
     sc.camera.camera_to_world, sc.camera.fov_y_deg = C2W, FOV
     return sc
 
@@ -137,3 +139,59 @@ def test_zero_casters_casts_no_shadow(tmp_path):
     res = _render(tmp_path, 1.0, casters=0, supersample=1)
     assert res.info["shadow_casters"] == 0
     assert np.all(res.ground_ratio[res.object_mask == 0] == 1.0)
+
+
+def _ray_box(o, d, lo, hi):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / np.where(d == 0, 1e-30, d)
+        t0, t1 = (np.asarray(lo) - o) * inv, (np.asarray(hi) - o) * inv
+    tn, tf = np.minimum(t0, t1).max(-1), np.maximum(t0, t1).min(-1)
+    return np.where((tf >= np.maximum(tn, 0)) & (tf > 0), np.maximum(tn, 0), np.inf)
+
+
+def test_box_on_the_ground_default_settings_no_acne_no_peter_panning(tmp_path):
+    """Default scene settings (1 caster, sky occlusion on): the shadow of a box resting on the ground
+    reaches its base with no lit gap, and its sunlit faces carry no shadow speckle."""
+    from test_render_helpers import dirs, write_products
+
+    sun = np.array([-1.0, 1.0, 0.3]) / np.linalg.norm([-1.0, 1.0, 0.3])
+    h = 32
+    d = dirs(h)
+    irr = SKY + SUN_E * np.clip(d @ sun, 0, None)[..., None] / np.pi * np.ones(3)
+    black = np.zeros((h, 2 * h, 3))
+    lights = [{"direction": sun.tolist(), "irradiance": [SUN_E] * 3, "angular_radius_deg": 0.5}]
+    root = write_products(tmp_path / "p", irradiance=irr, specular=[(0.0, black), (1.0, black)],
+                          radiance=np.full((h, 2 * h, 3), SKY), lights=lights, scene_exposure=UNIT_EXPOSURE)
+    c2w = look_at((1.6, 1.3, 1.9), (0.5, 0.2, 0.0))
+    w, hh, fov = 240, 180, 45.0
+    sc = Scene(objects=[SceneObject("box", size=(1, 1, 1), position=(0, 0.5, 0), material=Material((1, 1, 1), 1.0, 0.0))])
+    sc.camera.camera_to_world, sc.camera.fov_y_deg = c2w, fov
+    res = render_composite(root, np.full((hh, w, 3), 0.4, np.float32), sc)
+    o, dr = camera_rays(c2w, w, hh, fov)
+    lo, hi = np.array([-0.5, 0, -0.5]), np.array([0.5, 1, 0.5])
+    t_box = _ray_box(o, dr, lo, hi)
+
+    # sunlit faces (top: n.l = 0.69, +z: n.l = 0.21) show exactly sky + sun: convex, nothing blocks them
+    p = o + np.where(np.isfinite(t_box), t_box, 0)[..., None] * dr
+    inset = np.all((p > lo + 0.02) | (np.abs(p - lo) < 1e-6), axis=-1) & np.all((p < hi - 0.02) | (np.abs(p - hi) < 1e-6), axis=-1)
+    full = np.isfinite(t_box) & (res.object_mask > 0.999) & inset
+    for axis, nrm in ((1, np.array([0, 1.0, 0])), (2, np.array([0, 0, 1.0]))):
+        face = full & (np.abs(p[..., axis] - hi[axis]) < 1e-6)
+        assert face.sum() > 300, axis
+        expected = SKY + SUN_E * (nrm @ sun) / np.pi
+        rel = res.object_radiance[face][:, 1] / expected
+        assert rel.min() > 0.995 and rel.max() < 1.005, (axis, rel.min(), rel.max())
+
+    # ground beside the +x face (away from the sun): in the umbra right up to the base
+    t_g = np.where(dr[..., 1] < 0, -o[1] / np.where(dr[..., 1] < 0, dr[..., 1], -1), np.inf)
+    g = o + np.where(np.isfinite(t_g), t_g, 0)[..., None] * dr
+    ground = np.isfinite(t_g) & (t_g < t_box) & (res.object_mask == 0)
+    umbra = SKY / (SKY + SUN_E * sun[1] / np.pi)          # the sun's share gone (the sky's loss on top)
+    band = ground & (g[..., 0] > 0.5) & (g[..., 0] < 0.53) & (np.abs(g[..., 2]) < 0.4)
+    assert band.sum() > 20
+    assert res.ground_ratio[band][:, 1].max() <= umbra + 1e-3, res.ground_ratio[band][:, 1].max()
+    # and the shadow's outline matches a CPU ray cast towards the sun
+    hit = np.isfinite(_ray_box(g + 1e-6 * np.array([0, 1, 0]), np.broadcast_to(sun, g.shape), lo, hi))
+    ref, gpu = ground & hit, ground & (res.ground_ratio[..., 1] < (1 + umbra) / 2)
+    assert ref.sum() > 1000
+    assert (ref & gpu).sum() / (ref | gpu).sum() > 0.93

@@ -71,7 +71,7 @@ def render_composite(products_dir, background, scene: Scene | str | Path | None 
         "size": [w, h], "supersample": s, "exposure_scale": float(exposure), "exposure_source": source,
         "encoding": enc.model, "background_linear": "exr" if resp is None else enc.model,
         "shadow_casters": min(scene.shadow_casters, len(products.lights)) if scene.objects else 0,
-        "objects": len(scene.objects), "diffuse": "sh9" if use_sh else "irradiance_map",
+        "sky_regions": bufs.sky_regions, "objects": len(scene.objects), "diffuse": "sh9" if use_sh else "irradiance_map",
         "frame_times_s": bufs.frame_times_s, "timer": bufs.timer, "compositing": "ratio",
     }
     return RenderResult(enc.encode(out["composite"]), out["composite"], out["mask"], median_time(bufs), info,

@@ -22,6 +22,7 @@ from processing.render.scene import Scene
 log = logging.getLogger(__name__)
 
 _programs: dict = {}
+GAO_EXTENT = 6.0     # ground sky-occlusion texture: half side in bounding radii of the objects
 
 
 def _source(name: str) -> str:
@@ -56,6 +57,7 @@ class Buffers:
     ground_hit: np.ndarray   # (h, w) 1 where the ground is visible (and no object)
     frame_times_s: list
     timer: str
+    sky_regions: int = 0     # sky regions casting occlusion (ambient.py)
 
 
 def projection(fx, fy, cx, cy, w, h, near, far) -> np.ndarray:
@@ -83,6 +85,15 @@ def pole_values(img: np.ndarray) -> np.ndarray:
     top = (9 * rows[0] - rows[1]) / 8
     bottom = (9 * rows[-1] - rows[-2]) / 8
     return np.maximum(np.stack([top, bottom]), 0.0)
+
+
+def _indexed(pos: np.ndarray, nrm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triangle soup to unique (position, normal) vertices and uint32 indices, so each vertex is
+    shaded once (the per-vertex sky occlusion is the costly part of the object vertex shader)."""
+    key = np.concatenate([pos, nrm], axis=1).astype(np.float32)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    return (np.ascontiguousarray(uniq[:, :3]), np.ascontiguousarray(uniq[:, 3:]),
+            inv.reshape(-1).astype(np.uint32))
 
 
 def _atlas_layout(n: int, tile: int) -> tuple[int, int, int]:
@@ -210,6 +221,12 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
             sfbo = ctx.framebuffer([atlas], atlas_depth)
             res += [atlas, atlas_depth, sfbo]
             shadow_fbos.append((atlas, sfbo))
+        G = scene.ambient_ground_size if m and scene.ground else 1
+        gao_t = ctx.texture((G, G), 4, dtype="f4")
+        gao_t.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        gao_t.repeat_x = gao_t.repeat_y = False
+        gao_fbo = ctx.framebuffer([gao_t])
+        res += [gao_t, gao_fbo]
         targets = [ctx.texture((W, H), 4, dtype="f4") for _ in range(3)]
         depth = ctx.depth_renderbuffer((W, H))
         fbo = ctx.framebuffer(targets, depth)
@@ -218,18 +235,23 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
         sprog = _program(ctx, "shadow")
         oprog = _program(ctx, "object")
         gprog = _program(ctx, "ground")
+        aprog = _program(ctx, "groundao")
         vaos = []
         for o, m_, model, _ in items:
-            vbo_p = ctx.buffer(m_.positions.tobytes())
-            vbo_n = ctx.buffer(m_.normals.tobytes())
-            va = ctx.vertex_array(oprog, [(vbo_p, "3f", "in_pos"), (vbo_n, "3f", "in_nrm")])
-            vs = ctx.vertex_array(sprog, [(vbo_p, "3f", "in_pos")])
-            res += [vbo_p, vbo_n, va, vs]
+            pos, nrm, idx = _indexed(m_.positions, m_.normals)
+            vbo_p = ctx.buffer(pos.tobytes())
+            vbo_n = ctx.buffer(nrm.tobytes())
+            ibo = ctx.buffer(idx.tobytes())
+            va = ctx.vertex_array(oprog, [(vbo_p, "3f", "in_pos"), (vbo_n, "3f", "in_nrm")], index_buffer=ibo,
+                                  index_element_size=4)
+            vs = ctx.vertex_array(sprog, [(vbo_p, "3f", "in_pos")], index_buffer=ibo, index_element_size=4)
+            res += [vbo_p, vbo_n, ibo, va, vs]
             vaos.append((o, model, va, vs))
         gvao = ctx.vertex_array(gprog, [])
-        res.append(gvao)
+        avao = ctx.vertex_array(aprog, [])
+        res += [gvao, avao]
 
-        for prog in (oprog, gprog):
+        for prog in (oprog, gprog, aprog):
             _set(prog, "u_nlights", k)
             _set(prog, "u_nambient", m)
             _set(prog, "u_bcentre", tuple(centre))
@@ -241,8 +263,11 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
             _set(prog, "u_atlas", 1)
             _set(prog, "u_atlas_amb", 5)
             _set(prog, "u_src", 6)
+            _set(prog, "u_gao", 8)
+            _set(prog, "u_gao_extent", GAO_EXTENT * R)
             _set(prog, "u_cam_pos", tuple(cam_pos))
             _set(prog, "u_viewproj", viewproj)
+        _set(aprog, "u_gao_size", G)
         _set(gprog, "u_cam_rot", c2w[:3, :3])
         _set(gprog, "u_intr", (fx, fy, cx, cy))
         _set(gprog, "u_ground", int(bool(scene.ground)))
@@ -279,6 +304,16 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
                     for _, model, _, vs in vaos:
                         _set(sprog, "u_model", model)
                         vs.render(moderngl.TRIANGLES)
+            shadow_fbos[0][0].use(1)
+            shadow_fbos[1][0].use(5)
+            src_t.use(6)
+            if m and scene.ground:
+                # sky occlusion of the ground, once in ground space (smooth: a small texture suffices)
+                ctx.disable(moderngl.DEPTH_TEST)
+                gao_fbo.use()
+                gao_fbo.viewport = (0, 0, G, G)
+                avao.render(moderngl.TRIANGLES, vertices=3)
+                ctx.enable(moderngl.DEPTH_TEST)
             fbo.use()
             fbo.viewport = (0, 0, W, H)
             fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
@@ -286,8 +321,8 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
             shadow_fbos[0][0].use(1)
             dfg_t.use(4)
             shadow_fbos[1][0].use(5)
-            src_t.use(6)
             lobe_t.use(7)
+            gao_t.use(8)
             ctx.depth_func = "1"
             gvao.render(moderngl.TRIANGLES, vertices=3)
             ctx.depth_func = "<"
@@ -304,6 +339,8 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
                 _set(oprog, "u_albedo", tuple(float(x) for x in o.material.albedo))
                 _set(oprog, "u_roughness", float(o.material.roughness))
                 _set(oprog, "u_metalness", float(o.material.metalness))
+                # closed solids never show their inner side: skip the opposite normal's sky occlusion
+                _set(oprog, "u_sky_back", int(o.kind in ("plane", "obj")))
                 va.render(moderngl.TRIANGLES)
 
         renderer = str(ctx.info.get("GL_RENDERER", "")).lower()
@@ -332,7 +369,7 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
     o, gw, gwo = bufs
     mask = o[..., 3] > 0.5
     return Buffers(o[..., :3].copy(), mask.astype(np.float32), gw[..., :3].copy(), gwo[..., :3].copy(),
-                   ((gw[..., 3] > 0.5) & ~mask).astype(np.float32), times, timer)
+                   ((gw[..., 3] > 0.5) & ~mask).astype(np.float32), times, timer, m)
 
 
 def median_time(b: Buffers) -> float:

@@ -34,32 +34,43 @@ def sphere(radius: float = 0.5, segments: int = 128, rings: int = 64) -> Mesh:
     return Mesh(tri * radius, tri)
 
 
-def box(size=(1.0, 1.0, 1.0)) -> Mesh:
-    """Axis-aligned box centred at the origin with flat face normals."""
+def _grid(origin: np.ndarray, du: np.ndarray, dv: np.ndarray, n: int) -> np.ndarray:
+    """Triangles (n*n*2*3, 3) of the parallelogram origin + [0,1] du + [0,1] dv cut into n x n
+    quads, wound counter-clockwise seen along du x dv."""
+    t = np.arange(n + 1) / n
+    g = origin + t[:, None, None] * du + t[None, :, None] * dv          # (n+1, n+1, 3)
+    a, b, c, d = g[:-1, :-1], g[1:, :-1], g[1:, 1:], g[:-1, 1:]
+    return np.stack([a, b, c, a, c, d], axis=2).reshape(-1, 3)
+
+
+def box(size=(1.0, 1.0, 1.0), divisions: int = 16) -> Mesh:
+    """Axis-aligned box centred at the origin with flat face normals; each face is cut into
+    divisions x divisions quads, so the per-vertex sky occlusion resolves across a face."""
     hs = np.asarray(size, dtype=np.float64) / 2.0
     pos, nor = [], []
     for axis in range(3):
         for sign in (-1.0, 1.0):
-            u, v = [k for k in range(3) if k != axis]
-            corners = []
-            for cu, cv in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
-                q = np.zeros(3)
-                q[axis], q[u], q[v] = sign, cu, cv
-                corners.append(q * hs)
+            u, v = (axis + 1) % 3, (axis + 2) % 3   # e_u x e_v = e_axis
+            if sign < 0:
+                u, v = v, u                      # keep the winding outward
+            o = np.zeros(3)
+            o[axis], o[u], o[v] = sign * hs[axis], -hs[u], -hs[v]
+            du, dv = np.zeros(3), np.zeros(3)
+            du[u], dv[v] = 2 * hs[u], 2 * hs[v]
+            tri = _grid(o, du, dv, divisions)
             nrm = np.zeros(3)
             nrm[axis] = sign
-            for i in (0, 1, 2, 0, 2, 3):
-                pos.append(corners[i])
-                nor.append(nrm)
-    return Mesh(np.array(pos), np.array(nor))
+            pos.append(tri)
+            nor.append(np.tile(nrm, (len(tri), 1)))
+    return Mesh(np.concatenate(pos), np.concatenate(nor))
 
 
-def plane(size=(1.0, 1.0)) -> Mesh:
-    """A rectangle in the object's XZ plane facing +Y (rendered double-sided)."""
+def plane(size=(1.0, 1.0), divisions: int = 32) -> Mesh:
+    """A rectangle in the object's XZ plane facing +Y (rendered double-sided), cut into
+    divisions x divisions quads for the per-vertex sky occlusion."""
     sx, sz = np.asarray(size, dtype=np.float64) / 2.0
-    c = np.array([[-sx, 0, -sz], [sx, 0, -sz], [sx, 0, sz], [-sx, 0, sz]])
-    pos = c[[0, 3, 2, 0, 2, 1]]
-    return Mesh(pos, np.tile([0.0, 1.0, 0.0], (6, 1)))
+    tri = _grid(np.array([-sx, 0.0, -sz]), np.array([0.0, 0.0, 2 * sz]), np.array([2 * sx, 0.0, 0.0]), divisions)
+    return Mesh(tri, np.tile([0.0, 1.0, 0.0], (len(tri), 1)))
 
 
 # ---------------------------------------------------------------- OBJ

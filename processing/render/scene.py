@@ -139,7 +139,8 @@ class Scene:
     shadow_casters: int = 1             # K strongest lights casting shadows
     shadow_map_size: int = 1024         # per light
     ambient_samples: int = 16           # sky regions casting soft occlusion (0 = none); see ambient.py
-    ambient_map_size: int = 256         # shadow-map tile per sky region
+    ambient_map_size: int = 128         # shadow-map tile per sky region (soft: small tiles suffice)
+    ambient_ground_size: int = 256      # ground-space sky-occlusion texture (texels per side)
     ground: bool = True                 # shadow catcher on y = 0
     ground_albedo: float = 0.18         # assumed, only for the gray-world exposure estimate
 
@@ -155,6 +156,8 @@ class Scene:
             raise InputError(f"ambient: samples must be an integer in [0, {MAX_AMBIENT}]")
         if not isinstance(self.ambient_map_size, int) or not 32 <= self.ambient_map_size <= 2048:
             raise InputError("ambient: map_size must be an integer in [32, 2048]")
+        if not isinstance(self.ambient_ground_size, int) or not 16 <= self.ambient_ground_size <= 2048:
+            raise InputError("ambient: ground_map_size must be an integer in [16, 2048]")
         if not (isinstance(self.ground_albedo, (int, float)) and 0 < self.ground_albedo <= 1):
             raise InputError("ground: albedo must be in (0, 1]")
 
@@ -170,7 +173,7 @@ _CAMERA = {"width", "height", "fov_y_deg", "fx", "fy", "cx", "cy", "eye", "targe
 _OBJECT = {"type", "radius", "size", "path", "position", "rotation_deg", "scale", "material"}
 _MATERIAL = {"albedo", "roughness", "metalness"}
 _SHADOWS = {"casters", "map_size"}
-_AMBIENT = {"samples", "map_size"}
+_AMBIENT = {"samples", "map_size", "ground_map_size"}
 _GROUND = {"enabled", "albedo"}
 
 
@@ -237,6 +240,7 @@ def load_scene(path: str | Path) -> Scene:
         am = _check_keys(doc.get("ambient", {}), _AMBIENT, "ambient", path)
         scene.ambient_samples = am.get("samples", scene.ambient_samples)
         scene.ambient_map_size = am.get("map_size", scene.ambient_map_size)
+        scene.ambient_ground_size = am.get("ground_map_size", scene.ambient_ground_size)
         gr = _check_keys(doc.get("ground", {}), _GROUND, "ground", path)
         scene.ground = bool(gr.get("enabled", True))
         scene.ground_albedo = gr.get("albedo", scene.ground_albedo)

@@ -67,10 +67,27 @@ float fetch_depth(sampler2D atlas, vec4 tile, vec2 st) {
     return textureLod(atlas, tile.xy + uv * tile.zw, 0.0).r;
 }
 
-vec2 vogel(int k, int n, float rot) {
-    float r = sqrt((float(k) + 0.5) / float(n));
-    float a = float(k) * 2.39996323 + rot;
-    return r * vec2(cos(a), sin(a));
+// Vogel (golden-angle) discs of unit radius, precomputed: rotating a whole disc costs one sin/cos.
+const vec2 VOGEL8[8] = vec2[](
+    vec2(0.250000, 0.000000), vec2(-0.319290, 0.292496), vec2(0.048872, -0.556877), vec2(0.402444, 0.524918),
+    vec2(-0.738535, -0.130636), vec2(0.699605, -0.445031), vec2(-0.234004, 0.870484), vec2(-0.446271, -0.859268));
+const vec2 VOGEL16[16] = vec2[](
+    vec2(0.176777, 0.000000), vec2(-0.225772, 0.206826), vec2(0.034558, -0.393771), vec2(0.284571, 0.371173),
+    vec2(-0.522223, -0.092374), vec2(0.494695, -0.314685), vec2(-0.165466, 0.615525), vec2(-0.315561, -0.607594),
+    vec2(0.684642, 0.250030), vec2(-0.712256, 0.294009), vec2(0.343355, -0.733729), vec2(0.253730, 0.808932),
+    vec2(-0.764746, -0.443186), vec2(0.897134, -0.197232), vec2(-0.547507, 0.778772), vec2(-0.126487, -0.976090));
+const vec2 VOGEL32[32] = vec2[](
+    vec2(0.125000, 0.000000), vec2(-0.159645, 0.146248), vec2(0.024436, -0.278438), vec2(0.201222, 0.262459),
+    vec2(-0.369268, -0.065318), vec2(0.349802, -0.222516), vec2(-0.117002, 0.435242), vec2(-0.223136, -0.429634),
+    vec2(0.484115, 0.176798), vec2(-0.503641, 0.207896), vec2(0.242788, -0.518824), vec2(0.179414, 0.572001),
+    vec2(-0.540757, -0.313380), vec2(0.634370, -0.139464), vec2(-0.387146, 0.550675), vec2(-0.089440, -0.690200),
+    vec2(0.549072, 0.462758), vec2(-0.738878, 0.030555), vec2(0.538955, -0.536332), vec2(-0.036058, 0.779792),
+    vec2(-0.512818, -0.614527), vec2(0.812360, 0.109302), vec2(-0.688311, 0.478909), vec2(0.188086, -0.836061),
+    vec2(0.435033, 0.759191), vec2(-0.850448, -0.271316), vec2(0.826102, -0.381680), vec2(-0.357888, 0.855156),
+    vec2(-0.319407, -0.888034), vec2(0.849909, 0.446688), vec2(-0.944035, 0.248844), vec2(0.536596, -0.834530));
+vec2 vogel(int k, int n, mat2 rot) {
+    vec2 o = (n == 8) ? VOGEL8[k] : (n == 16) ? VOGEL16[k] : VOGEL32[k];
+    return rot * o;
 }
 
 float ign(vec2 p) {  // interleaved gradient noise: per-pixel rotation of the sample disc
@@ -94,8 +111,9 @@ float pcss(sampler2D atlas, vec4 tile, vec3 L, vec3 e1, vec3 e2, float tn, float
     float bias = texel * (1.0 + length(grad));       // texel quantisation, slope scaled
     float zsum = 0.0;
     int nb = 0;
+    mat2 r0 = mat2(cos(rot), sin(rot), -sin(rot), cos(rot));
     for (int k = 0; k < nblock; ++k) {
-        vec2 o = vogel(k, nblock, rot) * search;
+        vec2 o = vogel(k, nblock, r0) * search;
         float zb = fetch_depth(atlas, tile, st + o);
         if (zb < zr + dot(grad, o) - bias) { zsum += zb; nb += 1; }
     }
@@ -103,8 +121,9 @@ float pcss(sampler2D atlas, vec4 tile, vec3 L, vec3 e1, vec3 e2, float tn, float
     // Penumbra half-width = (receiver - blocker distance) x tan(angular radius).
     float radius = clamp((zr - zsum / float(nb)) * tn, texel, u_bradius);
     float occ = 0.0;
+    mat2 r1 = mat2(cos(rot + 1.3), sin(rot + 1.3), -sin(rot + 1.3), cos(rot + 1.3));
     for (int k = 0; k < npcf; ++k) {
-        vec2 o = vogel(k, npcf, rot + 1.3) * radius;
+        vec2 o = vogel(k, npcf, r1) * radius;
         if (fetch_depth(atlas, tile, st + o) < zr + dot(grad, o) - bias) occ += 1.0;
     }
     return 1.0 - occ / float(npcf);
@@ -120,15 +139,25 @@ float source_visibility(int i, vec3 p, vec3 n, float rot) {
                 AMBIENT_PCF_SAMPLES, p, n, rot + 0.618034 * float(i) * 2.0 * PI);
 }
 
-// E / pi at p minus the blocked share of every shadowed source (lights and sky regions): the
-// irradiance map already contains them all, so a receiver that sees everything is unchanged.
-vec3 shadowed_e_over_pi(vec3 p, vec3 n, vec3 e) {
-    float rot = 2.0 * PI * ign(gl_FragCoord.xy);
-    for (int i = 0; i < u_nlights + u_nambient; ++i) {
+// Blocked share of E / pi at p (normal n) from sources [i0, i1): the irradiance map already
+// contains every source, so a receiver that sees them all loses nothing.
+vec3 blocked_e_over_pi(int i0, int i1, vec3 p, vec3 n, float rot) {
+    vec3 b = vec3(0.0);
+    for (int i = i0; i < i1; ++i) {
         float nl = dot(n, src_dir(i));
         if (nl <= 0.0) continue;
-        float vis = source_visibility(i, p, n, rot);
-        e -= (1.0 - vis) * src_irradiance(i) * (nl / PI);
+        b += (1.0 - source_visibility(i, p, n, rot)) * src_irradiance(i) * (nl / PI);
     }
-    return max(e, vec3(0.0));
+    return b;
+}
+
+// Sky occlusion of the ground catcher, precomputed in ground space (groundao.frag) over the square
+// centre.xz +- u_gao_extent; zero outside it.
+uniform sampler2D u_gao;
+uniform float u_gao_extent;
+vec3 ground_sky_blocked(vec3 p) {
+    if (u_nambient == 0) return vec3(0.0);
+    vec2 uv = (p.xz - u_bcentre.xz) / (2.0 * u_gao_extent) + 0.5;
+    if (any(lessThan(uv, vec2(0.0))) || any(greaterThan(uv, vec2(1.0)))) return vec3(0.0);
+    return textureLod(u_gao, uv, 0.0).rgb;
 }

@@ -25,6 +25,8 @@ void main() {
     gl_FragDepth = clamp(clip.z / clip.w * 0.5 + 0.5, 0.0, 1.0);
     vec3 n = vec3(0.0, 1.0, 0.0);
     vec3 e0 = diffuse_e_over_pi(n);
-    o_gwith = vec4(shadowed_e_over_pi(p, n, e0), 1.0);
+    float rot = 2.0 * PI * ign(gl_FragCoord.xy);
+    vec3 e = e0 - blocked_e_over_pi(0, u_nlights, p, n, rot) - ground_sky_blocked(p);
+    o_gwith = vec4(max(e, vec3(0.0)), 1.0);
     o_gwithout = vec4(e0, 1.0);
 }

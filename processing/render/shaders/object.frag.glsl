@@ -2,6 +2,8 @@
 #include "common.glsl"
 in vec3 v_pos;
 in vec3 v_nrm;
+in vec3 v_sky_front;
+in vec3 v_sky_back;
 uniform vec3 u_cam_pos;
 uniform vec3 u_albedo;
 uniform float u_roughness;
@@ -31,29 +33,28 @@ void main() {
     vec3 N = normalize(v_nrm);
     // Two-sided: turn the shading normal to the side of the triangle that faces the camera.
     vec3 ng = cross(dFdx(v_pos), dFdy(v_pos));
+    bool flipped = false;
     if (dot(ng, ng) > 0.0) {
         if (dot(ng, V) < 0.0) ng = -ng;
-        if (dot(N, ng) < 0.0) N = -N;
+        if (dot(N, ng) < 0.0) { N = -N; flipped = true; }
     }
     float nv = clamp(dot(N, V), 1e-4, 1.0);
     vec3 R = reflect(-V, N);
-    // Shadows: each source's blocked share leaves the diffuse; a caster light's also leaves the
-    // prefiltered specular (its lobe response at R). Sky regions darken the diffuse only.
-    vec3 e = diffuse_e_over_pi(N);
+    // Shadows: a caster light's blocked share leaves the diffuse and the prefiltered specular (its
+    // lobe response at R); the sky regions' (per vertex) leaves the diffuse only.
+    vec3 e = diffuse_e_over_pi(N) - (flipped ? v_sky_back : v_sky_front);
     vec3 spec_out = vec3(0.0);
     float rot = 2.0 * PI * ign(gl_FragCoord.xy);
-    for (int i = 0; i < u_nlights + u_nambient; ++i) {
+    for (int i = 0; i < u_nlights; ++i) {
         vec3 L = src_dir(i);
         float nl = dot(N, L);
         if (nl <= 0.0) continue;
         float blocked = 1.0 - source_visibility(i, v_pos, N, rot);
         if (blocked <= 0.0) continue;
         e -= blocked * src_irradiance(i) * (nl / PI);
-        if (i < u_nlights) {
-            float x = sqrt(acos(clamp(dot(R, L), -1.0, 1.0)) / PI);
-            float g = mix(lobe(i * u_nlevels + u_level_a, x), lobe(i * u_nlevels + u_level_b, x), u_spec_t);
-            spec_out += blocked * src_irradiance(i) * g;
-        }
+        float x = sqrt(acos(clamp(dot(R, L), -1.0, 1.0)) / PI);
+        float g = mix(lobe(i * u_nlevels + u_level_a, x), lobe(i * u_nlevels + u_level_b, x), u_spec_t);
+        spec_out += blocked * src_irradiance(i) * g;
     }
     e = max(e, vec3(0.0));
     vec3 diffuse = u_albedo * (1.0 - u_metalness) * e;

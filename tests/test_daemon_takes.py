@@ -1,0 +1,185 @@
+"""Cheap takes for the daemon tests: one small simulated take, copied with variations and breakages.
+
+Each breaker damages a copy in one of the ways the daemon must survive; the tests here check that
+every breaker really produces a take the daemon's loader or bracket check refuses (so the soak
+test's "bad" takes are bad for the stated reason, not by accident).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from processing.daemon import BadTake, check_frames, load_take
+from processing.errors import LightrigError
+
+_CACHE: dict[str, Path] = {}
+
+
+def base_take(root: Path, probe_size: int = 64) -> Path:
+    """One recorded sim take (cached per session under ``root``)."""
+    key = f"{root}:{probe_size}"
+    if key not in _CACHE:
+        from rig.record import record_sim_take
+
+        _CACHE[key] = record_sim_take(root / f"base-{probe_size}", seed=3, probe_size=probe_size, scene_size=(48, 32))
+    return _CACHE[key]
+
+
+def _manifest(d: Path) -> dict:
+    return json.loads((d / "manifest.json").read_text())
+
+
+def _write_manifest(d: Path, m) -> None:
+    (d / "manifest.json").write_text(json.dumps(m))
+
+
+def copy_take(src: Path, dst: Path, exposure_scale: float = 1.0) -> Path:
+    """A copy of ``src``; ``exposure_scale`` != 1 rescales the recorded exposures (the radiance changes by 1/scale)."""
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("truth"))
+    if exposure_scale != 1.0:
+        m = _manifest(dst)
+        for f in m["frames"]:
+            f["exposure_us"] = max(1, int(round(f["exposure_us"] * exposure_scale)))
+        _write_manifest(dst, m)
+    return dst
+
+
+def _probe_files(d: Path) -> list[str]:
+    return [f["file"] for f in _manifest(d)["frames"] if f["role"] == "probe"]
+
+
+def _edit_frames(d: Path, fn) -> None:
+    m = _manifest(d)
+    fn(m["frames"])
+    _write_manifest(d, m)
+
+
+def _float_frames(d: Path, bad: float) -> None:
+    from processing.io import decode_image, write_exr
+
+    m = _manifest(d)
+    for f in m["frames"]:
+        if f["role"] != "probe":
+            continue
+        img = decode_image(d / f["file"]).astype(np.float32) / 255.0
+        img[3, 5, 1] = bad
+        os.unlink(d / f["file"])
+        f["file"] = f["file"].replace(".png", ".exr")
+        write_exr(d / f["file"], img)
+    _write_manifest(d, m)
+
+
+def _fill(d: Path, value: int) -> None:
+    import cv2
+
+    for name in _probe_files(d):
+        img = cv2.imread(str(d / name), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(d / name), np.full_like(img, value))
+
+
+def _resize_one(d: Path) -> None:
+    import cv2
+
+    name = _probe_files(d)[1]
+    img = cv2.imread(str(d / name), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(d / name), img[: img.shape[0] // 2])
+
+
+def _symlink_out(d: Path) -> None:
+    name = _probe_files(d)[0]
+    outside = d.parent / f"{d.name}-outside.png"
+    shutil.copy(d / name, outside)
+    os.unlink(d / name)
+    os.symlink(outside.resolve(), d / name)
+
+
+def _set(key, value):
+    def fn(d: Path) -> None:
+        m = _manifest(d)
+        m[key] = value
+        _write_manifest(d, m)
+    return fn
+
+
+def _frame0(key, value):
+    return lambda d: _edit_frames(d, lambda fr: fr[0].__setitem__(key, value))
+
+
+def _probe_key(key, value):
+    def fn(d: Path) -> None:
+        m = _manifest(d)
+        m["probe"][key] = value
+        _write_manifest(d, m)
+    return fn
+
+
+# name -> (damage, words expected in the reason)
+BREAKERS = {
+    "truncated_png": (lambda d: (d / _probe_files(d)[2]).write_bytes((d / _probe_files(d)[2]).read_bytes()[:600]), "unreadable"),
+    "garbage_png": (lambda d: (d / _probe_files(d)[1]).write_bytes(os.urandom(700)), "unreadable"),
+    "empty_png": (lambda d: (d / _probe_files(d)[0]).write_bytes(b""), "unreadable"),
+    "manifest_truncated": (lambda d: (d / "manifest.json").write_text((d / "manifest.json").read_text()[:300]), "json"),
+    "manifest_binary": (lambda d: (d / "manifest.json").write_bytes(b"\xff\xfe\x00\x81garbage"), "json"),
+    "manifest_list": (lambda d: (d / "manifest.json").write_text("[1, 2]"), "object"),
+    "unknown_version": (_set("version", 2), "version"),
+    "wrong_format": (_set("format", "not-a-take"), "format"),
+    "no_manifest": (lambda d: os.unlink(d / "manifest.json"), "manifest"),
+    "no_frames": (_set("frames", []), "frames"),
+    "path_parent": (_frame0("file", "../escape.png"), "leaves"),
+    "path_absolute": (_frame0("file", "/etc/hostname"), "leaves"),
+    "path_symlink": (_symlink_out, "leaves"),
+    "missing_frame": (lambda d: os.unlink(d / _probe_files(d)[3]), "missing"),
+    "nan_exr": (lambda d: _float_frames(d, np.nan), "nan"),
+    "inf_exr": (lambda d: _float_frames(d, np.inf), "inf"),
+    "all_black": (lambda d: _fill(d, 0), "black"),
+    "all_white": (lambda d: _fill(d, 255), "white"),
+    "negative_exposure": (_frame0("exposure_us", -5), "exposure"),
+    "zero_gain": (_frame0("gain", 0), "gain"),
+    "duplicate_frame": (lambda d: _edit_frames(d, lambda fr: fr.append(dict(fr[0]))), "twice"),
+    "size_mismatch": (_resize_one, "size"),
+    "ball_outside": (_probe_key("center_px", [500.0, 500.0]), "leaves"),
+    "unknown_probe": (_probe_key("type", "cube"), "probe type"),
+    "bad_rotation": (_set("probe_to_world", [[2, 0, 0], [0, 1, 0], [0, 0, 1]]), "rotation"),
+}
+
+
+def broken_take(src: Path, dst: Path, kind: str) -> Path:
+    copy_take(src, dst)
+    BREAKERS[kind][0](dst)
+    return dst
+
+
+def refusal(path: Path) -> str:
+    """The daemon's loader + bracket check + merge/unwrap on a take: the error text, or '' if accepted."""
+    from processing.pipeline import env_from_take
+
+    try:
+        take = load_take(path)
+        check_frames(take)
+        env_from_take(take, 32)
+    except (LightrigError, BadTake) as exc:
+        return str(exc)
+    return ""
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory) -> Path:
+    return base_take(tmp_path_factory.mktemp("takes"))
+
+
+def test_base_take_is_accepted(base, tmp_path):
+    assert refusal(copy_take(base, tmp_path / "good")) == ""
+    assert refusal(copy_take(base, tmp_path / "scaled", exposure_scale=2.0)) == ""
+
+
+@pytest.mark.parametrize("kind", sorted(BREAKERS))
+def test_every_breaker_is_refused_for_its_reason(base, tmp_path, kind):
+    msg = refusal(broken_take(base, tmp_path / f"bad-{kind}", kind))
+    assert msg, f"{kind} was accepted"
+    assert BREAKERS[kind][1] in msg.lower(), msg
+    assert "\n" not in msg
