@@ -95,6 +95,12 @@ def cmd_render(args) -> int:
     from processing.render.scene import load_scene
 
     scene = load_scene(args.scene) if args.scene else None
+    if args.object:
+        from processing.render.scene import default_scene, object_from_table, parse_object_spec
+
+        scene = scene or default_scene()
+        scene.objects = [object_from_table(parse_object_spec(spec), f"--object {i + 1}", "command line", Path.cwd())
+                         for i, spec in enumerate(args.object)]
     res = render_composite(args.products, args.background, scene)
     out = Path(args.out)
     if out.exists() and not args.overwrite:
@@ -161,6 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--background", required=True, help="scene frame (8-bit sRGB PNG or linear EXR)")
     p.add_argument("--out", required=True, help="composite PNG (or .exr)")
     p.add_argument("--scene", help="scene TOML (objects, materials, camera); default: a sphere on the ground")
+    p.add_argument("--object", action="append", metavar="SPEC",
+                   help="an object, replacing the scene's: 'sphere radius=0.3 position=0.5,0.3,0 roughness=0.2 "
+                        "metalness=1 albedo=0.9,0.6,0.2' or 'mesh.obj scale=0.5 position=0,0,0' (repeatable)")
     p.add_argument("--exr", action="store_true", help="also write the linear composite as EXR")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_render)

@@ -55,3 +55,16 @@ def test_render_command_errors_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc != 0 and err.startswith("error: ") and err.count("\n") == 1
     assert not (tmp_path / "c.png").exists()
+
+
+def test_render_object_specs(tmp_path):
+    from processing.render.scene import object_from_table, parse_object_spec
+
+    t = parse_object_spec("sphere radius=0.3 position=0.5,0.3,0 roughness=0.2 metalness=1 albedo=0.9,0.6,0.2")
+    o = object_from_table(t, "--object 1", "command line", tmp_path)
+    assert o.kind == "sphere" and o.radius == 0.3 and tuple(o.position) == (0.5, 0.3, 0.0)
+    assert o.material.roughness == 0.2 and o.material.metalness == 1.0 and o.material.albedo == (0.9, 0.6, 0.2)
+    m = object_from_table(parse_object_spec("chair.obj scale=0.5"), "--object 2", "command line", tmp_path)
+    assert m.kind == "obj" and m.path == str(tmp_path / "chair.obj") and m.scale == 0.5
+    with pytest.raises(Exception, match="key=value"):
+        parse_object_spec("sphere radius")

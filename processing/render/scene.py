@@ -187,6 +187,54 @@ def _check_keys(table, allowed: set, where: str, path: Path) -> dict:
     return table
 
 
+def object_from_table(ot: dict, what: str, source, base_dir: Path) -> SceneObject:
+    """One object from a TOML-shaped table (``type``, ``radius``, ``position``, ..., ``material``)."""
+    _check_keys(ot, _OBJECT, what, source)
+    o = SceneObject(kind=ot.get("type", "sphere"))
+    for k in ("radius", "position", "rotation_deg", "scale"):
+        if k in ot:
+            setattr(o, k, ot[k])
+    if "size" in ot:
+        o.size = tuple(ot["size"])
+    if "path" in ot:
+        p = Path(ot["path"])
+        o.path = str(p if p.is_absolute() else base_dir / p)
+    m = dict(_check_keys(ot.get("material", {}), _MATERIAL, f"{what}.material", source))
+    if "albedo" in m:
+        a = m["albedo"]
+        m["albedo"] = (float(a),) * 3 if isinstance(a, (int, float)) else tuple(a)
+    o.material = Material(**m)
+    return o
+
+
+def parse_object_spec(spec: str) -> dict:
+    """``"sphere radius=0.3 position=0.5,0.3,0 roughness=0.2"`` or ``"mesh.obj scale=0.5"`` -> a table.
+
+    The first word is the type (sphere, box, plane) or a Wavefront .obj path; the rest are
+    key=value pairs with the scene TOML's object keys, numbers separated by commas; albedo,
+    roughness and metalness go to the material.
+    """
+    words = spec.split()
+    if not words:
+        raise InputError("--object needs a type (sphere, box, plane) or an .obj path")
+    head, rest = words[0], words[1:]
+    table: dict = {"type": "obj", "path": head} if head.lower().endswith(".obj") else {"type": head}
+    for w in rest:
+        if "=" not in w:
+            raise InputError(f"--object {spec!r}: expected key=value, got {w!r}")
+        k, v = w.split("=", 1)
+        try:
+            nums = [float(x) for x in v.split(",")]
+        except ValueError:
+            raise InputError(f"--object {spec!r}: {k} must be numbers, got {v!r}") from None
+        val = nums[0] if len(nums) == 1 and k not in ("position", "rotation_deg", "size") else nums
+        if k in _MATERIAL:
+            table.setdefault("material", {})[k] = val
+        else:
+            table[k] = val
+    return table
+
+
 def load_scene(path: str | Path) -> Scene:
     """Load a scene TOML file (format in docs/rendering.md); unknown keys are rejected by name."""
     path = Path(path)
@@ -217,23 +265,7 @@ def load_scene(path: str | Path) -> Scene:
         if not isinstance(objs, list):
             raise InputError(f"{path}: objects must be an array of tables ([[objects]])")
         for i, ot in enumerate(objs):
-            _check_keys(ot, _OBJECT, f"objects[{i}]", path)
-            o = SceneObject(kind=ot.get("type", "sphere"))
-            for k in ("radius", "position", "rotation_deg", "scale"):
-                if k in ot:
-                    setattr(o, k, ot[k])
-            if "size" in ot:
-                o.size = tuple(ot["size"])
-            if "path" in ot:
-                p = Path(ot["path"])
-                o.path = str(p if p.is_absolute() else path.parent / p)
-            m = _check_keys(ot.get("material", {}), _MATERIAL, f"objects[{i}].material", path)
-            m = dict(m)
-            if "albedo" in m:
-                a = m["albedo"]
-                m["albedo"] = (float(a),) * 3 if isinstance(a, (int, float)) else tuple(a)
-            o.material = Material(**m)
-            scene.objects.append(o)
+            scene.objects.append(object_from_table(ot, f"objects[{i}]", path, path.parent))
         sh = _check_keys(doc.get("shadows", {}), _SHADOWS, "shadows", path)
         scene.shadow_casters = sh.get("casters", scene.shadow_casters)
         scene.shadow_map_size = sh.get("map_size", scene.shadow_map_size)
