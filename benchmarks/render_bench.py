@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-if __package__ in (None, ""):
+try:
+    from .common import row
+except ImportError:  # run as a script: python benchmarks/render_bench.py
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    __package__ = "benchmarks"
-
-from benchmarks.common import row  # noqa: E402
+    from benchmarks.common import row  # noqa: E402
 
 
 def _products(tmp: Path) -> Path:
@@ -50,14 +50,17 @@ def _scene(casters: int, ambient: int):
     return sc
 
 
-def run(quick: bool = False, size: tuple[int, int] = (1280, 720), frames: int | None = None) -> list[dict]:
+def run(quick: bool = False, size: tuple[int, int] | None = None, frames: int | None = None) -> list[dict]:
     """Frame-time rows {stage: 'render', method, params, seconds, error: None, error_metric: None,
-    peer: None} plus ``ratio`` (against no shadows, no sky occlusion, same run) and ``renderer``."""
+    peer: None} plus ``ratio`` (against no shadows, no sky occlusion, same run) and ``renderer``.
+
+    Full runs are at 1280x720; quick runs (a smoke test) at 320x180 with fewer frames.
+    """
     from processing.render import render_composite
     from processing.render.context import get_context
 
-    frames = frames or (3 if quick else 7)
-    w, h = size
+    frames = frames or (2 if quick else 7)
+    w, h = size or ((320, 180) if quick else (1280, 720))
     ctx = get_context()
     renderer = f"{ctx.info.get('GL_RENDERER')} ({ctx.info.get('GL_VERSION')})"
     bg = np.full((h, w, 3), 0.3, np.float32)
