@@ -35,6 +35,8 @@ class BakeOptions:
     specular_method: str = "ggx"  # ggx (split sum) | phong (the seed paper's Phong lobes)
     half_float: bool = False  # write EXR maps as float16 (values past 65504 clamped and recorded)
     exr_compression: str = "zip"  # zip | none | rle | piz (none: fastest writes, for latency)
+    extract_lights: bool = True  # False: no lights; every map integrates the whole map as its residual
+    skip_reason: str = "not requested"  # recorded in maps.json when extract_lights is False
 
     def __post_init__(self) -> None:
         r = tuple(float(x) for x in self.roughness)
@@ -79,8 +81,13 @@ def bake(env: EnvMap, options: BakeOptions | None = None) -> Products:
     o = options or BakeOptions()
     t: dict[str, float] = {}
     t0 = time.perf_counter()
-    ex = lights.extract(env, threshold_factor=o.light_threshold, max_lights=o.max_lights)
-    t["lights"] = time.perf_counter() - t0
+    skipped = {}
+    if o.extract_lights:
+        ex = lights.extract(env, threshold_factor=o.light_threshold, max_lights=o.max_lights)
+        t["lights"] = time.perf_counter() - t0
+    else:
+        ex = lights.no_lights(env, o.skip_reason)
+        skipped["lights"] = o.skip_reason
     t0 = time.perf_counter()
     coeffs = sh.project(env.radiance)
     if o.sh_window == "auto":
@@ -94,7 +101,6 @@ def bake(env: EnvMap, options: BakeOptions | None = None) -> Products:
     t["irradiance"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     spec = [(r, specular.prefilter_level(ex, r, o.specular_max_height, method=o.specular_method)) for r in o.roughness]
-    skipped = {}
     if spec:
         t["specular"] = time.perf_counter() - t0
     else:

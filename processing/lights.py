@@ -105,6 +105,13 @@ class Extraction:
     notes: list[str] = field(default_factory=list)
 
 
+def no_lights(env: EnvMap, reason: str) -> Extraction:
+    """An empty extraction: no lights, the whole map as the residual (for when none are wanted)."""
+    z = np.zeros(0, dtype=np.int64)
+    empty = LightPixels(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), z, z, z)
+    return Extraction([], env.radiance.copy(), empty, float("inf"), [f"light extraction skipped: {reason}"])
+
+
 def _label_wrapped(mask: np.ndarray) -> tuple[int, np.ndarray]:
     """8-connected components that also join across the u = 0 / u = 1 seam."""
     import cv2

@@ -224,15 +224,11 @@ def decide_lights(env: EnvMap, p: Plan, diffuse_target: float) -> LightsDecision
     return LightsDecision(True, None, {**notes, "lights_extracted_for": why})
 
 
-# A threshold no pixel reaches: ``lights.extract`` then returns the map as its residual, untouched.
-_NO_LIGHTS_FACTOR = 1e30
-
-
 def extraction(env: EnvMap, p: Plan, decision: LightsDecision) -> lights.Extraction:
     """The light extraction the decision calls for (an empty one, residual = map, when skipped)."""
-    o = p.options
-    factor = o.light_threshold if decision.extract else _NO_LIGHTS_FACTOR
-    return lights.extract(env, threshold_factor=factor, max_lights=o.max_lights)
+    if not decision.extract:
+        return lights.no_lights(env, decision.reason)
+    return lights.extract(env, threshold_factor=p.options.light_threshold, max_lights=p.options.max_lights)
 
 
 def sh_irradiance(env: EnvMap) -> np.ndarray:
@@ -242,15 +238,12 @@ def sh_irradiance(env: EnvMap) -> np.ndarray:
 
 def bake_planned(env: EnvMap, p: Plan, decision: LightsDecision) -> Products:
     """``processing.bake.bake`` with the planned options; skipped stages recorded in ``skipped``."""
-    o = p.options if decision.extract else replace(p.options, light_threshold=_NO_LIGHTS_FACTOR)
+    o = p.options if decision.extract else replace(p.options, extract_lights=False, skip_reason=decision.reason)
     products = bake(env, o)
     products.skipped.update(p.skipped)
     if not decision.extract:
-        products.skipped["lights"] = decision.reason
-        ex = products.extraction
         mean = float((equirect.luminance(env.radiance.astype(np.float64)) * env.solid_angle()).sum()) / (4 * np.pi)
-        ex.threshold = p.options.light_threshold * mean  # the threshold the lights would have used
-        ex.notes.append(f"light extraction skipped: {decision.reason}")
+        products.extraction.threshold = p.options.light_threshold * mean  # the threshold the lights would have used
     products.meta["plan"] = {"shadow_casters": p.casters, "roughness": list(p.options.roughness), **decision.notes}
     return products
 
