@@ -139,12 +139,26 @@ def write_exr(path: str | os.PathLike, img: np.ndarray, half: bool = False, comp
     return p
 
 
+def _finite(obj: Any) -> Any:
+    """JSON has no NaN or Inf: such values (a ratio that could not be measured) become null."""
+    if isinstance(obj, float) or isinstance(obj, np.floating):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite(obj.tolist())
+    return obj
+
+
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
+    """Write strict JSON (non-finite numbers as null), atomically."""
     p = Path(path)
     tmp = _tmp_path(p)
     try:
         with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(obj, fh, indent=1, default=_json_default)
+            json.dump(_finite(obj), fh, indent=1, default=_json_default, allow_nan=False)
             fh.write("\n")
         os.replace(tmp, p)
     except BaseException:

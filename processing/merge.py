@@ -357,7 +357,7 @@ def _fill_unmeasured(rad, idx, images, t, g, inv, hi):
     return clipped.reshape(h, w), black.reshape(h, w)
 
 
-def exposure_factors(images, exposures_s, gains, inverse, lo: int, hi: int, max_pixels: int = 8000) -> np.ndarray:
+def exposure_factors(images, exposures_s, gains, inverse, lo: int, hi: int, max_pixels: int = 6000) -> np.ndarray:
     """Each frame's apparent exposure over its stated one, judged against the other frames.
 
     For the pixels usable both in frame j and in some other frame, the ratio of frame j's radiance

@@ -118,6 +118,9 @@ def process_take(take: Take, options: BakeOptions | None = None, env_height: int
     products = bake(env, options)
     products.timings_s = {"merge": info["merge"], "unwrap": info["unwrap"], **products.timings_s}
     products.meta["source"] = {"take": str(take.root), "probe": take.probe.get("type")}
+    merge_meta = getattr(info["merged"], "meta", None)
+    if merge_meta:
+        products.meta["merge"] = merge_meta
     se = scene_exposure(take)
     if se is not None:
         products.meta["scene_exposure"] = se

@@ -270,6 +270,35 @@ def auto_supersample(pixels_per_sr: float, out_h: int, max_ss: int = 4) -> int:
     return int(np.clip(np.round(np.sqrt(max(ratio, 1.0))), 1, max_ss))
 
 
+_FILL_PLANS: "OrderedDict[bytes, list]" = OrderedDict()
+
+
+def _fill_plan(valid: np.ndarray, small_sr: float) -> list[tuple]:
+    """The holes of a valid mask and how to fill each, cached: a rig's mask is the same every take."""
+    import cv2
+
+    key = valid.tobytes() + bytes(str((valid.shape, small_sr)), "ascii")
+    hit = _FILL_PLANS.get(key)
+    if hit is not None:
+        _FILL_PLANS.move_to_end(key)
+        return hit
+    h, w = valid.shape
+    sa = equirect.solid_angle(h, w)
+    n, lab = cv2.connectedComponents((~valid).astype(np.uint8), connectivity=8)
+    k = np.ones((3, 3), np.uint8)
+    plan = []
+    for i in range(1, n):
+        comp = lab == i
+        ys, xs = np.nonzero(comp)
+        ring = cv2.dilate(comp.astype(np.uint8), k, iterations=2).astype(bool) & valid
+        ry, rx = np.nonzero(ring)
+        plan.append((ys, xs, ry, rx, sa[ry, rx], bool(sa[comp].sum() < small_sr), float(sa[comp].sum())))
+    _FILL_PLANS[key] = plan
+    if len(_FILL_PLANS) > 8:
+        _FILL_PLANS.popitem(last=False)
+    return plan
+
+
 def fill_unobserved(rad: np.ndarray, valid: np.ndarray, small_sr: float = 0.1) -> tuple[np.ndarray, float]:
     """Fill unobserved regions so every stage gets a finite, plausible map.
 
@@ -278,32 +307,29 @@ def fill_unobserved(rad: np.ndarray, valid: np.ndarray, small_sr: float = 0.1) -
     pixels at the same elevation, which keeps sky above and ground below. Returns the filled map and
     the solid angle (sr) that was filled in.
     """
-    import cv2
-
-    hole = ~valid
-    if not hole.any():
+    if valid.all():
         return rad, 0.0
-    h, w = valid.shape
-    sa = equirect.solid_angle(h, w)
     out = rad.copy()
-    n, lab = cv2.connectedComponents(hole.astype(np.uint8), connectivity=8)
-    k = np.ones((3, 3), np.uint8)
-    cnt = valid.sum(axis=1)
-    # The median, not the mean: a sun in the row must not be smeared into an invented light.
-    row_med = np.zeros((h, rad.shape[2]), dtype=rad.dtype)
-    for y in np.nonzero(cnt)[0]:
-        row_med[y] = np.median(rad[y, valid[y]], axis=0)
-    glob = (rad[valid] * sa[valid][:, None]).sum(0) / sa[valid].sum() if valid.any() else np.zeros(3)
-    for i in range(1, n):
-        comp = lab == i
-        ring = cv2.dilate(comp.astype(np.uint8), k, iterations=2).astype(bool) & valid
-        ring_mean = (rad[ring] * sa[ring][:, None]).sum(0) / sa[ring].sum() if ring.any() else glob
-        if sa[comp].sum() < small_sr:
-            out[comp] = ring_mean
+    filled = 0.0
+    glob = None
+    for ys, xs, ry, rx, rw, small, omega in _fill_plan(valid, small_sr):
+        filled += omega
+        if len(ry):
+            ring_mean = (rad[ry, rx] * rw[:, None]).sum(0) / rw.sum()
         else:
-            ys, xs = np.nonzero(comp)
-            out[ys, xs] = np.where((cnt[ys] > 0)[:, None], row_med[ys], ring_mean)
-    return out, float(sa[hole].sum())
+            if glob is None:
+                sa = equirect.solid_angle(*valid.shape)
+                glob = (rad[valid] * sa[valid][:, None]).sum(0) / max(sa[valid].sum(), 1e-30) if valid.any() else np.zeros(rad.shape[2])
+            ring_mean = glob
+        if small:
+            out[ys, xs] = ring_mean
+            continue
+        # The median, not the mean: a sun in the row must not be smeared into an invented light.
+        for y in np.unique(ys):
+            sel = ys == y
+            row_valid = valid[y]
+            out[y, xs[sel]] = np.median(rad[y, row_valid], axis=0) if row_valid.any() else ring_mean
+    return out, filled
 
 
 def ball_pixel_directions(probe: dict, intr: Intrinsics, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
