@@ -91,17 +91,23 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--probe", type=int, default=1024)
+    ap.add_argument("--frame-format", choices=["png", "tiff"], default="png",
+                    help="how the take's frames are stored (tiff: uncompressed, fast to decode)")
+    ap.add_argument("--exr-compression", choices=["zip", "none"], default="zip",
+                    help="how the products' EXR maps are written (none: fastest)")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="lightrig-bench-") as tmp:
         tmp = Path(tmp)
-        base = record_sim_take(tmp / "base", seed=5, probe_size=args.probe, scene_size=(320, 240))
+        base = record_sim_take(tmp / "base", seed=5, probe_size=args.probe, scene_size=(320, 240),
+                               frame_format=args.frame_format)
         print(f"probe {args.probe}x{args.probe}, {len(read_take(base, load_images=False).role('probe'))} frames, "
               f"{os.cpu_count()} CPUs, medians of {args.reps}")
         no_change = ChangeTolerance(enabled=False)
         configs = {
-            "full": (SceneProfile(change=no_change), False),
-            "diffuse+lights": (SceneProfile(roughness=(), shadows=True, casters=1, change=no_change), False),
-            "unchanged (full profile)": (SceneProfile(), True),
+            "full": (SceneProfile(change=no_change, exr_compression=args.exr_compression), False),
+            "diffuse+lights": (SceneProfile(roughness=(), shadows=True, casters=1, change=no_change,
+                                            exr_compression=args.exr_compression), False),
+            "unchanged (full profile)": (SceneProfile(exr_compression=args.exr_compression), True),
         }
         peer = statistics.median(_peer(base, tmp / "peer", args.reps)) * 1e3
         print(f"peer `lightrig process` path (read + process_take + write_products): {peer:.1f} ms")

@@ -43,7 +43,7 @@ import numpy as np
 from processing import change, plan
 from processing.bake import write_products
 from processing.errors import InputError, LightrigError, TakeError
-from processing.io import read_exr, temp_dir_beside, write_json
+from processing.io import temp_dir_beside, write_json
 from processing.pipeline import env_from_take, scene_exposure
 from processing.take import Take, read_take
 
@@ -235,17 +235,8 @@ def check_frames(take: Take, dark_fraction: float = 0.99, saturated_fraction: fl
 
 
 def load_take(path: str | os.PathLike) -> Take:
-    """``read_take`` with every frame decoded; float EXR frames are read too, so NaN/Inf can be named."""
-    take = read_take(path, load_images=False)
-    for rec in take.frames:
-        if rec.file.lower().endswith(".exr"):
-            try:
-                take.images[rec.file] = read_exr(take.root / rec.file)
-            except InputError as exc:
-                raise TakeError(f"take {take.root}: frame {rec.file} is unreadable ({exc})") from None
-        else:
-            take.image(rec)
-    return take
+    """``read_take`` with every frame decoded (in parallel); float EXR frames are read too, so NaN/Inf can be named."""
+    return read_take(path, load_images=True)
 
 
 class Journal:

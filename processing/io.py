@@ -185,7 +185,8 @@ def write_png(path: str | os.PathLike, rgb: np.ndarray) -> Path:
     tmp = _tmp_path(p)
     try:
         arr = np.ascontiguousarray(np.asarray(rgb)[..., ::-1])
-        if not cv2.imwrite(str(tmp), arr):
+        # Fast deflate: previews are written on every update; the size difference is small.
+        if not cv2.imwrite(str(tmp), arr, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
             raise InputError(f"could not write {p}")
         os.replace(tmp, p)
     except BaseException:

@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 DEFAULTS: dict[str, dict[str, Any]] = {
     "materials": {"diffuse_only": False, "roughness": [0.0, 0.25, 0.5, 0.75, 1.0]},
     "shadows": {"enabled": True, "casters": 1},
-    "output": {"env_height": 0, "irradiance_height": 64, "specular_max_height": 256},
+    "output": {"env_height": 0, "irradiance_height": 64, "specular_max_height": 256, "exr_compression": "zip"},
     "accuracy": {"diffuse_rel_rms": 0.01},
     "change": {"enabled": True, "sh_rel": 0.01, "light_angle_deg": 1.0, "light_rel": 0.05},
 }
@@ -35,7 +35,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 _TYPES: dict[str, dict[str, type | tuple[type, ...]]] = {
     "materials": {"diffuse_only": bool, "roughness": list},
     "shadows": {"enabled": bool, "casters": int},
-    "output": {"env_height": int, "irradiance_height": int, "specular_max_height": int},
+    "output": {"env_height": int, "irradiance_height": int, "specular_max_height": int, "exr_compression": str},
     "accuracy": {"diffuse_rel_rms": (int, float)},
     "change": {"enabled": bool, "sh_rel": (int, float), "light_angle_deg": (int, float), "light_rel": (int, float)},
 }
@@ -78,6 +78,7 @@ class SceneProfile:
     env_height: int | None = None
     irradiance_height: int = 64
     specular_max_height: int = 256
+    exr_compression: str = "zip"
     diffuse_target: float = 0.01
     change: ChangeTolerance = field(default_factory=ChangeTolerance)
 
@@ -111,6 +112,10 @@ class SceneProfile:
             raise InputError(f"{source}: [output] irradiance_height must be in 4..1024")
         if not 16 <= o["specular_max_height"] <= 2048:
             raise InputError(f"{source}: [output] specular_max_height must be in 16..2048")
+        from processing.io import EXR_COMPRESSION
+
+        if o["exr_compression"] not in EXR_COMPRESSION:
+            raise InputError(f"{source}: [output] exr_compression must be one of {', '.join(EXR_COMPRESSION)}")
         if not 0.0 < a["diffuse_rel_rms"] < 1.0:
             raise InputError(f"{source}: [accuracy] diffuse_rel_rms must be in (0, 1)")
         for key in ("sh_rel", "light_angle_deg", "light_rel"):
@@ -123,6 +128,7 @@ class SceneProfile:
             env_height=int(o["env_height"]) or None,
             irradiance_height=int(o["irradiance_height"]),
             specular_max_height=int(o["specular_max_height"]),
+            exr_compression=o["exr_compression"],
             diffuse_target=float(a["diffuse_rel_rms"]),
             change=ChangeTolerance(bool(c["enabled"]), float(c["sh_rel"]), float(c["light_angle_deg"]), float(c["light_rel"])),
         )
@@ -147,7 +153,7 @@ def plan_stages(profile: SceneProfile) -> Plan:
     if not profile.shadows:
         skipped["shadows"] = "scene profile: no shadows wanted"
     opts = BakeOptions(roughness=profile.roughness, irradiance_height=profile.irradiance_height,
-                       specular_max_height=profile.specular_max_height)
+                       specular_max_height=profile.specular_max_height, exr_compression=profile.exr_compression)
     return Plan(opts, profile.shadows, skipped, profile.casters, profile.env_height)
 
 

@@ -116,7 +116,8 @@ def cmd_sim_record(args) -> int:
     from rig.record import record_sim_take
 
     t0 = time.perf_counter()
-    path = record_sim_take(args.out, seed=args.seed, world=args.world, rig=args.rig, probe=args.probe)
+    path = record_sim_take(args.out, seed=args.seed, world=args.world, rig=args.rig, probe=args.probe,
+                           frame_format=args.frame_format)
     print(f"wrote take {path} in {time.perf_counter() - t0:.2f} s")
     return 0
 
@@ -182,6 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--world", help="world TOML (default: the packaged world)")
     q.add_argument("--rig", help="simulated rig TOML (default: the packaged rig)")
     q.add_argument("--probe", choices=["mirror_ball", "fisheye"], help="override the rig's probe type")
+    q.add_argument("--frame-format", choices=["png", "tiff"], default="png",
+                   help="frame files: png (compact) or uncompressed tiff (fast to read)")
     q.set_defaults(func=cmd_sim_record)
     import importlib
 

@@ -47,8 +47,11 @@ def meter_scene(camera, start_us: int, target: float, inverse: np.ndarray, itera
 def record_sim_take(out: str | Path, seed: int = 1, world: str | Path | None = None, rig: str | Path | None = None,
                     probe: str | None = None, config: str | Path | None = None,
                     progress: Callable[[str, int, int], None] | None = None, probe_size: int | None = None,
-                    scene_size: tuple[int, int] | None = None) -> Path:
-    """Capture a probe bracket and a scene frame from the simulated rig; write a take with ground truth."""
+                    scene_size: tuple[int, int] | None = None, frame_format: str = "png") -> Path:
+    """Capture a probe bracket and a scene frame from the simulated rig; write a take with ground truth.
+
+    ``frame_format``: ``png`` or ``tiff`` (uncompressed, fast to read; see processing.take.frame_records).
+    """
     from sim.ground_truth import save_ground_truth
     from sim.rig import load_sim_rig
     from sim.world import World
@@ -89,7 +92,8 @@ def record_sim_take(out: str | Path, seed: int = 1, world: str | Path | None = N
         "cameras": {"probe": pdesc["camera"], "scene": sdesc["camera"]},
         "bracket": {"exposures_us": list(plan.exposures_us), "gain": plan.gain},
     }
-    frames = frame_records("probe", probe_frames) + frame_records("scene", [scene_frame])
+    frames = (frame_records("probe", probe_frames, frame_format=frame_format)
+              + frame_records("scene", [scene_frame], frame_format=frame_format))
     path = write_take(out, manifest, frames, extras=lambda tmp: save_ground_truth(tmp, w, simrig))
     log.info("recorded %s: %d probe frames, 1 scene frame", path, len(probe_frames))
     return path
