@@ -203,29 +203,37 @@ def bench_unwrap(quick: bool) -> list[dict]:
 
 
 def bench_scaling(quick: bool) -> list[dict]:
+    """Cost against map width (256 to 4096), per part, with the fitted exponent of time vs pixels.
+
+    Per-part rows say what dominates at each size; ``dominant`` names the largest part.
+    """
     rows = []
     widths = (256, 512, 1024) if quick else (256, 512, 1024, 2048, 4096)
-    times = {"diffuse+lights": [], "specular (all default levels)": []}
     base = sun_sky(128, 1e4)
+    parts_t: dict[str, list[float]] = {}
     for wdt in widths:
         img = equirect.upsample(base, wdt // 2)
         env = envmap.from_array(img)
-
-        def diffuse():
-            ex = lights.extract(env)
-            irradiance.irradiance_map(ex)
-            sh.project(env.radiance)
-            return ex
-
-        t, ex = timed(diffuse, 3)
-        times["diffuse+lights"].append(t)
-        rows.append(row("scaling", "diffuse+lights", {"width": wdt}, t, None, None))
-        t, _ = timed(lambda: [specular.prefilter_level(ex, r) for r in specular.DEFAULT_ROUGHNESS], 3)
-        times["specular (all default levels)"].append(t)
-        rows.append(row("scaling", "specular (all default levels)", {"width": wdt}, t, None, None))
+        t_l, ex = timed(lambda: lights.extract(env), 3)
+        t_i, _ = timed(lambda: irradiance.irradiance_map(ex), 3)
+        t_s, _ = timed(lambda: sh.project(env.radiance), 3)
+        parts = {"lights": t_l, "irradiance": t_i, "sh": t_s}
+        for r in specular.DEFAULT_ROUGHNESS:
+            parts[f"specular r={r:g}"], _ = timed(lambda: specular.prefilter_level(ex, r), 3)
+        for k, v in parts.items():
+            parts_t.setdefault(k, []).append(v)
+        diffuse = t_l + t_i + t_s
+        spec = sum(v for k, v in parts.items() if k.startswith("specular"))
+        dominant = max(parts, key=parts.get)
+        rows.append(row("scaling", "diffuse+lights", {"width": wdt}, diffuse, None, None))
+        rows.append(row("scaling", "specular (all default levels)", {"width": wdt}, spec, None, None))
+        rows.append(row("scaling", "all stages", {"width": wdt, "dominant": dominant}, diffuse + spec, None, None,
+                        parts_ms={k: round(v * 1e3, 2) for k, v in parts.items()}))
     px = np.array(widths, float) ** 2 / 2
-    for name, ts in times.items():
-        slope = float(np.polyfit(np.log(px), np.log(ts), 1)[0])
+    totals = {"diffuse+lights": [sum(x) for x in zip(parts_t["lights"], parts_t["irradiance"], parts_t["sh"])],
+              "specular (all default levels)": [sum(x) for x in zip(*(v for k, v in parts_t.items() if k.startswith("specular")))]}
+    for name, ts in {**totals, **parts_t}.items():
+        slope = float(np.polyfit(np.log(px), np.log(np.maximum(ts, 1e-9)), 1)[0])
         rows.append(row("scaling", f"{name}: fitted exponent of time vs pixels", {"widths": list(widths)}, 0.0, None, None,
                         exponent=slope))
     return rows
