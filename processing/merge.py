@@ -195,11 +195,11 @@ def merge(
     ims = [images[i] for i in keep]
     t, g = br.exposures_s[keep], br.gains[keep]
     if br.bits == 8:
-        rad, zero, idx = _accumulate_u8(ims, t, g, inverse, lo, hi)
+        rad, idx = _accumulate_u8(ims, t, g, inverse, lo, hi)
     else:
-        rad, zero, idx = _accumulate_np(ims, t, g, inverse, lo, hi)
+        rad, idx = _accumulate_np(ims, t, g, inverse, lo, hi)
     clipped, black = _fill_unmeasured(rad, idx, ims, t, g, inverse, hi)
-    if len(idx) == zero.size:
+    if len(idx) == rad.size:
         if black.all():
             raise InputError("every frame is black: the bracket is under-exposed (lengthen the exposures)")
         shortest = float(np.min(t * g)) * 1e6
@@ -219,11 +219,10 @@ def merge(
 
 
 def _u8_tables(t, g, inv, lo, hi):
-    """Per-frame float value tables, per-frame usable-bit tables, and per-group 1/den or den tables."""
-    codes = np.arange(256)
-    usable = (codes >= lo) & (codes <= hi)
-    vts = [np.where(usable[:, None], inv.T / gj, 0.0).astype(np.float32).reshape(256, 1, 3) for gj in g]
-    bts = [(usable * (1 << (j % 8))).astype(np.uint8) for j in range(len(t))]
+    """Per-frame, per-channel float value tables and per-group 1/den (one group) or den tables."""
+    usable = (np.arange(256) >= lo) & (np.arange(256) <= hi)
+    # vts[j][c][code]: the linear value of code in channel c of frame j over its gain, 0 if unusable
+    vts = [[np.where(usable, inv[c] / gj, 0.0).astype(np.float32) for c in range(3)] for gj in g]
     masks = np.arange(256)
     dens = []
     for k in range(0, len(t), 8):
@@ -235,45 +234,63 @@ def _u8_tables(t, g, inv, lo, hi):
     else:
         dens = [d.astype(np.float32) for d in dens]
     # Bounds the products too, so the merged values are finite without checking every pixel.
-    vmax = max(float(np.abs(v).max()) for v in vts)
+    vmax = max(float(np.abs(v).max()) for vt in vts for v in vt)
     dmax = max(float(np.abs(d).max()) for d in dens)
     if not (np.isfinite(vmax) and np.isfinite(dmax) and vmax * max(dmax, 1.0) * len(t) < 1e37):
         raise InputError("exposures, gains and response give radiance out of the float32 range")
-    return vts, bts, dens
+    dmin = min(float(d[d > 0].min()) for d in dens) if len(dens) > 1 else 1.0
+    return vts, dens, lo, hi, dmin
 
 
-def _u8_rows(images, tables, num, zero, r0, r1):
-    """Merge rows r0:r1 into num (float32) and zero (bool); sized to stay in cache."""
+def _u8_rows(images, tables, num, r0, r1):
+    """Merge rows r0:r1 into num (float32); return the flat indices of samples with no usable code.
+
+    The float lookups work on channel planes (OpenCV's lookup with a one-channel table is about twice
+    as fast as with a three-channel one); the usable-frame masks and the final scaling work on the
+    interleaved samples, the same for every channel. A tile stays in cache across the frames.
+    """
     import cv2
 
-    vts, bts, dens = tables
-    acc = num[r0:r1]
-    tmp = np.empty_like(acc)
-    groups: list[np.ndarray] = []  # one uint8 mask per 8 frames: bit j set where frame j was usable
+    vts, dens, lo, hi, dmin = tables
+    n, w = r1 - r0, num.shape[1]
+    acc = [np.empty((n, w), np.float32) for _ in range(3)]
+    tmp = np.empty((n, w), np.float32)
+    planes = [np.empty((n, w), np.uint8) for _ in range(3)]
+    ok = np.empty((n, w * 3), np.uint8)
+    groups: list[np.ndarray] = []  # one per 8 frames: bit j set where frame j was usable
     for j, im in enumerate(images):
         rows = im[r0:r1]
-        if j == 0:
-            cv2.LUT(rows, vts[j], dst=acc)
+        cv2.split(rows, planes)
+        for c in range(3):
+            if j == 0:
+                cv2.LUT(planes[c], vts[j][c], dst=acc[c])
+            else:
+                cv2.LUT(planes[c], vts[j][c], dst=tmp)
+                cv2.add(acc[c], tmp, dst=acc[c])
+        bit = 1 << (j % 8)
+        cv2.inRange(rows.reshape(n, w * 3), lo, hi, dst=ok)  # 255 where usable
+        if bit == 1:
+            groups.append(cv2.bitwise_and(ok, 1))
         else:
-            cv2.LUT(rows, vts[j], dst=tmp)
-            cv2.add(acc, tmp, dst=acc)
-        bit = cv2.LUT(rows, bts[j])
-        if j % 8 == 0:
-            groups.append(bit)
-        else:
-            cv2.bitwise_or(groups[-1], bit, dst=groups[-1])
-    z = zero[r0:r1]
-    np.equal(groups[0], 0, out=z)
-    if len(groups) == 1:
-        cv2.multiply(acc, cv2.LUT(groups[0], dens[0]), dst=acc)
-        return np.flatnonzero(z) + r0 * z[0].size
-    den = cv2.LUT(groups[0], dens[0])
-    for k in range(1, len(groups)):
-        cv2.add(den, cv2.LUT(groups[k], dens[k]), dst=den)
-        z &= groups[k] == 0
-    np.divide(acc, den, out=acc, where=~z)
-    acc[z] = 0.0
-    return np.flatnonzero(z) + r0 * z[0].size
+            cv2.bitwise_and(ok, bit, dst=ok)
+            cv2.bitwise_or(groups[-1], ok, dst=groups[-1])
+    out = num[r0:r1]
+    cv2.merge(acc, dst=out)
+    flat_out = out.reshape(n, w * 3)
+    scale = cv2.LUT(groups[0], dens[0])
+    if len(groups) == 1:  # scale is 1 / the sum of the usable frames' exposures
+        cv2.multiply(flat_out, scale, dst=flat_out)
+        if cv2.countNonZero(groups[0]) == n * w * 3:
+            return np.zeros(0, np.int64)
+        none = groups[0] == 0
+    else:  # more than 8 frames: scale is the sum of the exposures
+        none = groups[0] == 0
+        for grp, den in zip(groups[1:], dens[1:]):
+            cv2.add(scale, cv2.LUT(grp, den), dst=scale)
+            none &= grp == 0
+        cv2.max(scale, dmin * 0.5, dst=scale)  # no usable frame: 0 / something, not 0 / 0
+        cv2.divide(flat_out, scale, dst=flat_out)
+    return np.flatnonzero(none) + r0 * w * 3  # flat (pixel, channel) indices of the (H, W, 3) image
 
 
 _POOL = None
@@ -290,22 +307,22 @@ def _pool():
 
 
 def _accumulate_u8(images, t, g, inv, lo, hi, tile_bytes: int = 1 << 19):
-    """8-bit fast path: radiance (H, W, 3) float32 (0 where unmeasured) and the unmeasured mask.
+    """8-bit fast path: radiance (H, W, 3) float32 (0 where unmeasured) and the flat indices of the
+    samples with no usable code.
 
-    Rows are merged in tiles of about ``tile_bytes`` of float output so the accumulator stays in
-    cache across the frames; tiles run on a small thread pool (OpenCV and numpy release the GIL).
+    Rows are merged in tiles of about ``tile_bytes`` of float output so that a tile's planes stay in
+    cache across the frames; tiles run on a small thread pool (OpenCV releases the GIL).
     """
     tables = _u8_tables(t, g, inv, lo, hi)
     h, w, _ = images[0].shape
     num = np.empty((h, w, 3), np.float32)
-    zero = np.empty((h, w, 3), bool)
     step = max(1, tile_bytes // (w * 12))
     spans = [(r, min(h, r + step)) for r in range(0, h, step)]
     if len(spans) == 1:
-        idx = [_u8_rows(images, tables, num, zero, 0, h)]
+        idx = [_u8_rows(images, tables, num, 0, h)]
     else:
-        idx = [f.result() for f in [_pool().submit(_u8_rows, images, tables, num, zero, a, b) for a, b in spans]]
-    return num, zero, np.concatenate(idx)
+        idx = [f.result() for f in [_pool().submit(_u8_rows, images, tables, num, a, b) for a, b in spans]]
+    return num, np.concatenate(idx)
 
 
 def _accumulate_np(images, t, g, inv, lo, hi):
@@ -325,7 +342,7 @@ def _accumulate_np(images, t, g, inv, lo, hi):
     zero = den <= 0
     np.divide(num, den, out=num, where=~zero)
     num[zero] = 0.0
-    return num, zero, np.flatnonzero(zero)
+    return num, np.flatnonzero(zero)
 
 
 def _fill_unmeasured(rad, idx, images, t, g, inv, hi):

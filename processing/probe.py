@@ -105,6 +105,17 @@ def _project(p: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     return k.fx * p[..., 0] / z + k.cx, k.fy * p[..., 1] / z + k.cy
 
 
+def _pixel_ray(u: float, v: float, k: Intrinsics) -> np.ndarray:
+    """The camera ray through an image point, undoing lens distortion when the intrinsics have it."""
+    if any(k.distortion):
+        import cv2
+
+        kmat = np.array([[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1]], dtype=np.float64)
+        x, y = cv2.undistortPoints(np.array([[[u, v]]], dtype=np.float64), kmat, np.asarray(k.distortion, dtype=np.float64)).reshape(2)
+        return np.array([x, y, 1.0])
+    return np.array([(u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0])
+
+
 def _ball_points(d: np.ndarray, c: np.ndarray, iters: int = 24) -> tuple[np.ndarray, np.ndarray]:
     """Sphere points (unit radius, centre c, camera at the origin) reflecting the camera ray to d."""
     dist = float(np.linalg.norm(c))
@@ -156,7 +167,7 @@ def ball_table(probe: dict, intr: Intrinsics | None, probe_to_world: np.ndarray,
         else:
             if not float(dist) > 1.0:
                 raise InputError(f"ball distance must exceed 1 ball radius, got {dist}")
-            ray = np.array([(cu - intr.cx) / intr.fx, (cv - intr.cy) / intr.fy, 1.0])
+            ray = _pixel_ray(cu, cv, intr)
             c = float(dist) * ray / np.linalg.norm(ray)
             p, valid = _ball_points(d, c)
             mx, my = _project(p, intr)

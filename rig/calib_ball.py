@@ -112,9 +112,13 @@ def _outline_dirs(a: np.ndarray, alpha: float, phi: np.ndarray) -> np.ndarray:
 
 
 def _edge_search(gray: np.ndarray, centre_px: np.ndarray, outline_px: np.ndarray, half_width: float,
-                 step: float = 0.2, sigma: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
+                 step: float = 0.2, sigma: float = 0.8, outermost: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Along each line from ``centre_px`` through ``outline_px[k]``, the sub-pixel position of the
     strongest derivative-of-Gaussian response within +-half_width px of the outline point.
+
+    outermost: instead, the outermost response of at least 35% of the strongest. Near its rim a
+    mirror ball reflects, compressed into a few pixels, what lies just behind its silhouette: the
+    sharpest edge there is often such a reflection a pixel inside the rim, never outside it.
     Returns the edge points (K, 2) and their response strength (K,) (0 where none)."""
     import cv2
 
@@ -131,10 +135,21 @@ def _edge_search(gray: np.ndarray, centre_px: np.ndarray, outline_px: np.ndarray
     k = np.arange(-int(round(4 * sigma / step)), int(round(4 * sigma / step)) + 1) * step
     dog = -k * np.exp(-0.5 * (k / sigma) ** 2)
     dog /= np.sum(np.abs(dog)) / 2.0
-    g = np.abs(np.apply_along_axis(lambda r: np.convolve(r, dog[::-1], mode="same"), 1, prof))
+    gs = np.apply_along_axis(lambda r: np.convolve(r, dog, mode="same"), 1, prof)  # d/ds of the smoothed profile
     core = np.abs(s) <= half_width
-    g_core = np.where(core[None, :], g, -1.0)
-    i = np.argmax(g_core, axis=1)
+    if outermost:
+        g = np.abs(gs)
+        gc = np.where(core[None, :], g, -np.inf)
+        peak = (gc[:, 1:-1] >= gc[:, :-2]) & (gc[:, 1:-1] >= gc[:, 2:])
+        strong = gc[:, 1:-1] >= 0.35 * np.max(gc, axis=1, keepdims=True)
+        cand = peak & strong
+        last = cand.shape[1] - 1 - np.argmax(cand[:, ::-1], axis=1)
+        i = np.where(cand.any(axis=1), last + 1, np.argmax(gc, axis=1))
+        inside_ok = cand.any(axis=1)
+    else:
+        g = np.abs(gs)
+        i = np.argmax(np.where(core[None, :], g, -1.0), axis=1)
+        inside_ok = np.ones(len(i), bool)
     i = np.clip(i, 1, len(s) - 2)
     rows = np.arange(len(i))
     y0, y1, y2 = g[rows, i - 1], g[rows, i], g[rows, i + 1]
@@ -143,7 +158,7 @@ def _edge_search(gray: np.ndarray, centre_px: np.ndarray, outline_px: np.ndarray
     off = np.clip(off, -1.0, 1.0)
     pos = s[i] + off * step
     pts = outline_px + pos[:, None] * n
-    strength = np.where(inside, y1, 0.0)
+    strength = np.where(inside & inside_ok, np.maximum(y1, 0.0), 0.0)
     return pts, strength
 
 
@@ -234,10 +249,10 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     warnings: list[str] = []
     inl = None
     # wide search round the marker's prediction, then a narrow one round the first fit
-    for half_width, tol in ((max(5.0, 0.15 * r_px0), 1.5), (2.5, 0.5)):
+    for half_width, tol, outer in ((max(5.0, 0.15 * r_px0), 1.5, False), (2.5, 0.5, True)):
         ctr = _project(a[None], K, dist, model)[0]
         outline = _project(_outline_dirs(a, alpha, phi), K, dist, model)
-        pts, strength = _edge_search(gray, ctr, outline, half_width)
+        pts, strength = _edge_search(gray, ctr, outline, half_width, outermost=outer)
         ok = strength > 0
         if ok.sum() < 24:
             raise CalibrationError(f"{name}: the ball's outline is mostly outside the image: centre the ball in the "

@@ -112,9 +112,12 @@ def refine_corners(gray: np.ndarray, pts: np.ndarray, ids: np.ndarray, spec: Boa
     return out
 
 
-def coverage(detections: list[Detection], size: tuple[int, int], grid: tuple[int, int] = COVERAGE_GRID) -> tuple[float, np.ndarray]:
+def coverage(detections: list[Detection], size: tuple[int, int], grid: tuple[int, int] = COVERAGE_GRID,
+             circle: bool = False) -> tuple[float, np.ndarray]:
     """Fraction of image cells (grid columns x rows) holding at least one detected corner, and the
-    (rows, cols) count map (for the operator's live coverage display)."""
+    (rows, cols) count map (for the operator's live coverage display). circle: count only the
+    cells whose centre lies inside the image's inscribed circle (a circular fisheye sees nothing
+    beyond it)."""
     w, h = size
     gx, gy = grid
     counts = np.zeros((gy, gx), int)
@@ -124,6 +127,11 @@ def coverage(detections: list[Detection], size: tuple[int, int], grid: tuple[int
         cx = np.clip((d.image_points[:, 0] / max(w, 1) * gx).astype(int), 0, gx - 1)
         cy = np.clip((d.image_points[:, 1] / max(h, 1) * gy).astype(int), 0, gy - 1)
         np.add.at(counts, (cy, cx), 1)
+    if circle:
+        yc = (np.arange(gy) + 0.5) / gy * h
+        xc = (np.arange(gx) + 0.5) / gx * w
+        inside = np.hypot(xc[None, :] - w / 2, yc[:, None] - h / 2) <= min(w, h) / 2
+        return float((counts[inside] > 0).mean()), counts
     return float((counts > 0).mean()), counts
 
 
@@ -198,7 +206,7 @@ def _per_view_rms_pinhole(d: Detection, rvec, tvec, K, dist) -> float:
 def _outliers(rms: dict[str, float]) -> list[str]:
     vals = np.array(list(rms.values()))
     med = float(np.median(vals))
-    lim = max(3.0 * med, 0.5)
+    lim = max(3.0 * med, 1.0)
     return [k for k, v in rms.items() if v > lim]
 
 
@@ -305,7 +313,7 @@ def calibrate_fisheye(detections: list[Detection], role: str = "probe") -> Intri
         tot += per[d.name] ** 2 * d.n
         cnt += d.n
     rms_all = math.sqrt(tot / max(cnt, 1))
-    cov, counts = coverage(good, size)
+    cov, counts = coverage(good, size, circle=True)
     std_f = _fisheye_focal_std(good, K, D, rms_all)
     return IntrinsicsResult("fisheye", K, np.ravel(D), size, rms_all, per, std_f, std_f, cov, counts,
                             [d.name for d in good], rejected)
@@ -321,19 +329,22 @@ def _equidistant_guess(good: list[Detection], size: tuple[int, int]) -> np.ndarr
     best, best_e = None, np.inf
     for f in np.geomspace(min(w, h) / (2.5 * math.pi), min(w, h) * 1.5, 40):
         K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]], float)
-        tot = 0.0
+        tot, cnt = 0.0, 0
         for d in good:
             theta = np.hypot(d.image_points[:, 0] - K[0, 2], d.image_points[:, 1] - K[1, 2]) / f
-            if theta.max() >= math.radians(88):
-                tot = np.inf  # beyond what a pinhole PnP can start from
-                break
-            xy = _fisheye_normalised(d.image_points, K, np.zeros(4))
-            ok, rv, tv = cv2.solvePnP(d.object_points, xy, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE)
+            k = theta < math.radians(75)  # a pinhole PnP cannot start from corners near 90 degrees
+            if k.sum() < 6:
+                continue
+            xy = _fisheye_normalised(d.image_points[k], K, np.zeros(4))
+            ok, rv, tv = cv2.solvePnP(d.object_points[k], xy, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE)
             if not ok:
-                tot = np.inf
-                break
-            proj, _ = cv2.fisheye.projectPoints(d.object_points.reshape(-1, 1, 3), rv, tv, K, np.zeros((4, 1)))
-            tot += float(np.sum((proj.reshape(-1, 2) - d.image_points) ** 2))
+                continue
+            proj, _ = cv2.fisheye.projectPoints(d.object_points[k].reshape(-1, 1, 3), rv, tv, K, np.zeros((4, 1)))
+            tot += float(np.sum((proj.reshape(-1, 2) - d.image_points[k]) ** 2))
+            cnt += int(k.sum())
+        # the mean error over the corners a candidate can use, provided it can use most of them
+        total = sum(d.n for d in good)
+        tot = tot / cnt if cnt >= 0.6 * total else np.inf
         if tot < best_e:
             best, best_e = K, tot
     if best is None:
@@ -373,6 +384,41 @@ def normalised_points(points_px: np.ndarray, model: str, K: np.ndarray, dist: np
         return cv2.fisheye.undistortPoints(pts, K, np.asarray(dist, float).reshape(-1, 1)).reshape(-1, 2)
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-12)
     return cv2.undistortPoints(pts, K, np.asarray(dist, float), criteria=crit).reshape(-1, 2)
+
+
+def board_pose_candidates(det: Detection, model: str, K: np.ndarray, dist: np.ndarray, slack: float = 1.5
+                          ) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """Both IPPE solutions of a planar board's pose (each refined by Levenberg-Marquardt) whose
+    reprojection RMS is within ``slack`` x the best (+0.05 px), best first. A small or distant
+    board is nearly ambiguous (Collins & Bartoli 2014): the wrong twin can fit the corners as well."""
+    import cv2
+
+    if det.n < 4:
+        raise CalibrationError(f"{det.name}: only {det.n} corners, cannot solve the board pose")
+    obj = det.object_points.astype(np.float64)
+    if model == "fisheye":
+        pts, Kp, Dp = normalised_points(det.image_points, model, K, dist), np.eye(3), None
+    else:
+        pts, Kp, Dp = det.image_points.astype(np.float64), K, np.asarray(dist, float)
+    try:
+        n, rvs, tvs, _ = cv2.solvePnPGeneric(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_IPPE)
+    except cv2.error:
+        n = 0
+    out = []
+    for rv, tv in zip(rvs[:n] if n else [], tvs[:n] if n else []):
+        rv, tv = cv2.solvePnPRefineLM(obj, pts, Kp, Dp, rv, tv)
+        R, _ = cv2.Rodrigues(rv)
+        if model == "fisheye":
+            proj, _ = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rv, tv, K, np.asarray(dist, float).reshape(-1, 1))
+        else:
+            proj, _ = cv2.projectPoints(obj, rv, tv, K, np.asarray(dist, float))
+        e = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - det.image_points) ** 2, axis=1))))
+        if tv.reshape(3)[2] > 0:
+            out.append((R, tv.reshape(3), e))
+    if not out:
+        return [board_pose(det, model, K, dist)]
+    out.sort(key=lambda c: c[2])
+    return [c for c in out if c[2] <= slack * out[0][2] + 0.05]
 
 
 def board_pose(det: Detection, model: str, K: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:

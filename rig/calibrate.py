@@ -49,8 +49,9 @@ class Thresholds:
     reprojection_px: RMS reprojection error of an intrinsic calibration. coverage: fraction of the
     image's 8 x 6 cells holding a corner. focal_std_rel: standard deviation of the focal length
     relative to it. ball_edge_px: RMS distance of the ball's edge points from the fitted outline.
-    ball_views_px: largest disagreement between the ball views' centres. rotation_spread_deg: RMS
-    deviation of the shared views' rotations from their mean.
+    ball_views_px: largest disagreement between the ball views' centres. rotation_uncertainty_deg:
+    standard error of the averaged rotation (the views' RMS deviation over the square root of
+    their number).
     """
 
     reprojection_px: float = 0.5
@@ -58,7 +59,7 @@ class Thresholds:
     focal_std_rel: float = 0.005
     ball_edge_px: float = 0.5
     ball_views_px: float = 0.5
-    rotation_spread_deg: float = 0.5
+    rotation_uncertainty_deg: float = 0.3
 
 
 @dataclass
@@ -317,8 +318,8 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
 
 
 def fisheye_probe_record(intr: dict, fov_deg: float | None = None) -> dict:
-    """The manifest's equidistant fisheye record from fisheye intrinsics (k1..k4 kept alongside:
-    the unwrap models r = f theta; they are ~0 for an equidistant lens)."""
+    """The manifest's fisheye record from cv2.fisheye intrinsics: the ``opencv_fisheye`` model
+    (Kannala-Brandt, K and D = k1..k4), which the unwrap evaluates exactly, also past 180 deg."""
     f = math.sqrt(intr["fx"] * intr["fy"])
     if fov_deg is None:
         # the widest angle the sensor reaches: the farthest image corner from the centre
@@ -326,8 +327,10 @@ def fisheye_probe_record(intr: dict, fov_deg: float | None = None) -> dict:
         far = max(math.hypot(x - cx, y - cy) for x in (0, w - 1) for y in (0, h - 1))
         fov_deg = min(360.0, 2.0 * math.degrees(far / f))
         # a circular fisheye's image circle is smaller than the sensor: the caller may know better
-    return {"type": "fisheye", "model": "equidistant", "center_px": [intr["cx"], intr["cy"]], "focal_px": f,
-            "fov_deg": fov_deg, "distortion": list(intr.get("distortion", []))}
+    d = [float(v) for v in (list(intr.get("distortion", [])) + [0.0] * 4)[:4]]
+    return {"type": "fisheye", "model": "opencv_fisheye",
+            "K": {"fx": float(intr["fx"]), "fy": float(intr["fy"]), "cx": float(intr["cx"]), "cy": float(intr["cy"])},
+            "D": d, "fov_deg": fov_deg, "center_px": [intr["cx"], intr["cy"]], "focal_px": f}
 
 
 def image_circle_fov(cset, intr: dict, dark: float = 4.0) -> float | None:
@@ -377,12 +380,15 @@ def _extrinsics_step(cset, intr: dict, th: Thresholds, cal: dict, say, detect) -
     m = res.summary()
     guide = [f"{f}: {r}" for f, r in res.rejected] + res.warnings
     fails = []
-    if res.spread_deg > th.rotation_spread_deg:
-        fails.append(f"spread {res.spread_deg:.2f} deg > {th.rotation_spread_deg} deg")
+    sem = res.spread_deg / math.sqrt(max(1, len(res.used)))
+    m["rotation_uncertainty_deg"] = sem
+    if not sem <= th.rotation_uncertainty_deg:
+        fails.append(f"uncertainty {sem:.2f} deg > {th.rotation_uncertainty_deg} deg")
+        guide.append("capture more shared views, with the board large in both images")
     status = "fail" if fails else "pass"
     ang = math.degrees(math.acos(np.clip((np.trace(res.probe_to_scene) - 1) / 2, -1, 1)))
     msg = (f"{len(res.used)} views, probe turned {ang:.2f} deg from the scene camera, spread "
-           f"{res.spread_deg:.3f} deg" + ("; " + "; ".join(fails) if fails else ""))
+           f"{res.spread_deg:.3f} deg, uncertainty {sem:.3f} deg" + ("; " + "; ".join(fails) if fails else ""))
     say(f"  {status.upper()} {msg}")
     return StepResult("probe_to_scene", status, msg, m, guide)
 
@@ -451,18 +457,20 @@ def compare_with_truth(cal: dict, truth: dict) -> dict:
 
 
 def response_error(est, truth, lo: int = 16, hi: int = 240) -> float:
-    """Largest relative error of an inverse response over codes lo..hi, after the one scale factor
-    that a bracket cannot observe (least squares in log)."""
+    """Largest relative error of an inverse response over codes lo..hi, after the per-channel
+    scale that a bracket cannot observe (absolute level and white balance; least squares in log)."""
     from processing.response import inverse_table
 
-    e = inverse_table({"model": "table", "inverse": est})
-    t = np.asarray(truth, float)
-    sl = slice(lo, hi + 1)
-    ok = (e[:, sl] > 0) & (t[:, sl] > 0)
-    if not ok.any():
-        return float("inf")
-    k = math.exp(float(np.mean(np.log(t[:, sl][ok]) - np.log(e[:, sl][ok]))))
-    return float(np.max(np.abs(e[:, sl][ok] * k / t[:, sl][ok] - 1.0)))
+    e = inverse_table({"model": "table", "inverse": est})[:, lo:hi + 1]
+    t = np.asarray(truth, float)[:, lo:hi + 1]
+    worst = 0.0
+    for ec, tc in zip(e, t):
+        ok = (ec > 0) & (tc > 0)
+        if not ok.any():
+            return float("inf")
+        k = math.exp(float(np.mean(np.log(tc[ok]) - np.log(ec[ok]))))
+        worst = max(worst, float(np.max(np.abs(ec[ok] * k / tc[ok] - 1.0))))
+    return worst
 
 
 # ------------------------------------------------------------------------------------- output

@@ -107,7 +107,7 @@ def cmd_sim_calibration(args) -> int:
     if args.views is not None:
         if args.views < 3:
             raise InputError("--views must be at least 3")
-        counts = {"n_scene": args.views, "n_probe": args.views, "n_shared": max(3, args.views * 2 // 3)}
+        counts = {"n_scene": args.views, "n_probe": args.views, "n_shared": max(3, args.views // 2)}
     p = write_calibration_set(args.out, _board(args) if _board_given(args) else None, seed=args.seed,
                               probe=args.probe, scale=args.scale, counts=counts)
     print(f"wrote calibration set {p} in {time.perf_counter() - t0:.1f} s "
@@ -152,7 +152,7 @@ def add_parser(subparsers, sim_subparsers=None) -> None:
         s.add_argument("--seed", type=int, default=1)
         s.add_argument("--probe", choices=["mirror_ball", "fisheye"], default="mirror_ball")
         s.add_argument("--scale", type=float, default=1.0, help="image size factor (default 1: 800x600 scene, 640x480 probe)")
-        s.add_argument("--views", type=int, help="board views per camera (default 12; shared views 2/3 of that)")
+        s.add_argument("--views", type=int, help="board views per camera (default 16; shared views half of that)")
         _board_flags(s)
         s.set_defaults(func=cmd_sim_calibration)
 

@@ -338,8 +338,8 @@ class CalibrationScene:
     probe_to_scene: np.ndarray
     probe_position_m: np.ndarray  # probe camera centre in the scene camera frame
     ball: Ball | None
-    n_scene: int = 12
-    n_probe: int = 12
+    n_scene: int = 16
+    n_probe: int = 16
     n_shared: int = 8
     n_ball: int = 3
     n_response: int = 7
@@ -451,16 +451,19 @@ def shared_poses(sc: CalibrationScene, spec, rng, n: int) -> list[tuple[np.ndarr
     Rps, tps = sc.probe_to_scene, sc.probe_position_m
     bw, bh = spec.size_m
     tries = 0
-    while len(poses) < n and tries < 400 * n:
+    while len(poses) < n and tries < 800 * n:
         tries += 1
+        # a rig whose views overlap little gets boards a little farther away and partly outside
+        relax = 1.0 if tries < 400 * n else 1.3
+        vis = 0.6 if tries < 400 * n else 0.5
         if isinstance(sc.probe_cam, FisheyeCamera):
             # the fisheye sees everything: put the board in the scene camera's view, near the rig
             axis = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.15, 0.15), 1.0])
-            centre = rng.uniform(0.35, 0.5) * axis / np.linalg.norm(axis)
+            centre = rng.uniform(1.0, 1.4) * bw * axis / np.linalg.norm(axis)
         else:
             # aim along the probe camera's axis, in the scene frame
             axis = Rps @ np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.12, 0.12), 1.0])
-            centre = tps + rng.uniform(0.45, 0.8) * axis / np.linalg.norm(axis)
+            centre = tps + rng.uniform(1.9, 3.3) * relax * bw * axis / np.linalg.norm(axis)
         view_dir = centre / np.linalg.norm(centre) + (centre - tps) / np.linalg.norm(centre - tps)
         R = facing(view_dir, Rps[:, 1]) @ rotation([rng.normal(), rng.normal(), 0.0], rng.uniform(5, 30)) \
             @ rotation([0, 0, 1], rng.uniform(-20, 20))
@@ -468,7 +471,7 @@ def shared_poses(sc: CalibrationScene, spec, rng, n: int) -> list[tuple[np.ndarr
         pts_s = spec.corner_points() @ R.T + t
         pts_p = (pts_s - tps) @ Rps  # Rps^T (p - tps) for row vectors
         Rp, tp = Rps.T @ R, Rps.T @ (t - tps)
-        if (_visible_fraction(sc.scene_cam, pts_s) >= 0.6 and _visible_fraction(sc.probe_cam, pts_p) >= 0.6
+        if (_visible_fraction(sc.scene_cam, pts_s) >= vis and _visible_fraction(sc.probe_cam, pts_p) >= vis
                 and _incidence_ok(R, t, spec) and _incidence_ok(Rp, tp, spec)):
             poses.append((R, t))
     if len(poses) < n:

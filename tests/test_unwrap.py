@@ -197,3 +197,14 @@ def test_ball_pixel_solid_angles_sum_to_what_the_ball_covers(dist):
     d_sim, hit = mirror_ball_rays(intr, u, v, c, 1.0)
     d_ours, hit2 = probe.ball_pixel_directions(geo, k, u, v)
     assert hit.all() and hit2.all() and np.allclose(d_ours, d_sim, atol=1e-9)
+
+
+def test_ball_centre_ray_undoes_lens_distortion():
+    import cv2
+
+    k = probe.Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480, (-0.2, 0.05, 0.001, -0.001, 0.0))
+    c = np.array([0.4, -0.3, 12.0])
+    uv, _ = cv2.projectPoints(c.reshape(1, 1, 3), np.zeros(3), np.zeros(3),
+                              np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), np.array(k.distortion))
+    ray = probe._pixel_ray(*uv.reshape(2), k)
+    assert angle_deg(ray, c) < 1e-4

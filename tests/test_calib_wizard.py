@@ -1,0 +1,166 @@
+"""The wizard end to end on small rendered views, against the simulator's ground truth, and its
+error paths (too few views, no board, marker not seen): guidance, a non-zero exit, no crash."""
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from rig import calibrate as wiz
+from rig.calib_ball import locate_ball, marker_pose
+from rig.calib_board import BallMarker, BoardSpec, CalibrationError
+from rig.cli import main
+from sim.calibration_views import write_calibration_set
+
+# a coarse board keeps the markers readable in small test images
+SPEC = BoardSpec(6, 5, 0.045, 0.034, "DICT_4X4_50", ball_marker=BallMarker(id=30, length_m=0.04,
+                                                                          ball_offset_m=(0.1, 0.0, -0.02)))
+COUNTS = dict(n_scene=10, n_probe=10, n_shared=6, n_ball=3, n_response=5, supersample=2)
+
+
+@pytest.fixture(scope="module")
+def small_set(tmp_path_factory):
+    return write_calibration_set(tmp_path_factory.mktemp("cal") / "set", SPEC, seed=21, scale=0.8, counts=COUNTS)
+
+
+def _run(capsys, *argv):
+    rc = main(list(argv))
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def test_wizard_meets_the_targets_on_simulated_views(small_set, tmp_path, capsys):
+    rc, out, err = _run(capsys, "calibrate", "--non-interactive", str(small_set), "--out", str(tmp_path / "cal"))
+    rep = json.loads((tmp_path / "cal" / "report.json").read_text())
+    # few small views: the rotation's own uncertainty may exceed the operator threshold, all else passes
+    assert rc == 0 or (rc == 2 and err.count("\n") == 1 and "probe_to_scene" in err), err + out
+    for step in ("scene_intrinsics", "probe_intrinsics", "ball", "response"):
+        assert rep["steps"][step]["status"] == "pass", rep["steps"][step]
+    assert "vs ground truth" in out
+    assert rep["reprojection_px"] <= 0.3
+    assert rep["focal_error_rel"] <= 0.005
+    assert rep["ball_center_error_px"] <= 0.3
+    assert rep["probe_to_scene_rotation_error_deg"] <= 0.5  # few, small views here; the full-size set meets 0.3
+    cal = wiz.load_calibration(tmp_path / "cal")
+    truth = json.loads((small_set / "truth.json").read_text())
+    # manifest-shaped records
+    intr = cal["cameras"]["probe"]["intrinsics"]
+    assert set(intr) >= {"fx", "fy", "cx", "cy", "width", "height", "distortion"}
+    assert cal["probe"]["type"] == "mirror_ball"
+    assert cal["probe"]["distance"] == pytest.approx(truth["ball"]["distance"], rel=0.01)
+    r = np.asarray(cal["probe_to_scene"])
+    assert np.allclose(r @ r.T, np.eye(3), atol=1e-9) and np.linalg.det(r) > 0
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_calibration_fills_a_take_manifest(small_set, tmp_path):
+    outcome = wiz.run_calibration(wiz.load_set(small_set), steps=("probe_intrinsics", "ball"))
+    scene_pose = np.eye(4)
+    scene_pose[:3, :3] = [[1, 0, 0], [0, -1, 0], [0, 0, -1]]
+    outcome.calibration["probe_to_scene"] = np.eye(3).tolist()
+    m = wiz.apply_to_manifest({"format": "lightrig-take", "version": 1, "probe": {"type": "mirror_ball"},
+                               "cameras": {"scene": {"camera_to_world": scene_pose.tolist()}}}, outcome.calibration)
+    assert m["probe"]["center_px"] == outcome.calibration["probe"]["center_px"]
+    assert m["probe_to_world"] == scene_pose[:3, :3].tolist()
+    assert "center_m" not in m["probe"]  # only the manifest's keys go in
+
+
+def test_ball_marker_pose_uses_opencv_corner_order(small_set):
+    truth = json.loads((small_set / "truth.json").read_text())
+    ti = truth["probe"]["intrinsics"]
+    K = np.array([[ti["fx"], 0, ti["cx"]], [0, ti["fy"], ti["cy"]], [0, 0, 1]])
+    img = wiz.load_set(small_set).image("ball/000.png")
+    R, t, _ = marker_pose(img, SPEC, K, np.array(ti["distortion"]))
+    Rt = np.asarray(truth["ball"]["marker_to_camera_R"])
+    assert math.degrees(math.acos(np.clip((np.trace(R @ Rt.T) - 1) / 2, -1, 1))) < 3.0
+    assert np.linalg.norm(t - truth["ball"]["marker_to_camera_t"]) < 0.01
+    res = locate_ball(img, SPEC, K, np.array(ti["distortion"]))
+    # one view at reduced size (the combined views meet 0.3 px in the test above)
+    assert np.linalg.norm(res.center_px - truth["ball"]["center_px"]) < 0.5
+    assert res.radius_px == pytest.approx(truth["ball"]["radius_px"], abs=0.5)
+
+
+def test_marker_not_seen_is_guidance(small_set):
+    img = wiz.load_set(small_set).image("ball/000.png").copy()
+    other = BoardSpec(6, 5, 0.045, 0.034, "DICT_4X4_50", ball_marker=BallMarker(id=31))
+    with pytest.raises(CalibrationError, match="ball marker id 31 .* not seen.*keep the marker"):
+        locate_ball(img, other, np.diag([500.0, 500.0, 1.0]), np.zeros(5))
+
+
+def test_board_not_found_and_too_few_views(small_set, tmp_path, capsys):
+    bad = tmp_path / "bad"
+    shutil.copytree(small_set, bad)
+    from processing import io
+
+    m = json.loads((bad / "calibration_set.json").read_text())
+    for f in m["views"]["scene_intrinsics"][:9]:
+        io.write_png(bad / f, np.full(io.read_ldr_image(bad / f).shape, 128, np.uint8))
+    m["views"]["shared"] = m["views"]["shared"][:1]
+    io.write_json(bad / "calibration_set.json", m)
+    rc, out, err = _run(capsys, "calibrate", "--non-interactive", str(bad), "--out", str(tmp_path / "cal"))
+    assert rc != 0 and err.startswith("error: ") and err.count("\n") == 1
+    rep = json.loads((tmp_path / "cal" / "report.json").read_text())
+    assert rep["steps"]["scene_intrinsics"]["status"] == "error"
+    assert "board not found" in out and "capture more views" in rep["steps"]["scene_intrinsics"]["message"]
+    assert rep["steps"]["ball"]["status"] == "pass"  # the other steps still ran
+    assert "need 3" in rep["steps"]["probe_to_scene"]["message"] or \
+        rep["steps"]["probe_to_scene"]["status"] == "error"
+
+
+@pytest.mark.parametrize("case", ["missing", "exists", "not_a_set"])
+def test_bad_invocations_are_one_line(tmp_path, capsys, case, small_set):
+    out = tmp_path / "cal"
+    src = str(small_set)
+    if case == "missing":
+        src = str(tmp_path / "nope")
+    if case == "exists":
+        out.mkdir()
+        (out / "keep.txt").write_text("mine")
+    if case == "not_a_set":
+        (tmp_path / "empty").mkdir()
+        src = str(tmp_path / "empty")
+    rc, _, err = _run(capsys, "calibrate", "--non-interactive", src, "--out", str(out))
+    assert rc != 0 and err.startswith("error: ") and err.count("\n") == 1
+    if case == "exists":
+        assert (out / "keep.txt").read_text() == "mine"
+    else:
+        assert not out.exists()
+
+
+def test_board_command_and_sim_refuses_existing(tmp_path, capsys):
+    rc, out, err = _run(capsys, "calibrate", "board", "--out", str(tmp_path / "b.pdf"), "--paper", "a4")
+    assert rc == 0 and (tmp_path / "b.pdf").read_bytes().startswith(b"%PDF")
+    (tmp_path / "set").mkdir()
+    rc, _, err = _run(capsys, "sim", "calibration", "--out", str(tmp_path / "set"))
+    assert rc != 0 and "already exists" in err
+
+
+class _FakeCamera:
+    """Serves saved views in order, as a camera would (metadata says what was used)."""
+
+    def __init__(self, images):
+        from processing.take import Frame, FrameMetadata
+
+        self.frames = [Frame(im, FrameMetadata(1000, 1.0, i, i)) for i, im in enumerate(images)]
+        self.i = 0
+
+    def capture(self, timeout_s=2.0):
+        fr = self.frames[self.i % len(self.frames)]
+        self.i += 1
+        return fr
+
+
+def test_interactive_wizard_keeps_views_and_abandons_cleanly(small_set, tmp_path):
+    cs = wiz.load_set(small_set)
+    scene = _FakeCamera([cs.image(f) for f in cs.views["scene_intrinsics"][:2]])
+    probe = _FakeCamera([cs.image(f) for f in cs.views["probe_intrinsics"][:2]])
+    said = []
+    keys = iter(["", "", "u", "q"])
+    with pytest.raises(CalibrationError, match="abandoned"):
+        wiz.interactive(tmp_path / "cal", SPEC, {"scene": scene, "probe": probe}, input_fn=lambda _: next(keys),
+                        say=said.append)
+    assert not (tmp_path / "cal").exists()
+    kept = [p for p in tmp_path.iterdir() if p.name.startswith("cal-views-")]
+    assert len(kept) == 1 and len(list((kept[0] / "scene_intrinsics").glob("*.png"))) == 2
+    assert any("corners" in s for s in said) and any("removed the last view" in s for s in said)
