@@ -5,9 +5,14 @@
 1. Speed: merging 5 x 1920x1080 8-bit frames with a given response, lightrig ``merge.merge``
    against ``cv2.MergeDebevec`` and ``cv2.MergeRobertson`` (medians, interleaved runs).
 2. Accuracy: brackets from the simulator's camera (``sim.sensor.SensorModel``: an S-curve response
-   with a toe, shot and read noise) that neither side is told; log-radiance RMS error after the
-   best global scale, over pixels some frame sees unclipped; lightrig calibrate + merge against
-   ``CalibrateDebevec`` + ``MergeDebevec`` / ``MergeRobertson``. Several seeds, medians.
+   with a toe, shot and read noise) that neither side is told, in four layouts (5 x 2 EV,
+   7 x 1.5 EV, 9 x 1 EV, 3 x 3 EV, all ending at the same longest exposure); log-radiance RMS error
+   after each method's own best global scale, over the same pixels for every method (some frame
+   holds them well inside its range, and every method gives them a positive finite value);
+   lightrig calibrate + merge against ``CalibrateDebevec`` + ``MergeDebevec`` / ``MergeRobertson``.
+   Beside them: lightrig's merge told the true response, and the noise floor of the frames (the
+   Cramer-Rao bound of the unclipped samples under the simulator's shot + read + quantisation
+   noise), which no merge of these frames beats on average. Several seeds, medians.
 3. Clipped pixels: a sun clipped in every frame, merged value over the physical bound (saturation
    over the shortest exposure), after the same global scale.
 4. Memorial Church (../shared/data/memorial, 16 exposures): run time beside OpenCV's, monotonic
@@ -85,9 +90,16 @@ def log_rms(est, truth, mask):
     return float(np.sqrt(np.mean((d - d.mean()) ** 2))), float(np.exp(d.mean())), float(good.mean() / max(mask.mean(), 1e-12))
 
 
+def load() -> str:
+    try:
+        return "load average %.2f %.2f %.2f" % os.getloadavg()
+    except OSError:
+        return "load average unknown"
+
+
 def speed(runs):
-    print("== 1. merge speed, 5 x 1920x1080 8-bit, response given (OpenCV threads: %d, CPUs: %d)" % (
-        cv2.getNumThreads(), os.cpu_count()))
+    print("== 1. merge speed, 5 x 1920x1080 8-bit, response given (OpenCV threads: %d, CPUs: %d, %s)" % (
+        cv2.getNumThreads(), os.cpu_count(), load()))
     s = SensorModel(response=S_CURVE)
     us = [100, 400, 1600, 6400, 25600]
     frames = bracket(scene(1080, 1920, 0), s, us, 1)
@@ -110,10 +122,50 @@ def speed(runs):
         print(f"  {k:22s} {v:8.1f} ms")
     print(f"  speed-up vs MergeDebevec   {med['cv2.MergeDebevec'] / med['lightrig merge']:.1f}x (target >= 5x)")
     print(f"  speed-up vs MergeRobertson {med['cv2.MergeRobertson'] / med['lightrig merge']:.1f}x")
+    ratios = sorted(d / o for d, o in zip(res["cv2.MergeDebevec"], res["lightrig merge"]))
+    print(f"  per-round speed-up vs MergeDebevec: min {ratios[0]:.1f}x, max {ratios[-1]:.1f}x ({len(ratios)} rounds, {load()})")
     cal = {"lightrig calibrate": lambda: debevec1997.calibrate(frames, t),
            "cv2.CalibrateDebevec": lambda: cv2.createCalibrateDebevec().process(frames, tt)}
     for k, f in cal.items():
         print(f"  {k:22s} {median_ms(f, max(1, runs // 2)):8.1f} ms")
+
+
+LAYOUTS = (  # name, exposures (integer microseconds), all ending at 10240 us
+    ("5 frames, 2 EV apart", [10240 >> (2 * k) for k in range(4, -1, -1)]),
+    ("7 frames, 1.5 EV apart", [round(10240 * 2 ** (-1.5 * k)) for k in range(6, -1, -1)]),
+    ("9 frames, 1 EV apart", [10240 >> k for k in range(8, -1, -1)]),
+    ("3 frames, 3 EV apart", [10240 >> (3 * k) for k in range(2, -1, -1)]),
+)
+
+
+def noise_floor(lin, frames, t, sensor, hi):
+    """Per sample, the Cramer-Rao bound on the variance of ln(radiance) from the unclipped samples.
+
+    A sample of frame i (code 1 .. hi) estimates the radiance as x_i / t_i with variance
+    var(x_i) / t_i^2, var(x_i) = shot (x / full well) + read (read noise / full well)^2 +
+    quantisation (dx/dcode)^2 / 12 through the true response (normalised linear units); the bound
+    is 1 / (L^2 sum_i t_i^2 / var(x_i)). Censored samples (black or clipped) are left out: they tell
+    little, so this is the floor of any merge that uses the measured samples, to within a few percent.
+    """
+    inv = sensor.inverse_table()
+    step = np.gradient(inv, axis=1)  # dx per code
+    qv = step ** 2 / 12.0
+    fw, rn = sensor.full_well_e, sensor.read_noise_e
+    ch = np.arange(3)[None, None, :]
+    info = np.zeros(lin.shape)
+    for f, ti in zip(frames, t):
+        x = np.minimum(lin * ti, 1.0)
+        use = (f >= 1) & (f <= hi)
+        info += np.where(use, ti * ti / (x / fw + (rn / fw) ** 2 + qv[ch, f]), 0.0)
+    return np.divide(1.0, info * lin * lin, out=np.full(lin.shape, np.inf), where=info > 0)
+
+
+def log_rms_common(ests: dict, truth, mask):
+    """log_rms of every estimate over the same pixels: the mask where all of them are positive and finite."""
+    common = mask.copy()
+    for e in ests.values():
+        common &= np.isfinite(e) & (e > 0)
+    return {k: log_rms(e, truth, common) for k, e in ests.items()}, common
 
 
 def accuracy(seeds, size):
@@ -121,11 +173,15 @@ def accuracy(seeds, size):
     print(f"== 2-3. accuracy, {w}x{h}, S-curve with a toe (filmic gamma 2.2 contrast 1.5) the merge is not told, "
           f"shot + read noise, seeds {list(seeds)}")
     s = SensorModel(response=S_CURVE)
-    for name, us in (("5 frames, 2 EV apart", [40, 160, 640, 2560, 10240]),
-                     ("9 frames, 1 EV apart", [40 * 2 ** i for i in range(9)])):
-        rows = {"lightrig calibrate+merge": [], "cv Debevec calib+merge": [], "cv Debevec calib+Robertson": [],
-                "lightrig merge, true response": []}
-        bounds = {"lightrig calibrate+merge": [], "cv Debevec calib+merge": [], "cv Debevec calib+Robertson": []}
+    hi = 255 - 3  # the merge's default usable range
+    summary = []
+    for name, us in LAYOUTS:
+        keys = ("lightrig calibrate+merge", "cv Debevec calib+merge", "cv Debevec calib+Robertson",
+                "lightrig merge, true response")
+        rows = {k: [] for k in keys}
+        floor = []
+        covers = []
+        bounds = {k: [] for k in keys[:3]}
         for seed in seeds:
             L = scene(h, w, seed)
             frames = bracket(L, s, us, seed + 100)
@@ -144,21 +200,34 @@ def accuracy(seeds, size):
             cvd = cv2.createMergeDebevec().process(frames, tt, cresp)
             cvr = cv2.createMergeRobertson().process(frames, tt, cresp)
             true = merge.merge(frames, t, inverse=s.inverse_table(), radiance_per_unit=s.radiance_per_unit).radiance
-            for k, est in (("lightrig calibrate+merge", ours), ("cv Debevec calib+merge", cvd),
-                           ("cv Debevec calib+Robertson", cvr), ("lightrig merge, true response", true)):
-                err, scale, cover = log_rms(est, L, seen)
+            ests = dict(zip(keys, (ours, cvd, cvr, true)))
+            errs, common = log_rms_common(ests, L, seen)
+            covers.append(common.sum() / max(seen.sum(), 1))
+            for k, (err, scale, _) in errs.items():
                 rows[k].append(err)
                 if k in bounds and sun.any():
-                    vals = est[sun] / scale  # in scene units after the best global scale
+                    vals = ests[k][sun] / scale  # in scene units after the best global scale
                     bounds[k].append(float(np.median(vals / physical)))
-        print(f"  {name}:")
+            var = noise_floor(lin, frames, t, s, hi)[common]
+            floor.append(float(np.sqrt(np.mean(var[np.isfinite(var)]))))
+        print(f"  {name} ({', '.join(map(str, us))} us; {100 * min(covers):.1f}% of the seen samples are valid "
+              "for every method and are the ones compared):")
         for k, v in rows.items():
             print(f"    {k:32s} log RMS {statistics.median(v):.4f}   (per seed {', '.join(f'{x:.4f}' for x in v)})")
-        ratio = statistics.median(rows["lightrig calibrate+merge"]) / statistics.median(rows["cv Debevec calib+merge"])
-        print(f"    ratio lightrig / OpenCV Debevec: {ratio:.2f} (target <= 0.5; absolute target <= 0.05)")
+        print(f"    {'noise floor of the frames':32s} log RMS {statistics.median(floor):.4f}   "
+              f"(per seed {', '.join(f'{x:.4f}' for x in floor)})")
+        cvm = statistics.median(rows["cv Debevec calib+merge"])
+        ratio = statistics.median(rows["lightrig calibrate+merge"]) / cvm
+        best = statistics.median(floor) / cvm
+        print(f"    ratio lightrig / OpenCV Debevec: {ratio:.2f} (target <= 0.5; absolute target <= 0.05); "
+              f"the noise floor / OpenCV Debevec: {best:.2f} (no merge of these frames gets below it)")
         for k, v in bounds.items():
             if v:
                 print(f"    sun clipped in every frame, {k:28s} {statistics.median(v):.3f} x physical bound (target >= 0.95)")
+        summary.append((name, statistics.median(rows["lightrig calibrate+merge"]), cvm, ratio, best))
+    print("  summary: layout, lightrig, OpenCV Debevec, ratio, floor / OpenCV")
+    for name, a, b, r, f in summary:
+        print(f"    {name:24s} {a:.4f}  {b:.4f}  {r:.2f}  {f:.2f}")
 
 
 def memorial(runs):

@@ -27,7 +27,7 @@ class BakeOptions:
     roughness: tuple[float, ...] = specular.DEFAULT_ROUGHNESS
     irradiance_height: int = 64
     specular_max_height: int = 256
-    sh_window: str = "auto"  # none | hanning | auto (weakest window with no negative irradiance)
+    sh_window: str = "none"  # none | hanning | auto (weakest window with no negative irradiance)
     light_threshold: float = 8.0
     max_lights: int = 16
     lights_method: str = "threshold"  # threshold | median_cut (lights.json only; maps stay exact)

@@ -85,6 +85,8 @@ def read_exr(path: str | os.PathLike, require_finite: bool = False) -> np.ndarra
 def read_hdr_image(path: str | os.PathLike) -> np.ndarray:
     """Read an HDR image (.hdr/.pic Radiance RGBE or .exr) as float32 RGB (H, W, 3). No validation."""
     p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{p} is a directory, not a map file (.hdr or .exr)")
     if not p.is_file():
         raise InputError(f"{p}: no such file")
     if p.suffix.lower() == ".exr":

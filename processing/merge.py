@@ -18,10 +18,20 @@ A pixel (per channel) with no usable sample gets a value it provably is not belo
 - black in some frames and clipped in the others (motion, noise): the clipped frames' bound, and
   flagged as clipped.
 
-Speed: with 8-bit frames each exposure is one 256-entry float lookup (``cv2.LUT``), one add, and one
-8-bit lookup that records which frames a pixel was usable in as a bit mask; the denominator is a
-final lookup of that mask, so the merge is a few passes over memory. 16-bit frames take the same
-path with numpy gathers of 65536-entry tables.
+Why not inverse-variance weights per code: for this sensor a sample's variance in linear units is
+shot (x / full well) + read noise + quantisation ((dx/dcode)^2 / 12, large at a flat toe or
+shoulder), so the optimal weight of a sample as an estimate x_i / t_i is t_i^2 / var(x_i). Shot
+noise dominates wherever a sample is usable, and there that weight is proportional to t_i, which is
+the formula above. Measured on the simulator's S-curve camera (benchmarks/hdr_bench.py), the merge
+with the true response sits on the Cramer-Rao bound of the unclipped samples (within 1%) for 3 to 9
+frames; weights using the true per-sample variance gain nothing, and code-dependent weights would
+correlate the weight with the noise.
+
+Speed: with 8-bit frames, per tile of rows that stays in cache, each exposure is a split into
+channel planes, one 256-entry float lookup (``cv2.LUT``) and one add per plane, and a threshold
+that sets the frame's bit in an 8-bit mask of the frames each sample was usable in (a range test
+only where the tile has black samples); the 1 / sum of exposures is a final lookup of that mask.
+Tiles run on a small thread pool. 16-bit frames use numpy gathers of 65536-entry tables.
 
 Bad input (see docs/hdr.md): mismatched sizes or bit depths, zero, negative or non-finite
 exposures or gains, float frames, and brackets with no usable pixel at all (all black or all clipped)
@@ -268,12 +278,17 @@ def _u8_rows(images, tables, num, r0, r1):
                 cv2.LUT(planes[c], vts[j][c], dst=tmp)
                 cv2.add(acc[c], tmp, dst=acc[c])
         bit = 1 << (j % 8)
-        cv2.inRange(rows.reshape(n, w * 3), lo, hi, dst=ok)  # 255 where usable
-        if bit == 1:
-            groups.append(cv2.bitwise_and(ok, 1))
+        codes = rows.reshape(n, w * 3)
+        dst = np.empty_like(ok) if bit == 1 else ok
+        if lo == 1 and cv2.countNonZero(codes) == codes.size:  # no black sample: usable = not clipped
+            cv2.threshold(codes, hi, bit, cv2.THRESH_BINARY_INV, dst=dst)
         else:
-            cv2.bitwise_and(ok, bit, dst=ok)
-            cv2.bitwise_or(groups[-1], ok, dst=groups[-1])
+            cv2.inRange(codes, lo, hi, dst=dst)  # 255 where usable
+            cv2.bitwise_and(dst, bit, dst=dst)
+        if bit == 1:
+            groups.append(dst)
+        else:
+            cv2.bitwise_or(groups[-1], dst, dst=groups[-1])
     out = num[r0:r1]
     cv2.merge(acc, dst=out)
     flat_out = out.reshape(n, w * 3)
@@ -302,7 +317,9 @@ def _pool():
         import os
         from concurrent.futures import ThreadPoolExecutor
 
-        _POOL = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)), thread_name_prefix="merge")
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        _POOL = ThreadPoolExecutor(max_workers=max(1, min(4, cpus)), thread_name_prefix="merge")
+        _POOL.workers = max(1, min(4, cpus))
     return _POOL
 
 
@@ -311,18 +328,24 @@ def _accumulate_u8(images, t, g, inv, lo, hi, tile_bytes: int = 1 << 19):
     samples with no usable code.
 
     Rows are merged in tiles of about ``tile_bytes`` of float output so that a tile's planes stay in
-    cache across the frames; tiles run on a small thread pool (OpenCV releases the GIL).
+    cache across the frames. The tiles are dealt out in one contiguous band per thread (the caller's
+    thread takes the first band): few hand-overs, since every OpenCV call releases and retakes the GIL.
     """
     tables = _u8_tables(t, g, inv, lo, hi)
     h, w, _ = images[0].shape
     num = np.empty((h, w, 3), np.float32)
     step = max(1, tile_bytes // (w * 12))
     spans = [(r, min(h, r + step)) for r in range(0, h, step)]
-    if len(spans) == 1:
-        idx = [_u8_rows(images, tables, num, 0, h)]
-    else:
-        idx = [f.result() for f in [_pool().submit(_u8_rows, images, tables, num, a, b) for a, b in spans]]
+    workers = min(len(spans), _pool().workers)
+    bands = [spans[k * len(spans) // workers:(k + 1) * len(spans) // workers] for k in range(workers)]
+    futures = [_pool().submit(_u8_band, images, tables, num, b) for b in bands[1:]]
+    idx = _u8_band(images, tables, num, bands[0])
+    idx += [i for f in futures for i in f.result()]
     return num, np.concatenate(idx)
+
+
+def _u8_band(images, tables, num, spans) -> list[np.ndarray]:
+    return [_u8_rows(images, tables, num, a, b) for a, b in spans]
 
 
 def _accumulate_np(images, t, g, inv, lo, hi):

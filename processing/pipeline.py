@@ -65,11 +65,30 @@ def merge_role(take: Take, role: str = "probe") -> merge.Merged:
     return m
 
 
+def check_bracket_consistency(take: Take, m: merge.Merged, tolerance: float = 1.5) -> None:
+    """Refuse a bracket whose frames disagree with their stated exposures in more than one frame.
+
+    One outlier is a camera that ignored one request: the merge leaves it out and says so. Two or
+    more mean the manifest's exposure times themselves are wrong (reversed, duplicated, in the
+    wrong unit), and any radiance computed from them would be silently wrong.
+    """
+    factors = np.asarray((getattr(m, "meta", None) or {}).get("exposure_factors") or [], dtype=np.float64)
+    ok = np.isfinite(factors)
+    bad = ok & ((factors > tolerance) | (factors < 1.0 / tolerance))
+    if bad.sum() >= 2:
+        recs = take.role("probe")
+        worst = [f"frame {i} ({recs[i].exposure_us} us looks like {recs[i].exposure_us * factors[i]:.0f} us)"
+                 for i in np.nonzero(bad)[0][:3]]
+        raise TakeError(f"take {take.root}: the probe frames' brightness contradicts their exposure times in "
+                        f"{int(bad.sum())} frames ({'; '.join(worst)}): check the manifest's exposure_us values")
+
+
 def env_from_take(take: Take, env_height: int | None = None, supersample: int | None = None) -> tuple[EnvMap, dict]:
     """Merge the probe bracket and unwrap it into the world-frame equirect map."""
     t0 = time.perf_counter()
     m = merge_role(take, "probe")
     t_merge = time.perf_counter() - t0
+    check_bracket_consistency(take, m)
     h = env_height or default_env_height(take)
     p = take.probe
     rot = take.probe_to_world
@@ -121,6 +140,9 @@ def process_take(take: Take, options: BakeOptions | None = None, env_height: int
     merge_meta = getattr(info["merged"], "meta", None)
     if merge_meta:
         products.meta["merge"] = merge_meta
+    warnings = list(getattr(info["merged"], "warnings", []) or [])
+    if warnings:
+        products.meta["warnings"] = warnings
     se = scene_exposure(take)
     if se is not None:
         products.meta["scene_exposure"] = se

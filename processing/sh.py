@@ -71,7 +71,7 @@ def window(kind: str = "none", strength: float = 1.0) -> np.ndarray:
     raise ValueError(f"unknown SH window {kind!r} (known: none, hanning)")
 
 
-def auto_window(coeffs: np.ndarray, samples: int = 400) -> tuple[np.ndarray, float]:
+def auto_window(coeffs: np.ndarray, samples: int = 2000) -> tuple[np.ndarray, float]:
     """The weakest Hanning band window under which SH9 irradiance is nowhere negative.
 
     Ringing from a bright source makes unwindowed SH9 irradiance negative on the far side; this
@@ -87,8 +87,9 @@ def auto_window(coeffs: np.ndarray, samples: int = 400) -> tuple[np.ndarray, flo
     yb = basis(d)
 
     def ok(strength: float) -> bool:
-        lum = (yb @ irradiance_over_pi(coeffs, window("hanning", strength) if strength > 0 else None)) @ np.array([0.2126, 0.7152, 0.0722])
-        return bool(lum.min() >= 0)
+        # every channel, not just luminance: a coloured sun can ring one channel below zero alone
+        vals = yb @ irradiance_over_pi(coeffs, window("hanning", strength) if strength > 0 else None)
+        return bool(vals.min() >= 0)
 
     if ok(0.0):
         return np.ones(3), 0.0

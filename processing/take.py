@@ -23,6 +23,7 @@ from processing.io import decode_image, temp_dir_beside
 FORMAT = "lightrig-take"
 VERSION = 1
 ROLES = ("probe", "scene")
+MAX_EXPOSURE_US = 3_600_000_000
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".exr", ".jpg", ".jpeg")
 
 
@@ -102,7 +103,7 @@ class Take:
 
     @property
     def probe_to_world(self) -> np.ndarray:
-        return np.asarray(self.manifest.get("probe_to_world", np.eye(3).tolist()), dtype=np.float64)
+        return np.asarray(self.manifest["probe_to_world"], dtype=np.float64)
 
     def camera(self, role: str) -> dict:
         return self.manifest.get("cameras", {}).get(role, {})
@@ -191,8 +192,24 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
     if v != VERSION:
         raise _fail(root, f"unsupported take version {v!r} (this lightrig reads version {VERSION})")
     validate_probe(root, m.get("probe"))
-    if "probe_to_world" in m:
-        _rotation(root, m["probe_to_world"], "probe_to_world")
+    # Required: assuming the identity would silently turn the world upside down (OpenCV's camera
+    # y axis points down, the world's up).
+    if "probe_to_world" not in m:
+        raise _fail(root, "manifest has no 'probe_to_world' rotation (camera frame to world; see docs/take-format.md)")
+    _rotation(root, m["probe_to_world"], "probe_to_world")
+    cams = m.get("cameras", {})
+    if not isinstance(cams, dict):
+        raise _fail(root, "'cameras' must be an object")
+    for role, cam in cams.items():
+        intr = cam.get("intrinsics") if isinstance(cam, dict) else None
+        if intr is not None:
+            if not isinstance(intr, dict) or not all(_is_num(intr.get(k)) for k in ("fx", "fy", "cx", "cy")):
+                raise _fail(root, f"cameras.{role}.intrinsics needs numbers fx, fy, cx, cy")
+            if not (intr["fx"] > 0 and intr["fy"] > 0):
+                raise _fail(root, f"cameras.{role}.intrinsics: focal lengths fx, fy must be positive")
+            dist = intr.get("distortion", [])
+            if not (isinstance(dist, list) and all(_is_num(v) for v in dist)):
+                raise _fail(root, f"cameras.{role}.intrinsics.distortion must be a list of numbers")
     frames = m.get("frames")
     if not isinstance(frames, list) or not frames:
         raise _fail(root, "manifest has no 'frames' list")
@@ -208,8 +225,8 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
         if f["file"] in seen:
             raise _fail(root, f"frame {i}: file {f['file']!r} is listed twice")
         seen.add(f["file"])
-        if not (_is_int(f.get("exposure_us")) and f["exposure_us"] > 0):
-            raise _fail(root, f"frame {i}: 'exposure_us' must be a positive integer (microseconds)")
+        if not (_is_int(f.get("exposure_us")) and 0 < f["exposure_us"] <= MAX_EXPOSURE_US):
+            raise _fail(root, f"frame {i}: 'exposure_us' must be a positive integer of microseconds, at most {MAX_EXPOSURE_US} (1 hour)")
         if not (_is_num(f.get("gain")) and f["gain"] > 0):
             raise _fail(root, f"frame {i}: 'gain' must be a positive number (multiplier)")
         for k in ("sequence", "timestamp_ns"):

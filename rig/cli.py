@@ -83,6 +83,8 @@ def _report_products(products, out, seconds: float) -> None:
     print(f"wrote {out}/maps.json: {len(products.specular)} specular levels, {len(lights)} lights, {seconds:.2f} s")
     for note in products.env.repairs:
         print(f"  repaired: {note}")
+    for note in products.meta.get("warnings", []):
+        print(f"  warning: {note}")
     if lights:
         L = lights[0]
         d = ", ".join(f"{v:+.3f}" for v in L.direction)
@@ -136,7 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
     def roughness_opts(p):
         p.add_argument("--roughness", type=_floats, help="specular roughness levels, e.g. 0,0.25,0.5,0.75,1")
         p.add_argument("--sh-window", choices=["none", "hanning", "auto"],
-                       help="SH9 band window (default auto: the weakest window with no negative irradiance)")
+                       help="SH9 band window for sh.json (default none, the most accurate; auto: the weakest "
+                            "Hanning window under which SH9 irradiance is not negative)")
         p.add_argument("--specular-method", choices=["ggx", "phong"], help="prefilter lobe (default ggx split sum)")
         p.add_argument("--median-cut", type=int, metavar="N",
                        help="list N median-cut lights (Debevec 2005) in lights.json instead of the extracted lights")
@@ -194,10 +197,23 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _terminate(signum, frame) -> None:
+    # SIGTERM unwinds like Ctrl-C, so every temporary output is removed on the way out.
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
     args = build_parser().parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    # The daemon installs its own handlers (first signal finishes the take in hand).
+    if args.command != "daemon" and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        try:
+            signal.signal(signal.SIGTERM, _terminate)
+        except ValueError:  # not the main thread (tests calling main() from a worker)
+            pass
     try:
         return int(args.func(args) or 0)
     except LightrigError as exc:

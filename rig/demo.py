@@ -27,7 +27,9 @@ def compare_with_truth(take: Path, products) -> dict:
     truth = _truth_main_light(take)
     if truth is not None and products.extraction.lights:
         L = products.extraction.lights[0]
-        e_true = float(np.asarray(truth["irradiance"]) @ reference.LUMA)
+        # The extracted light is the radiance above the sky it sits on: compare like with like.
+        bg = np.asarray(truth.get("background_irradiance", [0.0, 0.0, 0.0]), float)
+        e_true = float((np.asarray(truth["irradiance"]) - bg) @ reference.LUMA)
         out["main_light"] = {
             "direction": [float(v) for v in L.direction],
             "true_direction": [float(v) for v in truth["direction"]],
@@ -39,15 +41,20 @@ def compare_with_truth(take: Path, products) -> dict:
             "true_angular_radius_deg": float(truth["angular_radius_deg"]),
             "clipped": L.clipped,
         }
+    # Two questions: how close the products are to the world (capture, merge, unwrap and bake
+    # together), and how close the bake is to exact for the map it was given (the bake alone).
     env_true = read_exr(take / "truth" / "environment.exr").astype(np.float64)
+    env_own = products.env.radiance.astype(np.float64)
     n = reference.fibonacci_sphere(200)
-    e_ref = reference.irradiance(env_true, n) / np.pi
-    out["irradiance_rel_rms_vs_truth"] = reference.rel_rms(equirect.sample(products.irradiance.astype(np.float64), n), e_ref)
-    half = equirect.resample_area(env_true.astype(np.float32), env_true.shape[0] // 2).astype(np.float64)
+    irr = equirect.sample(products.irradiance.astype(np.float64), n)
+    out["irradiance_rel_rms_vs_truth"] = reference.rel_rms(irr, reference.irradiance(env_true, n) / np.pi)
+    out["irradiance_rel_rms_bake"] = reference.rel_rms(irr, reference.irradiance(env_own, n) / np.pi)
     for r, lvl in products.specular:
-        if r >= 0.5:
-            p_ref = reference.ggx_prefilter(half, n[:40], r)
-            out[f"specular_r{r:.2f}_rel_rms_vs_truth"] = reference.rel_rms(equirect.sample(lvl.astype(np.float64), n[:40]), p_ref)
+        if r >= 0.25:
+            # The acceptance metric's levels (roughness 0.25 and up), against full-resolution integrals.
+            got = equirect.sample(lvl.astype(np.float64), n[:60])
+            out[f"specular_r{r:.2f}_rel_rms_vs_truth"] = reference.rel_rms(got, reference.ggx_prefilter(env_true, n[:60], r))
+            out[f"specular_r{r:.2f}_rel_rms_bake"] = reference.rel_rms(got, reference.ggx_prefilter(env_own, n[:60], r))
     return out
 
 
@@ -107,7 +114,8 @@ def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, ov
     table.add_column("quantity")
     table.add_column("recovered", justify="right")
     table.add_column("truth", justify="right")
-    table.add_column("error", justify="right")
+    table.add_column("error vs truth", justify="right")
+    table.add_column("bake alone", justify="right")
     ml = cmp.get("main_light")
     if ml:
         fmt = lambda v: "(" + ", ".join(f"{x:+.3f}" for x in v) + ")"  # noqa: E731
@@ -115,11 +123,16 @@ def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, ov
         table.add_row("main light irradiance (lum.)", f"{ml['irradiance_luminance']:.4g}", f"{ml['true_irradiance_luminance']:.4g}",
                       f"{100 * ml['irradiance_error_rel']:+.2f} %")
         table.add_row("main light angular radius", f"{ml['angular_radius_deg']:.2f} deg", f"{ml['true_angular_radius_deg']:.2f} deg", "")
-    table.add_row("irradiance map (rel. RMS)", "", "", f"{100 * cmp['irradiance_rel_rms_vs_truth']:.2f} %")
+    table.add_row("irradiance map (rel. RMS)", "", "", f"{100 * cmp['irradiance_rel_rms_vs_truth']:.2f} %",
+                  f"{100 * cmp['irradiance_rel_rms_bake']:.2f} %")
     for k, v in cmp.items():
-        if k.startswith("specular_"):
-            table.add_row(k.replace("_rel_rms_vs_truth", "").replace("_", " ") + " (rel. RMS)", "", "", f"{100 * v:.2f} %")
+        if k.startswith("specular_") and k.endswith("_vs_truth"):
+            own = cmp[k.replace("_vs_truth", "_bake")]
+            table.add_row(k.replace("_rel_rms_vs_truth", "").replace("_", " ") + " (rel. RMS)", "", "",
+                          f"{100 * v:.2f} %", f"{100 * own:.2f} %")
     console.print(table)
+    console.print("error vs truth: the whole chain (capture, merge, unwrap, bake) against the simulated world; "
+                  "bake alone: the products against exact integrals of the unwrapped map they were baked from")
     console.print(f"capture {timings['capture']:.2f} s, process {timings['process']:.2f} s, render {timings['render']:.2f} s "
                   f"(frame {1e3 * res.frame_time_s:.0f} ms), total {timings['total']:.2f} s")
     console.print(f"outputs in {out}/: take/, products/maps.json, products/preview.png, composite.png, summary.json")

@@ -68,3 +68,30 @@ def test_render_object_specs(tmp_path):
     assert m.kind == "obj" and m.path == str(tmp_path / "chair.obj") and m.scale == 0.5
     with pytest.raises(Exception, match="key=value"):
         parse_object_spec("sphere radius")
+
+
+@pytest.mark.parametrize("how", ["reversed", "all_equal"])
+def test_exposures_that_contradict_the_frames_are_refused(tmp_path, how, capsys):
+    take_dir = record_sim_take(tmp_path / "take", seed=2, probe_size=96, scene_size=(64, 36))
+    mp = take_dir / "manifest.json"
+    m = json.loads(mp.read_text())
+    probe = [f for f in m["frames"] if f["role"] == "probe"]
+    ex = [f["exposure_us"] for f in probe]
+    for f, e in zip(probe, ex[::-1] if how == "reversed" else [1000] * len(ex)):
+        f["exposure_us"] = e
+    mp.write_text(json.dumps(m))
+    rc = main(["process", str(take_dir), "--out", str(tmp_path / "p")])
+    err = capsys.readouterr().err
+    assert rc != 0 and "contradicts their exposure times" in err
+    assert not (tmp_path / "p").exists()
+
+
+def test_render_diffuse_only_products(tmp_path):
+    from processing import io
+
+    io.write_exr(tmp_path / "env.exr", np.full((16, 32, 3), 1.0, np.float32))
+    assert main(["bake", str(tmp_path / "env.exr"), "--out", str(tmp_path / "p"), "--roughness", ""]) == 0
+    io.write_png(tmp_path / "bg.png", np.full((60, 80, 3), 128, np.uint8))
+    assert main(["render", str(tmp_path / "p"), "--background", str(tmp_path / "bg.png"),
+                 "--out", str(tmp_path / "new" / "c.png")]) == 0
+    assert (tmp_path / "new" / "c.png").is_file()

@@ -223,3 +223,64 @@ def test_response_table_of_other_length_is_resampled_monotonically():
     hi = x[2048:] ** 2.2
     assert np.max(np.abs(inv[0, 2048:] - hi) / hi) < 1e-3
     assert inv[0, 0] == 0 and inv[0, -1] == pytest.approx(1.0)
+
+
+def _per_sample_vectorised(frames, t, g, inv, lo, hi):
+    """The same per-sample formula as _brute_force, vectorised over pixels (frames loop only)."""
+    num = np.zeros(frames[0].shape)
+    den = np.zeros(frames[0].shape)
+    ch = np.arange(3)[None, None, :]
+    for f, ti, gi in zip(frames, t, g):
+        z = f.astype(np.int64)
+        ok = (z >= lo) & (z <= hi)
+        num += np.where(ok, inv[ch, z] / gi, 0.0)
+        den += np.where(ok, ti, 0.0)
+    return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+
+
+def test_many_tiles_with_and_without_black_samples_match_the_formula():
+    # 150 rows of 700 pixels: several cache tiles on the thread pool; some tiles have black codes
+    # (the range test) and some have none (the threshold alone)
+    rng = np.random.default_rng(3)
+    h, w, n = 150, 700, 5
+    t = np.geomspace(1e-4, 1e-2, n)
+    base = np.exp(rng.uniform(np.log(0.01), np.log(1e4), (h, w, 3)))
+    inv = response.inverse_table({"model": "gamma", "gamma": 2.2})
+    frames = []
+    for ti in t:
+        x = np.clip(base * ti * rng.uniform(0.9, 1.1, base.shape), 0, 1)
+        frames.append(np.clip(np.rint(255 * x ** (1 / 2.2)), 0, 255).astype(np.uint8))
+    frames[0][:100] = np.maximum(frames[0][:100], 1)  # the first tiles of the shortest frame: no black
+    m = merge.merge(frames, t, inverse=inv, on_mismatch="warn")
+    ref = _per_sample_vectorised(frames, t, np.ones(n), inv, 1, 252)
+    have = np.isfinite(ref)
+    assert have.mean() > 0.9 and (~have).any()
+    np.testing.assert_allclose(m.radiance[have], ref[have], rtol=2e-5)
+    # the samples with no usable code are exactly the ones flagged
+    assert np.array_equal(m.clipped | m.black, (~have).any(axis=2))
+
+
+def test_merge_with_the_true_response_reaches_the_noise_floor():
+    # The Cramer-Rao bound of the unclipped samples for the simulator's noise (shot + read +
+    # quantisation through the response): no unbiased merge does better on average, and the ML
+    # merge should not do noticeably worse.
+    s = SensorModel(response=Response("filmic", 2.2, 1.5))
+    L = _scene(60, 80, lo=3.0, hi=3000.0, seed=4)
+    us = [40 << k for k in range(0, 9, 2)]
+    rng = np.random.default_rng(8)
+    frames = [s.expose(L, t, 1.0, rng) for t in us]
+    t = np.array(us) * 1e-6
+    inv = s.inverse_table()
+    m = merge.merge(frames, t, inverse=inv, radiance_per_unit=s.radiance_per_unit)
+    lin = L / s.radiance_per_unit
+    qv = np.gradient(inv, axis=1) ** 2 / 12.0
+    ch = np.arange(3)[None, None, :]
+    info = np.zeros(L.shape)
+    for f, ti in zip(frames, t):
+        use = (f >= 1) & (f <= 252)
+        var = np.minimum(lin * ti, 1) / s.full_well_e + (s.read_noise_e / s.full_well_e) ** 2 + qv[ch, f]
+        info += np.where(use, ti * ti / var, 0.0)
+    ok = info > 0
+    floor = np.sqrt(np.mean(1.0 / (info[ok] * lin[ok] ** 2)))
+    err = np.sqrt(np.mean(np.log(m.radiance[ok] / L[ok]) ** 2))
+    assert floor * 0.9 < err < floor * 1.1

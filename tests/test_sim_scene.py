@@ -46,9 +46,9 @@ def test_scene_checker_has_texture():
 
 def test_default_rig():
     rig = load_sim_rig()
-    assert rig.probe.width == 512 and rig.probe.distance == 12.0
+    assert rig.probe.width == 1024 and rig.probe.distance == 12.0
     intr = rig.probe.intrinsics()
-    assert math.isclose(intr.fx * math.tan(math.asin(1 / 12)), 0.9 * 256)
+    assert math.isclose(intr.fx * math.tan(math.asin(1 / 12)), 0.9 * 512)
     assert np.allclose(rig.probe.rotation, np.diag([1, -1, -1]))
     assert rig.scene.width == 640 and np.allclose(rig.scene.camera_to_world[:3, 3], [0, 1, 3])
     w = rig.load_world()

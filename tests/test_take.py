@@ -6,6 +6,7 @@ import pytest
 from processing.errors import TakeError
 from processing.take import FrameRecord, read_take, write_take
 
+R_PW = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]
 PROBE = {"type": "mirror_ball", "center_px": [16.0, 16.0], "radius_px": 14.0, "distance": 12.0}
 
 
@@ -16,7 +17,7 @@ def _frames(n=3):
 
 def test_roundtrip(tmp_path):
     fr = _frames()
-    write_take(tmp_path / "t", {"probe": PROBE}, fr)
+    write_take(tmp_path / "t", {"probe": PROBE, "probe_to_world": R_PW}, fr)
     take = read_take(tmp_path / "t")
     assert [f.exposure_us for f in take.frames] == [100, 1000, 10000]
     assert np.array_equal(take.image(take.frames[1]), fr[1][1])
@@ -24,15 +25,15 @@ def test_roundtrip(tmp_path):
 
 
 def test_existing_take_never_overwritten(tmp_path):
-    write_take(tmp_path / "t", {"probe": PROBE}, _frames())
+    write_take(tmp_path / "t", {"probe": PROBE, "probe_to_world": R_PW}, _frames())
     before = (tmp_path / "t" / "manifest.json").read_bytes()
     with pytest.raises(TakeError, match="already exists"):
-        write_take(tmp_path / "t", {"probe": PROBE}, _frames(2))
+        write_take(tmp_path / "t", {"probe": PROBE, "probe_to_world": R_PW}, _frames(2))
     assert (tmp_path / "t" / "manifest.json").read_bytes() == before
 
 
 def _edit(tmp_path, fn):
-    write_take(tmp_path / "t", {"probe": PROBE}, _frames())
+    write_take(tmp_path / "t", {"probe": PROBE, "probe_to_world": R_PW}, _frames())
     p = tmp_path / "t" / "manifest.json"
     m = json.loads(p.read_text())
     fn(m)
@@ -67,4 +68,16 @@ def test_unreadable_frame_and_bad_json(tmp_path):
         read_take(root)
     (root / "manifest.json").write_text("{truncated")
     with pytest.raises(TakeError, match="not valid JSON"):
+        read_take(root)
+
+
+@pytest.mark.parametrize("edit,match", [
+    (lambda m: m.pop("probe_to_world"), "probe_to_world"),
+    (lambda m: m.update(cameras={"probe": {"intrinsics": {"fx": 0, "fy": 500, "cx": 1, "cy": 1}}}), "positive"),
+    (lambda m: m.update(cameras={"probe": {"intrinsics": {"fx": 500, "cx": 1, "cy": 1}}}), "fx, fy, cx, cy"),
+    (lambda m: m["frames"][0].update(exposure_us=10**30), "at most"),
+])
+def test_geometry_and_exposure_sanity(tmp_path, edit, match):
+    root = _edit(tmp_path, edit)
+    with pytest.raises(TakeError, match=match):
         read_take(root)

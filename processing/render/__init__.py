@@ -81,6 +81,9 @@ def render_composite(products_dir, background, scene: Scene | str | Path | None 
 def save_result(result: RenderResult, out_path) -> Path:
     """Write the composite: linear EXR if the suffix is .exr, else the 8-bit PNG (atomic rename)."""
     p = Path(out_path)
+    if p.suffix.lower() not in (".exr", ".png"):
+        raise InputError(f"output must be .png or .exr, got {p.name}")
+    p.parent.mkdir(parents=True, exist_ok=True)
     if p.suffix.lower() == ".exr":
         write_exr(p, result.composite_linear)
     elif p.suffix.lower() == ".png":

@@ -50,7 +50,7 @@ def _file(root: Path, maps: dict, key: str, required: bool = True) -> Path | Non
         raise InputError(f"{root / 'maps.json'}: {key!r} must be a file name")
     p = root / name
     if not p.is_file():
-        raise InputError(f"{root / 'maps.json'}: {key} file not found: {p}")
+        raise InputError(f"{root / 'maps.json'}: the {key} map {p} is missing")
     return p
 
 
@@ -160,9 +160,14 @@ def load_products(products_dir: str | Path) -> Products:
     radiance = _file(root, maps, "radiance", required=False)
     irr = _equirect(_file(root, maps, "irradiance"))
     spec_list = maps.get("specular")
-    if not isinstance(spec_list, list) or not spec_list:
-        raise InputError(f"{mpath}: 'specular' must be a non-empty list of levels")
+    if not isinstance(spec_list, list):
+        raise InputError(f"{mpath}: 'specular' must be a list of levels")
     levels = []
+    if not spec_list:
+        # A diffuse-only product set: the roughness-1 GGX level (D = 1/pi, a cosine lobe) is exactly
+        # E/pi, the irradiance map, so glossy materials fall back to it (blurred highlights).
+        log.info("%s: no specular levels; using the irradiance map as the roughness-1 level", mpath)
+        levels.append((1.0, irr))
     for i, lv in enumerate(spec_list):
         if not isinstance(lv, dict) or "file" not in lv or "roughness" not in lv:
             raise InputError(f"{mpath}: specular level {i} needs 'roughness' and 'file'")
