@@ -146,6 +146,10 @@ def process_take(take: Take, options: BakeOptions | None = None, env_height: int
     se = scene_exposure(take)
     if se is not None:
         products.meta["scene_exposure"] = se
+    scam = take.camera("scene")
+    if scam.get("intrinsics") and scam.get("camera_to_world") is not None:
+        # The renderer's default scene is then seen through the real scene camera.
+        products.meta["scene_camera"] = {"intrinsics": scam["intrinsics"], "camera_to_world": scam["camera_to_world"]}
     brackets = [(f"{r.exposure_us} us", take.image(r)) for r in take.role("probe")]
     products.preview_inputs = {"brackets": brackets, "merged": info["merged"].radiance}
     return products

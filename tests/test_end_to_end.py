@@ -95,3 +95,19 @@ def test_render_diffuse_only_products(tmp_path):
     assert main(["render", str(tmp_path / "p"), "--background", str(tmp_path / "bg.png"),
                  "--out", str(tmp_path / "new" / "c.png")]) == 0
     assert (tmp_path / "new" / "c.png").is_file()
+
+
+def test_default_render_scene_uses_the_take_camera_and_profile_casters():
+    from processing.render import _scene_from_products, default_scene
+    from processing.render.products import Products
+
+    pose = np.eye(4)
+    pose[:3, 3] = [0.5, 2.0, 4.0]
+    meta = {"scene_camera": {"intrinsics": {"fx": 300.0, "fy": 310.0, "cx": 80.0, "cy": 45.0, "width": 160, "height": 90},
+                             "camera_to_world": pose.tolist()}, "plan": {"shadow_casters": 3}}
+    p = Products(root=None, irradiance=None, specular=[], dfg=None, sh_irradiance_over_pi=None, lights=[],
+                 exposure_scale=None, response=None, meta=meta)
+    scene = default_scene()
+    _scene_from_products(scene, p)
+    assert scene.camera.intrinsics(160, 90) == (300.0, 310.0, 80.0, 45.0)
+    assert np.allclose(scene.camera.camera_to_world, pose) and scene.shadow_casters == 3

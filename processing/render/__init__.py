@@ -38,6 +38,20 @@ class RenderResult:
     ground_ratio: np.ndarray | None = None      # float32 (H, W, 3) ground_with / ground_without
 
 
+def _scene_from_products(scene: Scene, products: Products) -> None:
+    """The default scene, seen by the take's scene camera (intrinsics and pose) when the products
+    record it, and with as many shadow casters as the scene profile asked for."""
+    cam = products.meta.get("scene_camera") or {}
+    intr, pose = cam.get("intrinsics"), cam.get("camera_to_world")
+    if isinstance(intr, dict) and pose is not None and all(k in intr for k in ("fx", "fy", "cx", "cy")):
+        scene.camera = Camera(camera_to_world=np.asarray(pose, dtype=np.float64), width=intr.get("width"),
+                              height=intr.get("height"), fov_y_deg=None, fx=float(intr["fx"]), fy=float(intr["fy"]),
+                              cx=float(intr["cx"]), cy=float(intr["cy"]))
+    casters = (products.meta.get("plan") or {}).get("shadow_casters")
+    if isinstance(casters, int) and casters >= 0:
+        scene.shadow_casters = casters
+
+
 def render_composite(products_dir, background, scene: Scene | str | Path | None = None, *, supersample: int = 2,
                      use_sh: bool = False, timing_frames: int = 1) -> RenderResult:
     """Render ``scene`` (default: a 1 m sphere on the ground) lit by the products and composite it
@@ -45,6 +59,7 @@ def render_composite(products_dir, background, scene: Scene | str | Path | None 
     products = products_dir if isinstance(products_dir, Products) else load_products(products_dir)
     if scene is None:
         scene = default_scene()
+        _scene_from_products(scene, products)
     elif isinstance(scene, (str, Path)):
         scene = load_scene(scene)
     elif not isinstance(scene, Scene):
