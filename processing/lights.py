@@ -142,7 +142,8 @@ def _label_wrapped(mask: np.ndarray) -> tuple[int, np.ndarray]:
     return len(uniq), remap[lab]
 
 
-def extract(env: EnvMap, threshold_factor: float = 8.0, max_lights: int = 16, min_share: float = 1e-3) -> Extraction:
+def extract(env: EnvMap, threshold_factor: float = 8.0, max_lights: int = 16, min_share: float = 1e-3,
+            max_solid_angle: float = 0.1) -> Extraction:
     """Find lights: connected regions whose luminance exceeds ``threshold_factor`` x the mean.
 
     Parameters
@@ -155,6 +156,9 @@ def extract(env: EnvMap, threshold_factor: float = 8.0, max_lights: int = 16, mi
         Keep at most this many lights (the brightest); the others stay in the residual.
     min_share : float
         Drop lights carrying less than this fraction of the map's total luminous flux.
+    max_solid_angle : float
+        A bright region larger than this (sr; 0.1 sr is a disc of about 10 degrees radius) is a patch
+        of sky, not a light: it stays in the residual, so nobody treats it as a point or disc source.
     """
     import cv2
 
@@ -221,8 +225,11 @@ def extract(env: EnvMap, threshold_factor: float = 8.0, max_lights: int = 16, mi
         yy, xx = np.nonzero(member)
         found.append((light, yy + y0, xx + x0, excess[yy, xx], ssa[yy, xx]))
     found.sort(key=lambda t: -t[0].luminance)
-    keep = [t for t in found if t[0].luminance >= min_share * total][:max_lights]
+    big = [t for t in found if t[0].solid_angle > max_solid_angle]
+    keep = [t for t in found if t[0].luminance >= min_share * total and t[0].solid_angle <= max_solid_angle][:max_lights]
     notes = []
+    if big:
+        notes.append(f"{len(big)} bright regions wider than {max_solid_angle} sr left in the residual (sky, not lights)")
     if len(keep) < len(found):
         notes.append(f"{len(found) - len(keep)} faint or surplus light regions left in the residual")
     dl, fl, sl, ll, rl, cl = [], [], [], [], [], []
