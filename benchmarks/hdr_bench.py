@@ -276,6 +276,82 @@ def memorial(runs):
               f"(a lower bound: <= 1 expected, never near 0), OpenCV {cv_ratio:.3f} x")
 
 
+def _hat_merge(frames, t, inv):
+    """The naive baseline: Debevec-Malik's hat-weighted mean of log radiance (true response given)."""
+    num = np.zeros(frames[0].shape)
+    den = np.zeros(frames[0].shape)
+    for f, ti in zip(frames, t):
+        w = np.minimum(f, 255 - f).astype(np.float64)
+        x = np.stack([inv[c][f[..., c]] for c in range(3)], axis=-1)
+        num += w * np.log(np.maximum(x, 1e-12) / ti)
+        den += w
+    return np.exp(np.divide(num, den, out=np.zeros_like(num), where=den > 0))
+
+
+def run(quick: bool = False) -> list[dict]:
+    """Rows for ``lightrig bench`` (stage ``merge``): run time and log-radiance error, with peers."""
+    try:
+        from .common import row
+    except ImportError:
+        from benchmarks.common import row
+
+    rows = []
+    s = SensorModel(response=S_CURVE)
+    h, w = (270, 480) if quick else (1080, 1920)
+    us = [100, 400, 1600, 6400, 25600]
+    L = scene(h, w, 0)
+    frames = bracket(L, s, us, 1)
+    t = np.array(us, np.float64) * 1e-6
+    inv = s.inverse_table()
+    cvr = cv_response(inv)
+    tt = t.astype(np.float32)
+    lin = L / s.radiance_per_unit
+    seen = np.zeros(L.shape, bool)
+    for ti in t:
+        seen |= (lin * ti > 2e-3) & (lin * ti < 0.9)
+    md, mr = cv2.createMergeDebevec(), cv2.createMergeRobertson()
+    fns = {
+        ("lightrig ML merge", None): lambda: merge.merge(frames, t, inverse=inv).radiance,
+        ("hat-weighted merge (Debevec-Malik)", "naive baseline"): lambda: _hat_merge(frames, t, inv),
+        ("cv2.MergeDebevec", "OpenCV"): lambda: md.process(frames, tt, cvr),
+        ("cv2.MergeRobertson", "OpenCV"): lambda: mr.process(frames, tt, cvr),
+    }
+    runs = 3 if quick else 7
+    times = {k: [] for k in fns}
+    ests = {}
+    for _ in range(runs):  # interleaved so a busy machine slows every side alike
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            ests[k] = f()
+            times[k].append(time.perf_counter() - t0)
+    errs, _ = log_rms_common({k: np.asarray(v, np.float64) for k, v in ests.items()}, L, seen)
+    for (name, peer), ts in times.items():
+        rows.append(row("merge", name + " (response given)", {"frames": 5, "size": f"{w}x{h}"}, statistics.median(ts),
+                        errs[(name, peer)][0], "log_rms_after_scale", peer=peer))
+    layouts = LAYOUTS[:1] if quick else LAYOUTS
+    size = (120, 160) if quick else (480, 640)
+    for lname, lus in layouts:
+        L2 = scene(*size, 3)
+        fr = bracket(L2, s, lus, 7)
+        t2 = np.array(lus, np.float64) * 1e-6
+        m2 = np.zeros(L2.shape, bool)
+        for ti in t2:
+            m2 |= (L2 / s.radiance_per_unit * ti > 2e-3) & (L2 / s.radiance_per_unit * ti < 0.9)
+        t0 = time.perf_counter()
+        ours = merge.merge(fr, t2, inverse=response.inverse_table(debevec1997.calibrate(fr, t2))).radiance
+        t_ours = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        cresp = cv2.createCalibrateDebevec().process(fr, t2.astype(np.float32))
+        cvd = cv2.createMergeDebevec().process(fr, t2.astype(np.float32), cresp)
+        t_cv = time.perf_counter() - t0
+        e, _ = log_rms_common({"ours": ours.astype(np.float64), "cv": cvd.astype(np.float64)}, L2, m2)
+        rows.append(row("merge", "lightrig calibrate + ML merge (response unknown)", {"layout": lname}, t_ours,
+                        e["ours"][0], "log_rms_after_scale"))
+        rows.append(row("merge", "cv2.CalibrateDebevec + MergeDebevec", {"layout": lname}, t_cv, e["cv"][0],
+                        "log_rms_after_scale", peer="OpenCV"))
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer runs and seeds")

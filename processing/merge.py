@@ -311,15 +311,19 @@ def _u8_rows(images, tables, num, r0, r1):
 _POOL = None
 
 
+def _workers() -> int:
+    import os
+
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(4, cpus))
+
+
 def _pool():
     global _POOL
     if _POOL is None:
-        import os
         from concurrent.futures import ThreadPoolExecutor
 
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        _POOL = ThreadPoolExecutor(max_workers=max(1, min(4, cpus)), thread_name_prefix="merge")
-        _POOL.workers = max(1, min(4, cpus))
+        _POOL = ThreadPoolExecutor(max_workers=_workers(), thread_name_prefix="merge")
     return _POOL
 
 
@@ -336,7 +340,7 @@ def _accumulate_u8(images, t, g, inv, lo, hi, tile_bytes: int = 1 << 19):
     num = np.empty((h, w, 3), np.float32)
     step = max(1, tile_bytes // (w * 12))
     spans = [(r, min(h, r + step)) for r in range(0, h, step)]
-    workers = min(len(spans), _pool().workers)
+    workers = min(len(spans), _workers())
     bands = [spans[k * len(spans) // workers:(k + 1) * len(spans) // workers] for k in range(workers)]
     futures = [_pool().submit(_u8_band, images, tables, num, b) for b in bands[1:]]
     idx = _u8_band(images, tables, num, bands[0])

@@ -96,7 +96,8 @@ def cmd_calibrate(args) -> int:
     _refuse_existing([out], args.images, args.overwrite)
     t0 = time.perf_counter()
     images, t, g, notes = _load(args)
-    spec = debevec1997.calibrate(images, t, g, samples=args.samples, smoothness=args.smoothness,
+    extra = {} if args.samples is None else {"samples": args.samples}
+    spec = debevec1997.calibrate(images, t, g, **extra, smoothness=args.smoothness,
                                  seed=args.seed, on_mismatch=args.on_mismatch)
     spec["warnings"] = notes + spec["warnings"]
     spec["images"] = [Path(p).name for p in args.images]
@@ -171,7 +172,8 @@ def add_parser(subparsers, sim_subparsers=None) -> None:
     q = ss.add_parser("calibrate", help="recover the response curve (JSON) from a bracket")
     common(q)
     q.add_argument("--camera", help="camera name recorded in the JSON")
-    q.add_argument("--samples", type=int, default=1000, help="pixels sampled per channel (default 1000)")
+    q.add_argument("--samples", type=int, default=None,
+                   help="pixels sampled per channel (default: the calibration's own, 2000)")
     q.add_argument("--smoothness", type=float, default=1.0, help="curve smoothness weight (default 1)")
     q.add_argument("--seed", type=int, default=0, help="pixel sampling order (default 0)")
     q.set_defaults(func=cmd_calibrate)

@@ -147,3 +147,40 @@ def test_half_float_outputs_clamp_past_65504(tmp_path):
 
     maps = json.loads((out / "maps.json").read_text())
     assert any("65504" in r for r in maps["repairs"]) and maps["half_float"] is True
+
+
+@SETTINGS
+@given(st.floats(-5, 5), st.floats(0.5, 3.0), st.integers(2, 6), st.integers(0, 2**16))
+def test_merge_of_any_bracket_is_finite_and_bounded(log_scale, ev_step, count, seed):
+    """Noise-free brackets through sRGB at any scene brightness: the merge is finite and positive,
+    clipped-everywhere pixels sit at or above the physical bound, never below it."""
+    from processing import merge, response
+
+    rng = np.random.default_rng(seed)
+    inv = response.inverse_table({"model": "srgb"})
+    rad = 10.0 ** (log_scale + 3 * rng.random((6, 7, 3)))
+    times = [1e-3 * 2.0 ** (ev_step * i) for i in range(count)]
+    frames = []
+    for t in times:
+        x = np.clip(rad * t, 0, 1)
+        codes = np.stack([np.clip(np.searchsorted(inv[c], x[..., c]), 0, 255) for c in range(3)], -1)
+        frames.append(codes.astype(np.uint8))
+    try:
+        m = merge.merge(frames, times, inverse=inv)
+    except InputError as exc:  # all black or all saturated: refused in one line, never a wrong number
+        assert "\n" not in str(exc)
+        return
+    assert np.isfinite(m.radiance).all() and (m.radiance > 0).all()
+    bound = np.broadcast_to(inv[:, 252][None, None, :] / min(times), m.radiance.shape)
+    clipped = np.all([f > 252 for f in frames], axis=0)  # per channel, saturated in every frame
+    assert (m.radiance[clipped] >= 0.95 * bound[clipped]).all()
+    assert (m.clipped == clipped.any(axis=2)).all()
+
+
+@pytest.mark.parametrize("value", [0, 255])
+def test_all_black_or_all_white_brackets_are_refused(value):
+    from processing import merge
+
+    frames = [np.full((4, 4, 3), value, np.uint8) for _ in range(3)]
+    with pytest.raises(InputError):
+        merge.merge(frames, [1e-3, 1e-2, 1e-1])
