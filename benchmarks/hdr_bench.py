@@ -328,6 +328,24 @@ def run(quick: bool = False) -> list[dict]:
     for (name, peer), ts in times.items():
         rows.append(row("merge", name + " (response given)", {"frames": 5, "size": f"{w}x{h}"}, statistics.median(ts),
                         errs[(name, peer)][0], "log_rms_after_scale", peer=peer))
+    # Scaling with the bracket count: merge time against frames, 1 EV apart, with the fitted exponent.
+    counts = (3, 5) if quick else (3, 5, 7, 9, 12)
+    tc = []
+    for n in counts:
+        cus = [int(100 * 2 ** k) for k in range(n)]
+        fr = bracket(L, s, cus, 2)
+        tn = np.array(cus, np.float64) * 1e-6
+        merge.merge(fr, tn, inverse=inv)  # warm up
+        ts = []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            merge.merge(fr, tn, inverse=inv)
+            ts.append(time.perf_counter() - t0)
+        tc.append(statistics.median(ts))
+        rows.append(row("merge", "lightrig ML merge vs bracket count", {"frames": n, "size": f"{w}x{h}"}, tc[-1], None, None))
+    slope = float(np.polyfit(np.log(counts), np.log(tc), 1)[0])
+    rows.append(row("merge", "merge time vs bracket count: fitted exponent", {"counts": list(counts)}, 0.0, None, None,
+                    exponent=slope))
     layouts = LAYOUTS[:1] if quick else LAYOUTS
     size = (120, 160) if quick else (480, 640)
     for lname, lus in layouts:

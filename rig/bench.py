@@ -70,7 +70,10 @@ def print_table(rows: list[dict], console) -> None:
 
 
 def pareto_plot(rows: list[dict], path: Path) -> None:
-    """Time against error per stage (log-log), lightrig's methods in green, peers in orange."""
+    """Time against error per stage (log-log), lightrig's methods in green, peers in orange.
+
+    Each panel pools every scene and parameter of its stage; the table and JSON keep them apart.
+    """
     import cv2
 
     stages = [s for s in dict.fromkeys(r["stage"] for r in rows)
@@ -104,15 +107,8 @@ def pareto_plot(rows: list[dict], path: Path) -> None:
         for r, a, b in zip(pts, lx, ly):
             colour = (230, 120, 20) if r.get("peer") else (40, 160, 40)  # RGB
             cv2.circle(img, px(a, b), 4, colour, -1, cv2.LINE_AA)
-        # The front: points no other point beats in both time and error.
-        own = sorted((a, b) for r, a, b in zip(pts, lx, ly))
-        front, best = [], math.inf
-        for a, b in own:
-            if b < best:
-                front.append(px(a, b))
-                best = b
-        for p, q in zip(front, front[1:]):
-            cv2.line(img, p, q, (120, 120, 120), 1, cv2.LINE_AA)
+        cv2.putText(img, "green: lightrig   orange: peers and baselines", (x0 + m, y0 + 40),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.38, (90, 90, 90), 1, cv2.LINE_AA)
     write_png(path, img)
 
 
