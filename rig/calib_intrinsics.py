@@ -386,6 +386,20 @@ def normalised_points(points_px: np.ndarray, model: str, K: np.ndarray, dist: np
     return cv2.undistortPoints(pts, K, np.asarray(dist, float), criteria=crit).reshape(-1, 2)
 
 
+
+def _pnp_inputs(det: "Detection", model: str, K: np.ndarray, dist) -> tuple:
+    """Object points, image points and the camera matrix/distortion to hand to OpenCV's PnP.
+
+    cv2.fisheye has no pixel-space PnP, so fisheye views are solved on undistorted normalised
+    coordinates (identity camera matrix, no distortion).
+    """
+    if det.n < 4:
+        raise CalibrationError(f"{det.name}: only {det.n} corners, cannot solve the board pose")
+    obj = det.object_points.astype(np.float64)
+    if model == "fisheye":
+        return obj, normalised_points(det.image_points, model, K, dist), np.eye(3), None
+    return obj, det.image_points.astype(np.float64), K, np.asarray(dist, float)
+
 def board_pose_candidates(det: Detection, model: str, K: np.ndarray, dist: np.ndarray, slack: float = 1.5
                           ) -> list[tuple[np.ndarray, np.ndarray, float]]:
     """Both IPPE solutions of a planar board's pose (each refined by Levenberg-Marquardt) whose
@@ -393,13 +407,7 @@ def board_pose_candidates(det: Detection, model: str, K: np.ndarray, dist: np.nd
     board is nearly ambiguous (Collins & Bartoli 2014): the wrong twin can fit the corners as well."""
     import cv2
 
-    if det.n < 4:
-        raise CalibrationError(f"{det.name}: only {det.n} corners, cannot solve the board pose")
-    obj = det.object_points.astype(np.float64)
-    if model == "fisheye":
-        pts, Kp, Dp = normalised_points(det.image_points, model, K, dist), np.eye(3), None
-    else:
-        pts, Kp, Dp = det.image_points.astype(np.float64), K, np.asarray(dist, float)
+    obj, pts, Kp, Dp = _pnp_inputs(det, model, K, dist)
     try:
         n, rvs, tvs, _ = cv2.solvePnPGeneric(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_IPPE)
     except cv2.error:
@@ -429,14 +437,7 @@ def board_pose(det: Detection, model: str, K: np.ndarray, dist: np.ndarray) -> t
     """
     import cv2
 
-    if det.n < 4:
-        raise CalibrationError(f"{det.name}: only {det.n} corners, cannot solve the board pose")
-    obj = det.object_points.astype(np.float64)
-    if model == "fisheye":
-        # cv2.fisheye has no pixel-space PnP: solve on undistorted normalised coordinates.
-        pts, Kp, Dp = normalised_points(det.image_points, model, K, dist), np.eye(3), None
-    else:
-        pts, Kp, Dp = det.image_points.astype(np.float64), K, np.asarray(dist, float)
+    obj, pts, Kp, Dp = _pnp_inputs(det, model, K, dist)
     ok, rv, tv = cv2.solvePnP(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_IPPE)
     if not ok:
         ok, rv, tv = cv2.solvePnP(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_ITERATIVE)
