@@ -25,7 +25,8 @@ def _umask() -> int:
     return mask
 
 
-def _tmp_path(path: Path) -> Path:
+def temp_path_beside(path: Path) -> Path:
+    """A temporary file name in the same directory as ``path`` (rename it onto ``path`` when done)."""
     fd, name = tempfile.mkstemp(prefix=f".{path.name}.tmp-", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     os.chmod(name, 0o666 & ~_umask())  # mkstemp makes 0600; the final file gets ordinary permissions
@@ -129,7 +130,7 @@ def write_exr(path: str | os.PathLike, img: np.ndarray, half: bool = False, comp
     arr = np.ascontiguousarray(to_half(img)[0] if half else np.asarray(img, dtype=np.float32))
     if arr.ndim != 3 or arr.shape[2] != 3:
         raise ValueError(f"write_exr expects H x W x 3, got {arr.shape}")
-    tmp = _tmp_path(p)
+    tmp = temp_path_beside(p)
     try:
         hdr = {"compression": comp, "type": OpenEXR.scanlineimage}
         with OpenEXR.File(hdr, {"RGB": arr}) as f:
@@ -157,7 +158,7 @@ def _finite(obj: Any) -> Any:
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
     """Write strict JSON (non-finite numbers as null), atomically."""
     p = Path(path)
-    tmp = _tmp_path(p)
+    tmp = temp_path_beside(p)
     try:
         with open(tmp, "w", encoding="utf-8") as fh:
             json.dump(_finite(obj), fh, indent=1, default=_json_default, allow_nan=False)
@@ -184,7 +185,7 @@ def write_png(path: str | os.PathLike, rgb: np.ndarray) -> Path:
     import cv2
 
     p = Path(path)
-    tmp = _tmp_path(p)
+    tmp = temp_path_beside(p)
     try:
         arr = np.ascontiguousarray(np.asarray(rgb)[..., ::-1])
         # Fast deflate: previews are written on every update; the size difference is small.

@@ -321,7 +321,7 @@ def write_board(spec: BoardSpec, out: str | Path, dpi: float = 300.0, paper: str
     """
     import os
 
-    from processing.io import _tmp_path
+    from processing.io import temp_path_beside
 
     p = Path(out)
     suffix = p.suffix.lower()
@@ -351,7 +351,7 @@ def write_board(spec: BoardSpec, out: str | Path, dpi: float = 300.0, paper: str
                 raise InputError(f"the {what} ({wpt / 72 * 25.4:.0f} x {hpt / 72 * 25.4:.0f} mm with margins) does "
                                  f"not fit {paper}: use --paper fit, a larger paper or smaller squares")
         data = pdf_single_image(img, wpt, hpt, page)
-    tmp = _tmp_path(p)
+    tmp = temp_path_beside(p)
     try:
         tmp.write_bytes(data)
         os.replace(tmp, p)
