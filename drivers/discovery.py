@@ -149,6 +149,9 @@ def resolve_v4l2_device(spec, dev_root: str | os.PathLike = "/dev",
 
 def list_depthai() -> tuple[list[DepthAIDevice], list[str]]:
     """DepthAI devices from ``dai.Device.getAllAvailableDevices()`` (imported only here)."""
+    # depthai logs its own warnings (e.g. no USB access in a container) to stderr at import; the
+    # listing reports that itself, in one line, so keep the library quiet unless asked otherwise.
+    os.environ.setdefault("DEPTHAI_LEVEL", "error")
     try:
         import depthai as dai
     except ImportError:
