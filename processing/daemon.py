@@ -44,7 +44,7 @@ from processing import change, plan
 from processing.bake import write_products
 from processing.errors import InputError, LightrigError, TakeError
 from processing.io import temp_dir_beside, write_json
-from processing.pipeline import env_from_take, scene_exposure
+from processing.pipeline import annotate_products, env_from_take, scene_exposure
 from processing.take import Take, read_take
 
 log = logging.getLogger(__name__)
@@ -610,13 +610,8 @@ class Daemon:
         products = plan.bake_planned(env, self.plan, decision)
         stages.update(products.timings_s)
         products.timings_s = dict(stages)
-        products.meta["source"] = {"take": str(take.root), "probe": take.probe.get("type")}
-        se = scene_exposure(take)
-        if se is not None:
-            products.meta["scene_exposure"] = se
+        annotate_products(products, take, info)
         products.meta["change"] = cmp.to_json() if cmp is not None else {"changed": True, "reason": "no earlier products to compare with" if self.profile.change.enabled else "change detection disabled"}
-        products.preview_inputs = {"brackets": [(f"{r.exposure_us} us", take.image(r)) for r in take.role("probe")],
-                                   "merged": info["merged"].radiance}
         return {"take": take, "comparison": cmp, "products": products}
 
     def _publish(self, name: str, result: dict, stages: dict, run_id: str, attempt: int) -> Outcome:

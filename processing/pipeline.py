@@ -132,10 +132,9 @@ def scene_exposure(take: Take) -> dict | None:
             "response": cam.get("response", {"model": "srgb"})}
 
 
-def process_take(take: Take, options: BakeOptions | None = None, env_height: int | None = None) -> Products:
-    env, info = env_from_take(take, env_height)
-    products = bake(env, options)
-    products.timings_s = {"merge": info["merge"], "unwrap": info["unwrap"], **products.timings_s}
+def annotate_products(products: Products, take: Take, info: dict) -> Products:
+    """What a take tells the products beyond the maps: source, merge record and warnings, the scene
+    camera's exposure and pose (for the renderer), and the preview's brackets."""
     products.meta["source"] = {"take": str(take.root), "probe": take.probe.get("type")}
     merge_meta = getattr(info["merged"], "meta", None)
     if merge_meta:
@@ -153,3 +152,10 @@ def process_take(take: Take, options: BakeOptions | None = None, env_height: int
     brackets = [(f"{r.exposure_us} us", take.image(r)) for r in take.role("probe")]
     products.preview_inputs = {"brackets": brackets, "merged": info["merged"].radiance}
     return products
+
+
+def process_take(take: Take, options: BakeOptions | None = None, env_height: int | None = None) -> Products:
+    env, info = env_from_take(take, env_height)
+    products = bake(env, options)
+    products.timings_s = {"merge": info["merge"], "unwrap": info["unwrap"], **products.timings_s}
+    return annotate_products(products, take, info)
