@@ -135,10 +135,12 @@ def bench_sh(quick: bool) -> list[dict]:
         return rows
     import pyshtools as pysh
 
-    lum = equirect.luminance(img.astype(np.float64))
-    grid = lum[:, ::2] if lum.shape[1] == 2 * lum.shape[0] else lum
-    t, _ = timed(lambda: pysh.expand.SHExpandDH(grid, sampling=1, lmax_calc=2), 3)
-    rows.append(row("sh", "pyshtools SHExpandDH lmax=2", {"h": img.shape[0]}, t, None, None, peer="pyshtools"))
+    # Driscoll-Healy grids are N x 2N (sampling=2) with rows from the north pole, as ours are; one
+    # expansion per colour channel, as lightrig projects all three. (Its 4-pi normalisation differs
+    # from ours, so only time is compared.)
+    planes = [np.ascontiguousarray(img[..., c], dtype=np.float64) for c in range(3)]
+    t, _ = timed(lambda: [pysh.expand.SHExpandDH(pl, sampling=2, lmax_calc=2) for pl in planes], 3)
+    rows.append(row("sh", "pyshtools SHExpandDH lmax=2, 3 channels", {"h": img.shape[0]}, t, None, None, peer="pyshtools"))
     return rows
 
 
