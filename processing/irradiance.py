@@ -16,8 +16,14 @@ from processing.lights import Extraction, irradiance_from_pixels
 def irradiance_map(ex: Extraction, out_h: int = 64, work_h: int = 32, max_light_pixels: int = 1024) -> np.ndarray:
     """E/pi on an out_h x 2 out_h equirect grid (float32, RGB)."""
     src_h = ex.residual.shape[0]
-    wh = min(work_h, src_h)
-    res = equirect.resample_area(ex.residual, wh)
+    wh = work_h
+    if src_h >= work_h:
+        res = equirect.resample_area(ex.residual, wh)
+    else:
+        # A map coarser than the work grid: its pixels are point samples, deposited on the grid.
+        d = equirect.directions(src_h).reshape(-1, 3)
+        flux = ex.residual.reshape(-1, 3).astype(np.float64) * equirect.solid_angle(src_h).reshape(-1, 1)
+        res = equirect.splat(d, flux, wh)
     spec, _ = zonal.kernel_spectrum(("cos",), wh, wh, 2 * wh, zonal.cosine_kernel)
     e_res = zonal.convolve(res, spec, wh)
     e = equirect.upsample(np.maximum(e_res, 0.0).astype(np.float32), out_h).astype(np.float64)

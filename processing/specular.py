@@ -64,6 +64,12 @@ def prefilter_level(ex: Extraction, roughness: float, max_h: int = 256, exact_bu
             np.add.at(out, (p.rows, p.cols), p.flux / sa[:, None])
         return out.astype(np.float32)
     h = level_height(roughness, src_h, max_h, method)
+    lobe_h = level_height(roughness, 1 << 30, max_h, method)
+    if 2 * h < lobe_h:
+        # A map much coarser than the lobe: every pixel counts as a point at its centre, integrated
+        # at the resolution the lobe needs and normalised on the map's own grid. (Down to half the
+        # lobe's resolution the usual path, with exact light sums, is the more accurate.)
+        return _small_map(ex, roughness, lobe_h, method)
     oh = max(h, min(2 * h, max_h))
     p = ex.pixels
     exact = len(p) and roughness < 0.4 and len(p) * 2 * oh * oh <= exact_budget
@@ -116,6 +122,29 @@ def _exact_light_sum(p, roughness: float, oh: int, method: str) -> np.ndarray:
             c = zonal.KERNELS[method](roughness)(c).astype(np.float32)
         acc[i : i + 16384] = c @ flux
     return acc.reshape(oh, 2 * oh, 3).astype(np.float64)
+
+
+def _small_map(ex: Extraction, roughness: float, oh: int, method: str) -> np.ndarray:
+    """P(R) = sum_p k(R.d_p) L_p dOmega_p / sum_p k(R.d_p) dOmega_p over every pixel of a small map.
+
+    Each pixel is a point at its centre (as a brute-force sum takes it): its flux and its solid
+    angle are deposited on the finer output grid and both are integrated there (one FFT pass), so
+    the cost does not grow with the number of pixels.
+    """
+    src = ex.residual.astype(np.float64).copy()
+    h = src.shape[0]
+    p = ex.pixels
+    if len(p):
+        np.add.at(src, (p.rows, p.cols), p.flux / equirect.row_solid_angle(h)[p.rows][:, None])  # the original map
+    d_src = equirect.directions(h).reshape(-1, 3)
+    sa = equirect.solid_angle(h).reshape(-1)
+    w4 = np.concatenate([src.reshape(-1, 3) * sa[:, None], sa[:, None]], axis=1)
+    deposit = equirect.splat(d_src, w4, oh)  # flux and solid angle per output-texel solid angle
+    kern = zonal.KERNELS[method](roughness)
+    spec, _ = zonal.kernel_spectrum((method, round(float(roughness), 6)), oh, oh, 2 * oh, kern)
+    conv = zonal.convolve(deposit, spec, oh)
+    out = conv[..., :3] / np.maximum(conv[..., 3:], 1e-30)
+    return np.maximum(out, 0.0).astype(np.float32)
 
 
 def prefilter(ex: Extraction, roughness: tuple[float, ...] = DEFAULT_ROUGHNESS, max_h: int = 256) -> list[tuple[float, np.ndarray]]:

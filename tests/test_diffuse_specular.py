@@ -142,3 +142,14 @@ def test_auto_sh_window_removes_negative_irradiance():
     assert (fixed @ np.array([0.2126, 0.7152, 0.0722])).min() >= -1e-9
     # the window scales whole bands: band-0 (the mean) is untouched
     assert np.allclose(sh.irradiance_over_pi(c, win)[0], sh.irradiance_over_pi(c)[0])
+
+
+@pytest.mark.parametrize("h", [8, 24, 40])
+def test_maps_coarser_than_the_lobe_still_match_the_brute_force_sum(h):
+    # A tiny map: each pixel is a point sample, as the brute-force reference takes it.
+    env, _ = disc_env(h, [0.3, 0.6, -0.74], 9.0, (400.0,) * 3)
+    ex = lights.extract(envmap.from_array(env))
+    dirs = fibonacci(60)
+    for r in (0.25, 0.5):
+        lvl = specular.prefilter_level(ex, r)
+        assert rel_rms(equirect.sample(lvl.astype(np.float64), dirs), brute_ggx(env.astype(np.float64), dirs, r)) < 0.03
