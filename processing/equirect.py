@@ -192,10 +192,30 @@ def resample_area(img: np.ndarray, h_out: int) -> np.ndarray:
 
 
 def upsample(img: np.ndarray, h_out: int) -> np.ndarray:
-    """Bilinear resampling (wrap in u) to h_out x 2 h_out, for smooth maps."""
-    if img.shape[0] == h_out:
+    """Bilinear resampling (wrap in u, clamp in v) to h_out x 2 h_out, for smooth maps.
+
+    An integer factor goes through OpenCV's resize on a copy padded by one column across the seam
+    (the same interpolation as ``sample`` at the new pixel centres, many times faster).
+    """
+    h = img.shape[0]
+    if h == h_out:
         return img
+    if h_out % h == 0 and (img.ndim == 2 or img.shape[2] <= 4):
+        return upsample_wrapped(img, h_out).astype(np.float32)
     return sample(img, directions(h_out)).astype(np.float32)
+
+
+def upsample_wrapped(a: np.ndarray, h_out: int) -> np.ndarray:
+    """Bilinear resampling of an equirect-gridded array (H, 2H[, C]) to h_out rows by an integer
+    factor, wrapping in u; keeps the input's float type."""
+    import cv2
+
+    h, w = a.shape[:2]
+    f = h_out // h
+    pad = np.concatenate([a[:, -1:], a, a[:, :1]], axis=1)  # one column across the seam on each side
+    dt = np.float64 if a.dtype == np.float64 else np.float32
+    out = cv2.resize(np.ascontiguousarray(pad, dtype=dt), ((w + 2) * f, h_out), interpolation=cv2.INTER_LINEAR)
+    return out[:, f : f + 2 * h_out]
 
 
 def splat(d: np.ndarray, flux: np.ndarray, h: int) -> np.ndarray:

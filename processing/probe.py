@@ -116,18 +116,6 @@ def _pixel_ray(u: float, v: float, k: Intrinsics) -> np.ndarray:
     return np.array([(u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0])
 
 
-def _upsample_wrapped(a: np.ndarray, h_out: int) -> np.ndarray:
-    """Bilinear resampling of an equirect-gridded array (H, 2H, C) to h_out rows, wrapping in u."""
-    import cv2
-
-    h, w = a.shape[:2]
-    pad = np.concatenate([a[:, -1:], a, a[:, :1]], axis=1)  # one column across the seam on each side
-    f = h_out / h
-    out = cv2.resize(pad.astype(np.float64), (int(round((w + 2) * f)), h_out), interpolation=cv2.INTER_LINEAR)
-    k = int(round(f))
-    return out[:, k : k + 2 * h_out]
-
-
 def _ball_points(d: np.ndarray, c: np.ndarray, iters: int = 24) -> tuple[np.ndarray, np.ndarray]:
     """Sphere points (unit radius, centre c, camera at the origin) reflecting the camera ray to d."""
     dist = float(np.linalg.norm(c))
@@ -185,7 +173,7 @@ def ball_table(probe: dict, intr: Intrinsics | None, probe_to_world: np.ndarray,
                 # Solve the reflection on the output grid and interpolate the (smooth) sphere points
                 # to the sub-samples: ss^2 times less root finding, exact projection and masking after.
                 p0, _ = _ball_points(equirect.directions(out_h) @ rot, c)
-                p = _upsample_wrapped(p0, hs) - c
+                p = equirect.upsample_wrapped(p0, hs) - c
                 p = c + p / np.linalg.norm(p, axis=-1, keepdims=True)
                 cos_a = d @ (-c / np.linalg.norm(c))
                 valid = np.arccos(np.clip(cos_a, -1, 1)) < np.pi - np.arcsin(1.0 / float(dist))

@@ -82,7 +82,15 @@ def prefilter_level(ex: Extraction, roughness: float, max_h: int = 256, exact_bu
     if exact:
         # Sharp lobe and few light pixels: sum them exactly at every output direction (a deposit on
         # the grid would blur the highlight by a fraction of a cell, which matters only here).
-        out += _exact_light_sum(p, roughness, oh, method)
+        lights_part = _exact_light_sum(p, roughness, oh, method)
+        if oh < 2 * max_h:
+            # Then a grid twice as fine, exact again where the highlights are sharp (near each
+            # light) and interpolated elsewhere, so a small bright sun keeps its peak.
+            fine = 2 * oh
+            out = equirect.upsample(out.astype(np.float32), fine).astype(np.float64)
+            out += _refine_near_lights(p, roughness, lights_part, fine, method)
+        else:
+            out += lights_part
     elif len(p):
         # Many light pixels: deposit them on the output grid and integrate there (cost independent of N).
         out += _filtered(equirect.splat(p.directions, p.flux, oh), roughness, oh, method)
@@ -96,6 +104,35 @@ def lobe_normaliser(roughness: float, method: str = "ggx") -> float:
     n = 400_000
     s = (np.arange(n) + 0.5) / n  # c = 1 - s^2 puts the nodes where the lobe lives
     return float(2.0 * np.pi * np.sum(k(1.0 - s * s) * 2.0 * s) / n)
+
+
+def _refine_near_lights(p, roughness: float, coarse: np.ndarray, fine: int, method: str) -> np.ndarray:
+    """The lights' part on a finer grid: interpolated from ``coarse``, exact within the lobe's
+    sharp core (about 6 alpha radians, plus the light's own extent) around every light pixel."""
+    out = equirect.upsample(coarse.astype(np.float32), fine).astype(np.float64)
+    alpha = max(float(roughness), 1e-3) ** 2
+    reach = min(6.0 * alpha, np.radians(40.0))
+    d = equirect.directions(fine).reshape(-1, 3)
+    near = np.zeros(len(d), dtype=bool)
+    for lab in np.unique(p.label):
+        sel = p.label == lab
+        c = p.directions[sel].mean(axis=0)
+        c /= max(np.linalg.norm(c), 1e-30)
+        spread = float(np.arccos(np.clip((p.directions[sel] @ c).min(), -1.0, 1.0)))
+        near |= d @ c >= np.cos(min(reach + spread, np.pi))
+    idx = np.flatnonzero(near)
+    if len(idx) == 0:
+        return out
+    norm = lobe_normaliser(round(float(roughness), 6), method)
+    kern = zonal.KERNELS[method](roughness)
+    pd = p.directions.T
+    vals = np.empty((len(idx), 3))
+    for i in range(0, len(idx), 8192):
+        j = idx[i : i + 8192]
+        vals[i : i + 8192] = kern(np.clip(d[j] @ pd, -1.0, 1.0)) @ p.flux
+    flat = out.reshape(-1, 3)
+    flat[idx] = vals / norm
+    return out
 
 
 def _exact_light_sum(p, roughness: float, oh: int, method: str) -> np.ndarray:
