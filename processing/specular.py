@@ -121,24 +121,20 @@ def _refine_near_lights(p, roughness: float, coarse: np.ndarray, fine: int, meth
         spread = float(np.arccos(np.clip((p.directions[sel] @ c).min(), -1.0, 1.0)))
         near |= d @ c >= np.cos(min(reach + spread, np.pi))
     idx = np.flatnonzero(near)
-    if len(idx) == 0:
-        return out
-    norm = lobe_normaliser(round(float(roughness), 6), method)
-    kern = zonal.KERNELS[method](roughness)
-    pd = p.directions.T
-    vals = np.empty((len(idx), 3))
-    for i in range(0, len(idx), 8192):
-        j = idx[i : i + 8192]
-        vals[i : i + 8192] = kern(np.clip(d[j] @ pd, -1.0, 1.0)) @ p.flux
-    flat = out.reshape(-1, 3)
-    flat[idx] = vals / norm
+    if len(idx):
+        out.reshape(-1, 3)[idx] = _light_sum_at(p, roughness, d[idx], method)
     return out
 
 
 def _exact_light_sum(p, roughness: float, oh: int, method: str) -> np.ndarray:
-    """sum_p flux_p k(R . d_p) / W at every texel of an oh-row grid (float32 in place, chunked)."""
+    """sum_p flux_p k(R . d_p) / W at every texel of an oh-row grid."""
+    return _light_sum_at(p, roughness, equirect.directions(oh).reshape(-1, 3), method).reshape(oh, 2 * oh, 3)
+
+
+def _light_sum_at(p, roughness: float, dirs: np.ndarray, method: str) -> np.ndarray:
+    """sum_p flux_p k(R . d_p) / W at directions R (N, 3): float32 in place, in chunks."""
     norm = lobe_normaliser(round(float(roughness), 6), method)
-    d = equirect.directions(oh).reshape(-1, 3).astype(np.float32)
+    d = np.ascontiguousarray(dirs, dtype=np.float32)
     pd = p.directions.astype(np.float32).T
     flux = (p.flux / norm).astype(np.float32)
     acc = np.empty((len(d), 3), dtype=np.float32)
@@ -158,7 +154,7 @@ def _exact_light_sum(p, roughness: float, oh: int, method: str) -> np.ndarray:
         else:
             c = zonal.KERNELS[method](roughness)(c).astype(np.float32)
         acc[i : i + 16384] = c @ flux
-    return acc.reshape(oh, 2 * oh, 3).astype(np.float64)
+    return acc.astype(np.float64)
 
 
 def _small_map(ex: Extraction, roughness: float, oh: int, method: str) -> np.ndarray:
