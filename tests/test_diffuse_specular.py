@@ -153,3 +153,14 @@ def test_maps_coarser_than_the_lobe_still_match_the_brute_force_sum(h):
     for r in (0.25, 0.5):
         lvl = specular.prefilter_level(ex, r)
         assert rel_rms(equirect.sample(lvl.astype(np.float64), dirs), brute_ggx(env.astype(np.float64), dirs, r)) < 0.03
+
+
+def test_small_bright_sun_keeps_its_specular_peak():
+    # A 0.5 degree sun at 8e4 x the sky on a 256-row map: the sharpest level must still match the
+    # brute-force integral (its peak is narrower than the level's own grid would resolve).
+    h = 256
+    env, _ = disc_env(h, [0.5, 0.45, -0.74], 0.5, (8e4,) * 3)
+    ex = lights.extract(envmap.from_array(env))
+    lvl = specular.prefilter_level(ex, 0.25)
+    dirs = fibonacci(200)[:60]
+    assert rel_rms(equirect.sample(lvl.astype(np.float64), dirs), brute_ggx(env.astype(np.float64), dirs, 0.25)) < 0.03
