@@ -351,7 +351,7 @@ class Daemon:
             "out": str(self.out), "queue_length": 0, "queue": [], "in_hand": None, "latest": None,
             "counts": {"products": 0, "unchanged": 0, "quarantined": 0},
             "errors": {"quarantined": {}, "disk_full": 0, "output": 0, "internal": 0},
-            "last_update": None, "last_error": None, "http": None,
+            "last_update": None, "last_error": None, "last_quarantined": None, "http": None,
             "profile": {"roughness": list(self.profile.roughness), "shadows": self.profile.shadows,
                         "casters": self.profile.casters},
         }
@@ -710,7 +710,9 @@ class Daemon:
         q[kind] = q.get(kind, 0) + 1
         self.status["counts"]["quarantined"] += 1
         self.status["last_error"] = {"time": _now_iso(), "take": name, "kind": kind, "message": reason}
-        self.status["last_update"] = {"take": name, "outcome": "quarantined", "detail": reason, "finished": _now_iso()}
+        # last_update stays the last published products (with their stage latencies): a quarantine
+        # is an error, reported in last_error and here.
+        self.status["last_quarantined"] = {"take": name, "kind": kind, "detail": reason, "finished": _now_iso()}
         self._set_state("processing", force_write=True)
         return Outcome(name, "quarantined", reason)
 

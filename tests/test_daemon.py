@@ -307,3 +307,24 @@ def test_cli_once_processes_and_exits_zero(tmp_path, cfg_file, base):
     r = _cli("daemon", "--watch", str(tmp_path / "in"), "--out", str(tmp_path / "o"), "--config", str(cfg_file), "--once")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "o" / "a" / "maps.json").is_file()
+
+
+def test_a_quarantine_keeps_the_last_updates_latencies(tmp_path):
+    import shutil as _sh
+
+    from processing.daemon import Daemon, DaemonConfig
+    from processing.plan import SceneProfile
+    from rig.record import record_sim_take
+
+    watch, out = tmp_path / "in", tmp_path / "out"
+    watch.mkdir()
+    good = record_sim_take(tmp_path / "src", seed=3, probe_size=64, scene_size=(32, 18))
+    _sh.copytree(good, watch / "a-good")
+    bad = watch / "b-bad"
+    _sh.copytree(good, bad)
+    (bad / "manifest.json").write_text("{broken")
+    with Daemon(watch, out, SceneProfile(roughness=()), DaemonConfig(poll_s=0.01, settle_s=0.0)) as d:
+        d.run(until_idle=True)
+        st = d.snapshot()
+    assert st["last_update"]["take"] == "a-good" and "stages_ms" in st["last_update"]
+    assert st["last_quarantined"]["take"] == "b-bad"
