@@ -62,6 +62,16 @@ class Capabilities:
         return asdict(self)
 
 
+def quantise_exposure(caps: Capabilities, exposure_us: int) -> int:
+    """The exposure (integer us) a camera with these capabilities really uses for a request:
+    rounded to its step and clamped to the step-aligned range."""
+    step = max(1, int(caps.exposure_step_us))
+    q = int(round(exposure_us / step)) * step
+    lo = -(-int(caps.exposure_min_us) // step) * step
+    hi = int(caps.exposure_max_us) // step * step
+    return int(min(max(q, lo), max(lo, hi)))
+
+
 def check_exposure(caps: Capabilities, exposure_us, gain) -> tuple[int, float]:
     """Validate a request against ``caps``; return (int exposure_us, float gain) or raise DeviceError."""
     if isinstance(exposure_us, bool) or not isinstance(exposure_us, numbers.Integral):

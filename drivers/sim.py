@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.base import Camera, Capabilities, check_exposure
+from drivers.base import Camera, Capabilities, check_exposure, quantise_exposure
 from processing.errors import DeviceError, InputError, TakeError
 from processing.take import Frame, FrameMetadata, read_take
 
@@ -193,11 +193,7 @@ class SimCamera(Camera):
         self._rate = self.sensor.electron_rate(img)
 
     def _quantise(self, e: int) -> int:
-        step = self._caps.exposure_step_us
-        lo = -(-self.rig.camera.exposure_min_us // step) * step
-        hi = self.rig.camera.exposure_max_us // step * step
-        c = int(round(e / step)) * step
-        return int(min(max(c, lo), hi))
+        return quantise_exposure(self._caps, e)
 
     def _setting_for(self, seq: int) -> tuple[int, float]:
         cur = self._settings[0][1:]

@@ -30,6 +30,7 @@ from typing import Callable
 
 import numpy as np
 
+from drivers.base import quantise_exposure
 from processing.errors import DeviceError
 from processing.take import Frame, FrameMetadata
 
@@ -82,11 +83,7 @@ class BracketPlan:
 
 def quantise(exposure_us: int, caps) -> int:
     """The exposure a camera with these capabilities will really use for a request."""
-    step = max(1, int(caps.exposure_step_us))
-    q = int(round(exposure_us / step)) * step
-    lo = -(-int(caps.exposure_min_us) // step) * step
-    hi = int(caps.exposure_max_us) // step * step
-    return int(min(max(q, lo), max(lo, hi)))
+    return quantise_exposure(caps, exposure_us)
 
 
 def _matches(caps, want: int, gain: float, m: FrameMetadata) -> bool:
