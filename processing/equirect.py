@@ -100,27 +100,6 @@ def sample(img: np.ndarray, d: np.ndarray) -> np.ndarray:
     return a * (1 - fy) + b * fy
 
 
-def area_downsample(img: np.ndarray, factor: int) -> np.ndarray:
-    """Box-average by an integer factor; on equirect rows this keeps each cell's mean radiance.
-
-    Weighted by solid angle within each block so the flux of every output cell is preserved.
-    """
-    if factor <= 1:
-        return img
-    h, w = img.shape[:2]
-    if h % factor or w % factor:
-        raise InputError(f"cannot downsample {h} x {w} by {factor}")
-    sa = row_solid_angle(h, w)
-    c = img.shape[2] if img.ndim == 3 else 1
-    x = img.reshape(h, w, c).astype(np.float64)
-    wrow = sa.reshape(h // factor, factor)
-    blocks = x.reshape(h // factor, factor, w // factor, factor, c)
-    num = np.einsum("ibjkc,ib->ijc", blocks, wrow)
-    den = wrow.sum(axis=1)[:, None, None] * factor
-    out = num / den
-    return out.astype(img.dtype) if img.ndim == 3 else out[..., 0].astype(img.dtype)
-
-
 def luminance(img: np.ndarray) -> np.ndarray:
     """Rec. 709 luminance of an RGB array (..., 3)."""
     return img @ np.array([0.2126, 0.7152, 0.0722], dtype=img.dtype if img.dtype.kind == "f" else np.float64)

@@ -116,6 +116,14 @@ def _pixel_ray(u: float, v: float, k: Intrinsics) -> np.ndarray:
     return np.array([(u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0])
 
 
+def _outside_blind_cone(cos_a: np.ndarray, dist: float) -> np.ndarray:
+    """False for directions within asin(1/D) of straight behind the ball: never reflected to the camera.
+
+    ``cos_a``: cosine of the angle between each direction and the ball-to-camera direction.
+    """
+    return np.arccos(np.clip(cos_a, -1.0, 1.0)) < np.pi - np.arcsin(1.0 / dist)
+
+
 def _ball_points(d: np.ndarray, c: np.ndarray, iters: int = 24) -> tuple[np.ndarray, np.ndarray]:
     """Sphere points (unit radius, centre c, camera at the origin) reflecting the camera ray to d."""
     dist = float(np.linalg.norm(c))
@@ -140,9 +148,7 @@ def _ball_points(d: np.ndarray, c: np.ndarray, iters: int = 24) -> tuple[np.ndar
         lo = np.where(pos, lo, th)
     th = 0.5 * (lo + hi)
     n = np.cos(th)[..., None] * a + np.sin(th)[..., None] * e
-    # Blind cone: directions within asin(1/D) of straight behind the ball are never reflected.
-    valid = np.arccos(np.clip(cos_a, -1, 1)) < np.pi - np.arcsin(1.0 / dist)
-    return c + n, valid
+    return c + n, _outside_blind_cone(cos_a, dist)
 
 
 def ball_table(probe: dict, intr: Intrinsics | None, probe_to_world: np.ndarray, out_h: int, supersample: int = 2) -> RemapTable:
@@ -175,8 +181,7 @@ def ball_table(probe: dict, intr: Intrinsics | None, probe_to_world: np.ndarray,
                 p0, _ = _ball_points(equirect.directions(out_h) @ rot, c)
                 p = equirect.upsample_wrapped(p0, hs) - c
                 p = c + p / np.linalg.norm(p, axis=-1, keepdims=True)
-                cos_a = d @ (-c / np.linalg.norm(c))
-                valid = np.arccos(np.clip(cos_a, -1, 1)) < np.pi - np.arcsin(1.0 / float(dist))
+                valid = _outside_blind_cone(d @ (-c / np.linalg.norm(c)), float(dist))
             else:
                 p, valid = _ball_points(d, c)
             mx, my = _project(p, intr)

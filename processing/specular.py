@@ -180,10 +180,6 @@ def _small_map(ex: Extraction, roughness: float, oh: int, method: str) -> np.nda
     return np.maximum(out, 0.0).astype(np.float32)
 
 
-def prefilter(ex: Extraction, roughness: tuple[float, ...] = DEFAULT_ROUGHNESS, max_h: int = 256) -> list[tuple[float, np.ndarray]]:
-    return [(float(r), prefilter_level(ex, float(r), max_h)) for r in roughness]
-
-
 @lru_cache(maxsize=4)
 def dfg_lut(size: int = 32, samples: int = 4096) -> np.ndarray:
     """Split-sum DFG table (size x size x 3, float32): R = scale, G = bias of F0, B = 0.

@@ -104,8 +104,3 @@ def phong_kernel(roughness: float) -> Callable[[np.ndarray], np.ndarray]:
 
 
 KERNELS = {"ggx": ggx_split_sum_kernel, "phong": phong_kernel}
-
-
-def ggx_weight(dots: np.ndarray, roughness: float) -> np.ndarray:
-    """The split-sum kernel at given R.l values (for point sums such as extracted lights)."""
-    return ggx_split_sum_kernel(roughness)(dots)
