@@ -113,6 +113,8 @@ def speed(runs):
         "cv2.MergeDebevec": lambda: md.process(frames, tt, cvr),
         "cv2.MergeRobertson": lambda: mr.process(frames, tt, cvr),
     }
+    for f in fns.values():  # warm up: thread pools, and the merge kernel's compile or disk-cache load
+        f()
     res = {k: [] for k in fns}
     for _ in range(runs):  # interleaved so a busy machine slows every side alike
         for k, f in fns.items():
@@ -317,6 +319,8 @@ def run(quick: bool = False) -> list[dict]:
         ("cv2.MergeRobertson", "OpenCV"): lambda: mr.process(frames, tt, cvr),
     }
     runs = 3 if quick else 7
+    for f in fns.values():  # warm up (the merge kernel's compile or cache load is not a merge)
+        f()
     times = {k: [] for k in fns}
     ests = {}
     for _ in range(runs):  # interleaved so a busy machine slows every side alike

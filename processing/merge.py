@@ -27,11 +27,13 @@ with the true response sits on the Cramer-Rao bound of the unclipped samples (wi
 frames; weights using the true per-sample variance gain nothing, and code-dependent weights would
 correlate the weight with the noise.
 
-Speed: with 8-bit frames, per tile of rows that stays in cache, each exposure is a split into
-channel planes, one 256-entry float lookup (``cv2.LUT``) and one add per plane, and a threshold
-that sets the frame's bit in an 8-bit mask of the frames each sample was usable in (a range test
-only where the tile has black samples); the 1 / sum of exposures is a final lookup of that mask.
-Tiles run on a small thread pool. 16-bit frames use numpy gathers of 65536-entry tables.
+Speed: the merge is one compiled pass (``processing.merge_kernel``, numba) that reads every frame's
+code once per sample and writes the radiance, on bands of rows run on a small thread pool. Without
+numba (or with ``LIGHTRIG_MERGE=opencv``) 8-bit frames take an OpenCV path: per tile of rows that
+stays in cache, each exposure is a split into channel planes, one 256-entry float lookup
+(``cv2.LUT``) and one add per plane, and a threshold that sets the frame's bit in an 8-bit mask of
+the frames each sample was usable in; the 1 / sum of exposures is a final lookup of that mask.
+16-bit frames there use numpy gathers of 65536-entry tables.
 
 Bad input (see docs/hdr.md): mismatched sizes or bit depths, zero, negative or non-finite
 exposures or gains, float frames, and brackets with no usable pixel at all (all black or all clipped)
@@ -204,12 +206,16 @@ def merge(
         keep, factors = _screen_exposures(images, br, inverse, lo, hi, on_mismatch, exposure_tolerance, warnings)
     ims = [images[i] for i in keep]
     t, g = br.exposures_s[keep], br.gains[keep]
-    if br.bits == 8:
-        rad, idx = _accumulate_u8(ims, t, g, inverse, lo, hi)
+    if _use_kernel():
+        rad, clipped, black, unmeasured = _accumulate_kernel(ims, t, g, inverse, lo, hi)
     else:
-        rad, idx = _accumulate_np(ims, t, g, inverse, lo, hi)
-    clipped, black = _fill_unmeasured(rad, idx, ims, t, g, inverse, hi)
-    if len(idx) == rad.size:
+        if br.bits == 8:
+            rad, idx = _accumulate_u8(ims, t, g, inverse, lo, hi)
+        else:
+            rad, idx = _accumulate_np(ims, t, g, inverse, lo, hi)
+        clipped, black = _fill_unmeasured(rad, idx, ims, t, g, inverse, hi)
+        unmeasured = len(idx)
+    if unmeasured == rad.size:
         if black.all():
             raise InputError("every frame is black: the bracket is under-exposed (lengthen the exposures)")
         shortest = float(np.min(t * g)) * 1e6
@@ -219,13 +225,63 @@ def merge(
         rad *= np.float32(radiance_per_unit)
         if not np.isfinite(rad).all():
             raise InputError("merge produced non-finite radiance (radiance_per_unit out of range)")
-    elif br.bits != 8 and not np.isfinite(rad).all():  # the 8-bit tables are bounded up front
+    elif br.bits != 8 and not _use_kernel() and not np.isfinite(rad).all():  # tables bounded up front
         raise InputError("merge produced non-finite radiance (check exposures and response)")
     for w in warnings:
         log.warning("%s", w)
     meta = {"frames_used": keep, "exposure_factors": factors, "white_level": br.white,
             "usable_codes": [lo, hi], "clipped_pixels": int(clipped.sum()), "black_pixels": int(black.sum())}
     return Merged(rad, clipped, black, warnings, meta)
+
+
+def _use_kernel() -> bool:
+    """The compiled single-pass merge, unless numba is missing or LIGHTRIG_MERGE=opencv asks for the
+    OpenCV path (the two give the same result to float32 rounding; tests run both)."""
+    import os
+
+    from processing import merge_kernel
+
+    return merge_kernel.AVAILABLE and os.environ.get("LIGHTRIG_MERGE", "").lower() != "opencv"
+
+
+def _kernel_tables(t, g, inv, lo, hi):
+    """The compiled merge's tables (see ``processing.merge_kernel``), checked to keep float32 finite."""
+    codes = np.arange(inv.shape[1])
+    usable = (codes >= lo) & (codes <= hi)
+    over = codes > hi
+    value = np.stack([np.where(usable, inv / gj, 0.0) for gj in g]).astype(np.float32)
+    expo = np.stack([np.where(usable, tj, 0.0) for tj in t]).astype(np.float32)
+    bound = np.stack([np.where(over, inv / (tj * gj), -1.0) for tj, gj in zip(t, g)]).astype(np.float32)
+    i_long = int(np.argmax(t * g))
+    floor = (0.5 * inv[:, 1] / (t[i_long] * g[i_long])).astype(np.float32)
+    # sum x / sum t <= n max(x) / min(t): bounding it bounds every merged value
+    vmax = float(np.abs(value).max())
+    tmin = float(expo[expo > 0].min()) if (expo > 0).any() else 1.0
+    worst = max(vmax * len(t) / tmin, float(np.abs(bound).max()), float(np.abs(floor).max()))
+    if not (np.isfinite(worst) and worst < 1e37 and np.isfinite(value).all()):
+        raise InputError("exposures, gains and response give radiance out of the float32 range")
+    return value, expo, bound, floor
+
+
+def _accumulate_kernel(images, t, g, inv, lo, hi):
+    """Radiance (H, W, 3) float32 with every sample filled, the clipped and black masks, and the
+    number of samples with no usable code; bands of rows run on the thread pool."""
+    from processing.merge_kernel import merge_rows
+
+    value, expo, bound, floor = _kernel_tables(t, g, inv, lo, hi)
+    frames = tuple(images)
+    h, w, _ = images[0].shape
+    rad = np.empty((h, w, 3), np.float32)
+    clipped = np.zeros((h, w), bool)
+    black = np.zeros((h, w), bool)
+    workers = min(_workers(), max(1, h // 16))
+    cuts = [h * k // workers for k in range(workers + 1)]
+    args = (frames, value, expo, bound, floor)
+    futures = [_pool().submit(merge_rows, *args, cuts[k], cuts[k + 1], rad, clipped, black)
+               for k in range(1, workers)]
+    unmeasured = merge_rows(*args, cuts[0], cuts[1], rad, clipped, black)
+    unmeasured += sum(f.result() for f in futures)
+    return rad, clipped, black, unmeasured
 
 
 def _u8_tables(t, g, inv, lo, hi):

@@ -1,8 +1,17 @@
 import numpy as np
 import pytest
 
-from processing import merge, response
+from processing import merge, merge_kernel, response
 from processing.errors import InputError
+
+
+@pytest.fixture(autouse=True, params=["kernel", "opencv"])
+def merge_path(request, monkeypatch):
+    """Every test here runs on both merge paths: the compiled kernel and the OpenCV fallback."""
+    if request.param == "kernel" and not merge_kernel.AVAILABLE:
+        pytest.skip("numba is not installed: pip install numba")
+    monkeypatch.setenv("LIGHTRIG_MERGE", request.param)
+    return request.param
 
 
 def _bracket(rad, times, inv_model="srgb", noise=0.0, seed=0):
@@ -284,3 +293,23 @@ def test_merge_with_the_true_response_reaches_the_noise_floor():
     floor = np.sqrt(np.mean(1.0 / (info[ok] * lin[ok] ** 2)))
     err = np.sqrt(np.mean(np.log(m.radiance[ok] / L[ok]) ** 2))
     assert floor * 0.9 < err < floor * 1.1
+
+
+def test_both_merge_paths_agree_on_a_clipped_and_black_bracket(monkeypatch):
+    # a scene wider than the bracket: black in every frame in the deepest shadows and clipped in
+    # every frame at the brightest points, over several row bands
+    rng = np.random.default_rng(5)
+    rad = np.exp(rng.uniform(np.log(1e-3), np.log(1e6), (90, 130, 3)))
+    frames, inv = _bracket(rad, [1e-4, 1e-3, 1e-2], noise=1.0, seed=3)
+    out = {}
+    for path in ("kernel", "opencv"):
+        if path == "kernel" and not merge_kernel.AVAILABLE:
+            pytest.skip("numba is not installed: pip install numba")
+        monkeypatch.setenv("LIGHTRIG_MERGE", path)
+        out[path] = merge.merge(frames, [1e-4, 1e-3, 1e-2], inverse=inv, on_mismatch="warn")
+    a, b = out["kernel"], out["opencv"]
+    assert a.clipped.any() and a.black.any()
+    np.testing.assert_array_equal(a.clipped, b.clipped)
+    np.testing.assert_array_equal(a.black, b.black)
+    np.testing.assert_allclose(a.radiance, b.radiance, rtol=2e-6)
+    assert a.meta == b.meta

@@ -1,0 +1,66 @@
+"""The maximum-likelihood merge as one compiled pass over the frames (numba).
+
+Per sample (pixel and channel) the kernel reads the code of every frame once, looks up the frame's
+linear value over its gain and its exposure (both 0 where the code is unusable), keeps the two sums
+in registers and writes ``sum x / g / sum t``: one read of each frame and one write of the output,
+where the OpenCV path (``processing.merge``) makes about ten passes per frame. A sample with no
+usable code gets its bound in the same pass (see ``processing.merge``): the largest clipped value
+over its exposure, or half the first code of the longest exposure when it is black in every frame.
+
+The tables are built by the caller, so the kernel is the same for 8- and 16-bit codes. Frames come
+as a tuple of C-contiguous (H, W, 3) arrays, one compiled version per frame count and depth, cached
+on disk by numba (the first call of a new count compiles for about half a second). The kernel holds
+no Python state and releases the GIL, so bands of rows run on threads.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+try:  # numba is a dependency; without it (a platform with no wheel) merge falls back to OpenCV
+    from numba import njit
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    njit = None
+
+AVAILABLE = njit is not None
+
+
+def _merge_rows(frames, value, expo, bound, floor, r0, r1, out, clipped, black):
+    """Merge rows r0:r1 into ``out``; return the number of samples with no usable code.
+
+    value[j, c, code] : linear value of ``code`` in channel c of frame j over its gain, 0 if unusable.
+    expo[j, code]     : exposure time of frame j where ``code`` is usable, else 0.
+    bound[j, c, code] : value over exposure x gain where ``code`` is clipped, else -1.
+    floor[c]          : the value given to a sample black in every frame.
+    clipped, black    : (H, W) bool, set where some channel has no usable code (never cleared).
+    """
+    n = len(frames)
+    w = out.shape[1]
+    unmeasured = 0
+    for y in range(r0, r1):
+        for x in range(w):
+            for c in range(3):
+                num = np.float32(0.0)
+                den = np.float32(0.0)
+                for j in range(n):
+                    code = frames[j][y, x, c]
+                    num += value[j, c, code]
+                    den += expo[j, code]
+                if den > 0:
+                    out[y, x, c] = num / den
+                    continue
+                unmeasured += 1
+                hit = np.float32(-1.0)
+                for j in range(n):
+                    b = bound[j, c, frames[j][y, x, c]]
+                    if b > hit:
+                        hit = b
+                if hit >= 0:  # clipped somewhere: at least the clipped frames' bound
+                    out[y, x, c] = hit
+                    clipped[y, x] = True
+                else:
+                    out[y, x, c] = floor[c]
+                    black[y, x] = True
+    return unmeasured
+
+
+merge_rows = njit(nogil=True, cache=True)(_merge_rows) if AVAILABLE else None
