@@ -16,7 +16,7 @@ import numpy as np
 from processing import irradiance, lights, sh, specular
 from processing.envmap import EnvMap
 from processing.errors import InputError
-from processing.io import publish_dir, temp_dir_beside, to_half, write_exr, write_json, write_png
+from processing.io import HALF_MAX, publish_dir, temp_dir_beside, write_exr, write_jpeg, write_json
 
 PRODUCTS_FORMAT = "lightrig-products"
 PRODUCTS_VERSION = 1
@@ -142,7 +142,7 @@ def products_manifest(p: Products) -> dict:
         "dfg": "dfg.exr",
         "sh": "sh.json",
         "lights": "lights.json",
-        "preview": "preview.png",
+        "preview": "preview.jpg",
         "skipped": p.skipped,
         "repairs": list(p.env.repairs),
         "unobserved_solid_angle_sr": float(4 * np.pi - p.env.observed_solid_angle()),
@@ -151,6 +151,18 @@ def products_manifest(p: Products) -> dict:
         "timings_s": {k: round(v, 6) for k, v in p.timings_s.items()},
         **p.meta,
     }
+
+
+_PREVIEW_POOL = None
+
+
+def _preview_pool():
+    global _PREVIEW_POOL
+    if _PREVIEW_POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _PREVIEW_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="preview")
+    return _PREVIEW_POOL
 
 
 def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False) -> Path:
@@ -170,14 +182,22 @@ def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False)
     tmp = temp_dir_beside(out)
     try:
         t0 = time.perf_counter()
+        # The preview is composed and encoded on a second thread while the maps are written (numpy,
+        # OpenCV and OpenEXR release the GIL for their large work).
+        preview = _preview_pool().submit(lambda: write_jpeg(tmp / "preview.jpg", contact_sheet(p)))
         half = bool(p.meta.get("half_float"))
-        for name, img in [("radiance.exr", p.env.radiance), ("irradiance.exr", p.irradiance)] + \
-                [(_level_name(r), img) for r, img in p.specular]:
-            if half:
-                over = to_half(img)[1]
-                if over:
-                    p.env.repairs.append(f"{name}: {over} values above float16's 65504 clamped (half-float output)")
-            write_exr(tmp / name, img, half=half, compression=p.meta.get("exr_compression", "zip"))
+        try:
+            for name, img in [("radiance.exr", p.env.radiance), ("irradiance.exr", p.irradiance)] + \
+                    [(_level_name(r), img) for r, img in p.specular]:
+                if half:
+                    over = int(np.count_nonzero(np.asarray(img) > HALF_MAX))
+                    if over:
+                        p.env.repairs.append(f"{name}: {over} values above float16's 65504 clamped (half-float output)")
+                write_exr(tmp / name, img, half=half, compression=p.meta.get("exr_compression", "zip"))
+        finally:
+            preview_error = preview.exception()  # waits: the directory is complete before it is published
+        if preview_error is not None:
+            raise preview_error
         write_exr(tmp / "dfg.exr", p.dfg)
         write_json(tmp / "sh.json", {
             "order": sh.ORDER,
@@ -193,7 +213,6 @@ def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False)
             "threshold_luminance": float(p.extraction.threshold),
             "notes": p.extraction.notes,
         })
-        write_png(tmp / "preview.png", contact_sheet(p))
         p.timings_s["write"] = time.perf_counter() - t0
         write_json(tmp / "maps.json", products_manifest(p))
         publish_dir(tmp, out)

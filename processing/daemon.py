@@ -219,10 +219,13 @@ def check_frames(take: Take, dark_fraction: float = 0.99, saturated_fraction: fl
     if any(im.dtype not in (np.uint8, np.uint16) for im in imgs) or len({im.shape for im in imgs}) != 1:
         return  # the merge refuses these with its own message
     top = float(np.iinfo(imgs[0].dtype).max)
-    fp = probe_footprint(take, imgs[0].shape[:2])
+    # The fractions are judged on a regular subsample of about 65k pixels: +-0.5% at worst, a
+    # sixteenth of the work on a 1024^2 probe (this check is on the daemon's latency path).
+    step = max(1, int(math.sqrt(imgs[0].shape[0] * imgs[0].shape[1] / 65536.0)))
+    fp = probe_footprint(take, imgs[0].shape[:2])[::step, ::step]
     n_fp = max(int(np.count_nonzero(fp)), 1)
     ev = [r.exposure_us * r.gain for r in probe]
-    longest, shortest = imgs[int(np.argmax(ev))], imgs[int(np.argmin(ev))]
+    longest, shortest = (imgs[int(f(ev))][::step, ::step] for f in (np.argmax, np.argmin))
     # Channel max <= dark level means every channel is dark; channel max >= the top means one is saturated.
     dark = np.count_nonzero((_channel_max(longest) <= 0.02 * top) & fp) / n_fp
     if dark >= dark_fraction:
@@ -791,9 +794,9 @@ _PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>lightrig daem
 <meta http-equiv="refresh" content="3"><style>body{{font-family:sans-serif;background:#222;color:#ddd}}
 img{{max-width:100%}} pre{{background:#111;padding:8px}}</style></head><body>
 <h2>lightrig daemon: {state}</h2><p>latest: {latest}</p>
-<img src="/latest/preview.png" alt="no products yet"><pre>{status}</pre></body></html>"""
+<img src="/latest/preview.jpg" alt="no products yet"><pre>{status}</pre></body></html>"""
 
-_TYPES = {".json": "application/json", ".png": "image/png", ".exr": "image/x-exr", ".html": "text/html"}
+_TYPES = {".json": "application/json", ".png": "image/png", ".jpg": "image/jpeg", ".exr": "image/x-exr", ".html": "text/html"}
 
 
 def start_http(daemon: Daemon, port: int):

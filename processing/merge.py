@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from processing.errors import InputError
+from processing.threads import pool, run_bands, workers
 
 log = logging.getLogger(__name__)
 
@@ -274,13 +275,8 @@ def _accumulate_kernel(images, t, g, inv, lo, hi):
     rad = np.empty((h, w, 3), np.float32)
     clipped = np.zeros((h, w), bool)
     black = np.zeros((h, w), bool)
-    workers = min(_workers(), max(1, h // 16))
-    cuts = [h * k // workers for k in range(workers + 1)]
-    args = (frames, value, expo, bound, floor)
-    futures = [_pool().submit(merge_rows, *args, cuts[k], cuts[k + 1], rad, clipped, black)
-               for k in range(1, workers)]
-    unmeasured = merge_rows(*args, cuts[0], cuts[1], rad, clipped, black)
-    unmeasured += sum(f.result() for f in futures)
+    unmeasured = sum(run_bands(merge_rows, h, frames, value, expo, bound, floor, out=(rad, clipped, black),
+                               min_rows=16))
     return rad, clipped, black, unmeasured
 
 
@@ -364,25 +360,6 @@ def _u8_rows(images, tables, num, r0, r1):
     return np.flatnonzero(none) + r0 * w * 3  # flat (pixel, channel) indices of the (H, W, 3) image
 
 
-_POOL = None
-
-
-def _workers() -> int:
-    import os
-
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(4, cpus))
-
-
-def _pool():
-    global _POOL
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _POOL = ThreadPoolExecutor(max_workers=_workers(), thread_name_prefix="merge")
-    return _POOL
-
-
 def _accumulate_u8(images, t, g, inv, lo, hi, tile_bytes: int = 1 << 19):
     """8-bit fast path: radiance (H, W, 3) float32 (0 where unmeasured) and the flat indices of the
     samples with no usable code.
@@ -396,9 +373,9 @@ def _accumulate_u8(images, t, g, inv, lo, hi, tile_bytes: int = 1 << 19):
     num = np.empty((h, w, 3), np.float32)
     step = max(1, tile_bytes // (w * 12))
     spans = [(r, min(h, r + step)) for r in range(0, h, step)]
-    workers = min(len(spans), _workers())
-    bands = [spans[k * len(spans) // workers:(k + 1) * len(spans) // workers] for k in range(workers)]
-    futures = [_pool().submit(_u8_band, images, tables, num, b) for b in bands[1:]]
+    n_workers = min(len(spans), workers())
+    bands = [spans[k * len(spans) // n_workers:(k + 1) * len(spans) // n_workers] for k in range(n_workers)]
+    futures = [pool().submit(_u8_band, images, tables, num, b) for b in bands[1:]]
     idx = _u8_band(images, tables, num, bands[0])
     idx += [i for f in futures for i in f.result()]
     return num, np.concatenate(idx)

@@ -63,4 +63,4 @@ def _merge_rows(frames, value, expo, bound, floor, r0, r1, out, clipped, black):
     return unmeasured
 
 
-merge_rows = njit(nogil=True, cache=True)(_merge_rows) if AVAILABLE else None
+merge_rows = njit(nogil=True, cache=True, error_model="numpy")(_merge_rows) if AVAILABLE else None

@@ -108,15 +108,12 @@ def env_from_take(take: Take, env_height: int | None = None, supersample: int | 
     else:
         table = probe.fisheye_table(p, rot, h, supersample)
     rad, valid = probe.apply(table, m.radiance, h)
-    if m.clipped.any():
-        clip, _ = probe.apply(table, m.clipped.astype(np.float32)[..., None], h)
-    else:
-        clip = np.zeros((h, 2 * h, 1), np.float32)
+    clip = probe.apply_mask(table, m.clipped, h) if m.clipped.any() else np.zeros((h, 2 * h), bool)
     rad, filled = probe.fill_unobserved(rad, valid)
     t_unwrap = time.perf_counter() - t0
     env = envmap.from_array(rad, f"take {take.name}")
     env.valid = valid
-    env.clipped = clip[..., 0] > 0
+    env.clipped = clip
     info = {"merge": t_merge, "unwrap": t_unwrap, "filled_sr": filled, "merged": m}
     return env, info
 

@@ -7,18 +7,36 @@ import numpy as np
 from processing import equirect
 
 
+_SRGB_BINS = 4096
+_SRGB_LUT = None
+
+
+def _srgb_lut() -> np.ndarray:
+    """sRGB codes of 4096 evenly spaced values in [0, 1] (bin centres): within one code of the exact
+    encoding, at a fraction of the cost of a power per sample."""
+    global _SRGB_LUT
+    if _SRGB_LUT is None:
+        x = (np.arange(_SRGB_BINS) + 0.5) / _SRGB_BINS
+        srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+        _SRGB_LUT = np.clip(srgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return _SRGB_LUT
+
+
 def tonemap(img: np.ndarray, key: float | None = None) -> np.ndarray:
-    """Scene-linear RGB -> sRGB uint8: exposure to a mid-grey key, Reinhard, sRGB encoding."""
-    x = np.nan_to_num(np.asarray(img, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    x = np.maximum(x, 0.0)
-    lum = equirect.luminance(x)
+    """Scene-linear RGB -> sRGB uint8: exposure to a mid-grey key (the log-mean luminance unless
+    given), Reinhard x / (1 + x), sRGB encoding. NaN, Inf and negative values show as black."""
+    x = np.array(img, dtype=np.float32)  # a copy, worked on in place
+    x[~np.isfinite(x)] = 0.0
+    np.maximum(x, 0.0, out=x)
     if key is None:
+        lum = equirect.luminance(x)
         pos = lum[lum > 0]
-        key = float(np.exp(np.mean(np.log(pos)))) if pos.size else 1.0
-    x = x * (0.18 / max(key, 1e-30))
-    x = x / (1.0 + x)
-    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-    return np.clip(srgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        key = float(np.exp(np.mean(np.log(pos, dtype=np.float64)))) if pos.size else 1.0
+    x *= np.float32(0.18 / max(key, 1e-30))
+    x /= 1.0 + x  # Reinhard: [0, inf) -> [0, 1)
+    idx = (x * np.float32(_SRGB_BINS)).astype(np.int32)
+    np.minimum(idx, _SRGB_BINS - 1, out=idx)
+    return _srgb_lut()[idx]
 
 
 def _shrink(img: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -29,6 +47,10 @@ def _shrink(img: np.ndarray, w: int, h: int) -> np.ndarray:
     s = min(w / iw, h / ih)
     if s >= 1:
         return img
+    step = int(1 / s) // 2
+    if step >= 2:  # a thumbnail: every step-th pixel first, then the area average of those (4x less work)
+        img, s = img[::step, ::step], s * step
+        ih, iw = img.shape[:2]
     a = np.ascontiguousarray(img, dtype=np.float32 if img.dtype.kind == "f" else img.dtype)
     return cv2.resize(a, (max(1, int(iw * s)), max(1, int(ih * s))), interpolation=cv2.INTER_AREA)
 
@@ -75,7 +97,7 @@ def contact_sheet(p, tile_w: int = 256) -> np.ndarray:
             row.append(_label(_fit(tonemap(_shrink(merged, th, th)), th, th), "merged HDR"))
         rows.append(row)
     env = _shrink(p.env.radiance, tile_w * 2, tile_w)
-    lum = equirect.luminance(env.astype(np.float64))
+    lum = equirect.luminance(np.asarray(env, np.float32)[::2, ::2])  # the key from a subsample: a median
     key = float(np.median(lum[lum > 0])) if (lum > 0).any() else 1.0
     big = _fit(tonemap(env, key), tile_w * 2, tile_w)
     scale = big.shape[1] / env.shape[1]

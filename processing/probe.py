@@ -67,9 +67,20 @@ class RemapTable:
             cov = None
             if self.supersample > 1:
                 cov = equirect.resample_area(inside.astype(np.float32), inside.shape[0] // self.supersample)
-            hit = (m1, m2, inside, cov)
+            hit = (m1, m2, inside, cov, self._area_scale(cov))
             self._prepared[key] = hit
         return hit
+
+    def _area_scale(self, cov: np.ndarray | None) -> np.ndarray | None:
+        """For ``apply``'s fast path: 1 / (mean block weight x coverage) per output pixel (0 where
+        nothing was seen), so that weighting rows by solid angle, an area resize and one multiply
+        give the coverage-normalised area average."""
+        f = self.supersample
+        hs, ws = self.map_x.shape
+        if cov is None or hs % f or ws % f or ws != 2 * hs:
+            return None
+        den = equirect.row_solid_angle(hs).reshape(hs // f, f).mean(axis=1)[:, None] * cov
+        return np.divide(1.0, den, out=np.zeros_like(den), where=cov > 1e-6).astype(np.float32)[..., None]
 
 
 _TABLES: "OrderedDict[tuple, RemapTable]" = OrderedDict()
@@ -268,11 +279,27 @@ def apply(table: RemapTable, image: np.ndarray, out_h: int) -> tuple[np.ndarray,
     import cv2
 
     h, w = image.shape[:2]
-    m1, m2, inside, cov = table.prepared(w, h)
+    m1, m2, inside, cov, scale = table.prepared(w, h)
     img = np.ascontiguousarray(image, dtype=np.float32)
     out = cv2.remap(img, m1, m2, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     if out.ndim == 2:
         out = out[..., None]
+    if scale is not None and out.shape[2] <= 4:
+        # The same area average as below, in one pass over the supersamples with the weights and the
+        # cached scale folded in (compiled), or three (weights in place, area resize, multiply).
+        hs = out.shape[0]
+        weight = equirect.row_solid_angle(hs).astype(np.float32)
+        from processing import area_kernel
+        from processing.threads import run_bands
+
+        if area_kernel.AVAILABLE:
+            acc = np.empty((out_h, 2 * out_h, out.shape[2]), np.float32)
+            run_bands(area_kernel.weighted_block_mean, out_h, out, table.supersample, weight, scale, out=acc)
+        else:
+            np.multiply(out, weight[:, None, None], out=out)
+            acc = cv2.resize(out, (2 * out_h, out_h), interpolation=cv2.INTER_AREA).reshape(out_h, 2 * out_h, -1)
+            np.multiply(acc, scale, out=acc)
+        return acc, cov > 0.5
     if table.supersample > 1:
         # Area-average the supersamples, counting only those that saw the probe.
         acc = equirect.resample_area(out, out_h)
@@ -281,6 +308,27 @@ def apply(table: RemapTable, image: np.ndarray, out_h: int) -> tuple[np.ndarray,
     else:
         valid = inside
     return out, valid
+
+
+def apply_mask(table: RemapTable, mask: np.ndarray, out_h: int) -> np.ndarray:
+    """Where a boolean image mask (H, W) reaches the map: (out_h, 2 out_h) bool, True at every output
+    pixel whose bilinear samples (``apply``) touch a True pixel.
+
+    A 2 x 2 dilation then a nearest lookup at each sample's integer position (the top-left of its
+    bilinear footprint) and a block maximum: a few passes over bytes instead of a float unwrap.
+    """
+    import cv2
+
+    h, w = mask.shape
+    m1, _, _, _, _ = table.prepared(w, h)
+    marks = np.ascontiguousarray(mask, dtype=np.uint8) * np.uint8(255)
+    grown = cv2.dilate(marks, np.ones((2, 2), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    hit = cv2.remap(grown, m1, None, interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    if hit.shape[0] != out_h:
+        # block "any": the rounded block mean of 0/255 marks is non-zero iff a mark is in the block
+        # (255 / 16 rounds to 16 at the largest supersampling)
+        hit = cv2.resize(hit, (2 * out_h, out_h), interpolation=cv2.INTER_AREA)
+    return hit > 0
 
 
 def auto_supersample(pixels_per_sr: float, out_h: int, max_ss: int = 4) -> int:

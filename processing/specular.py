@@ -78,7 +78,8 @@ def prefilter_level(ex: Extraction, roughness: float, max_h: int = 256, exact_bu
         # Same grid: deposit the lights into the residual and integrate both in one pass.
         res = res + equirect.splat(p.directions, p.flux, h)
         return np.maximum(_filtered(res, roughness, h, method), 0.0).astype(np.float32)
-    out = equirect.upsample(_filtered(res, roughness, h, method).astype(np.float32), oh).astype(np.float64)
+    # float32 from here on: the sums below are of a few terms each, far inside its precision
+    out = equirect.upsample(_filtered(res, roughness, h, method), oh)
     if exact:
         # Sharp lobe and few light pixels: sum them exactly at every output direction (a deposit on
         # the grid would blur the highlight by a fraction of a cell, which matters only here).
@@ -87,14 +88,14 @@ def prefilter_level(ex: Extraction, roughness: float, max_h: int = 256, exact_bu
             # Then a grid twice as fine, exact again where the highlights are sharp (near each
             # light) and interpolated elsewhere, so a small bright sun keeps its peak.
             fine = 2 * oh
-            out = equirect.upsample(out.astype(np.float32), fine).astype(np.float64)
+            out = equirect.upsample(out, fine)
             out += _refine_near_lights(p, roughness, lights_part, fine, method)
         else:
             out += lights_part
     elif len(p):
         # Many light pixels: deposit them on the output grid and integrate there (cost independent of N).
         out += _filtered(equirect.splat(p.directions, p.flux, oh), roughness, oh, method)
-    return np.maximum(out, 0.0).astype(np.float32)
+    return np.maximum(out, 0.0, out=out).astype(np.float32, copy=False)
 
 
 @lru_cache(maxsize=64)
@@ -109,26 +110,33 @@ def lobe_normaliser(roughness: float, method: str = "ggx") -> float:
 def _refine_near_lights(p, roughness: float, coarse: np.ndarray, fine: int, method: str) -> np.ndarray:
     """The lights' part on a finer grid: interpolated from ``coarse``, exact within the lobe's
     sharp core (about 6 alpha radians, plus the light's own extent) around every light pixel."""
-    out = equirect.upsample(coarse.astype(np.float32), fine).astype(np.float64)
+    out = equirect.upsample(coarse, fine)
     alpha = max(float(roughness), 1e-3) ** 2
     reach = min(6.0 * alpha, np.radians(40.0))
-    d = equirect.directions(fine).reshape(-1, 3)
+    d = _directions32(fine)
     near = np.zeros(len(d), dtype=bool)
     for lab in np.unique(p.label):
         sel = p.label == lab
         c = p.directions[sel].mean(axis=0)
         c /= max(np.linalg.norm(c), 1e-30)
         spread = float(np.arccos(np.clip((p.directions[sel] @ c).min(), -1.0, 1.0)))
-        near |= d @ c >= np.cos(min(reach + spread, np.pi))
+        near |= d @ c.astype(np.float32) >= np.float32(np.cos(min(reach + spread, np.pi)))
     idx = np.flatnonzero(near)
     if len(idx):
         out.reshape(-1, 3)[idx] = _light_sum_at(p, roughness, d[idx], method)
     return out
 
 
+@lru_cache(maxsize=4)
+def _directions32(h: int) -> np.ndarray:
+    d = np.ascontiguousarray(equirect.directions(h).reshape(-1, 3), dtype=np.float32)
+    d.setflags(write=False)
+    return d
+
+
 def _exact_light_sum(p, roughness: float, oh: int, method: str) -> np.ndarray:
     """sum_p flux_p k(R . d_p) / W at every texel of an oh-row grid."""
-    return _light_sum_at(p, roughness, equirect.directions(oh).reshape(-1, 3), method).reshape(oh, 2 * oh, 3)
+    return _light_sum_at(p, roughness, _directions32(oh), method).reshape(oh, 2 * oh, 3)
 
 
 def _light_sum_at(p, roughness: float, dirs: np.ndarray, method: str) -> np.ndarray:
@@ -141,6 +149,14 @@ def _light_sum_at(p, roughness: float, dirs: np.ndarray, method: str) -> np.ndar
     if method == "ggx":
         a2 = max(float(roughness), 1e-3) ** 4
         A, B = np.float32(0.5 * (a2 - 1.0)), np.float32(0.5 * (a2 - 1.0) + 1.0)
+        from processing import light_kernel
+
+        if light_kernel.AVAILABLE:
+            from processing.threads import run_bands
+
+            soa = [np.ascontiguousarray(v) for v in (*pd, *flux.T)]
+            run_bands(light_kernel.ggx_light_sums, len(d), d, *soa, A, B, np.float32(a2 / np.pi), out=acc)
+            return acc
     for i in range(0, len(d), 16384):
         c = d[i : i + 16384] @ pd
         np.clip(c, 0.0, 1.0, out=c)
@@ -154,7 +170,7 @@ def _light_sum_at(p, roughness: float, dirs: np.ndarray, method: str) -> np.ndar
         else:
             c = zonal.KERNELS[method](roughness)(c).astype(np.float32)
         acc[i : i + 16384] = c @ flux
-    return acc.astype(np.float64)
+    return acc
 
 
 def _small_map(ex: Extraction, roughness: float, oh: int, method: str) -> np.ndarray:

@@ -18,7 +18,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from processing.errors import TakeError
-from processing.io import decode_image, temp_dir_beside
+from processing.io import decode_image, swap_red_blue, temp_dir_beside
 
 FORMAT = "lightrig-take"
 VERSION = 1
@@ -280,12 +280,22 @@ def read_take(path: str | os.PathLike, load_images: bool = True) -> Take:
             raise _fail(root, f"frame file {rec.file!r} is missing")
     if load_images and frames:
         # Decoding dominates reading a take; OpenCV releases the GIL, so decode frames in parallel.
+        for rec, img in zip(frames, _decode_pool().map(lambda r: read_image(root / r.file), frames)):
+            take.images[rec.file] = img
+    return take
+
+
+_POOL = None
+
+
+def _decode_pool():
+    """One long-lived pool for frame decoding (a daemon reads a take every few hundred ms)."""
+    global _POOL
+    if _POOL is None:
         from concurrent.futures import ThreadPoolExecutor
 
-        with ThreadPoolExecutor(max_workers=min(len(frames), os.cpu_count() or 2)) as pool:
-            for rec, img in zip(frames, pool.map(lambda r: read_image(root / r.file), frames)):
-                take.images[rec.file] = img
-    return take
+        _POOL = ThreadPoolExecutor(max_workers=max(2, min(8, os.cpu_count() or 2)), thread_name_prefix="decode")
+    return _POOL
 
 
 FRAME_FORMATS = ("png", "tiff")
@@ -296,7 +306,7 @@ def _write_image(path: Path, img: np.ndarray) -> None:
 
     arr = np.asarray(img)
     if arr.ndim == 3:
-        arr = arr[..., ::-1]
+        arr = swap_red_blue(arr)
     # TIFF frames are stored uncompressed: ten times faster to read than PNG, for latency-bound rigs.
     params = [cv2.IMWRITE_TIFF_COMPRESSION, 1] if path.suffix.lower() in (".tif", ".tiff") else []
     if not cv2.imwrite(str(path), np.ascontiguousarray(arr), params):

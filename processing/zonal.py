@@ -30,10 +30,18 @@ def _row_angles(h: int) -> np.ndarray:
     return (np.arange(h, dtype=np.float64) + 0.5) / h * np.pi
 
 
+SPECTRUM_TOL = 1e-5
+
+
 def kernel_spectrum(key: tuple, h_out: int, h_src: int, w: int, k: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Real spectra (w//2+1, h_out, h_src) float32 of k(cos) * dOmega, and the row sums (h_out,), cached.
+    """Real spectra (M, h_out, h_src) float32 of k(cos) * dOmega, and the row sums (h_out,), cached.
 
     Stored frequency-major so that ``convolve`` is one batched matrix product without copies.
+    M <= w//2+1: the azimuthal frequencies past M are dropped where, for every output row, the sum
+    of their magnitudes is at most ``SPECTRUM_TOL`` of the row's kernel sum. For a map f >= 0 a
+    frequency's coefficient is at most the row's mean, so what is dropped is below 2e-5 of the
+    output a map of those row means would give. A sharp lobe (GGX at roughness 0.25) keeps about
+    half its frequencies; a wide one keeps all of them (nothing is gained, nothing lost).
     """
     full = (key, h_out, h_src, w)
     hit = _KERNELS.get(full)
@@ -53,22 +61,38 @@ def kernel_spectrum(key: tuple, h_out: int, h_src: int, w: int, k: Callable[[np.
         sums[i] = kv.sum()
         # The kernel is even in the azimuth difference, so its spectrum is real.
         spec[:, i, :] = np.fft.rfft(kv, axis=1).real.T
-    out = (spec, sums)
+    out = (_trim(spec, sums), sums)
     _KERNELS[full] = out
     if len(_KERNELS) > _MAX_CACHED:
         _KERNELS.popitem(last=False)
     return out
 
 
+def _trim(spec: np.ndarray, sums: np.ndarray) -> np.ndarray:
+    """The leading frequencies of ``spec`` that ``kernel_spectrum``'s tolerance keeps."""
+    mag = np.abs(spec).sum(axis=2, dtype=np.float64)  # (M, h_out)
+    tail = np.cumsum(mag[::-1], axis=0)[::-1]  # tail[m, i]: frequencies m and above, row i
+    ok = (tail <= SPECTRUM_TOL * np.abs(sums)[None, :]).all(axis=1)
+    m = int(np.argmax(ok)) if ok.any() else spec.shape[0]
+    return np.ascontiguousarray(spec[:max(m, 1)])
+
+
 def convolve(f: np.ndarray, spec: np.ndarray, h_out: int) -> np.ndarray:
-    """out[i, j] = sum_{k,l} K[i, k, j - l] f[k, l] for f (H_src, W, C); returns (h_out, W, C) float64."""
+    """out[i, j] = sum_{k,l} K[i, k, j - l] f[k, l] for f (H_src, W, C); returns (h_out, W, C) float32.
+
+    Single precision throughout (the products are float32; the batched product always was): the
+    FFTs are exact to float32 rounding of the row sums.
+    """
     h_src, w, c = f.shape
-    F = np.fft.rfft(f.astype(np.float64), axis=1)  # (H_src, M, C)
+    m = spec.shape[0]
+    F = np.fft.rfft(np.asarray(f, dtype=np.float32), axis=1)[:, :m]  # (H_src, M, C) complex64
     # Real and imaginary parts side by side: one batched product (M, H_out, H_src) @ (M, H_src, 2C).
-    Fm = np.concatenate([F.real, F.imag], axis=2).transpose(1, 0, 2).astype(np.float32)
+    Fm = np.concatenate([F.real, F.imag], axis=2).transpose(1, 0, 2)
     out = np.matmul(spec, Fm)  # (M, H_out, 2C)
-    out_hat = (out[..., :c].astype(np.float64) + 1j * out[..., c:].astype(np.float64)).transpose(1, 0, 2)
-    return np.fft.irfft(out_hat, n=w, axis=1)
+    out_hat = np.empty((h_out, m, c), np.complex64)
+    out_hat.real = out[..., :c].transpose(1, 0, 2)
+    out_hat.imag = out[..., c:].transpose(1, 0, 2)
+    return np.fft.irfft(out_hat, n=w, axis=1).astype(np.float32, copy=False)  # zero-padded past M
 
 
 def cosine_kernel(c: np.ndarray) -> np.ndarray:

@@ -135,5 +135,5 @@ def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, ov
                   "bake alone: the products against exact integrals of the unwrapped map they were baked from")
     console.print(f"capture {timings['capture']:.2f} s, process {timings['process']:.2f} s, render {timings['render']:.2f} s "
                   f"(frame {1e3 * res.frame_time_s:.0f} ms), total {timings['total']:.2f} s")
-    console.print(f"outputs in {out}/: take/, products/maps.json, products/preview.png, composite.png, summary.json")
+    console.print(f"outputs in {out}/: take/, products/maps.json, products/preview.jpg, composite.png, summary.json")
     return 0

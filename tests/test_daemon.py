@@ -257,9 +257,11 @@ def test_http_endpoint_on_loopback(tmp_path, cfg_file, base):
         assert st["latest"] == "a" and st["http"]["port"] == port
         maps = json.loads(urllib.request.urlopen(url + "/latest/maps.json", timeout=5).read())
         assert maps["format"] == "lightrig-products"
-        png = urllib.request.urlopen(url + "/latest/preview.png", timeout=5).read()
-        assert png[:8] == b"\x89PNG\r\n\x1a\n"
-        assert b"preview.png" in urllib.request.urlopen(url + "/", timeout=5).read()
+        with urllib.request.urlopen(url + "/latest/preview.jpg", timeout=5) as r:
+            jpg = r.read()
+            assert r.headers["Content-Type"] == "image/jpeg"
+        assert jpg[:3] == b"\xff\xd8\xff"  # a JPEG's start-of-image marker
+        assert b"preview.jpg" in urllib.request.urlopen(url + "/", timeout=5).read()
         for bad in ("/latest/../status.json", "/latest/%2e%2e/x", "/etc/passwd", "/latest/.lightrig-daemon"):
             with pytest.raises(urllib.error.HTTPError) as e:
                 urllib.request.urlopen(url + bad, timeout=5)

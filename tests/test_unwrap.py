@@ -208,3 +208,33 @@ def test_ball_centre_ray_undoes_lens_distortion():
                               np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), np.array(k.distortion))
     ray = probe._pixel_ray(*uv.reshape(2), k)
     assert angle_deg(ray, c) < 1e-4
+
+
+def _ss_table(n=200, out_h=32, ss=3):
+    intr, c = _ball(n, 6.0)
+    geo = mirror_ball_geometry(intr, c, 1.0)
+    intr_p = probe.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    return probe.ball_table(geo, intr_p, R_PW, out_h, ss)
+
+
+def test_supersampled_unwrap_of_a_constant_image_is_that_constant():
+    # area average normalised by coverage: a constant stays exactly constant wherever seen
+    t = _ss_table()
+    img = np.full((200, 200, 3), 7.25, np.float32)
+    env, valid = probe.apply(t, img, 32)
+    assert valid.mean() > 0.95
+    np.testing.assert_allclose(env[valid], 7.25, rtol=2e-5)
+
+
+def test_mask_unwrap_flags_what_the_radiance_unwrap_touches():
+    import cv2
+
+    t = _ss_table()
+    rng = np.random.default_rng(4)
+    mask = rng.random((200, 200)) < 0.002
+    mask[90:96, 120:123] = True  # a small clipped sun
+    reach = lambda m: probe.apply(t, m.astype(np.float32)[..., None], 32)[0][..., 0] > 0  # noqa: E731
+    new = probe.apply_mask(t, mask, 32)
+    assert new.any() and (reach(mask) <= new).all()  # never misses a pixel the bilinear unwrap reads
+    grown = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    assert (new <= reach(grown)).all()  # and flags nothing farther than one input pixel away

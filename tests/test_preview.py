@@ -1,0 +1,26 @@
+import numpy as np
+
+from processing import preview
+
+
+def _exact(img, key):
+    x = np.maximum(np.nan_to_num(np.asarray(img, np.float64), nan=0.0, posinf=0.0, neginf=0.0), 0.0)
+    x = x * 0.18 / key
+    x = x / (1 + x)
+    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    return np.clip(np.rint(srgb * 255), 0, 255)
+
+
+def test_tonemap_is_within_one_code_of_the_exact_curve():
+    rng = np.random.default_rng(0)
+    img = np.exp(rng.uniform(np.log(1e-4), np.log(1e5), (64, 96, 3))).astype(np.float32)
+    img[0, :4] = np.array([np.nan, np.inf, -np.inf, -5.0])[:, None]
+    out = preview.tonemap(img, key=2.0)
+    assert out.dtype == np.uint8
+    assert np.abs(out.astype(int) - _exact(img, 2.0)).max() <= 1
+    assert (out[0, :4] == 0).all()  # non-finite and negative show as black
+
+
+def test_tonemap_default_key_is_the_log_mean_luminance():
+    img = np.full((8, 8, 3), 3.0, np.float32)  # key 3: mid-grey 0.18 -> Reinhard 0.1525 -> sRGB 109
+    assert (preview.tonemap(img) == _exact(img, 3.0)).all()
