@@ -64,7 +64,7 @@ class Products:
     sh_radiance: np.ndarray  # (9, 3)
     sh_irradiance_over_pi: np.ndarray  # (9, 3)
     extraction: lights.Extraction
-    dfg: np.ndarray
+    dfg: np.ndarray | None  # None without specular levels
     timings_s: dict = field(default_factory=dict)
     skipped: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
@@ -100,12 +100,16 @@ def bake(env: EnvMap, options: BakeOptions | None = None) -> Products:
     irr = irradiance.irradiance_map(ex, out_h=o.irradiance_height)
     t["irradiance"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    spec = [(r, specular.prefilter_level(ex, r, o.specular_max_height, method=o.specular_method)) for r in o.roughness]
+    # Roughness 0 is the mirror: the radiance map itself (written as a link to radiance.exr).
+    spec = [(r, env.radiance if r <= 0 else specular.prefilter_level(ex, r, o.specular_max_height, method=o.specular_method))
+            for r in o.roughness]
     if spec:
         t["specular"] = time.perf_counter() - t0
     else:
         skipped["specular"] = "no roughness levels requested"
-    dfg = specular.dfg_lut()
+    dfg = specular.dfg_lut() if spec else None
+    if dfg is None:
+        skipped["dfg"] = "no specular levels (the DFG table serves only them)"
     listed = ex.lights
     if o.lights_method == "median_cut":
         from processing.median_cut import median_cut
@@ -139,7 +143,7 @@ def products_manifest(p: Products) -> dict:
         "radiance": "radiance.exr",
         "irradiance": "irradiance.exr",
         "specular": [{"roughness": r, "file": _level_name(r), "height": int(img.shape[0])} for r, img in p.specular],
-        "dfg": "dfg.exr",
+        **({"dfg": "dfg.exr"} if p.dfg is not None else {}),
         "sh": "sh.json",
         "lights": "lights.json",
         "preview": "preview.jpg",
@@ -151,6 +155,13 @@ def products_manifest(p: Products) -> dict:
         "timings_s": {k: round(v, 6) for k, v in p.timings_s.items()},
         **p.meta,
     }
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:  # a filesystem without hard links
+        shutil.copyfile(src, dst)
 
 
 _PREVIEW_POOL = None
@@ -189,6 +200,9 @@ def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False)
         try:
             for name, img in [("radiance.exr", p.env.radiance), ("irradiance.exr", p.irradiance)] + \
                     [(_level_name(r), img) for r, img in p.specular]:
+                if img is p.env.radiance and name != "radiance.exr":  # the mirror level: the same map
+                    _link_or_copy(tmp / "radiance.exr", tmp / name)
+                    continue
                 if half:
                     over = int(np.count_nonzero(np.asarray(img) > HALF_MAX))
                     if over:
@@ -198,7 +212,8 @@ def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False)
             preview_error = preview.exception()  # waits: the directory is complete before it is published
         if preview_error is not None:
             raise preview_error
-        write_exr(tmp / "dfg.exr", p.dfg)
+        if p.dfg is not None:
+            write_exr(tmp / "dfg.exr", p.dfg)
         write_json(tmp / "sh.json", {
             "order": sh.ORDER,
             "radiance": p.sh_radiance.tolist(),

@@ -237,6 +237,12 @@ def decode_image(path: str | os.PathLike) -> np.ndarray | None:
     """Decode any image OpenCV reads as RGB (grey expanded, alpha dropped); None if it cannot."""
     import cv2
 
+    if str(path).lower().endswith((".tif", ".tiff")):
+        from processing.tiff import read_uncompressed
+
+        img = read_uncompressed(path)  # uncompressed frames: read straight into numpy (RGB already)
+        if img is not None:
+            return img
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
         return None

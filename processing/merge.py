@@ -207,8 +207,11 @@ def merge(
         keep, factors = _screen_exposures(images, br, inverse, lo, hi, on_mismatch, exposure_tolerance, warnings)
     ims = [images[i] for i in keep]
     t, g = br.exposures_s[keep], br.gains[keep]
+    scaled = False
     if _use_kernel():
-        rad, clipped, black, unmeasured = _accumulate_kernel(ims, t, g, inverse, lo, hi)
+        # radiance_per_unit scales every table (values, bounds, floors): no pass over the result
+        rad, clipped, black, unmeasured = _accumulate_kernel(ims, t, g, inverse * radiance_per_unit, lo, hi)
+        scaled = True
     else:
         if br.bits == 8:
             rad, idx = _accumulate_u8(ims, t, g, inverse, lo, hi)
@@ -222,7 +225,7 @@ def merge(
         shortest = float(np.min(t * g)) * 1e6
         raise InputError("no pixel has an unclipped sample: the bracket is over-exposed "
                          f"(shortest exposure {shortest:.0f} us; shorten the exposures)")
-    if radiance_per_unit != 1.0:
+    if radiance_per_unit != 1.0 and not scaled:
         rad *= np.float32(radiance_per_unit)
         if not np.isfinite(rad).all():
             raise InputError("merge produced non-finite radiance (radiance_per_unit out of range)")

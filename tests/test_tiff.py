@@ -1,0 +1,97 @@
+"""The uncompressed-TIFF fast path against OpenCV's libtiff decoder, and its refusals."""
+import struct
+
+import cv2
+import numpy as np
+import pytest
+
+from processing import io, tiff
+
+
+def _cv_write(path, rgb, compression=1):
+    assert cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]) if rgb.ndim == 3 else rgb,
+                       [cv2.IMWRITE_TIFF_COMPRESSION, compression])
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("shape", [(37, 53, 3), (200, 301, 3), (64, 64)])
+def test_uncompressed_tiffs_read_as_opencv_decodes_them(tmp_path, dtype, shape):
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, np.iinfo(dtype).max + 1, shape, dtype=dtype)
+    p = tmp_path / "f.tif"
+    _cv_write(p, img)
+    fast = tiff.read_uncompressed(p)
+    assert fast is not None and fast.dtype == dtype
+    ref = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    ref = np.repeat(ref[..., None], 3, axis=2) if ref.ndim == 2 else ref[..., ::-1]
+    np.testing.assert_array_equal(fast, ref)
+    np.testing.assert_array_equal(io.decode_image(p), ref)
+
+
+def _big_endian_tiff(path, rgb16, rows_per_strip):
+    """A hand-built big-endian RGB 16-bit TIFF with several non-contiguous strips (padding between)."""
+    h, w, _ = rgb16.shape
+    strips = [rgb16[r:r + rows_per_strip].astype(">u2").tobytes() for r in range(0, h, rows_per_strip)]
+    entries = []
+    body = bytearray()
+    base = 8
+    offsets = []
+    for s in strips:
+        offsets.append(base + len(body))
+        body += s + b"\x00" * 6  # gaps: the strips are not contiguous
+    n_tags = 10
+    ifd_at = base + len(body)
+    extra_at = ifd_at + 2 + 12 * n_tags + 4
+    extra = bytearray()
+
+    def arr(fmt, vals):
+        nonlocal extra
+        off = extra_at + len(extra)
+        extra += struct.pack(">" + fmt * len(vals), *vals)
+        return off
+
+    def tag(t, typ, vals):
+        fmt = {3: "H", 4: "I"}[typ]
+        if len(vals) * (2 if typ == 3 else 4) <= 4:
+            field = struct.pack(">" + fmt * len(vals), *vals).ljust(4, b"\x00")
+        else:
+            field = struct.pack(">I", arr(fmt, vals))
+        entries.append(struct.pack(">HHI", t, typ, len(vals)) + field)
+
+    tag(256, 4, [w]); tag(257, 4, [h]); tag(258, 3, [16, 16, 16]); tag(259, 3, [1]); tag(262, 3, [2])  # noqa: E702
+    tag(273, 4, offsets); tag(277, 3, [3]); tag(278, 4, [rows_per_strip])  # noqa: E702
+    tag(279, 4, [len(s) for s in strips]); tag(284, 3, [1])  # noqa: E702
+    data = b"MM\x00*" + struct.pack(">I", ifd_at) + bytes(body) + struct.pack(">H", n_tags) + b"".join(entries) \
+        + b"\x00\x00\x00\x00" + bytes(extra)
+    path.write_bytes(data)
+
+
+def test_big_endian_strips_with_gaps(tmp_path):
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 65536, (23, 17, 3), dtype=np.uint16)
+    p = tmp_path / "be.tif"
+    _big_endian_tiff(p, img, rows_per_strip=5)
+    np.testing.assert_array_equal(tiff.read_uncompressed(p), img)
+    ref = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)  # libtiff agrees
+    np.testing.assert_array_equal(ref[..., ::-1], img)
+
+
+def test_what_it_does_not_take_goes_to_opencv(tmp_path):
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    lzw = tmp_path / "lzw.tif"
+    _cv_write(lzw, img, compression=5)
+    assert tiff.read_uncompressed(lzw) is None
+    np.testing.assert_array_equal(io.decode_image(lzw), img)  # still read, by libtiff
+    rgba = tmp_path / "rgba.tif"
+    assert cv2.imwrite(str(rgba), np.dstack([img[..., ::-1], np.full(img.shape[:2], 255, np.uint8)]),
+                       [cv2.IMWRITE_TIFF_COMPRESSION, 1])
+    assert tiff.read_uncompressed(rgba) is None
+    np.testing.assert_array_equal(io.decode_image(rgba), img)
+    cut = tmp_path / "cut.tif"
+    good = tmp_path / "good.tif"
+    _cv_write(good, img)
+    cut.write_bytes(good.read_bytes()[:-100])  # truncated
+    assert tiff.read_uncompressed(cut) is None
+    (tmp_path / "junk.tif").write_bytes(b"II*\x00\xff\xff\xff\xff")
+    assert tiff.read_uncompressed(tmp_path / "junk.tif") is None
