@@ -15,32 +15,42 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import statistics
+import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from processing.bake import write_products  # noqa: E402
-from processing.daemon import Daemon, DaemonConfig  # noqa: E402
 from processing.pipeline import process_take  # noqa: E402
-from processing.plan import ChangeTolerance, SceneProfile  # noqa: E402
 from processing.take import read_take  # noqa: E402
 from rig.record import record_sim_take  # noqa: E402
 
 TARGETS_MS = {"full": 150.0, "diffuse+lights": 50.0}
 
 
-def _daemon_run(base: Path, work: Path, profile: SceneProfile, reps: int, same_lighting: bool) -> tuple[list, list]:
+_PROFILES = {  # scene-profile TOML per configuration (the [output] and [daemon] sections added below)
+    "full": "[change]\nenabled = false\n",
+    "diffuse+lights": "[materials]\ndiffuse_only = true\n[shadows]\nenabled = true\ncasters = 1\n"
+                      "[change]\nenabled = false\n",
+    "unchanged (full profile)": "",
+}
+
+
+def _daemon_run(base: Path, work: Path, profile_toml: str, reps: int, same_lighting: bool, poll_s: float) -> tuple[list, list]:
+    """Latencies (s) and stage timings of ``reps`` takes through ``lightrig daemon`` in its own process,
+    as deployed: the clock is this process's, the daemon shares nothing with it but the disk."""
     watch, out = work / "in", work / "out"
     watch.mkdir(parents=True)
-    d = Daemon(watch, out, profile, DaemonConfig(poll_s=0.005, heartbeat_s=60))
-    d.start()
-    th = threading.Thread(target=d.run, daemon=True)
-    th.start()
+    cfg = work / "profile.toml"
+    cfg.write_text(profile_toml + f"[daemon]\npoll_s = {poll_s}\nheartbeat_s = 60.0\n", encoding="utf-8")
+    cmd = [sys.executable, "-m", "rig.cli", "daemon", "--watch", str(watch), "--out", str(out), "--config", str(cfg)]
+    proc = subprocess.Popen(cmd, cwd=str(Path(__file__).resolve().parents[1]), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
     lat, stages = [], []
     try:
         n = reps + 1  # the first one warms the caches (remap tables, kernels) and is not counted
@@ -55,19 +65,39 @@ def _daemon_run(base: Path, work: Path, profile: SceneProfile, reps: int, same_l
                 for f in m["frames"]:
                     f["exposure_us"] = int(f["exposure_us"] * (1 + i % 2))
                 (staged / "manifest.json").write_text(json.dumps(m))
+            target = out / staged.name / "maps.json"
+            deadline = time.monotonic() + 120
             t0 = time.perf_counter()
             os.rename(staged, watch / staged.name)
-            while not (out / staged.name / "maps.json").is_file():
-                time.sleep(0.0005)
+            while not target.is_file():
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"daemon stopped or stalled: {proc.stderr.read() if proc.poll() is not None else ''}")
+                time.sleep(0.0002)
             dt = time.perf_counter() - t0
+            st = _status_for(out, staged.name, deadline)
             if i >= n - reps:
                 lat.append(dt)
-                stages.append(d.snapshot()["last_update"]["stages_ms"])
+                stages.append(st["stages_ms"])
     finally:
-        d.request_stop()
-        th.join(30)
-        d.close()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
     return lat, stages
+
+
+def _status_for(out: Path, take: str, deadline: float) -> dict:
+    """The daemon's record of ``take`` in status.json (written just after the take is published)."""
+    while time.monotonic() < deadline:
+        try:
+            last = json.loads((out / "status.json").read_text(encoding="utf-8")).get("last_update") or {}
+        except (OSError, ValueError):
+            last = {}
+        if last.get("take") == take:
+            return last
+        time.sleep(0.001)
+    raise RuntimeError(f"status.json never reported {take}")
 
 
 def _peer(base: Path, work: Path, reps: int) -> list:
@@ -95,6 +125,7 @@ def main(argv=None) -> int:
                     help="how the take's frames are stored (tiff: uncompressed, fast to decode)")
     ap.add_argument("--exr-compression", choices=["zip", "none"], default="zip",
                     help="how the products' EXR maps are written (none: fastest)")
+    ap.add_argument("--poll-s", type=float, default=0.005, help="the daemon's [daemon] poll_s (default 0.005)")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="lightrig-bench-") as tmp:
         tmp = Path(tmp)
@@ -102,17 +133,13 @@ def main(argv=None) -> int:
                                frame_format=args.frame_format)
         print(f"probe {args.probe}x{args.probe}, {len(read_take(base, load_images=False).role('probe'))} frames, "
               f"{os.cpu_count()} CPUs, medians of {args.reps}")
-        no_change = ChangeTolerance(enabled=False)
-        configs = {
-            "full": (SceneProfile(change=no_change, exr_compression=args.exr_compression), False),
-            "diffuse+lights": (SceneProfile(roughness=(), shadows=True, casters=1, change=no_change,
-                                            exr_compression=args.exr_compression), False),
-            "unchanged (full profile)": (SceneProfile(exr_compression=args.exr_compression), True),
-        }
+        output = f"[output]\nexr_compression = \"{args.exr_compression}\"\n"
         peer = statistics.median(_peer(base, tmp / "peer", args.reps)) * 1e3
         print(f"peer `lightrig process` path (read + process_take + write_products): {peer:.1f} ms")
-        for name, (profile, same) in configs.items():
-            lat, stages = _daemon_run(base, tmp / name.split()[0], profile, args.reps, same)
+        print(f"daemon: `lightrig daemon` in its own process, polling IN every {1e3 * args.poll_s:g} ms")
+        for name, toml in _PROFILES.items():
+            lat, stages = _daemon_run(base, tmp / name.split()[0], toml + output, args.reps, name.startswith("unchanged"),
+                                      args.poll_s)
             med = statistics.median(lat) * 1e3
             target = TARGETS_MS.get(name)
             verdict = f", target {target:.0f} ms: {'met' if med <= target else f'missed by {med / target:.2f}x'}" if target else ""

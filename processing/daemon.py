@@ -337,6 +337,7 @@ class Daemon:
             if w == o or w in o.parents or o in w.parents:
                 raise InputError(f"--out {self.out} and --watch {self.watch} must not contain one another")
         self.stop_event = threading.Event()
+        self._watcher = None
         self._lock = threading.Lock()
         self._lock_fh = None
         self.journal: Journal | None = None
@@ -377,6 +378,11 @@ class Daemon:
         self.journal = Journal(state / "journal.jsonl")
         self._remove_stale_temporaries()
         self._repair_latest()
+        if self._watcher is None:
+            from processing.watch import DirWatcher
+
+            self._watcher = DirWatcher(self.watch)
+            self.status["watch_mode"] = self._watcher.kind  # inotify: woken by arrivals; poll: scans only
         if self.config.http_enabled:
             self.http_server = start_http(self, self.config.http_port)
             host, port = self.http_server.server_address[:2]
@@ -415,6 +421,9 @@ class Daemon:
             self.http_server = None
         if self.journal is not None:
             self.journal.close()
+        if self._watcher is not None:
+            self._watcher.close()
+            self._watcher = None
         if self._lock_fh is not None:
             self._lock_fh.close()
             self._lock_fh = None
@@ -429,6 +438,8 @@ class Daemon:
     def request_stop(self) -> None:
         """Finish the take in hand, then return from ``run``."""
         self.stop_event.set()
+        if self._watcher is not None:
+            self._watcher.wake()
 
     # ----------------------------------------------------------------- the loop
     def run(self, max_takes: int | None = None, until_idle: bool = False) -> int:
@@ -452,7 +463,8 @@ class Daemon:
                     self._heartbeat()
                     if until_idle:
                         break
-                    self.stop_event.wait(self.config.poll_s)
+                    # woken at once by an arrival (inotify), else the next scan in poll_s
+                    (self._watcher.wait if self._watcher else self.stop_event.wait)(self.config.poll_s)
                     continue
                 for i, item in enumerate(queue):
                     if self.stop_event.is_set() or self._blocked():

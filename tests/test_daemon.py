@@ -7,6 +7,8 @@ import json
 import os
 import subprocess
 import sys
+import threading
+import time
 import urllib.request
 from pathlib import Path
 
@@ -330,3 +332,30 @@ def test_a_quarantine_keeps_the_last_updates_latencies(tmp_path):
         st = d.snapshot()
     assert st["last_update"]["take"] == "a-good" and "stages_ms" in st["last_update"]
     assert st["last_quarantined"]["take"] == "b-bad"
+
+
+def test_an_arrival_wakes_the_daemon_before_its_poll_interval(tmp_path, base, cfg_file):
+    # poll every 30 s: only the folder watch (inotify on Linux) can pick the take up in time
+    if not sys.platform.startswith("linux"):
+        pytest.skip("inotify is Linux-only; elsewhere the daemon polls")
+    (tmp_path / "in").mkdir()
+    profile, _ = load_config(cfg_file)
+    d = Daemon(tmp_path / "in", tmp_path / "out", profile, DaemonConfig(poll_s=30.0, heartbeat_s=60.0))
+    d.start()
+    assert d.snapshot()["watch_mode"] == "inotify"
+    th = threading.Thread(target=d.run, daemon=True)
+    th.start()
+    try:
+        time.sleep(0.3)  # the daemon is idle, in its 30 s wait
+        copy_take(base, tmp_path / "staging")
+        os.rename(tmp_path / "staging", tmp_path / "in" / "a")
+        deadline = time.monotonic() + 20
+        while not (tmp_path / "out" / "a" / "maps.json").is_file():
+            assert time.monotonic() < deadline, "the arrival did not wake the daemon"
+            time.sleep(0.01)
+    finally:
+        t0 = time.monotonic()
+        d.request_stop()
+        th.join(10)
+        d.close()
+    assert not th.is_alive() and time.monotonic() - t0 < 5  # the stop request ends the 30 s wait too
