@@ -125,9 +125,11 @@ def main(argv=None) -> int:
                     help="how the take's frames are stored (tiff: uncompressed, fast to decode)")
     ap.add_argument("--exr-compression", choices=["zip", "none"], default="zip",
                     help="how the products' EXR maps are written (none: fastest)")
-    ap.add_argument("--poll-s", type=float, default=0.005, help="the daemon's [daemon] poll_s (default 0.005)")
+    ap.add_argument("--poll-s", type=float, default=0.25, help="the daemon's [daemon] poll_s (default 0.25, as shipped)")
+    ap.add_argument("--work-dir", help="where IN and OUT live (default: the system's temporary folder); /dev/shm "
+                                       "takes the disk out of the measurement")
     args = ap.parse_args(argv)
-    with tempfile.TemporaryDirectory(prefix="lightrig-bench-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="lightrig-bench-", dir=args.work_dir) as tmp:
         tmp = Path(tmp)
         base = record_sim_take(tmp / "base", seed=5, probe_size=args.probe, scene_size=(320, 240),
                                frame_format=args.frame_format)

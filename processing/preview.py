@@ -25,17 +25,17 @@ def _srgb_lut() -> np.ndarray:
 def tonemap(img: np.ndarray, key: float | None = None) -> np.ndarray:
     """Scene-linear RGB -> sRGB uint8: exposure to a mid-grey key (the log-mean luminance unless
     given), Reinhard x / (1 + x), sRGB encoding. NaN, Inf and negative values show as black."""
-    x = np.array(img, dtype=np.float32)  # a copy, worked on in place
-    x[~np.isfinite(x)] = 0.0
-    np.maximum(x, 0.0, out=x)
+    x = np.maximum(np.asarray(img, dtype=np.float32), np.float32(0.0))  # a new array, worked on in place
     if key is None:
         lum = equirect.luminance(x)
-        pos = lum[lum > 0]
-        key = float(np.exp(np.mean(np.log(pos, dtype=np.float64)))) if pos.size else 1.0
+        pos = lum[(lum > 0) & (lum < np.inf)]
+        key = float(np.exp(np.mean(np.log(pos), dtype=np.float64))) if pos.size else 1.0
     x *= np.float32(0.18 / max(key, 1e-30))
-    x /= 1.0 + x  # Reinhard: [0, inf) -> [0, 1)
-    idx = (x * np.float32(_SRGB_BINS)).astype(np.int32)
-    np.minimum(idx, _SRGB_BINS - 1, out=idx)
+    with np.errstate(invalid="ignore"):  # Inf / Inf and NaN: sent to bin 0 (black) below
+        x /= np.float32(1.0) + x  # Reinhard: [0, inf) -> [0, 1)
+        x *= np.float32(_SRGB_BINS)
+        idx = x.astype(np.int32)
+    np.clip(idx, 0, _SRGB_BINS - 1, out=idx)  # NaN casts to INT_MIN (x86) or 0 (ARM): black either way
     return _srgb_lut()[idx]
 
 
@@ -47,12 +47,12 @@ def _shrink(img: np.ndarray, w: int, h: int) -> np.ndarray:
     s = min(w / iw, h / ih)
     if s >= 1:
         return img
-    step = int(1 / s) // 2
-    if step >= 2:  # a thumbnail: every step-th pixel first, then the area average of those (4x less work)
-        img, s = img[::step, ::step], s * step
-        ih, iw = img.shape[:2]
-    a = np.ascontiguousarray(img, dtype=np.float32 if img.dtype.kind == "f" else img.dtype)
-    return cv2.resize(a, (max(1, int(iw * s)), max(1, int(ih * s))), interpolation=cv2.INTER_AREA)
+    nw, nh = max(1, int(iw * s)), max(1, int(ih * s))
+    a = img if img.dtype.kind != "f" else np.asarray(img, dtype=np.float32)
+    if s < 0.25:  # a thumbnail: nearest samples at twice its size first, then their area average
+        a = cv2.resize(a, (2 * nw, 2 * nh), interpolation=cv2.INTER_NEAREST)
+    a = np.ascontiguousarray(a)
+    return cv2.resize(a, (nw, nh), interpolation=cv2.INTER_AREA)
 
 
 def _fit(img: np.ndarray, w: int, h: int) -> np.ndarray:

@@ -71,6 +71,57 @@ class RemapTable:
             self._prepared[key] = hit
         return hit
 
+    def operator(self, width: int, height: int, max_entries: int = 40_000_000) -> tuple | None:
+        """The unwrap of a width x height image as a sparse matrix (``processing.unwrap_kernel``):
+        (indptr, indices, weights) in CSR form over the output pixels, cached per image size.
+
+        The same linear map as remap + the coverage-normalised area average: for every sample that
+        sees the image, its four bilinear taps weighted by the sample's row solid angle over the
+        block's mean weight and coverage (``_area_scale``), merged per (output, input) pixel pair.
+        None where the table's blocks are not whole (the remap path handles those) or the matrix
+        would be too large (more than ``max_entries`` taps).
+        """
+        key = ("operator", width, height)
+        if key in self._prepared:
+            return self._prepared[key]
+        _, _, inside, cov, scale = self.prepared(width, height)
+        f = self.supersample
+        hs, ws = self.map_x.shape
+        op = None
+        if (f == 1 or scale is not None) and 4 * int(np.count_nonzero(inside)) <= max_entries:
+            op = self._build_operator(width, height, inside, scale)
+        self._prepared[key] = op
+        return op
+
+    def _build_operator(self, width: int, height: int, inside: np.ndarray, scale: np.ndarray | None) -> tuple:
+        f = self.supersample
+        hs, ws = self.map_x.shape
+        out_w = ws // f
+        ys, xs = np.nonzero(inside)
+        x = np.clip(self.map_x[ys, xs].astype(np.float64), 0, width - 1)
+        y = np.clip(self.map_y[ys, xs].astype(np.float64), 0, height - 1)
+        o = (ys // f) * out_w + xs // f
+        if f > 1:
+            sw = equirect.row_solid_angle(hs)[ys] / (f * f) * scale[..., 0].reshape(-1)[o]
+        else:
+            sw = np.ones(len(ys))
+        x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+        fx, fy = x - x0, y - y0
+        x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+        taps = [(y0, x0, (1 - fx) * (1 - fy)), (y0, x1, fx * (1 - fy)), (y1, x0, (1 - fx) * fy), (y1, x1, fx * fy)]
+        n_px = width * height
+        keys = np.concatenate([o * n_px + ty * width + tx for ty, tx, _ in taps])
+        wts = np.concatenate([sw * tw for _, _, tw in taps])
+        uniq, inv = np.unique(keys, return_inverse=True)
+        w = np.bincount(inv, weights=wts)
+        keep = w > 0
+        uniq, w = uniq[keep], w[keep]
+        rows = uniq // n_px
+        n_out = (hs // f) * out_w
+        indptr = np.zeros(n_out + 1, np.int64)
+        np.cumsum(np.bincount(rows, minlength=n_out), out=indptr[1:])
+        return indptr, (uniq % n_px).astype(np.int32), w.astype(np.float32)
+
     def _area_scale(self, cov: np.ndarray | None) -> np.ndarray | None:
         """For ``apply``'s fast path: 1 / (mean block weight x coverage) per output pixel (0 where
         nothing was seen), so that weighting rows by solid angle, an area resize and one multiply
@@ -281,24 +332,29 @@ def apply(table: RemapTable, image: np.ndarray, out_h: int) -> tuple[np.ndarray,
     h, w = image.shape[:2]
     m1, m2, inside, cov, scale = table.prepared(w, h)
     img = np.ascontiguousarray(image, dtype=np.float32)
+    from processing import unwrap_kernel
+
+    op = table.operator(w, h) if unwrap_kernel.AVAILABLE else None
+    if op is not None:
+        # One pass of the cached sparse operator: the same linear map as the remap path below.
+        from processing.threads import run_bands
+
+        indptr, indices, weights = op
+        src = img.reshape(h * w, -1)
+        out = np.empty((out_h * 2 * out_h, src.shape[1]), np.float32)
+        run_bands(unwrap_kernel.sparse_rows, len(indptr) - 1, indptr, indices, weights, src, out=out, min_rows=256)
+        valid = cov > 0.5 if table.supersample > 1 else inside
+        return out.reshape(out_h, 2 * out_h, -1), valid
     out = cv2.remap(img, m1, m2, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     if out.ndim == 2:
         out = out[..., None]
     if scale is not None and out.shape[2] <= 4:
-        # The same area average as below, in one pass over the supersamples with the weights and the
-        # cached scale folded in (compiled), or three (weights in place, area resize, multiply).
+        # The same area average as below in three passes over the supersamples (weights applied in
+        # place, one area resize, one multiply by the cached scale) instead of five.
         hs = out.shape[0]
-        weight = equirect.row_solid_angle(hs).astype(np.float32)
-        from processing import area_kernel
-        from processing.threads import run_bands
-
-        if area_kernel.AVAILABLE:
-            acc = np.empty((out_h, 2 * out_h, out.shape[2]), np.float32)
-            run_bands(area_kernel.weighted_block_mean, out_h, out, table.supersample, weight, scale, out=acc)
-        else:
-            np.multiply(out, weight[:, None, None], out=out)
-            acc = cv2.resize(out, (2 * out_h, out_h), interpolation=cv2.INTER_AREA).reshape(out_h, 2 * out_h, -1)
-            np.multiply(acc, scale, out=acc)
+        np.multiply(out, equirect.row_solid_angle(hs).astype(np.float32)[:, None, None], out=out)
+        acc = cv2.resize(out, (2 * out_h, out_h), interpolation=cv2.INTER_AREA).reshape(out_h, 2 * out_h, -1)
+        np.multiply(acc, scale, out=acc)
         return acc, cov > 0.5
     if table.supersample > 1:
         # Area-average the supersamples, counting only those that saw the probe.

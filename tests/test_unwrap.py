@@ -238,3 +238,20 @@ def test_mask_unwrap_flags_what_the_radiance_unwrap_touches():
     assert new.any() and (reach(mask) <= new).all()  # never misses a pixel the bilinear unwrap reads
     grown = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     assert (new <= reach(grown)).all()  # and flags nothing farther than one input pixel away
+
+
+@pytest.mark.parametrize("ss", [1, 3])
+def test_sparse_operator_and_remap_paths_agree(monkeypatch, ss):
+    from processing import unwrap_kernel
+
+    if not unwrap_kernel.AVAILABLE:
+        pytest.skip("numba is not installed: pip install numba")
+    t = _ss_table(ss=ss)
+    yy, xx = np.mgrid[0:200, 0:200]
+    img = np.stack([1 + np.sin(xx / 9.0) ** 2, 2 + np.cos(yy / 13.0), 1 + (xx + yy) / 400.0], -1).astype(np.float32)
+    fast, valid_fast = probe.apply(t, img, 32)
+    monkeypatch.setattr(unwrap_kernel, "AVAILABLE", False)
+    slow, valid_slow = probe.apply(t, img, 32)
+    np.testing.assert_array_equal(valid_fast, valid_slow)
+    # OpenCV's remap rounds bilinear weights to 1/32; the operator's are exact
+    np.testing.assert_allclose(fast[valid_fast], slow[valid_slow], rtol=2e-3)
