@@ -160,6 +160,7 @@ def merge(
     saturation_margin: float = 3,
     on_mismatch: str = "exclude",
     exposure_tolerance: float = 1.5,
+    spans: np.ndarray | None = None,
 ) -> Merged:
     """Merge frames (each H x W x 3, uint8 or uint16) into radiance.
 
@@ -176,6 +177,9 @@ def merge(
         ``exposure_tolerance`` (a factor): ``"exclude"`` it (with a warning), only ``"warn"``, or
         raise (``"error"``). Frames are judged against the others, so at least 3 are needed to tell
         which one is wrong and at most half of them are ever left out.
+    spans : optional (H, 2) integer columns [x0, x1) to merge in each row (the probe's footprint, from
+        ``processing.probe.RemapTable.footprint_spans``); outside them the radiance is 0 and no
+        pixel is flagged, and the clipped and black counts cover the spans only.
 
     Returns
     -------
@@ -207,10 +211,13 @@ def merge(
         keep, factors = _screen_exposures(images, br, inverse, lo, hi, on_mismatch, exposure_tolerance, warnings)
     ims = [images[i] for i in keep]
     t, g = br.exposures_s[keep], br.gains[keep]
+    h, w = images[0].shape[:2]
+    spans = _check_spans(spans, h, w)
+    n_samples = 3 * int(np.sum(spans[:, 1] - spans[:, 0]))
     scaled = False
     if _use_kernel():
         # radiance_per_unit scales every table (values, bounds, floors): no pass over the result
-        rad, clipped, black, unmeasured = _accumulate_kernel(ims, t, g, inverse * radiance_per_unit, lo, hi)
+        rad, clipped, black, unmeasured = _accumulate_kernel(ims, t, g, inverse * radiance_per_unit, lo, hi, spans)
         scaled = True
     else:
         if br.bits == 8:
@@ -219,7 +226,16 @@ def merge(
             rad, idx = _accumulate_np(ims, t, g, inverse, lo, hi)
         clipped, black = _fill_unmeasured(rad, idx, ims, t, g, inverse, hi)
         unmeasured = len(idx)
-    if unmeasured == rad.size:
+        if n_samples < rad.size:  # the same result as the kernel's: nothing outside the spans
+            cols = np.arange(w)[None, :]
+            outside = (cols < spans[:, :1]) | (cols >= spans[:, 1:])
+            rad[outside] = 0.0
+            unmeasured = int(np.count_nonzero(~outside.reshape(-1)[idx // 3]))
+            clipped &= ~outside
+            black &= ~outside
+    if n_samples == 0:
+        raise InputError("the footprint to merge is empty")
+    if unmeasured == n_samples:
         if black.all():
             raise InputError("every frame is black: the bracket is under-exposed (lengthen the exposures)")
         shortest = float(np.min(t * g)) * 1e6
@@ -267,7 +283,21 @@ def _kernel_tables(t, g, inv, lo, hi):
     return value, expo, bound, floor
 
 
-def _accumulate_kernel(images, t, g, inv, lo, hi):
+def _check_spans(spans, h: int, w: int) -> np.ndarray:
+    """(H, 2) int64 column spans, clipped to the frame; whole rows when None."""
+    if spans is None:
+        out = np.empty((h, 2), np.int64)
+        out[:, 0], out[:, 1] = 0, w
+        return out
+    s = np.asarray(spans)
+    if s.shape != (h, 2) or s.dtype.kind not in "iu":
+        raise InputError(f"spans must be {h} x 2 integer column ranges, got {s.shape} {s.dtype}")
+    s = np.clip(s.astype(np.int64), 0, w)
+    s[:, 1] = np.maximum(s[:, 1], s[:, 0])
+    return s
+
+
+def _accumulate_kernel(images, t, g, inv, lo, hi, spans):
     """Radiance (H, W, 3) float32 with every sample filled, the clipped and black masks, and the
     number of samples with no usable code; bands of rows run on the thread pool."""
     from processing.merge_kernel import merge_rows
@@ -278,7 +308,7 @@ def _accumulate_kernel(images, t, g, inv, lo, hi):
     rad = np.empty((h, w, 3), np.float32)
     clipped = np.zeros((h, w), bool)
     black = np.zeros((h, w), bool)
-    unmeasured = sum(run_bands(merge_rows, h, frames, value, expo, bound, floor, out=(rad, clipped, black),
+    unmeasured = sum(run_bands(merge_rows, h, frames, value, expo, bound, floor, spans, out=(rad, clipped, black),
                                min_rows=16))
     return rad, clipped, black, unmeasured
 

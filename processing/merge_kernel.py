@@ -24,20 +24,31 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
 AVAILABLE = njit is not None
 
 
-def _merge_rows(frames, value, expo, bound, floor, r0, r1, out, clipped, black):
+def _merge_rows(frames, value, expo, bound, floor, spans, r0, r1, out, clipped, black):
     """Merge rows r0:r1 into ``out``; return the number of samples with no usable code.
 
     value[j, c, code] : linear value of ``code`` in channel c of frame j over its gain, 0 if unusable.
     expo[j, code]     : exposure time of frame j where ``code`` is usable, else 0.
     bound[j, c, code] : value over exposure x gain where ``code`` is clipped, else -1.
     floor[c]          : the value given to a sample black in every frame.
+    spans[y]          : columns [x0, x1) of row y to merge; the rest of the row is set to 0.
     clipped, black    : (H, W) bool, set where some channel has no usable code (never cleared).
     """
     n = len(frames)
     w = out.shape[1]
     unmeasured = 0
     for y in range(r0, r1):
-        for x in range(w):
+        x0 = max(0, spans[y, 0])
+        x1 = min(w, spans[y, 1])
+        if x1 < x0:
+            x1 = x0
+        for x in range(0, x0):
+            for c in range(3):
+                out[y, x, c] = 0.0
+        for x in range(x1, w):
+            for c in range(3):
+                out[y, x, c] = 0.0
+        for x in range(x0, x1):
             for c in range(3):
                 num = np.float32(0.0)
                 den = np.float32(0.0)

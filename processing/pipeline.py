@@ -30,7 +30,7 @@ def _fisheye_focal(p: dict) -> float:
     return float(np.sqrt(float(k.get("fx", 256.0)) * float(k.get("fy", 256.0))))
 
 
-def merge_role(take: Take, role: str = "probe") -> merge.Merged:
+def merge_role(take: Take, role: str = "probe", spans: np.ndarray | None = None) -> merge.Merged:
     recs = take.role(role)
     if not recs:
         raise TakeError(f"take {take.root}: no {role} frames")
@@ -58,7 +58,7 @@ def merge_role(take: Take, role: str = "probe") -> merge.Merged:
             spec = None
             source = {"source": "srgb assumed", "reason": f"the bracket could not be calibrated: {exc}"}
     inv = response.inverse_table(spec, bits)
-    m = merge.merge(imgs, times, gains, inv, float(cam.get("radiance_per_unit", 1.0)))
+    m = merge.merge(imgs, times, gains, inv, float(cam.get("radiance_per_unit", 1.0)), spans=spans)
     m.meta["response"] = source
     if source.get("warnings"):
         m.warnings[:0] = [f"response calibration: {w}" for w in source["warnings"]]
@@ -84,15 +84,19 @@ def check_bracket_consistency(take: Take, m: merge.Merged, tolerance: float = 1.
 
 
 def env_from_take(take: Take, env_height: int | None = None, supersample: int | None = None) -> tuple[EnvMap, dict]:
-    """Merge the probe bracket and unwrap it into the world-frame equirect map."""
-    t0 = time.perf_counter()
-    m = merge_role(take, "probe")
-    t_merge = time.perf_counter() - t0
-    check_bracket_consistency(take, m)
+    """Merge the probe bracket and unwrap it into the world-frame equirect map.
+
+    The unwrap's table comes first: the merge then covers only the pixels the unwrap reads (the
+    ball's disc or the fisheye's circle, about two thirds of a frame-filling ball).
+    """
+    recs = take.role("probe")
+    if not recs:
+        raise TakeError(f"take {take.root}: no probe frames")
+    first = take.image(recs[0])
+    img_h, img_w = first.shape[:2]
     h = env_height or default_env_height(take)
     p = take.probe
     rot = take.probe_to_world
-    img_h, img_w = m.radiance.shape[:2]
     t0 = time.perf_counter()
     if supersample is None:
         density = p["radius_px"] ** 2 / 4.0 if p["type"] == "mirror_ball" else _fisheye_focal(p) ** 2
@@ -107,10 +111,17 @@ def env_from_take(take: Take, env_height: int | None = None, supersample: int | 
         table = probe.ball_table(p, intr, rot, h, supersample)
     else:
         table = probe.fisheye_table(p, rot, h, supersample)
+    spans = table.footprint_spans(img_w, img_h)
+    t_table = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    m = merge_role(take, "probe", spans=spans)
+    t_merge = time.perf_counter() - t0
+    check_bracket_consistency(take, m)
+    t0 = time.perf_counter()
     rad, valid = probe.apply(table, m.radiance, h)
     clip = probe.apply_mask(table, m.clipped, h) if m.clipped.any() else np.zeros((h, 2 * h), bool)
     rad, filled = probe.fill_unobserved(rad, valid)
-    t_unwrap = time.perf_counter() - t0
+    t_unwrap = time.perf_counter() - t0 + t_table
     env = envmap.from_array(rad, f"take {take.name}")
     env.valid = valid
     env.clipped = clip

@@ -93,6 +93,28 @@ class RemapTable:
         self._prepared[key] = op
         return op
 
+    def footprint_spans(self, width: int, height: int) -> np.ndarray:
+        """Per image row, the columns [x0, x1) the unwrap reads (every bilinear tap of every sample
+        that sees the image), cached: the merge needs nothing else (``merge.merge(spans=...)``)."""
+        key = ("spans", width, height)
+        hit = self._prepared.get(key)
+        if hit is None:
+            _, _, inside, _, _ = self.prepared(width, height)
+            touched = np.zeros((height, width), bool)
+            x = np.clip(self.map_x[inside], 0, width - 1)
+            y = np.clip(self.map_y[inside], 0, height - 1)
+            x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+            x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+            for ty, tx in ((y0, x0), (y0, x1), (y1, x0), (y1, x1)):
+                touched[ty, tx] = True
+            hit = np.zeros((height, 2), np.int64)
+            rows = touched.any(axis=1)
+            hit[rows, 0] = np.argmax(touched[rows], axis=1)
+            hit[rows, 1] = width - np.argmax(touched[rows, ::-1], axis=1)
+            hit.setflags(write=False)
+            self._prepared[key] = hit
+        return hit
+
     def _build_operator(self, width: int, height: int, inside: np.ndarray, scale: np.ndarray | None) -> tuple:
         f = self.supersample
         hs, ws = self.map_x.shape

@@ -313,3 +313,25 @@ def test_both_merge_paths_agree_on_a_clipped_and_black_bracket(monkeypatch):
     np.testing.assert_array_equal(a.black, b.black)
     np.testing.assert_allclose(a.radiance, b.radiance, rtol=2e-6)
     assert a.meta == b.meta
+
+
+def test_spans_merge_only_the_footprint():
+    rng = np.random.default_rng(8)
+    rad = np.exp(rng.uniform(np.log(1e-2), np.log(1e4), (30, 40, 3)))
+    rad[2, 30] = 1e7  # clipped everywhere, inside the spans
+    rad[20, 2] = 1e7  # clipped everywhere, outside them
+    frames, inv = _bracket(rad, [1e-4, 1e-3, 1e-2], seed=2)
+    spans = np.stack([np.full(30, 5), np.full(30, 36)], axis=1)
+    spans[10] = [12, 12]  # an empty row
+    full = merge.merge(frames, [1e-4, 1e-3, 1e-2], inverse=inv, on_mismatch="warn")
+    part = merge.merge(frames, [1e-4, 1e-3, 1e-2], inverse=inv, on_mismatch="warn", spans=spans)
+    inside = np.zeros((30, 40), bool)
+    for y, (a, b) in enumerate(spans):
+        inside[y, a:b] = True
+    np.testing.assert_array_equal(part.radiance[inside], full.radiance[inside])
+    assert (part.radiance[~inside] == 0).all()
+    assert part.clipped[2, 30] and not part.clipped[20, 2] and full.clipped[20, 2]
+    np.testing.assert_array_equal(part.clipped, full.clipped & inside)
+    assert part.meta["clipped_pixels"] == int((full.clipped & inside).sum())
+    with pytest.raises(InputError, match="spans"):
+        merge.merge(frames, [1e-4, 1e-3, 1e-2], inverse=inv, spans=spans[:5])

@@ -255,3 +255,20 @@ def test_sparse_operator_and_remap_paths_agree(monkeypatch, ss):
     np.testing.assert_array_equal(valid_fast, valid_slow)
     # OpenCV's remap rounds bilinear weights to 1/32; the operator's are exact
     np.testing.assert_allclose(fast[valid_fast], slow[valid_slow], rtol=2e-3)
+
+
+@pytest.mark.parametrize("ss", [1, 3])
+def test_footprint_spans_hold_every_pixel_the_unwrap_reads(ss):
+    t = _ss_table(ss=ss)
+    rng = np.random.default_rng(6)
+    img = rng.random((200, 200, 3)).astype(np.float32) + 0.5
+    spans = t.footprint_spans(200, 200)
+    cols = np.arange(200)[None, :]
+    outside = (cols < spans[:, :1]) | (cols >= spans[:, 1:])
+    assert 0.3 < outside.mean() < 0.6  # a ball of 0.9 of the half-frame: the corners and the rim
+    cut = img.copy()
+    cut[outside] = 0.0
+    a, va = probe.apply(t, img, 32)
+    b, vb = probe.apply(t, cut, 32)
+    np.testing.assert_array_equal(va, vb)
+    np.testing.assert_array_equal(a, b)  # nothing outside the spans is ever read
