@@ -164,16 +164,130 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copyfile(src, dst)
 
 
-_PREVIEW_POOL = None
+_IO_POOL = None
 
 
-def _preview_pool():
-    global _PREVIEW_POOL
-    if _PREVIEW_POOL is None:
+def _io_pool():
+    """Two threads for the writer's background work (maps, preview): numpy, OpenCV and OpenEXR
+    release the GIL for their large work, so it overlaps the computation on the caller's thread."""
+    global _IO_POOL
+    if _IO_POOL is None:
         from concurrent.futures import ThreadPoolExecutor
 
-        _PREVIEW_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="preview")
-    return _PREVIEW_POOL
+        _IO_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="lightrig-write")
+    return _IO_POOL
+
+
+class ProductsWriter:
+    """A products directory written as its pieces become ready, published whole (renamed) at the end.
+
+    ``write_map`` and ``start_preview`` hand work to background threads at once (the daemon writes
+    the radiance map and composes the preview's first row while the other maps are baked);
+    ``finish`` writes the rest, waits for everything, and publishes; ``abort`` (or leaving a
+    ``with`` block on an exception) removes the temporary directory. An existing ``out`` is refused
+    unless ``overwrite``; even then it is replaced only once the new directory is complete.
+    """
+
+    def __init__(self, out: str | os.PathLike, overwrite: bool = False):
+        out = Path(out)
+        if out.exists() and not overwrite:
+            raise InputError(f"{out} already exists (choose another --out, or pass --overwrite)")
+        if out.exists() and not (out / "maps.json").is_file():
+            raise InputError(f"{out} exists and is not a lightrig products directory; refusing to replace it")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        self.out = out
+        self.tmp = temp_dir_beside(out)
+        self._maps: dict[str, tuple[int, object]] = {}  # file name -> (id of the array, future)
+        self._row = None
+
+    def write_map(self, name: str, img: np.ndarray, half: bool = False, compression: str = "zip") -> None:
+        """Start writing ``img`` as ``name`` (EXR) in the background."""
+        fut = _io_pool().submit(write_exr, self.tmp / name, img, half=half, compression=compression)
+        self._maps[name] = (id(img), fut)
+
+    def start_preview(self, preview_inputs: dict) -> None:
+        """Start composing the preview's bracket row in the background."""
+        from processing.preview import bracket_row
+
+        self._row = _io_pool().submit(bracket_row, preview_inputs)
+
+    def finish(self, p: "Products") -> Path:
+        from processing.preview import contact_sheet
+
+        tmp = self.tmp
+        t0 = time.perf_counter()
+        try:
+            row = self._row.result() if self._row is not None else None
+            # The preview is composed and encoded on another thread while the maps are written.
+            preview = _io_pool().submit(lambda: write_jpeg(tmp / "preview.jpg", contact_sheet(p, first_row=row)))
+            half = bool(p.meta.get("half_float"))
+            try:
+                for name, img in [("radiance.exr", p.env.radiance), ("irradiance.exr", p.irradiance)] + \
+                        [(_level_name(r), img) for r, img in p.specular]:
+                    if half:
+                        over = int(np.count_nonzero(np.asarray(img) > HALF_MAX))
+                        if over:
+                            p.env.repairs.append(f"{name}: {over} values above float16's 65504 clamped (half-float output)")
+                    if img is p.env.radiance and name != "radiance.exr":  # the mirror level: the same map
+                        self._wait("radiance.exr")
+                        _link_or_copy(tmp / "radiance.exr", tmp / name)
+                        continue
+                    started = self._maps.get(name)
+                    if started is not None and started[0] == id(img):
+                        continue  # already being written
+                    write_exr(tmp / name, img, half=half, compression=p.meta.get("exr_compression", "zip"))
+                if p.dfg is not None:
+                    write_exr(tmp / "dfg.exr", p.dfg)
+                self._write_json(p)
+            finally:
+                preview_error = preview.exception()  # waits: the directory is complete before it is published
+            if preview_error is not None:
+                raise preview_error
+            for name in list(self._maps):
+                self._wait(name)
+            p.timings_s["write"] = time.perf_counter() - t0
+            write_json(tmp / "maps.json", products_manifest(p))
+            publish_dir(tmp, self.out)
+        except BaseException:
+            self.abort()
+            raise
+        return self.out
+
+    def _wait(self, name: str) -> None:
+        started = self._maps.get(name)
+        if started is not None:
+            started[1].result()  # re-raises the background write's error
+
+    def _write_json(self, p: "Products") -> None:
+        write_json(self.tmp / "sh.json", {
+            "order": sh.ORDER,
+            "radiance": p.sh_radiance.tolist(),
+            "irradiance_over_pi": p.sh_irradiance_over_pi.tolist(),
+            "webxr": sh.webxr(p.sh_radiance),
+            "webxr_convention": "radiance coefficients, RGB interleaved; multiply band l by A_l (pi, 2pi/3, pi/4) for irradiance",
+            "window": p.meta.get("sh_window", {"kind": "none"}),
+        })
+        write_json(self.tmp / "lights.json", {
+            "method": p.meta.get("lights_method", "threshold"),
+            "lights": [L.to_json() for L in p.lights],
+            "threshold_luminance": float(p.extraction.threshold),
+            "notes": p.extraction.notes,
+        })
+
+    def abort(self) -> None:
+        """Drop the unpublished directory (after the background work on it has stopped)."""
+        for _, fut in self._maps.values():
+            fut.exception()
+        if self._row is not None:
+            self._row.exception()
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def __enter__(self) -> "ProductsWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None and self.tmp.exists():
+            self.abort()
 
 
 def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False) -> Path:
@@ -182,56 +296,4 @@ def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False)
     An existing ``out`` is refused unless ``overwrite``; even then it is replaced only after the
     new directory is complete.
     """
-    from processing.preview import contact_sheet
-
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise InputError(f"{out} already exists (choose another --out, or pass --overwrite)")
-    if out.exists() and not (out / "maps.json").is_file():
-        raise InputError(f"{out} exists and is not a lightrig products directory; refusing to replace it")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_dir_beside(out)
-    try:
-        t0 = time.perf_counter()
-        # The preview is composed and encoded on a second thread while the maps are written (numpy,
-        # OpenCV and OpenEXR release the GIL for their large work).
-        preview = _preview_pool().submit(lambda: write_jpeg(tmp / "preview.jpg", contact_sheet(p)))
-        half = bool(p.meta.get("half_float"))
-        try:
-            for name, img in [("radiance.exr", p.env.radiance), ("irradiance.exr", p.irradiance)] + \
-                    [(_level_name(r), img) for r, img in p.specular]:
-                if img is p.env.radiance and name != "radiance.exr":  # the mirror level: the same map
-                    _link_or_copy(tmp / "radiance.exr", tmp / name)
-                    continue
-                if half:
-                    over = int(np.count_nonzero(np.asarray(img) > HALF_MAX))
-                    if over:
-                        p.env.repairs.append(f"{name}: {over} values above float16's 65504 clamped (half-float output)")
-                write_exr(tmp / name, img, half=half, compression=p.meta.get("exr_compression", "zip"))
-        finally:
-            preview_error = preview.exception()  # waits: the directory is complete before it is published
-        if preview_error is not None:
-            raise preview_error
-        if p.dfg is not None:
-            write_exr(tmp / "dfg.exr", p.dfg)
-        write_json(tmp / "sh.json", {
-            "order": sh.ORDER,
-            "radiance": p.sh_radiance.tolist(),
-            "irradiance_over_pi": p.sh_irradiance_over_pi.tolist(),
-            "webxr": sh.webxr(p.sh_radiance),
-            "webxr_convention": "radiance coefficients, RGB interleaved; multiply band l by A_l (pi, 2pi/3, pi/4) for irradiance",
-            "window": p.meta.get("sh_window", {"kind": "none"}),
-        })
-        write_json(tmp / "lights.json", {
-            "method": p.meta.get("lights_method", "threshold"),
-            "lights": [L.to_json() for L in p.lights],
-            "threshold_luminance": float(p.extraction.threshold),
-            "notes": p.extraction.notes,
-        })
-        p.timings_s["write"] = time.perf_counter() - t0
-        write_json(tmp / "maps.json", products_manifest(p))
-        publish_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out
+    return ProductsWriter(out, overwrite).finish(p)

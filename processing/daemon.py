@@ -41,10 +41,10 @@ from typing import Any, Callable
 import numpy as np
 
 from processing import change, plan
-from processing.bake import write_products
+from processing.bake import ProductsWriter, write_products
 from processing.errors import InputError, LightrigError, TakeError
 from processing.io import temp_dir_beside, write_json
-from processing.pipeline import annotate_products, env_from_take, scene_exposure
+from processing.pipeline import annotate_products, env_from_take, preview_inputs, scene_exposure
 from processing.take import Take, read_take
 
 log = logging.getLogger(__name__)
@@ -622,23 +622,51 @@ class Daemon:
             stages["change"] = time.perf_counter() - t0
             if not cmp.changed:
                 return {"take": take, "comparison": cmp}
-        products = plan.bake_planned(env, self.plan, decision)
-        stages.update(products.timings_s)
-        products.timings_s = dict(stages)
-        annotate_products(products, take, info)
+        writer = self._early_writer(name, env, take, info)
+        try:
+            products = plan.bake_planned(env, self.plan, decision)
+            stages.update(products.timings_s)
+            products.timings_s = dict(stages)
+            annotate_products(products, take, info)
+        except BaseException:
+            if writer is not None:
+                writer.abort()
+            raise
         products.meta["change"] = cmp.to_json() if cmp is not None else {"changed": True, "reason": "no earlier products to compare with" if self.profile.change.enabled else "change detection disabled"}
-        return {"take": take, "comparison": cmp, "products": products}
+        return {"take": take, "comparison": cmp, "products": products, "writer": writer}
+
+    def _early_writer(self, name: str, env, take: Take, info: dict) -> ProductsWriter | None:
+        """Start the products directory now: the radiance map is final and the preview's first row
+        needs only the frames, so both are written while the other maps are baked. None when OUT
+        cannot take it yet (the publish step then reports why, and defers)."""
+        dest = self.out / name
+        if dest.exists() or dest.is_symlink():
+            return None
+        try:
+            writer = ProductsWriter(dest)
+        except (OSError, LightrigError):
+            return None
+        o = self.plan.options
+        writer.write_map("radiance.exr", env.radiance, half=o.half_float, compression=o.exr_compression)
+        writer.start_preview(preview_inputs(take, info))
+        return writer
 
     def _publish(self, name: str, result: dict, stages: dict, run_id: str, attempt: int) -> Outcome:
         dest = self.out / name
+        writer = result.get("writer")
         if dest.exists() or dest.is_symlink():
+            if writer is not None:
+                writer.abort()
             raise _occupied(dest)  # someone wrote there while we worked: wait for them, never replace it
         daemon_meta = {"take": name, "run_id": run_id, "attempt": attempt, "pid": os.getpid(), "processed_at": _now_iso()}
         t0 = time.perf_counter()
         if "products" in result:
             p = result["products"]
             p.meta["daemon"] = daemon_meta
-            write_products(p, dest, overwrite=False)
+            if writer is not None:
+                writer.finish(p)  # publishes (or removes its temporary on failure)
+            else:
+                write_products(p, dest, overwrite=False)
             stages["write"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             self.journal.append({"event": "published", "take": name, "outcome": "products", "run_id": run_id})

@@ -157,9 +157,14 @@ def annotate_products(products: Products, take: Take, info: dict) -> Products:
     if scam.get("intrinsics") and scam.get("camera_to_world") is not None:
         # The renderer's default scene is then seen through the real scene camera.
         products.meta["scene_camera"] = {"intrinsics": scam["intrinsics"], "camera_to_world": scam["camera_to_world"]}
-    brackets = [(f"{r.exposure_us} us", take.image(r)) for r in take.role("probe")]
-    products.preview_inputs = {"brackets": brackets, "merged": info["merged"].radiance}
+    products.preview_inputs = preview_inputs(take, info)
     return products
+
+
+def preview_inputs(take: Take, info: dict) -> dict:
+    """What the preview shows beyond the maps: the probe brackets (labelled) and the merged image."""
+    brackets = [(f"{r.exposure_us} us", take.image(r)) for r in take.role("probe")]
+    return {"brackets": brackets, "merged": info["merged"].radiance}
 
 
 def process_take(take: Take, options: BakeOptions | None = None, env_height: int | None = None) -> Products:

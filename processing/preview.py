@@ -78,23 +78,31 @@ def _label(tile: np.ndarray, text: str) -> np.ndarray:
     return tile
 
 
-def contact_sheet(p, tile_w: int = 256) -> np.ndarray:
-    """Compose the preview (uint8 RGB) for a Products value."""
+def bracket_row(preview_inputs: dict, tile_w: int = 256) -> list[np.ndarray]:
+    """The contact sheet's first row: the brackets and the merged HDR, as labelled thumbnails.
+
+    It needs only the frames and the merge, so the daemon builds it while the maps are baked.
+    """
+    th = tile_w // 2
+    row = []
+    for label, img in (preview_inputs.get("brackets") or [])[:6]:
+        im = _shrink(np.asarray(img), th, th)
+        if im.dtype != np.uint8:
+            im = (im.astype(np.float64) / max(float(im.max()), 1.0) * 255).astype(np.uint8)
+        row.append(_label(_fit(im, th, th), label))
+    merged = preview_inputs.get("merged")
+    if row and merged is not None:
+        row.append(_label(_fit(tonemap(_shrink(merged, th, th)), th, th), "merged HDR"))
+    return row
+
+
+def contact_sheet(p, tile_w: int = 256, first_row: list[np.ndarray] | None = None) -> np.ndarray:
+    """Compose the preview (uint8 RGB) for a Products value (``first_row``: ``bracket_row``, if built)."""
     import cv2
 
     rows: list[list[np.ndarray]] = []
-    th = tile_w // 2
-    brackets = p.preview_inputs.get("brackets") or []
-    if brackets:
-        row = []
-        for label, img in brackets[:6]:
-            im = _shrink(np.asarray(img), th, th)
-            if im.dtype != np.uint8:
-                im = (im.astype(np.float64) / max(float(im.max()), 1.0) * 255).astype(np.uint8)
-            row.append(_label(_fit(im, th, th), label))
-        merged = p.preview_inputs.get("merged")
-        if merged is not None:
-            row.append(_label(_fit(tonemap(_shrink(merged, th, th)), th, th), "merged HDR"))
+    row = bracket_row(p.preview_inputs, tile_w) if first_row is None else first_row
+    if row:
         rows.append(row)
     env = _shrink(p.env.radiance, tile_w * 2, tile_w)
     lum = equirect.luminance(np.asarray(env, np.float32)[::2, ::2])  # the key from a subsample: a median
@@ -110,6 +118,7 @@ def contact_sheet(p, tile_w: int = 256) -> np.ndarray:
         cv2.putText(big, str(i), (cx + r + 2, cy), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
     rows.append([_label(big, "environment (lights circled; red = clipped)"),
                  _label(_fit(tonemap(_shrink(p.irradiance, tile_w * 2, tile_w), key), tile_w * 2, tile_w), "irradiance E/pi")])
+    th = tile_w // 2
     spec_row = [_label(_fit(tonemap(_shrink(img, tile_w, th), key), tile_w, th), f"specular r={r:.2f}") for r, img in p.specular]
     if spec_row:
         rows.append(spec_row)
