@@ -218,18 +218,20 @@ def _observe_white(g, codes, ln_e, lo, hi, white, scale):
     A pixel at the white code in one frame and unclipped in the next shorter one had, in the longer
     frame, the linear value the shorter one predicts; the lowest of those predictions is where the
     sensor saturates. Taken (2nd percentile) only when many predictions crowd just above the
-    extrapolated curve, i.e. when the scene really has pixels near the threshold; the curve is never
-    lowered. Returns g (knots) and what was done.
+    extrapolated curve (for the frames' exposure step), i.e. when the scene really has pixels near
+    the threshold; the curve is never lowered. Returns g (knots) and what was done.
     """
     order = np.argsort(ln_e, kind="stable")
     knots = np.arange(len(g), dtype=np.float64)
     preds = []
+    gaps = []
     for a, b in zip(order[:-1], order[1:]):
         if ln_e[b] - ln_e[a] <= 1e-9:
             continue
         sel = (codes[b] >= white) & (codes[a] >= lo) & (codes[a] <= hi)
         if sel.any():
             preds.append(np.interp(codes[a][sel] * scale, knots, g) + ln_e[b] - ln_e[a])
+            gaps.append(np.full(int(sel.sum()), ln_e[b] - ln_e[a]))
     hi_u, white_u = hi * scale, white * scale
     g_hi = float(np.interp(hi_u, knots, g))
     g_white = float(np.interp(white_u, knots, g))
@@ -240,7 +242,11 @@ def _observe_white(g, codes, ln_e, lo, hi, white, scale):
         return g, {"source": "extrapolated", "saturated_pixels": int(len(p))}
     est = float(np.percentile(p, 2))
     crowd = float(np.mean(p <= est + np.log(1.1)))
-    if not (g_white < est <= g_white + np.log(1.3)) or crowd < 0.1:
+    # A pair of frames a factor F apart spreads its predictions over ln F: with radiances spread
+    # evenly in log, ln(1.1) / ln F of them fall within 10% of the threshold. Half that density
+    # (at most 10%) says the scene really has pixels there; wide steps (3 EV) need less crowding.
+    needed = min(0.1, 0.5 * np.log(1.1) / max(float(np.median(np.concatenate(gaps))), 1e-9))
+    if not (g_white < est <= g_white + np.log(1.3)) or crowd < needed:
         return g, {"source": "extrapolated", "saturated_pixels": int(len(p))}
     slope = (est - g_hi) / (white_u - hi_u)
     top = knots > hi_u

@@ -356,9 +356,10 @@ def apply(table: RemapTable, image: np.ndarray, out_h: int) -> tuple[np.ndarray,
     img = np.ascontiguousarray(image, dtype=np.float32)
     from processing import unwrap_kernel
 
-    op = table.operator(w, h) if unwrap_kernel.AVAILABLE else None
+    # With supersampling, one pass of the cached sparse operator (the same linear map as the remap
+    # path below, about 3x faster at 3x3 samples); one sample per pixel is OpenCV's remap's best case.
+    op = table.operator(w, h) if unwrap_kernel.AVAILABLE and table.supersample > 1 else None
     if op is not None:
-        # One pass of the cached sparse operator: the same linear map as the remap path below.
         from processing.threads import run_bands
 
         indptr, indices, weights = op

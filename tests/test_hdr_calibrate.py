@@ -157,3 +157,22 @@ def test_memorial_church_calibrates_monotonic_and_merges_finite(shared_data):
     # the stained-glass windows are far brighter than the church floor
     lum = m.radiance.mean(axis=2)
     assert np.percentile(lum, 99.9) / np.percentile(lum, 10) > 100
+
+
+@pytest.mark.parametrize("us", [(40, 160, 640, 2560, 10240), (160, 1280, 10240)], ids=["5x2EV", "3x3EV"])
+def test_pixels_clipped_in_every_frame_keep_the_physical_bound_with_a_calibrated_response(us):
+    # the calibrated curve's top (codes above the usable range) is what bounds a clipped sun: it must
+    # reach the sensor's saturation level also when the frames are 3 EV apart
+    s, L, _, t = _bracket(Response("filmic", 2.2, 1.5), us=us, h=120, w=160, seed=4)
+    L = L.copy()
+    L[10:14, 10:14] = 1e6  # a sun clipped even in the shortest frame
+    rng = np.random.default_rng(9)
+    frames = [s.expose(L, ti, 1.0, rng) for ti in us]
+    inv = response.inverse_table(debevec1997.calibrate(frames, t), 8)
+    m = merge.merge(frames, t, inverse=inv)
+    ok = ~m.clipped & ~m.black
+    scale = float(np.exp(np.median(np.log(L[ok] / np.maximum(m.radiance[ok], 1e-30)))))  # best global scale
+    physical = s.radiance_per_unit / t.min()
+    sun = m.radiance[10:14, 10:14] * scale / physical
+    assert m.clipped[10:14, 10:14].all()
+    assert 0.95 <= np.median(sun) <= 1.05

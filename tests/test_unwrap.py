@@ -240,7 +240,7 @@ def test_mask_unwrap_flags_what_the_radiance_unwrap_touches():
     assert (new <= reach(grown)).all()  # and flags nothing farther than one input pixel away
 
 
-@pytest.mark.parametrize("ss", [1, 3])
+@pytest.mark.parametrize("ss", [2, 3])
 def test_sparse_operator_and_remap_paths_agree(monkeypatch, ss):
     from processing import unwrap_kernel
 
