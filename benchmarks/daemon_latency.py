@@ -1,13 +1,15 @@
 """Latency from a take's arrival to its products published, 1024^2 probe, 5-frame bracket.
 
-A take is renamed into the watch folder of a daemon running in this process (polling every 5 ms);
-the clock stops when ``OUT/<take>/maps.json`` is visible. Profiles: the full product set (5 GGX
+A take is renamed into the watch folder of ``lightrig daemon`` running in its own process, as
+deployed (woken by inotify on Linux; ``--poll-s`` sets its safety-net scan, 0.25 s as shipped);
+the clock, in this process, stops when ``OUT/<take>/maps.json`` is visible. Profiles: the full product set (5 GGX
 levels, lights), diffuse + lights only, and an unchanged-lighting take (change detection stops
 after lights and SH). Peer, measured in the same run on the same take: the one-shot library path
 of ``lightrig process`` (read_take + process_take + write_products). Medians over --reps runs,
 with the per-stage medians of the daemon's own status so the slow stages can be seen.
 
-    .venv/bin/python benchmarks/daemon_latency.py [--reps 5] [--probe 1024]
+    .venv/bin/python benchmarks/daemon_latency.py [--reps 5] [--probe 1024] [--frame-format tiff]
+        [--exr-compression none] [--work-dir /dev/shm]
 """
 from __future__ import annotations
 

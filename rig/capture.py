@@ -28,7 +28,7 @@ import numpy as np
 
 import drivers
 from processing.errors import DeviceError, InputError
-from processing.take import Frame, FrameMetadata, frame_records, validate_probe, write_take
+from processing.take import FRAME_FORMATS, Frame, FrameMetadata, frame_records, validate_probe, write_take
 from rig import bracket as br
 from rig.config import load_rig_config
 
@@ -199,14 +199,20 @@ def _scene_frame(cfg: dict, camera, desc: dict) -> Frame:
 
 
 # ---------------------------------------------------------------------------------------- capture
-def capture_take(out: str | Path, config: str | Path | None = None, progress: Progress | None = None) -> CaptureResult:
+def capture_take(out: str | Path, config: str | Path | None = None, progress: Progress | None = None,
+                 frame_format: str = "png") -> CaptureResult:
     """Capture a take from the rig configured in ``config`` (None: the packaged simulated rig).
+
+    ``frame_format``: ``png`` (compact) or ``tiff`` (uncompressed: about 10x faster for the daemon
+    to read, see docs/daemon.md).
 
     Returns the take's path, its ``bracket`` record and warnings (unverified frames, a source
     clipped in the shortest frame, shadows under-exposed). Nothing is written unless the whole take
     is captured; an existing ``out`` is refused.
     """
     out = Path(out)
+    if frame_format not in FRAME_FORMATS:
+        raise InputError(f"frame format must be one of {', '.join(FRAME_FORMATS)}, got {frame_format!r}")
     if out.exists():
         raise InputError(f"take {out} already exists; choose another --out (takes are never overwritten)")
     cfg = load_rig_config(config)
@@ -289,7 +295,8 @@ def capture_take(out: str | Path, config: str | Path | None = None, progress: Pr
         "cameras": cameras,
         "bracket": info,
     }
-    records = frame_records("probe", probe_frames) + frame_records("scene", [scene_frame])
+    records = (frame_records("probe", probe_frames, frame_format=frame_format)
+               + frame_records("scene", [scene_frame], frame_format=frame_format))
     path = write_take(out, manifest, records, extras=truth)
     log.info("captured %s: %d probe frames, 1 scene frame", path, len(probe_frames))
     return CaptureResult(path, info, warnings)
@@ -321,7 +328,7 @@ def cmd_capture(args) -> int:
     load_rig_config(args.config)
     console = Console(stderr=True)
     if not console.is_terminal:  # a log or a pipe gets the summary only
-        res = capture_take(args.out, args.config)
+        res = capture_take(args.out, args.config, frame_format=args.frame_format)
     else:
         with RichProgress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=console,
                           transient=True) as bar:
@@ -332,7 +339,7 @@ def cmd_capture(args) -> int:
                     tasks[stage] = bar.add_task(stage, total=n)
                 bar.update(tasks[stage], completed=i, total=n)
 
-            res = capture_take(args.out, args.config, progress)
+            res = capture_take(args.out, args.config, progress, frame_format=args.frame_format)
     b = res.bracket
     ex = b["exposures_us"]
     print(f"wrote take {res.path}: {len(ex)} probe frames ({ex[0]}..{ex[-1]} us, {b['mode']} bracket), 1 scene frame; "
@@ -346,4 +353,6 @@ def add_parser(subparsers, sim_subparsers=None) -> None:
     p = subparsers.add_parser("capture", help="capture probe brackets and a scene frame from the rig into a take")
     p.add_argument("--config", help="rig TOML (default: the packaged simulated rig; see docs/rig-config.md)")
     p.add_argument("--out", required=True, help="take directory to create (never overwritten)")
+    p.add_argument("--frame-format", choices=FRAME_FORMATS, default="png",
+                   help="png (compact, default) or tiff (uncompressed: fastest for the daemon to read)")
     p.set_defaults(func=cmd_capture)

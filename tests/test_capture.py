@@ -62,6 +62,17 @@ def test_capture_writes_a_verified_take(tmp_path, capsys):
     assert (out / "manifest.json").read_text() == before
 
 
+def test_capture_can_write_uncompressed_tiff_frames(tmp_path, capsys):
+    png, tif = tmp_path / "png", tmp_path / "tif"
+    for out, fmt in ((png, "png"), (tif, "tiff")):
+        rc, _, se = _run(capsys, "capture", "--config", _cfg(tmp_path, SMALL), "--out", str(out), "--frame-format", fmt)
+        assert rc == 0, se
+    a, b = read_take(png), read_take(tif)
+    assert all(f.file.endswith(".tif") for f in b.frames) and all(f.file.endswith(".png") for f in a.frames)
+    for fa, fb in zip(a.frames, b.frames):  # the simulated rig is deterministic: the same pixels either way
+        assert np.array_equal(a.image(fa), b.image(fb))
+
+
 def _noise_free(cam, e, g=1.0):
     return cam.sensor.expose(cam.radiance(), int(e), float(g), None)
 
