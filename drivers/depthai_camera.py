@@ -26,6 +26,7 @@ import numpy as np
 from drivers.base import Camera, Capabilities, check_exposure
 from drivers.v4l2 import camera_entry
 from processing.errors import DeviceError
+from processing.io import swap_red_blue
 from processing.take import Frame, FrameMetadata
 
 log = logging.getLogger(__name__)
@@ -234,7 +235,7 @@ class DepthAICamera(Camera):
             raise DeviceError(f"depthai {self._id}: no frame within {timeout_s:g} s")
         dai = self._dai
         img = np.asarray(msg.getCvFrame())
-        img = np.ascontiguousarray(img[..., ::-1]) if img.ndim == 3 else np.repeat(img[..., None], 3, axis=-1)
+        img = swap_red_blue(img) if img.ndim == 3 else np.repeat(img[..., None], 3, axis=-1)  # BGR -> RGB
         e = _us(msg.getExposureTime())
         iso = int(msg.getSensitivity())
         ts = _ns(msg.getTimestamp(dai.CameraExposureOffset.START))

@@ -27,6 +27,7 @@ import numpy as np
 
 from drivers.base import Camera, Capabilities, check_exposure
 from processing.errors import DeviceError
+from processing.io import swap_red_blue
 from processing.take import Frame, FrameMetadata
 
 log = logging.getLogger(__name__)
@@ -256,7 +257,7 @@ class V4L2Camera(Camera):
         if not ok or img is None:
             raise DeviceError(f"v4l2 {self._path}: no frame within the read timeout")
         if img.ndim == 3 and img.shape[2] == 3:
-            img = np.ascontiguousarray(img[..., ::-1])  # OpenCV gives BGR; frames are RGB
+            img = swap_red_blue(img)  # OpenCV gives BGR; frames are RGB
         elif img.ndim == 2:
             img = np.repeat(img[..., None], 3, axis=-1)
         # the V4L2 buffer timestamp (ms, CLOCK_MONOTONIC on uvcvideo) marks the frame's arrival;
