@@ -17,13 +17,17 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
 AVAILABLE = njit is not None
 
 
-def _ggx_light_sums(dirs, px, py, pz, fr, fg, fb, a, b, scale, r0, r1, out):
-    """out[i] = scale * sum_p (fr, fg, fb)[p] c / (c a + b)^2, c = max(0, dirs[i] . d_p), for i in r0:r1.
+def _ggx_light_sums(dirs, px, py, pz, fr, fg, fb, a2, h, scale, r0, r1, out):
+    """out[i] = scale * sum_p (fr, fg, fb)[p] c / (a2 + h (1 - c))^2, c = dirs[i] . d_p clamped to [0, 1],
+    for i in r0:r1.
 
-    With a = (alpha^2 - 1) / 2 and b = a + 1 this is D(h) max(0, R.l) of GGX with N = V = R (the
-    split-sum lobe), up to the constant ``scale`` = alpha^2 / (pi W).
+    With h = (1 - alpha^2) / 2 this is D(h) max(0, R.l) of GGX with N = V = R (the split-sum lobe),
+    up to the constant ``scale`` = alpha^2 / (pi W). The denominator is written around c = 1 so that
+    it is alpha^2 there exactly, however small (no cancellation in float32).
     """
     n = px.shape[0]
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
     for i in range(r0, r1):
         dx = dirs[i, 0]
         dy = dirs[i, 1]
@@ -32,8 +36,8 @@ def _ggx_light_sums(dirs, px, py, pz, fr, fg, fb, a, b, scale, r0, r1, out):
         sg = np.float32(0.0)
         sb = np.float32(0.0)
         for p in range(n):
-            c = max(dx * px[p] + dy * py[p] + dz * pz[p], np.float32(0.0))
-            t = c * a + b
+            c = min(max(dx * px[p] + dy * py[p] + dz * pz[p], zero), one)
+            t = a2 + h * (one - c)
             k = c / (t * t)
             sr += k * fr[p]
             sg += k * fg[p]

@@ -236,7 +236,7 @@ def merge(
     if n_samples == 0:
         raise InputError("the footprint to merge is empty")
     if unmeasured == n_samples:
-        if black.all():
+        if _all_inside(black, spans, n_samples < rad.size):
             raise InputError("every frame is black: the bracket is under-exposed (lengthen the exposures)")
         shortest = float(np.min(t * g)) * 1e6
         raise InputError("no pixel has an unclipped sample: the bracket is over-exposed "
@@ -281,6 +281,15 @@ def _kernel_tables(t, g, inv, lo, hi):
     if not (np.isfinite(worst) and worst < 1e37 and np.isfinite(value).all()):
         raise InputError("exposures, gains and response give radiance out of the float32 range")
     return value, expo, bound, floor
+
+
+def _all_inside(mask: np.ndarray, spans: np.ndarray, partial: bool) -> bool:
+    """``mask`` holds at every pixel inside the spans (the whole frame when they cover it)."""
+    if not partial:
+        return bool(mask.all())
+    cols = np.arange(mask.shape[1])[None, :]
+    inside = (cols >= spans[:, :1]) & (cols < spans[:, 1:])
+    return bool(mask[inside].all())
 
 
 def _check_spans(spans, h: int, w: int) -> np.ndarray:

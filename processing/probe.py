@@ -363,6 +363,8 @@ def apply(table: RemapTable, image: np.ndarray, out_h: int) -> tuple[np.ndarray,
         from processing.threads import run_bands
 
         indptr, indices, weights = op
+        if len(indptr) - 1 != out_h * 2 * out_h:  # the kernel writes one row per output pixel, unchecked
+            raise ValueError(f"remap table is for {len(indptr) - 1} output pixels, not {out_h} x {2 * out_h}")
         src = img.reshape(h * w, -1)
         out = np.empty((out_h * 2 * out_h, src.shape[1]), np.float32)
         run_bands(unwrap_kernel.sparse_rows, len(indptr) - 1, indptr, indices, weights, src, out=out, min_rows=256)

@@ -148,22 +148,25 @@ def _light_sum_at(p, roughness: float, dirs: np.ndarray, method: str) -> np.ndar
     acc = np.empty((len(d), 3), dtype=np.float32)
     if method == "ggx":
         a2 = max(float(roughness), 1e-3) ** 4
-        A, B = np.float32(0.5 * (a2 - 1.0)), np.float32(0.5 * (a2 - 1.0) + 1.0)
+        # c A + B with A = (a2 - 1) / 2, B = A + 1, written as a2 + H (1 - c): exactly a2 at c = 1,
+        # where the other form cancels to 0 in float32 once a2 is below its spacing (roughness < 0.013)
+        A2, H = np.float32(a2), np.float32(0.5 * (1.0 - a2))
         from processing import light_kernel
 
         if light_kernel.AVAILABLE:
             from processing.threads import run_bands
 
             soa = [np.ascontiguousarray(v) for v in (*pd, *flux.T)]
-            run_bands(light_kernel.ggx_light_sums, len(d), d, *soa, A, B, np.float32(a2 / np.pi), out=acc)
+            run_bands(light_kernel.ggx_light_sums, len(d), d, *soa, A2, H, np.float32(a2 / np.pi), out=acc)
             return acc
     for i in range(0, len(d), 16384):
         c = d[i : i + 16384] @ pd
         np.clip(c, 0.0, 1.0, out=c)
         if method == "ggx":
-            # D(h) max(0, R.l) with (N.H)^2 = (1 + c) / 2: (a2 / pi) c / (c A + B)^2
-            t = c * A
-            t += B
+            # D(h) max(0, R.l) with (N.H)^2 = (1 + c) / 2: (a2 / pi) c / (a2 + H (1 - c))^2
+            t = np.float32(1.0) - c
+            t *= H
+            t += A2
             t *= t
             np.divide(c, t, out=c)
             c *= np.float32(a2 / np.pi)

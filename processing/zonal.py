@@ -104,8 +104,9 @@ def ggx_split_sum_kernel(roughness: float) -> Callable[[np.ndarray], np.ndarray]
     a2 = max(float(roughness), 1e-3) ** 4
 
     def k(c: np.ndarray) -> np.ndarray:
-        # (N.H)^2 = (1 + c) / 2 for the half vector of R and l; D = a2 / (pi (nh2 (a2 - 1) + 1)^2).
-        t = c * (0.5 * (a2 - 1.0)) + (0.5 * (a2 - 1.0) + 1.0)
+        # (N.H)^2 = (1 + c) / 2 for the half vector of R and l; D = a2 / (pi (nh2 (a2 - 1) + 1)^2),
+        # the denominator written around c = 1 (where it is a2) so that it never cancels.
+        t = a2 + 0.5 * (1.0 - a2) * (1.0 - c)
         return (a2 / np.pi) * np.maximum(c, 0.0) / (t * t)
 
     return k

@@ -164,3 +164,20 @@ def test_small_bright_sun_keeps_its_specular_peak():
     lvl = specular.prefilter_level(ex, 0.25)
     dirs = fibonacci(200)[:60]
     assert rel_rms(equirect.sample(lvl.astype(np.float64), dirs), brute_ggx(env.astype(np.float64), dirs, 0.25)) < 0.03
+
+
+def test_very_small_roughness_stays_finite_and_both_light_sum_paths_agree(monkeypatch):
+    # alpha^2 below float32's spacing near 0.5 (roughness < 0.013) once made the GGX denominator 0
+    from processing import light_kernel
+
+    env, _ = disc_env(128, [0.3, 0.8, -0.5], 1.0, (5e4,) * 3)
+    ex = lights.extract(envmap.from_array(env))
+    assert len(ex.pixels)
+    out = {}
+    for fast in ([True, False] if light_kernel.AVAILABLE else [False]):
+        monkeypatch.setattr(light_kernel, "AVAILABLE", fast)
+        out[fast] = [specular.prefilter_level(ex, r) for r in (0.01, 0.012, 0.02, 0.05)]
+        assert all(np.isfinite(lv).all() for lv in out[fast])
+    if len(out) == 2:
+        for a, b in zip(out[True], out[False]):
+            np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-3 * float(b.max()))

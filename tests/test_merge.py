@@ -335,3 +335,10 @@ def test_spans_merge_only_the_footprint():
     assert part.meta["clipped_pixels"] == int((full.clipped & inside).sum())
     with pytest.raises(InputError, match="spans"):
         merge.merge(frames, [1e-4, 1e-3, 1e-2], inverse=inv, spans=spans[:5])
+
+
+def test_an_all_black_footprint_is_called_black_not_over_exposed():
+    black = [np.zeros((20, 50, 3), np.uint8)] * 3
+    spans = np.tile([10, 40], (20, 1))
+    with pytest.raises(InputError, match="every frame is black"):
+        merge.merge(black, [1e-3, 1e-2, 1e-1], spans=spans)

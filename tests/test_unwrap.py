@@ -272,3 +272,9 @@ def test_footprint_spans_hold_every_pixel_the_unwrap_reads(ss):
     b, vb = probe.apply(t, cut, 32)
     np.testing.assert_array_equal(va, vb)
     np.testing.assert_array_equal(a, b)  # nothing outside the spans is ever read
+
+
+def test_an_output_size_the_table_was_not_made_for_is_refused():
+    t = _ss_table(ss=3)
+    with pytest.raises(ValueError):
+        probe.apply(t, np.ones((200, 200, 3), np.float32), 16)  # the table is for 32 rows
