@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 DEFAULTS: dict[str, dict[str, Any]] = {
     "materials": {"diffuse_only": False, "roughness": [0.0, 0.25, 0.5, 0.75, 1.0]},
     "shadows": {"enabled": True, "casters": 1},
-    "output": {"env_height": 0, "irradiance_height": 64, "specular_max_height": 256, "exr_compression": "zip"},
+    "output": {"env_height": 0, "irradiance_height": 64, "specular_max_height": 256, "exr_compression": "none"},
     "accuracy": {"diffuse_rel_rms": 0.01},
     "change": {"enabled": True, "sh_rel": 0.01, "light_angle_deg": 1.0, "light_rel": 0.05},
 }
@@ -78,7 +78,7 @@ class SceneProfile:
     env_height: int | None = None
     irradiance_height: int = 64
     specular_max_height: int = 256
-    exr_compression: str = "zip"
+    exr_compression: str = "none"  # the daemon is latency-bound: ZIP costs about 70 ms per full update
     diffuse_target: float = 0.01
     change: ChangeTolerance = field(default_factory=ChangeTolerance)
 
