@@ -125,8 +125,8 @@ def main(argv=None) -> int:
     ap.add_argument("--probe", type=int, default=1024)
     ap.add_argument("--frame-format", choices=["png", "tiff"], default="png",
                     help="how the take's frames are stored (tiff: uncompressed, fast to decode)")
-    ap.add_argument("--exr-compression", choices=["zip", "none"], default="zip",
-                    help="how the products' EXR maps are written (none: fastest)")
+    ap.add_argument("--exr-compression", choices=["zip", "none"], default="none",
+                    help="how the products' EXR maps are written (none, the daemon's default: fastest)")
     ap.add_argument("--poll-s", type=float, default=0.25, help="the daemon's [daemon] poll_s (default 0.25, as shipped)")
     ap.add_argument("--work-dir", help="where IN and OUT live (default: the system's temporary folder); /dev/shm "
                                        "takes the disk out of the measurement")

@@ -73,7 +73,8 @@ class RemapTable:
 
     def operator(self, width: int, height: int, max_entries: int = 40_000_000) -> tuple | None:
         """The unwrap of a width x height image as a sparse matrix (``processing.unwrap_kernel``):
-        (indptr, indices, weights) in CSR form over the output pixels, cached per image size.
+        (indptr, indices, weights, order) in CSR form, row r being output pixel order[r], cached
+        per image size.
 
         The same linear map as remap + the coverage-normalised area average: for every sample that
         sees the image, its four bilinear taps weighted by the sample's row solid angle over the
@@ -139,10 +140,21 @@ class RemapTable:
         keep = w > 0
         uniq, w = uniq[keep], w[keep]
         rows = uniq // n_px
+        cols = (uniq % n_px).astype(np.int32)
         n_out = (hs // f) * out_w
+        counts = np.bincount(rows, minlength=n_out)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        # Rows in the order of the image pixels they read (their first tap), not the map's: the
+        # kernel then walks the image nearly sequentially (about 1.5x faster from a cold cache).
+        first = np.full(n_out, np.iinfo(np.int32).max, np.int64)
+        taps = counts > 0
+        first[taps] = cols[starts[taps]]
+        order = np.argsort(first, kind="stable")
+        lens = counts[order]
         indptr = np.zeros(n_out + 1, np.int64)
-        np.cumsum(np.bincount(rows, minlength=n_out), out=indptr[1:])
-        return indptr, (uniq % n_px).astype(np.int32), w.astype(np.float32)
+        np.cumsum(lens, out=indptr[1:])
+        gather = np.repeat(starts[order] - indptr[:-1], lens) + np.arange(indptr[-1])
+        return indptr, cols[gather], w.astype(np.float32)[gather], order.astype(np.int32)
 
     def _area_scale(self, cov: np.ndarray | None) -> np.ndarray | None:
         """For ``apply``'s fast path: 1 / (mean block weight x coverage) per output pixel (0 where
@@ -362,12 +374,13 @@ def apply(table: RemapTable, image: np.ndarray, out_h: int) -> tuple[np.ndarray,
     if op is not None:
         from processing.threads import run_bands
 
-        indptr, indices, weights = op
+        indptr, indices, weights, order = op
         if len(indptr) - 1 != out_h * 2 * out_h:  # the kernel writes one row per output pixel, unchecked
             raise ValueError(f"remap table is for {len(indptr) - 1} output pixels, not {out_h} x {2 * out_h}")
         src = img.reshape(h * w, -1)
         out = np.empty((out_h * 2 * out_h, src.shape[1]), np.float32)
-        run_bands(unwrap_kernel.sparse_rows, len(indptr) - 1, indptr, indices, weights, src, out=out, min_rows=256)
+        run_bands(unwrap_kernel.sparse_rows, len(indptr) - 1, indptr, indices, weights, order, src, out=out,
+                  min_rows=256)
         valid = cov > 0.5 if table.supersample > 1 else inside
         return out.reshape(out_h, 2 * out_h, -1), valid
     out = cv2.remap(img, m1, m2, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)

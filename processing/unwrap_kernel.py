@@ -20,32 +20,35 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
 AVAILABLE = njit is not None
 
 
-def _sparse_rows(indptr, indices, weights, src, r0, r1, out):
-    """out[o, c] = sum_k weights[k] src[indices[k], c] over k in indptr[o]:indptr[o + 1], for o in r0:r1.
+def _sparse_rows(indptr, indices, weights, order, src, r0, r1, out):
+    """out[order[r], c] = sum_k weights[k] src[indices[k], c] over k in indptr[r]:indptr[r + 1], for r in r0:r1.
 
-    src: (N, C) float32, the image's pixels in row-major order; out: (M, C) float32. Three channels
-    (the radiance) take one pass over each row's taps with the sums in registers.
+    src: (N, C) float32, the image's pixels in row-major order; out: (M, C) float32; ``order`` a
+    permutation of the M output pixels (the rows come in the order of the pixels they read). Three
+    channels (the radiance) take one pass over each row's taps with the sums in registers.
     """
     nc = src.shape[1]
     if nc == 3:
-        for o in range(r0, r1):
+        for r in range(r0, r1):
             s0 = np.float32(0.0)
             s1 = np.float32(0.0)
             s2 = np.float32(0.0)
-            for k in range(indptr[o], indptr[o + 1]):
+            for k in range(indptr[r], indptr[r + 1]):
                 j = indices[k]
                 wk = weights[k]
                 s0 += wk * src[j, 0]
                 s1 += wk * src[j, 1]
                 s2 += wk * src[j, 2]
+            o = order[r]
             out[o, 0] = s0
             out[o, 1] = s1
             out[o, 2] = s2
         return
-    for o in range(r0, r1):
+    for r in range(r0, r1):
+        o = order[r]
         for c in range(nc):
             acc = np.float32(0.0)
-            for k in range(indptr[o], indptr[o + 1]):
+            for k in range(indptr[r], indptr[r + 1]):
                 acc += weights[k] * src[indices[k], c]
             out[o, c] = acc
 
