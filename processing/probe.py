@@ -71,7 +71,7 @@ class RemapTable:
             self._prepared[key] = hit
         return hit
 
-    def operator(self, width: int, height: int, max_entries: int = 40_000_000) -> tuple | None:
+    def operator(self, width: int, height: int, max_entries: int = 8_000_000) -> tuple | None:
         """The unwrap of a width x height image as a sparse matrix (``processing.unwrap_kernel``):
         (indptr, indices, weights, order) in CSR form, row r being output pixel order[r], cached
         per image size.
@@ -80,7 +80,8 @@ class RemapTable:
         sees the image, its four bilinear taps weighted by the sample's row solid angle over the
         block's mean weight and coverage (``_area_scale``), merged per (output, input) pixel pair.
         None where the table's blocks are not whole (the remap path handles those) or the matrix
-        would be too large (more than ``max_entries`` taps).
+        would be too large (more than ``max_entries`` taps: the build's peak memory is about 100
+        bytes a tap, the operator's about 8; a 1024^2 ball at 3 x 3 samples is 4.7 million).
         """
         key = ("operator", width, height)
         if key in self._prepared:
