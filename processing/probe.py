@@ -80,8 +80,9 @@ class RemapTable:
         sees the image, its four bilinear taps weighted by the sample's row solid angle over the
         block's mean weight and coverage (``_area_scale``), merged per (output, input) pixel pair.
         None where the table's blocks are not whole (the remap path handles those) or the matrix
-        would be too large (more than ``max_entries`` taps: the build's peak memory is about 100
-        bytes a tap, the operator's about 8; a 1024^2 ball at 3 x 3 samples is 4.7 million).
+        would be too large (more than ``max_entries`` taps; a 1024^2 ball at 3 x 3 samples is 4.7
+        million, and its operator takes 17 MB). The build works on bands of output rows, so its
+        temporaries stay near a sixteenth of the taps' size.
         """
         key = ("operator", width, height)
         if key in self._prepared:
@@ -121,27 +122,33 @@ class RemapTable:
         f = self.supersample
         hs, ws = self.map_x.shape
         out_w = ws // f
-        ys, xs = np.nonzero(inside)
-        x = np.clip(self.map_x[ys, xs].astype(np.float64), 0, width - 1)
-        y = np.clip(self.map_y[ys, xs].astype(np.float64), 0, height - 1)
-        o = (ys // f) * out_w + xs // f
-        if f > 1:
-            sw = equirect.row_solid_angle(hs)[ys] / (f * f) * scale[..., 0].reshape(-1)[o]
-        else:
-            sw = np.ones(len(ys))
-        x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-        fx, fy = x - x0, y - y0
-        x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
-        taps = [(y0, x0, (1 - fx) * (1 - fy)), (y0, x1, fx * (1 - fy)), (y1, x0, (1 - fx) * fy), (y1, x1, fx * fy)]
         n_px = width * height
-        keys = np.concatenate([o * n_px + ty * width + tx for ty, tx, _ in taps])
-        wts = np.concatenate([sw * tw for _, _, tw in taps])
-        uniq, inv = np.unique(keys, return_inverse=True)
-        w = np.bincount(inv, weights=wts)
-        keep = w > 0
-        uniq, w = uniq[keep], w[keep]
-        rows = uniq // n_px
-        cols = (uniq % n_px).astype(np.int32)
+        row_sa = equirect.row_solid_angle(hs)
+        flat_scale = scale[..., 0].reshape(-1) if f > 1 else None
+        parts_rows, parts_cols, parts_w = [], [], []
+        band = max(1, (hs // f) // 16)  # output rows per chunk: bounds the build's temporaries
+        for r0 in range(0, hs // f, band):
+            ys, xs = np.nonzero(inside[r0 * f:(r0 + band) * f])
+            ys = ys + r0 * f
+            x = np.clip(self.map_x[ys, xs].astype(np.float64), 0, width - 1)
+            y = np.clip(self.map_y[ys, xs].astype(np.float64), 0, height - 1)
+            o = (ys // f) * out_w + xs // f
+            sw = row_sa[ys] / (f * f) * flat_scale[o] if f > 1 else np.ones(len(ys))
+            x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+            fx, fy = x - x0, y - y0
+            x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+            taps = [(y0, x0, (1 - fx) * (1 - fy)), (y0, x1, fx * (1 - fy)), (y1, x0, (1 - fx) * fy), (y1, x1, fx * fy)]
+            keys = np.concatenate([o * n_px + ty * width + tx for ty, tx, _ in taps])
+            wts = np.concatenate([sw * tw for _, _, tw in taps])
+            uniq, inv = np.unique(keys, return_inverse=True)  # sorted by output pixel, then image pixel
+            w = np.bincount(inv, weights=wts)
+            keep = w > 0
+            parts_rows.append(uniq[keep] // n_px)
+            parts_cols.append((uniq[keep] % n_px).astype(np.int32))
+            parts_w.append(w[keep].astype(np.float32))
+        rows = np.concatenate(parts_rows) if parts_rows else np.zeros(0, np.int64)
+        cols = np.concatenate(parts_cols) if parts_cols else np.zeros(0, np.int32)
+        w = np.concatenate(parts_w) if parts_w else np.zeros(0, np.float32)
         n_out = (hs // f) * out_w
         counts = np.bincount(rows, minlength=n_out)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -155,7 +162,7 @@ class RemapTable:
         indptr = np.zeros(n_out + 1, np.int64)
         np.cumsum(lens, out=indptr[1:])
         gather = np.repeat(starts[order] - indptr[:-1], lens) + np.arange(indptr[-1])
-        return indptr, cols[gather], w.astype(np.float32)[gather], order.astype(np.int32)
+        return indptr, cols[gather], w[gather], order.astype(np.int32)
 
     def _area_scale(self, cov: np.ndarray | None) -> np.ndarray | None:
         """For ``apply``'s fast path: 1 / (mean block weight x coverage) per output pixel (0 where
