@@ -487,13 +487,25 @@ def exposure_factors(images, exposures_s, gains, inverse, lo: int, hi: int, max_
     g = np.asarray(gains, np.float64)
     h, w, _ = images[0].shape
     step = max(1, int(math.ceil(math.sqrt(h * w / max_pixels))))
+    judge_lo = max(lo, (hi + 1) // 10)
+    if _use_kernel():
+        from processing.merge_kernel import exposure_ratios
+
+        n_samples = 3 * len(range(step // 2, h, step)) * len(range(step // 2, w, step))
+        ratios = np.empty((len(images), n_samples), np.float64)
+        n_sel = np.zeros(len(images), np.int64)
+        n_good = np.zeros(len(images), np.int64)
+        exposure_ratios(tuple(np.ascontiguousarray(im) for im in images), np.ascontiguousarray(inverse, np.float64),
+                        g, t, lo, hi, judge_lo, step, ratios, n_sel, n_good)
+        return np.array([float(np.exp(np.median(ratios[j, :n_good[j]]))) if n_sel[j] >= 50 and n_good[j] >= 50
+                         else np.nan for j in range(len(images))])
     sub = np.stack([im[step // 2::step, step // 2::step].reshape(-1, 3) for im in images])  # (J, N, 3)
     ch = np.broadcast_to(np.arange(3), sub.shape)
     x = inverse[ch, sub] / g[:, None, None]
     ok = (sub >= lo) & (sub <= hi) & (x > 0)
     # judge frame j only where it is well exposed: the darkest codes carry black-level offsets,
     # flare and quantisation that say nothing about the exposure
-    judged = ok & (sub >= max(lo, (hi + 1) // 10))
+    judged = ok & (sub >= judge_lo)
     num = np.where(ok, x, 0.0).sum(axis=0)
     den = np.where(ok, t[:, None, None], 0.0).sum(axis=0)
     out = np.full(len(images), np.nan)

@@ -75,3 +75,48 @@ def _merge_rows(frames, value, expo, bound, floor, spans, r0, r1, out, clipped, 
 
 
 merge_rows = njit(nogil=True, cache=True, error_model="numpy")(_merge_rows) if AVAILABLE else None
+
+
+def _exposure_ratios(frames, inv, g, t, lo, hi, judge_lo, step, ratios, n_sel, n_good):
+    """The samples of ``processing.merge.exposure_factors`` in one pass over a regular subsample.
+
+    For every subsampled pixel and channel: the maximum-likelihood radiance of all usable frames,
+    then for each frame j usable there and well exposed (code >= judge_lo) the log of its own
+    radiance over that of the other frames. ratios[j, :n_good[j]] receives them; n_sel[j] counts
+    the samples where the other frames had any usable code, n_good[j] those where they gave a
+    positive radiance (the order and arithmetic of the numpy version, so the medians agree).
+    """
+    n = len(frames)
+    h = frames[0].shape[0]
+    w = frames[0].shape[1]
+    off = step // 2
+    for y in range(off, h, step):
+        for x in range(off, w, step):
+            for c in range(3):
+                num = 0.0
+                den = 0.0
+                for j in range(n):
+                    code = frames[j][y, x, c]
+                    if lo <= code <= hi:
+                        v = inv[c, code] / g[j]
+                        if v > 0:
+                            num += v
+                            den += t[j]
+                for j in range(n):
+                    code = frames[j][y, x, c]
+                    if code < judge_lo or code > hi:
+                        continue
+                    v = inv[c, code] / g[j]
+                    if not v > 0:
+                        continue
+                    rest = den - t[j]
+                    if not rest > 0:
+                        continue
+                    n_sel[j] += 1
+                    others = (num - v) / rest
+                    if others > 0:
+                        ratios[j, n_good[j]] = np.log(v / t[j]) - np.log(others)
+                        n_good[j] += 1
+
+
+exposure_ratios = njit(nogil=True, cache=True)(_exposure_ratios) if AVAILABLE else None

@@ -342,3 +342,24 @@ def test_an_all_black_footprint_is_called_black_not_over_exposed():
     spans = np.tile([10, 40], (20, 1))
     with pytest.raises(InputError, match="every frame is black"):
         merge.merge(black, [1e-3, 1e-2, 1e-1], spans=spans)
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_exposure_factors_agree_on_both_paths(monkeypatch, bits):
+    if not merge_kernel.AVAILABLE:
+        pytest.skip("numba is not installed: pip install numba")
+    rng = np.random.default_rng(bits)
+    rad = np.exp(rng.uniform(np.log(0.5), np.log(5e3), (90, 120, 3)))
+    times = [1e-4, 4e-4, 1.6e-3, 6.4e-3]
+    frames, inv = _bracket(rad, times, noise=1.0, seed=4)
+    frames[2] = _bracket(rad, [times[2] * 3], noise=1.0, seed=5)[0][0]  # a frame exposed 3x too long
+    if bits == 16:
+        frames = [f.astype(np.uint16) * 257 for f in frames]
+        inv = response.inverse_table({"model": "srgb"}, 16)
+    hi = (1 << bits) - 1 - 3 * (1 if bits == 8 else 257)
+    out = {}
+    for path in ("kernel", "opencv"):
+        monkeypatch.setenv("LIGHTRIG_MERGE", path)
+        out[path] = merge.exposure_factors(frames, times, np.ones(4), inv, 1, hi)
+    np.testing.assert_allclose(out["kernel"], out["opencv"], rtol=1e-9, equal_nan=True)
+    assert out["kernel"][2] > 2.0  # the outlier is seen
