@@ -37,7 +37,10 @@ def _merge_rows(frames, value, expo, bound, floor, spans, r0, r1, out, clipped, 
     n = len(frames)
     w = out.shape[1]
     unmeasured = 0
-    for y in range(r0, r1):
+    # Unsigned indices: numba then skips its negative-index wraparound test on every access (the
+    # loops start at run-time values it cannot prove >= 0), about a quarter of the run time.
+    for yi in range(r0, r1):
+        y = np.uint64(yi)
         x0 = max(0, spans[y, 0])
         x1 = min(w, spans[y, 1])
         if x1 < x0:
@@ -48,7 +51,8 @@ def _merge_rows(frames, value, expo, bound, floor, spans, r0, r1, out, clipped, 
         for x in range(x1, w):
             for c in range(3):
                 out[y, x, c] = 0.0
-        for x in range(x0, x1):
+        for xi in range(x0, x1):
+            x = np.uint64(xi)
             for c in range(3):
                 num = np.float32(0.0)
                 den = np.float32(0.0)
