@@ -53,7 +53,7 @@ def project(radiance: np.ndarray) -> np.ndarray:
         _CACHE.clear() if len(_CACHE) > 8 else None
         _CACHE[key] = _weighted_basis(h, w).astype(np.float32)
     yw = _CACHE[key]
-    return (yw.T @ radiance.reshape(-1, 3).astype(np.float32)).astype(np.float64)
+    return (yw.T @ radiance.reshape(-1, 3).astype(np.float32, copy=False)).astype(np.float64)
 
 
 def window(kind: str = "none", strength: float = 1.0) -> np.ndarray:
