@@ -199,17 +199,21 @@ class ProductsWriter:
         self.tmp = temp_dir_beside(out)
         self._maps: dict[str, tuple[int, object]] = {}  # file name -> (id of the array, future)
         self._row = None
+        self._env = None  # (id of the radiance map, future of its preview tile)
 
     def write_map(self, name: str, img: np.ndarray, half: bool = False, compression: str = "zip") -> None:
         """Start writing ``img`` as ``name`` (EXR) in the background."""
         fut = _io_pool().submit(write_exr, self.tmp / name, img, half=half, compression=compression)
         self._maps[name] = (id(img), fut)
 
-    def start_preview(self, preview_inputs: dict) -> None:
-        """Start composing the preview's bracket row in the background."""
-        from processing.preview import bracket_row
+    def start_preview(self, preview_inputs: dict, radiance: np.ndarray | None = None) -> None:
+        """Start composing the preview's bracket row (and, given the final radiance map, its
+        environment tile) in the background."""
+        from processing.preview import bracket_row, env_tile
 
         self._row = _io_pool().submit(bracket_row, preview_inputs)
+        if radiance is not None:
+            self._env = (id(radiance), _io_pool().submit(env_tile, radiance))
 
     def finish(self, p: "Products") -> Path:
         from processing.preview import contact_sheet
@@ -218,8 +222,9 @@ class ProductsWriter:
         t0 = time.perf_counter()
         try:
             row = self._row.result() if self._row is not None else None
-            # The preview is composed and encoded on another thread while the maps are written.
-            preview = _io_pool().submit(lambda: write_jpeg(tmp / "preview.jpg", contact_sheet(p, first_row=row)))
+            env = self._env[1].result() if self._env is not None and self._env[0] == id(p.env.radiance) else None
+            # The preview is composed and encoded on another thread while the rest is written.
+            preview = _io_pool().submit(lambda: write_jpeg(tmp / "preview.jpg", contact_sheet(p, first_row=row, env=env)))
             half = bool(p.meta.get("half_float"))
             try:
                 for name, img in [("radiance.exr", p.env.radiance), ("irradiance.exr", p.irradiance)] + \
@@ -239,14 +244,14 @@ class ProductsWriter:
                 if p.dfg is not None:
                     write_exr(tmp / "dfg.exr", p.dfg)
                 self._write_json(p)
+                p.timings_s["write"] = time.perf_counter() - t0
+                write_json(tmp / "maps.json", products_manifest(p))  # inside the temporary: not visible yet
             finally:
                 preview_error = preview.exception()  # waits: the directory is complete before it is published
             if preview_error is not None:
                 raise preview_error
             for name in list(self._maps):
                 self._wait(name)
-            p.timings_s["write"] = time.perf_counter() - t0
-            write_json(tmp / "maps.json", products_manifest(p))
             publish_dir(tmp, self.out)
         except BaseException:
             self.abort()
@@ -278,8 +283,9 @@ class ProductsWriter:
         """Drop the unpublished directory (after the background work on it has stopped)."""
         for _, fut in self._maps.values():
             fut.exception()
-        if self._row is not None:
-            self._row.exception()
+        for job in (self._row, self._env[1] if self._env is not None else None):
+            if job is not None:
+                job.exception()
         shutil.rmtree(self.tmp, ignore_errors=True)
 
     def __enter__(self) -> "ProductsWriter":

@@ -648,7 +648,7 @@ class Daemon:
             return None
         o = self.plan.options
         writer.write_map("radiance.exr", env.radiance, half=o.half_float, compression=o.exr_compression)
-        writer.start_preview(preview_inputs(take, info))
+        writer.start_preview(preview_inputs(take, info), env.radiance)
         return writer
 
     def _publish(self, name: str, result: dict, stages: dict, run_id: str, attempt: int) -> Outcome:

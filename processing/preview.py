@@ -96,23 +96,31 @@ def bracket_row(preview_inputs: dict, tile_w: int = 256) -> list[np.ndarray]:
     return row
 
 
-def contact_sheet(p, tile_w: int = 256, first_row: list[np.ndarray] | None = None) -> np.ndarray:
-    """Compose the preview (uint8 RGB) for a Products value (``first_row``: ``bracket_row``, if built)."""
+def env_tile(radiance: np.ndarray, tile_w: int = 256) -> tuple[np.ndarray, float, tuple[int, int]]:
+    """The environment tile before its light marks: (tonemapped tile, exposure key, shrunk map's
+    (h, w)). It needs only the radiance map, so the daemon builds it while the maps are baked."""
+    env = _shrink(radiance, tile_w * 2, tile_w)
+    lum = equirect.luminance(np.asarray(env, np.float32)[::2, ::2])  # the key from a subsample: a median
+    key = float(np.median(lum[lum > 0])) if (lum > 0).any() else 1.0
+    return _fit(tonemap(env, key), tile_w * 2, tile_w), key, env.shape[:2]
+
+
+def contact_sheet(p, tile_w: int = 256, first_row: list[np.ndarray] | None = None,
+                  env: tuple | None = None) -> np.ndarray:
+    """Compose the preview (uint8 RGB) for a Products value (``first_row``: ``bracket_row``, and
+    ``env``: ``env_tile`` of the same radiance map, where already built; the tile is drawn on)."""
     import cv2
 
     rows: list[list[np.ndarray]] = []
     row = bracket_row(p.preview_inputs, tile_w) if first_row is None else first_row
     if row:
         rows.append(row)
-    env = _shrink(p.env.radiance, tile_w * 2, tile_w)
-    lum = equirect.luminance(np.asarray(env, np.float32)[::2, ::2])  # the key from a subsample: a median
-    key = float(np.median(lum[lum > 0])) if (lum > 0).any() else 1.0
-    big = _fit(tonemap(env, key), tile_w * 2, tile_w)
-    scale = big.shape[1] / env.shape[1]
+    big, key, (env_h, env_w) = env_tile(p.env.radiance, tile_w) if env is None else env
+    scale = big.shape[1] / env_w
     for i, L in enumerate(p.lights[:8]):
         u, v = equirect.dir_to_uv(np.asarray(L.direction))
-        cx, cy = int(u * env.shape[1] * scale), int(v * env.shape[0] * scale) + (big.shape[0] - int(env.shape[0] * scale)) // 2
-        r = max(4, int(np.radians(L.angular_radius_deg) / np.pi * env.shape[0] * scale) + 3)
+        cx, cy = int(u * env_w * scale), int(v * env_h * scale) + (big.shape[0] - int(env_h * scale)) // 2
+        r = max(4, int(np.radians(L.angular_radius_deg) / np.pi * env_h * scale) + 3)
         colour = (255, 64, 64) if L.clipped else (64, 255, 64)
         cv2.circle(big, (cx, cy), r, colour, 1, cv2.LINE_AA)
         cv2.putText(big, str(i), (cx + r + 2, cy), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
