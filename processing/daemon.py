@@ -242,42 +242,58 @@ def load_take(path: str | os.PathLike) -> Take:
     return read_take(path, load_images=True)
 
 
+def read_journal(path: Path):
+    """The journal's events in order (lines cut short by a kill, or not about a take, skipped)."""
+    if not path.is_file():
+        return
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        try:
+            ev = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(ev, dict) and isinstance(ev.get("take"), str):
+            yield ev
+
+
 class Journal:
     """Append-only JSON lines, fsynced: the attempts and outcomes of every take.
 
     A line cut short by a kill is ignored on reading. The filesystem, not the journal, says
     whether a take is finished; the journal counts attempts (for poison takes) and orders updates.
+    In memory it keeps only the takes without a recorded outcome and the last one published, so a
+    daemon running for days neither grows nor slows with the number of takes it has done.
     """
 
     def __init__(self, path: Path):
         self.path = path
-        self.events: list[dict] = []
-        if path.is_file():
-            for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
-                try:
-                    ev = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                if isinstance(ev, dict) and isinstance(ev.get("take"), str):
-                    self.events.append(ev)
+        self._open: dict[str, list[tuple]] = {}  # take -> [(pid, boot, event)] until its outcome
+        self._last_published: str | None = None
+        for ev in read_journal(path):
+            self._note(ev)
         self._fh = None
 
+    def _note(self, ev: dict) -> None:
+        take, kind = ev["take"], ev.get("event")
+        if kind in ("published", "quarantined"):
+            self._open.pop(take, None)
+            if kind == "published" and ev.get("outcome") == "products":
+                self._last_published = take
+        else:
+            self._open.setdefault(take, []).append((ev.get("pid"), ev.get("boot"), kind or ""))
+
     def starts(self, take: str) -> int:
-        return sum(1 for e in self.events if e["take"] == take and e.get("event") == "start")
+        return sum(1 for _, _, kind in self._open.get(take, ()) if kind == "start")
 
     def deaths(self, take: str, pid: int) -> int:
         """Earlier processes that started ``take`` and never recorded an outcome for it (killed or crashed)."""
         last: dict[Any, str] = {}
-        for e in self.events:
-            if e["take"] == take and e.get("pid") is not None:
-                last[e["pid"], e.get("boot")] = e.get("event", "")
+        for p, boot, kind in self._open.get(take, ()):
+            if p is not None:
+                last[p, boot] = kind
         return sum(1 for (p, b), ev in last.items() if ev == "start" and (p, b) != (pid, _BOOT))
 
     def last_published(self) -> str | None:
-        for e in reversed(self.events):
-            if e.get("event") == "published" and e.get("outcome") == "products":
-                return e["take"]
-        return None
+        return self._last_published
 
     def append(self, event: dict) -> None:
         event = {"time": round(time.time(), 6), "pid": os.getpid(), "boot": _BOOT, **event}
@@ -287,7 +303,7 @@ class Journal:
         self._fh.write(line)
         self._fh.flush()
         os.fsync(self._fh.fileno())
-        self.events.append(event)
+        self._note(event)
 
     def close(self) -> None:
         if self._fh is not None:

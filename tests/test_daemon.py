@@ -109,7 +109,7 @@ def test_good_takes_published_once_with_latest_and_status(tmp_path, cfg_file, ba
     d2 = make_daemon(tmp_path, cfg_file)
     with d2:
         d2.run(until_idle=True)
-    ev = [e for e in dm.Journal(out / dm.STATE_DIR / "journal.jsonl").events if e["event"] == "published"]
+    ev = [e for e in dm.read_journal(out / dm.STATE_DIR / "journal.jsonl") if e["event"] == "published"]
     assert sorted(e["take"] for e in ev) == ["take-0001", "take-0002"]
 
 
@@ -359,3 +359,21 @@ def test_an_arrival_wakes_the_daemon_before_its_poll_interval(tmp_path, base, cf
         th.join(10)
         d.close()
     assert not th.is_alive() and time.monotonic() - t0 < 5  # the stop request ends the 30 s wait too
+
+
+def test_the_journal_keeps_only_unfinished_takes_in_memory(tmp_path):
+    path = tmp_path / "journal.jsonl"
+    j = dm.Journal(path)
+    for i in range(500):
+        j.append({"event": "start", "take": f"t{i}", "attempt": 1})
+        j.append({"event": "published", "take": f"t{i}", "outcome": "products", "run_id": "x"})
+    j.append({"event": "start", "take": "poison", "attempt": 1})
+    j.close()
+    # another process (a restart) reads it back: one take open, started by a process that is gone
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:-1] + [lines[-1].replace(f'"pid": {os.getpid()}', '"pid": 1')]) + "\n")
+    k = dm.Journal(path)
+    assert list(k._open) == ["poison"] and k.last_published() == "t499"
+    assert k.starts("poison") == 1 and k.deaths("poison", os.getpid()) == 1
+    assert k.starts("t3") == 0 and k.deaths("t3", os.getpid()) == 0
+    assert sum(1 for e in dm.read_journal(path) if e["event"] == "published") == 500
