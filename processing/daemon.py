@@ -509,6 +509,11 @@ class Daemon:
             self._error("input", None, f"cannot list --watch {self.watch}: {exc}")
             return []
         now = time.time()
+        # Forget takes that have left IN (moved away by the user): memory follows IN, not history.
+        present = {entry.name for entry in entries}
+        self._finished &= present
+        for gone in [n for n in self._seen if n not in present]:
+            del self._seen[gone]
         for entry in entries:
             name = entry.name
             if _TEMP_NAME.search(name) or name in self._finished:
@@ -602,6 +607,7 @@ class Daemon:
         total = time.time() - t_start
         stages["total"] = total
         self._finished.add(name)
+        self._seen.pop(name, None)
         self._backoff = 0.0
         self.status["counts"][outcome.outcome] += 1
         self.status["last_update"] = {
@@ -765,6 +771,7 @@ class Daemon:
         except OSError as exc:
             return self._defer(name, exc)
         self._finished.add(name)
+        self._seen.pop(name, None)
         q = self.status["errors"]["quarantined"]
         q[kind] = q.get(kind, 0) + 1
         self.status["counts"]["quarantined"] += 1
