@@ -106,12 +106,15 @@ def test_describe_probe_manifest_entries():
     assert np.allclose(d["probe_to_world"], np.diag([1, -1, -1]))
 
 
-def test_capture_is_fast_at_512():
+def test_the_world_is_rendered_once_per_camera(monkeypatch):
+    # captures only simulate the sensor: the static world's radiance is rendered once and reused
+    import sim.probe_render as pr
+
+    calls = []
+    real = pr.render_mirror_ball
+    monkeypatch.setattr(pr, "render_mirror_ball", lambda *a, **k: calls.append(1) or real(*a, **k))
     with SimCamera(role="probe", supersample=1, stale_first_frame=False) as cam:
         cam.set_exposure(20000)
-        cam.capture()
-        t = time.perf_counter()
-        for _ in range(5):
-            cam.capture()
-        per = (time.perf_counter() - t) / 5
-    assert per < 0.05  # sensor simulation only: the radiance is cached (typically ~7 ms)
+        frames = [cam.capture() for _ in range(6)]
+    assert len(calls) == 1
+    assert len({f.meta.sequence for f in frames}) == 6
