@@ -227,8 +227,7 @@ def merge(
         clipped, black = _fill_unmeasured(rad, idx, ims, t, g, inverse, hi)
         unmeasured = len(idx)
         if n_samples < rad.size:  # the same result as the kernel's: nothing outside the spans
-            cols = np.arange(w)[None, :]
-            outside = (cols < spans[:, :1]) | (cols >= spans[:, 1:])
+            outside = ~_inside_spans(spans, w)
             rad[outside] = 0.0
             unmeasured = int(np.count_nonzero(~outside.reshape(-1)[idx // 3]))
             clipped &= ~outside
@@ -236,7 +235,7 @@ def merge(
     if n_samples == 0:
         raise InputError("the footprint to merge is empty")
     if unmeasured == n_samples:
-        if _all_inside(black, spans, n_samples < rad.size):
+        if black[_inside_spans(spans, w)].all() if n_samples < rad.size else black.all():
             raise InputError("every frame is black: the bracket is under-exposed (lengthen the exposures)")
         shortest = float(np.min(t * g)) * 1e6
         raise InputError("no pixel has an unclipped sample: the bracket is over-exposed "
@@ -245,7 +244,7 @@ def merge(
         rad *= np.float32(radiance_per_unit)
         if not np.isfinite(rad).all():
             raise InputError("merge produced non-finite radiance (radiance_per_unit out of range)")
-    elif br.bits != 8 and not _use_kernel() and not np.isfinite(rad).all():  # tables bounded up front
+    elif br.bits != 8 and not scaled and not np.isfinite(rad).all():  # the kernel's tables are bounded up front
         raise InputError("merge produced non-finite radiance (check exposures and response)")
     for w in warnings:
         log.warning("%s", w)
@@ -283,13 +282,10 @@ def _kernel_tables(t, g, inv, lo, hi):
     return value, expo, bound, floor
 
 
-def _all_inside(mask: np.ndarray, spans: np.ndarray, partial: bool) -> bool:
-    """``mask`` holds at every pixel inside the spans (the whole frame when they cover it)."""
-    if not partial:
-        return bool(mask.all())
-    cols = np.arange(mask.shape[1])[None, :]
-    inside = (cols >= spans[:, :1]) & (cols < spans[:, 1:])
-    return bool(mask[inside].all())
+def _inside_spans(spans: np.ndarray, w: int) -> np.ndarray:
+    """(H, W) bool: the pixels inside each row's [x0, x1)."""
+    cols = np.arange(w)[None, :]
+    return (cols >= spans[:, :1]) & (cols < spans[:, 1:])
 
 
 def _check_spans(spans, h: int, w: int) -> np.ndarray:
