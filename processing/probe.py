@@ -88,13 +88,19 @@ class RemapTable:
         if key in self._prepared:
             return self._prepared[key]
         _, _, inside, cov, scale = self.prepared(width, height)
-        f = self.supersample
-        hs, ws = self.map_x.shape
         op = None
-        if (f == 1 or scale is not None) and 4 * int(np.count_nonzero(inside)) <= max_entries:
+        if (self.supersample == 1 or scale is not None) and 4 * int(np.count_nonzero(inside)) <= max_entries:
             op = self._build_operator(width, height, inside, scale)
         self._prepared[key] = op
         return op
+
+    def _taps(self, ys: np.ndarray, xs: np.ndarray, width: int, height: int) -> tuple:
+        """The four bilinear taps of the samples at (ys, xs): integer corners x0, y0, x1, y1 (clamped
+        to the image) and the fractions fx, fy, as ``apply``'s remap reads them."""
+        x = np.clip(self.map_x[ys, xs].astype(np.float64), 0, width - 1)
+        y = np.clip(self.map_y[ys, xs].astype(np.float64), 0, height - 1)
+        x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+        return x0, y0, np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1), x - x0, y - y0
 
     def footprint_spans(self, width: int, height: int) -> np.ndarray:
         """Per image row, the columns [x0, x1) the unwrap reads (every bilinear tap of every sample
@@ -104,10 +110,7 @@ class RemapTable:
         if hit is None:
             _, _, inside, _, _ = self.prepared(width, height)
             touched = np.zeros((height, width), bool)
-            x = np.clip(self.map_x[inside], 0, width - 1)
-            y = np.clip(self.map_y[inside], 0, height - 1)
-            x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-            x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+            x0, y0, x1, y1, _, _ = self._taps(*np.nonzero(inside), width, height)
             for ty, tx in ((y0, x0), (y0, x1), (y1, x0), (y1, x1)):
                 touched[ty, tx] = True
             hit = np.zeros((height, 2), np.int64)
@@ -130,13 +133,9 @@ class RemapTable:
         for r0 in range(0, hs // f, band):
             ys, xs = np.nonzero(inside[r0 * f:(r0 + band) * f])
             ys = ys + r0 * f
-            x = np.clip(self.map_x[ys, xs].astype(np.float64), 0, width - 1)
-            y = np.clip(self.map_y[ys, xs].astype(np.float64), 0, height - 1)
             o = (ys // f) * out_w + xs // f
             sw = row_sa[ys] / (f * f) * flat_scale[o] if f > 1 else np.ones(len(ys))
-            x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-            fx, fy = x - x0, y - y0
-            x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+            x0, y0, x1, y1, fx, fy = self._taps(ys, xs, width, height)
             taps = [(y0, x0, (1 - fx) * (1 - fy)), (y0, x1, fx * (1 - fy)), (y1, x0, (1 - fx) * fy), (y1, x1, fx * fy)]
             keys = np.concatenate([o * n_px + ty * width + tx for ty, tx, _ in taps])
             wts = np.concatenate([sw * tw for _, _, tw in taps])
@@ -389,8 +388,7 @@ def apply(table: RemapTable, image: np.ndarray, out_h: int) -> tuple[np.ndarray,
         out = np.empty((out_h * 2 * out_h, src.shape[1]), np.float32)
         run_bands(unwrap_kernel.sparse_rows, len(indptr) - 1, indptr, indices, weights, order, src, out=out,
                   min_rows=256)
-        valid = cov > 0.5 if table.supersample > 1 else inside
-        return out.reshape(out_h, 2 * out_h, -1), valid
+        return out.reshape(out_h, 2 * out_h, -1), cov > 0.5
     out = cv2.remap(img, m1, m2, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     if out.ndim == 2:
         out = out[..., None]
