@@ -180,8 +180,9 @@ def _json_default(o: Any):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def write_jpeg(path: str | os.PathLike, rgb: np.ndarray, quality: int = 92) -> Path:
-    """Write an RGB uint8 image as JPEG, atomically (the preview: about 15x faster to encode than PNG)."""
+def write_encoded(path: str | os.PathLike, rgb: np.ndarray, ext: str, params: list[int]) -> Path:
+    """Encode an RGB image with OpenCV (``ext``: ".png", ".jpg", ".tif" ...; ``params`` its
+    ``cv2.IMWRITE_*`` flags) and write it atomically."""
     import cv2
 
     p = Path(path)
@@ -189,9 +190,9 @@ def write_jpeg(path: str | os.PathLike, rgb: np.ndarray, quality: int = 92) -> P
     try:
         arr = np.asarray(rgb)
         arr = swap_red_blue(arr) if arr.ndim == 3 else arr
-        ok, buf = cv2.imencode(".jpg", arr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        ok, buf = cv2.imencode(ext, arr, params)
         if not ok:
-            raise InputError(f"could not encode {p}")
+            raise InputError(f"could not write {p}")
         tmp.write_bytes(buf.tobytes())
         os.replace(tmp, p)
     except BaseException:
@@ -200,23 +201,19 @@ def write_jpeg(path: str | os.PathLike, rgb: np.ndarray, quality: int = 92) -> P
     return p
 
 
+def write_jpeg(path: str | os.PathLike, rgb: np.ndarray, quality: int = 92) -> Path:
+    """Write an RGB uint8 image as JPEG, atomically (the preview: about 15x faster to encode than PNG)."""
+    import cv2
+
+    return write_encoded(path, rgb, ".jpg", [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+
+
 def write_png(path: str | os.PathLike, rgb: np.ndarray) -> Path:
     """Write an RGB uint8/uint16 image as PNG, atomically."""
     import cv2
 
-    p = Path(path)
-    tmp = temp_path_beside(p)
-    try:
-        arr = np.asarray(rgb)
-        arr = swap_red_blue(arr) if arr.ndim == 3 else arr
-        # Fast deflate: previews are written on every update; the size difference is small.
-        if not cv2.imwrite(str(tmp), arr, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-            raise InputError(f"could not write {p}")
-        os.replace(tmp, p)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return p
+    # Fast deflate: PNGs are written often (calibration views, masks); the size difference is small.
+    return write_encoded(path, rgb, ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1])
 
 
 def swap_red_blue(img: np.ndarray) -> np.ndarray:

@@ -17,8 +17,8 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from processing.errors import TakeError
-from processing.io import decode_image, swap_red_blue, temp_dir_beside
+from processing.errors import InputError, TakeError
+from processing.io import decode_image, temp_dir_beside, write_encoded
 
 FORMAT = "lightrig-take"
 VERSION = 1
@@ -248,7 +248,6 @@ def read_image(path: Path) -> np.ndarray:
         raise TakeError(f"frame file {path} is missing")
     if path.suffix.lower() == ".exr":
         # Float frames (linear cameras, tests); NaN/Inf are kept here for the checks to name.
-        from processing.errors import InputError
         from processing.io import read_exr
 
         try:
@@ -304,13 +303,12 @@ FRAME_FORMATS = ("png", "tiff")
 def _write_image(path: Path, img: np.ndarray) -> None:
     import cv2
 
-    arr = np.asarray(img)
-    if arr.ndim == 3:
-        arr = swap_red_blue(arr)
     # TIFF frames are stored uncompressed: ten times faster to read than PNG, for latency-bound rigs.
     params = [cv2.IMWRITE_TIFF_COMPRESSION, 1] if path.suffix.lower() in (".tif", ".tiff") else []
-    if not cv2.imwrite(str(path), np.ascontiguousarray(arr), params):
-        raise TakeError(f"could not write frame {path}")
+    try:
+        write_encoded(path, np.ascontiguousarray(img), path.suffix.lower(), params)
+    except InputError:
+        raise TakeError(f"could not write frame {path}") from None
 
 
 def write_take(path: str | os.PathLike, manifest: dict, frames: Sequence[tuple[FrameRecord, np.ndarray]],
