@@ -164,18 +164,12 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copyfile(src, dst)
 
 
-_IO_POOL = None
-
-
 def _io_pool():
     """Two threads for the writer's background work (maps, preview): numpy, OpenCV and OpenEXR
     release the GIL for their large work, so it overlaps the computation on the caller's thread."""
-    global _IO_POOL
-    if _IO_POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
+    from processing.threads import pool
 
-        _IO_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="lightrig-write")
-    return _IO_POOL
+    return pool("write", 2)
 
 
 class ProductsWriter:
@@ -183,8 +177,8 @@ class ProductsWriter:
 
     ``write_map`` and ``start_preview`` hand work to background threads at once (the daemon writes
     the radiance map and composes the preview's first row while the other maps are baked);
-    ``finish`` writes the rest, waits for everything, and publishes; ``abort`` (or leaving a
-    ``with`` block on an exception) removes the temporary directory. An existing ``out`` is refused
+    ``finish`` writes the rest, waits for everything, and publishes (or, failing, removes the
+    temporary directory); ``abort`` removes it without publishing. An existing ``out`` is refused
     unless ``overwrite``; even then it is replaced only once the new directory is complete.
     """
 
@@ -287,13 +281,6 @@ class ProductsWriter:
             if job is not None:
                 job.exception()
         shutil.rmtree(self.tmp, ignore_errors=True)
-
-    def __enter__(self) -> "ProductsWriter":
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None and self.tmp.exists():
-            self.abort()
 
 
 def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False) -> Path:

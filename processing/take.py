@@ -279,22 +279,12 @@ def read_take(path: str | os.PathLike, load_images: bool = True) -> Take:
             raise _fail(root, f"frame file {rec.file!r} is missing")
     if load_images and frames:
         # Decoding dominates reading a take; OpenCV releases the GIL, so decode frames in parallel.
-        for rec, img in zip(frames, _decode_pool().map(lambda r: read_image(root / r.file), frames)):
+        from processing.threads import pool
+
+        decode = pool("decode", max(2, min(8, os.cpu_count() or 2)))
+        for rec, img in zip(frames, decode.map(lambda r: read_image(root / r.file), frames)):
             take.images[rec.file] = img
     return take
-
-
-_POOL = None
-
-
-def _decode_pool():
-    """One long-lived pool for frame decoding (a daemon reads a take every few hundred ms)."""
-    global _POOL
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _POOL = ThreadPoolExecutor(max_workers=max(2, min(8, os.cpu_count() or 2)), thread_name_prefix="decode")
-    return _POOL
 
 
 FRAME_FORMATS = ("png", "tiff")

@@ -1,13 +1,18 @@
-"""One small thread pool for the compiled kernels and OpenCV calls that release the GIL.
+"""Long-lived thread pools, one per kind of work, for code that releases the GIL.
 
-The merge, the unwrap's block means and the specular light sums split their rows into one band
-per worker; the caller's thread takes the first band, so a 2-core machine runs two bands at once.
+``pool()`` serves the compiled kernels and OpenCV calls: the merge, the unwrap's resampling and
+the specular light sums split their rows into one band per worker, the caller's thread taking the
+first band, so a 2-core machine runs two bands at once. Other work gets its own named pool
+(``pool("decode", n)`` for frame decoding, ``pool("write", 2)`` for the products writer), so that
+background writes never queue in front of a kernel's bands.
 """
 from __future__ import annotations
 
 import os
+import threading
 
-_POOL = None
+_POOLS: dict[str, object] = {}
+_LOCK = threading.Lock()
 
 
 def workers() -> int:
@@ -15,13 +20,16 @@ def workers() -> int:
     return max(1, min(4, cpus))
 
 
-def pool():
-    global _POOL
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
+def pool(name: str = "kernel", max_workers: int | None = None):
+    """The pool ``name`` (created on first use with ``max_workers``, default ``workers()``)."""
+    with _LOCK:
+        hit = _POOLS.get(name)
+        if hit is None:
+            from concurrent.futures import ThreadPoolExecutor
 
-        _POOL = ThreadPoolExecutor(max_workers=workers(), thread_name_prefix="lightrig-kernel")
-    return _POOL
+            hit = ThreadPoolExecutor(max_workers=max_workers or workers(), thread_name_prefix=f"lightrig-{name}")
+            _POOLS[name] = hit
+        return hit
 
 
 def run_bands(kernel, rows: int, *args, out, min_rows: int = 8) -> list:
