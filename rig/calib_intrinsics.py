@@ -416,11 +416,7 @@ def board_pose_candidates(det: Detection, model: str, K: np.ndarray, dist: np.nd
     for rv, tv in zip(rvs[:n] if n else [], tvs[:n] if n else []):
         rv, tv = cv2.solvePnPRefineLM(obj, pts, Kp, Dp, rv, tv)
         R, _ = cv2.Rodrigues(rv)
-        if model == "fisheye":
-            proj, _ = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rv, tv, K, np.asarray(dist, float).reshape(-1, 1))
-        else:
-            proj, _ = cv2.projectPoints(obj, rv, tv, K, np.asarray(dist, float))
-        e = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - det.image_points) ** 2, axis=1))))
+        e = _reprojection_rms(det, model, K, dist, obj, rv, tv)
         if tv.reshape(3)[2] > 0:
             out.append((R, tv.reshape(3), e))
     if not out:
@@ -445,9 +441,16 @@ def board_pose(det: Detection, model: str, K: np.ndarray, dist: np.ndarray) -> t
         raise CalibrationError(f"{det.name}: the board pose could not be solved")
     rv, tv = cv2.solvePnPRefineLM(obj, pts, Kp, Dp, rv, tv)
     R, _ = cv2.Rodrigues(rv)
+    return R, tv.reshape(3), _reprojection_rms(det, model, K, dist, obj, rv, tv)
+
+
+def _reprojection_rms(det: Detection, model: str, K: np.ndarray, dist: np.ndarray, obj, rv, tv) -> float:
+    """RMS (px) between the detected corners and the board's points projected with pose (rv, tv)."""
+    import cv2
+
     if model == "fisheye":
         proj, _ = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rv, tv, K, np.asarray(dist, float).reshape(-1, 1))
     else:
         proj, _ = cv2.projectPoints(obj, rv, tv, K, np.asarray(dist, float))
     e = proj.reshape(-1, 2) - det.image_points
-    return R, tv.reshape(3), float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
