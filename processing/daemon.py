@@ -50,6 +50,7 @@ from processing.take import Take, read_take
 log = logging.getLogger(__name__)
 
 STATE_DIR = ".lightrig-daemon"
+STATUS_IN_HAND_S = 0.25  # a take still in hand after this long is named in status.json
 QUARANTINE = "quarantine"
 RESERVED = frozenset({QUARANTINE, "latest", "latest.json", "status.json", STATE_DIR})
 STATUS_FORMAT = "lightrig-daemon-status"
@@ -311,6 +312,52 @@ class Journal:
             self._fh = None
 
 
+class _DelayedCall:
+    """Calls ``fn`` on a helper thread once ``arm(delay)``'s delay has passed, unless ``disarm`` came
+    first. One long-lived thread (started on first use), so arming costs no thread start per take."""
+
+    def __init__(self, fn: Callable[[], None]):
+        self._fn = fn
+        self._cv = threading.Condition()
+        self._due: float | None = None
+        self._closed = False
+        self._thread: threading.Thread | None = None
+
+    def arm(self, delay: float) -> None:
+        with self._cv:
+            self._due = time.monotonic() + delay
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="lightrig-status", daemon=True)
+                self._thread.start()
+            self._cv.notify()
+
+    def disarm(self) -> None:
+        with self._cv:
+            self._due = None
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._due = None
+            self._cv.notify()
+        if self._thread is not None:
+            self._thread.join(5)
+            self._thread = None
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._closed and (self._due is None or self._due > time.monotonic()):
+                    self._cv.wait(None if self._due is None else self._due - time.monotonic())
+                if self._closed:
+                    return
+                self._due = None
+            try:
+                self._fn()
+            except Exception:  # a status write must never take the daemon down
+                log.exception("delayed status write failed")
+
+
 @dataclass
 class _Pending:
     name: str
@@ -355,6 +402,7 @@ class Daemon:
         self.stop_event = threading.Event()
         self._watcher = None
         self._lock = threading.Lock()
+        self._status_write_lock = threading.Lock()
         self._lock_fh = None
         self.journal: Journal | None = None
         self.reference: change.Signature | None = None
@@ -363,6 +411,7 @@ class Daemon:
         self._blocked_until = 0.0
         self._backoff = 0.0
         self._last_status_write = 0.0
+        self._status_later = _DelayedCall(self.write_status)
         self.http_server = None
         self.extra_status: dict[str, Any] = {}
         self.status: dict[str, Any] = {
@@ -440,6 +489,7 @@ class Daemon:
         if self._watcher is not None:
             self._watcher.close()
             self._watcher = None
+        self._status_later.close()
         if self._lock_fh is not None:
             self._lock_fh.close()
             self._lock_fh = None
@@ -571,7 +621,10 @@ class Daemon:
         arrived = time.time() if arrived is None else arrived
         t_start = time.time()
         self.status["in_hand"] = name
-        self._set_state("processing")
+        # status.json names the take in hand only if it is still in hand after STATUS_IN_HAND_S: a
+        # write costs about a millisecond of the take's latency, and most takes finish sooner.
+        self.status["state"] = "processing"
+        self._status_later.arm(STATUS_IN_HAND_S)
         attempt = self.journal.starts(name) + 1
         try:
             self.journal.append({"event": "start", "take": name, "attempt": attempt})
@@ -603,6 +656,7 @@ class Daemon:
                 return self._quarantine(name, source_path, "internal", f"take {name}: internal error while publishing "
                                                                        f"{type(exc).__name__}: {exc}")
         finally:
+            self._status_later.disarm()
             self.status["in_hand"] = None
         total = time.time() - t_start
         stages["total"] = total
@@ -816,13 +870,21 @@ class Daemon:
         return s
 
     def write_status(self) -> None:
-        """Write status.json atomically; a full disk is reported in the status itself when it clears."""
-        self.status["updated"] = _now_iso()
-        self._last_status_write = time.monotonic()
-        try:
-            write_json(self.out / "status.json", self.snapshot())
-        except OSError as exc:
-            log.warning("could not write %s/status.json: %s", self.out, exc)
+        """Write status.json atomically; a full disk is reported in the status itself when it clears.
+
+        Called from the daemon's thread and from the delayed in-hand report's: the lock keeps two
+        writes from racing for the same file."""
+        with self._status_write_lock:
+            self.status["updated"] = _now_iso()
+            self._last_status_write = time.monotonic()
+            try:
+                snap = self.snapshot()
+            except RuntimeError:  # a counter added while another thread copied: the next write has it
+                return
+            try:
+                write_json(self.out / "status.json", snap)
+            except OSError as exc:
+                log.warning("could not write %s/status.json: %s", self.out, exc)
 
 
 def _occupied(dest: Path) -> OSError:

@@ -155,14 +155,26 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
+def dumps_json(obj: Any) -> str:
+    """Strict JSON text (non-finite numbers as null), one line.
+
+    One line because only then does the standard library use its C encoder: about 3x faster than
+    an indented document, which matters to the daemon (``python -m json.tool`` indents one).
+    """
+    try:
+        return json.dumps(obj, default=_json_default, allow_nan=False)
+    except ValueError:  # a NaN or Inf somewhere: rewrite them as null (slower, rare)
+        return json.dumps(_finite(obj), default=_json_default, allow_nan=False)
+
+
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
     """Write strict JSON (non-finite numbers as null), atomically."""
     p = Path(path)
     tmp = temp_path_beside(p)
+    text = dumps_json(obj) + "\n"
     try:
         with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(_finite(obj), fh, indent=1, default=_json_default, allow_nan=False)
-            fh.write("\n")
+            fh.write(text)
         os.replace(tmp, p)
     except BaseException:
         tmp.unlink(missing_ok=True)

@@ -53,6 +53,10 @@ def cmd_daemon(args) -> int:
     level = min(logging.getLogger().level or logging.INFO, logging.INFO)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
     profile, config = load_daemon_config(args.config)
+    # The products writer's threads (maps, preview) run beside the take's computation; with the
+    # interpreter's default 5 ms switch interval the computing thread can wait that long for the
+    # GIL at each hand-over, several times per take. 0.5 ms bounds that wait (see docs/daemon.md).
+    sys.setswitchinterval(0.0005)
     if args.live:
         if args.watch is not None:
             raise InputError("give either --watch IN or --live, not both")

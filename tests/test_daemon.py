@@ -377,3 +377,30 @@ def test_the_journal_keeps_only_unfinished_takes_in_memory(tmp_path):
     assert k.starts("poison") == 1 and k.deaths("poison", os.getpid()) == 1
     assert k.starts("t3") == 0 and k.deaths("t3", os.getpid()) == 0
     assert sum(1 for e in dm.read_journal(path) if e["event"] == "published") == 500
+
+
+def test_a_take_still_in_hand_after_the_delay_is_named_in_the_status(tmp_path, cfg_file, base, monkeypatch):
+    # A quick take does not pay for a status write before it starts; a long one is reported as in
+    # hand once the delay has passed, while it is still being read.
+    monkeypatch.setattr(dm, "STATUS_IN_HAND_S", 0.05)
+    d = make_daemon(tmp_path, cfg_file)
+    seen = {}
+
+    def slow_load():
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                st = json.loads((tmp_path / "out" / "status.json").read_text())
+            except (OSError, ValueError):
+                st = {}
+            if st.get("in_hand") == "take-slow":
+                seen.update(st)
+                break
+            time.sleep(0.01)
+        return dm.load_take(base)
+
+    with d:
+        assert d.handle_take("take-slow", slow_load).outcome == "products"
+        after = json.loads((tmp_path / "out" / "status.json").read_text())
+    assert seen.get("state") == "processing" and seen.get("in_hand") == "take-slow"
+    assert after["in_hand"] is None and after["last_update"]["take"] == "take-slow"
