@@ -239,8 +239,10 @@ def check_frames(take: Take, dark_fraction: float = 0.99, saturated_fraction: fl
 
 
 def load_take(path: str | os.PathLike) -> Take:
-    """``read_take`` with every frame decoded (in parallel); float EXR frames are read too, so NaN/Inf can be named."""
-    return read_take(path, load_images=True)
+    """``read_take`` with every frame decoded (in parallel); float EXR frames are read too, so NaN/Inf
+    can be named. Uncompressed TIFF frames are mapped, not read (``read_take(map_frames=True)``):
+    ``handle_take`` releases them when the take is done."""
+    return read_take(path, load_images=True, map_frames=True)
 
 
 def read_journal(path: Path):
@@ -631,9 +633,16 @@ class Daemon:
         except OSError as exc:
             return self._defer(name, exc)
         stages: dict[str, float] = {}
+        loaded: list[Take] = []
+
+        def load_once() -> Take:
+            take = load() if callable(load) else load
+            loaded.append(take)
+            return take
+
         try:
             try:
-                result = self._compute(name, load, stages)
+                result = self._compute(name, load_once, stages)
             except LightrigError as exc:
                 kind = exc.kind if isinstance(exc, BadTake) else classify(str(exc))
                 return self._quarantine(name, source_path, kind, str(exc))
@@ -658,6 +667,8 @@ class Daemon:
         finally:
             self._status_later.disarm()
             self.status["in_hand"] = None
+            for take in loaded:
+                take.release()  # mapped frames: their files may be rewritten again
         total = time.time() - t_start
         stages["total"] = total
         self._finished.add(name)
@@ -676,7 +687,7 @@ class Daemon:
 
     def _compute(self, name: str, load, stages: dict) -> dict:
         t0 = time.perf_counter()
-        take = load() if callable(load) else load
+        take = load()
         stages["read"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         check_frames(take, self.config.dark_fraction, self.config.saturated_fraction)

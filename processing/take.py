@@ -84,10 +84,18 @@ class Take:
     manifest: dict
     frames: list[FrameRecord]
     images: dict[str, np.ndarray] = field(default_factory=dict)
+    mapped: list = field(default_factory=list, repr=False)  # processing.tiff.MappedFrame of mapped frames
 
     @property
     def name(self) -> str:
         return self.root.name
+
+    def release(self) -> None:
+        """Give up the leases of frames read with ``map_frames`` (their arrays stay readable, no
+        longer protected from a program rewriting the files): call once the take is processed."""
+        for frame in self.mapped:
+            frame.release()
+        self.mapped.clear()
 
     def role(self, role: str) -> list[FrameRecord]:
         return [f for f in self.frames if f.role == role]
@@ -260,8 +268,14 @@ def read_image(path: Path) -> np.ndarray:
     return img
 
 
-def read_take(path: str | os.PathLike, load_images: bool = True) -> Take:
-    """Read and validate a take directory. With ``load_images`` every frame is decoded now."""
+def read_take(path: str | os.PathLike, load_images: bool = True, map_frames: bool = False) -> Take:
+    """Read and validate a take directory. With ``load_images`` every frame is decoded now.
+
+    ``map_frames``: uncompressed TIFF frames are mapped from their files instead of copied (no read
+    at all: the merge reads the page cache), each under a read lease that keeps other programs from
+    rewriting the file until ``Take.release`` (``processing.tiff.map_uncompressed``); frames that
+    cannot be mapped are read as usual. For a caller that releases the take when done (the daemon).
+    """
     root = Path(path)
     if not root.is_dir():
         raise TakeError(f"take {root}: not a directory")
@@ -278,12 +292,29 @@ def read_take(path: str | os.PathLike, load_images: bool = True) -> Take:
         if not (root / rec.file).is_file():
             raise _fail(root, f"frame file {rec.file!r} is missing")
     if load_images and frames:
+        todo = frames
+        if map_frames:
+            from processing.tiff import map_uncompressed
+
+            todo = []
+            for rec in frames:
+                hit = map_uncompressed(root / rec.file) if rec.file.lower().endswith((".tif", ".tiff")) else None
+                if hit is None:
+                    todo.append(rec)
+                else:
+                    take.mapped.append(hit)
+                    take.images[rec.file] = hit.pixels
         # Decoding dominates reading a take; OpenCV releases the GIL, so decode frames in parallel.
         from processing.threads import pool
 
         decode = pool("decode", max(2, min(8, os.cpu_count() or 2)))
-        for rec, img in zip(frames, decode.map(lambda r: read_image(root / r.file), frames)):
-            take.images[rec.file] = img
+        try:
+            for rec, img in zip(todo, decode.map(lambda r: read_image(root / r.file), todo)):
+                take.images[rec.file] = img
+        except BaseException:
+            take.release()
+            raise
+        take.images = {rec.file: take.images[rec.file] for rec in frames}  # the manifest's order
     return take
 
 

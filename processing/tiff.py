@@ -11,8 +11,15 @@ Reference: Adobe, "TIFF Revision 6.0" (1992), sections 2 (structure) and 3-6 (ba
 """
 from __future__ import annotations
 
+import mmap
 import os
+import signal
 import struct
+
+try:
+    import fcntl
+except ImportError:  # not a POSIX system: frames are read, never mapped
+    fcntl = None
 
 import numpy as np
 
@@ -30,18 +37,10 @@ def read_uncompressed(path: str | os.PathLike) -> np.ndarray | None:
     """The first image of an uncompressed baseline TIFF as (H, W, 3) uint8/uint16 RGB, or None."""
     try:
         with open(path, "rb") as fh:
-            head = fh.read(8)
-            if len(head) < 8 or head[:4] not in (b"II*\x00", b"MM\x00*"):
+            parsed = _parse(fh)
+            if parsed is None:
                 return None
-            bo = "<" if head[:2] == b"II" else ">"
-            (ifd,) = struct.unpack(bo + "I", head[4:8])
-            tags = _read_ifd(fh, bo, ifd)
-            if tags is None:
-                return None
-            layout = _layout(tags, bo)
-            if layout is None:
-                return None
-            h, w, spp, dtype = layout
+            tags, (h, w, spp, dtype) = parsed
             offsets, counts = tags[_STRIP_OFFSETS], tags[_STRIP_COUNTS]
             row_bytes = w * spp * dtype.itemsize
             if len(offsets) != len(counts) or sum(counts) < h * row_bytes:
@@ -65,6 +64,94 @@ def read_uncompressed(path: str | os.PathLike) -> np.ndarray | None:
     if spp == 1:
         return np.repeat(img, 3, axis=2)
     return img
+
+
+class MappedFrame:
+    """A frame's pixels mapped read-only from its file, under a read lease (``map_uncompressed``).
+
+    ``pixels`` reads the page cache directly: no copy. A mapping of a file that someone truncates
+    crashes the reader (SIGBUS) at its next access, so the file is mapped only under a read lease
+    (fcntl(2) F_SETLEASE): until ``release``, a program that opens the file for writing or truncates
+    it waits (up to /proc/sys/fs/lease-break-time, 45 s by default) instead. Lease breaks are
+    signalled with SIGURG, which is ignored by default. After ``release`` the array stays readable,
+    unprotected; release once done with it.
+    """
+
+    def __init__(self, pixels: np.ndarray, fd: int):
+        self.pixels = pixels
+        self._fd = fd
+
+    def release(self) -> None:
+        fd, self._fd = self._fd, -1
+        if fd >= 0:
+            # Explicitly: the mapping keeps the open file (and with it the lease) alive past close.
+            try:
+                fcntl.fcntl(fd, fcntl.F_SETLEASE, fcntl.F_UNLCK)
+            finally:
+                os.close(fd)
+
+    def __del__(self):
+        try:
+            self.release()
+        except Exception:  # at interpreter exit the modules may be gone; the kernel drops the lease anyway
+            pass
+
+
+def map_uncompressed(path: str | os.PathLike) -> MappedFrame | None:
+    """An uncompressed 3-sample TIFF in native byte order with its pixels in one run, mapped (see
+    ``MappedFrame``); None for anything else, or where no lease can be had (another program has the
+    file open for writing, the file is not ours, the filesystem has no leases, not Linux): the
+    caller reads it instead."""
+    if fcntl is None or not (hasattr(fcntl, "F_SETLEASE") and hasattr(fcntl, "F_SETSIG")):
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+    except OSError:
+        return None
+    try:
+        # The lease first: from then on the size checked below cannot change under the mapping.
+        fcntl.fcntl(fd, fcntl.F_SETSIG, signal.SIGURG)
+        fcntl.fcntl(fd, fcntl.F_SETLEASE, fcntl.F_RDLCK)
+        with os.fdopen(os.dup(fd), "rb") as fh:
+            place = _pixel_run(fh)
+        if place is None:
+            raise ValueError("not a layout this reader maps")
+        offset, (h, w, spp, dtype) = place
+        if spp != 3 or not dtype.isnative or os.fstat(fd).st_size < offset + h * w * spp * dtype.itemsize:
+            raise ValueError("not mappable as it is (a truncated file is named by the reader)")
+        mapped = mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
+    except (OSError, ValueError, struct.error):
+        os.close(fd)
+        return None
+    pixels = np.frombuffer(mapped, dtype=dtype, count=h * w * spp, offset=offset).reshape(h, w, spp)
+    return MappedFrame(pixels, fd)
+
+
+def _parse(fh) -> tuple[dict, tuple] | None:
+    """(tags, layout) of the first image of a TIFF this reader takes, else None."""
+    head = fh.read(8)
+    if len(head) < 8 or head[:4] not in (b"II*\x00", b"MM\x00*"):
+        return None
+    bo = "<" if head[:2] == b"II" else ">"
+    (ifd,) = struct.unpack(bo + "I", head[4:8])
+    tags = _read_ifd(fh, bo, ifd)
+    layout = _layout(tags, bo) if tags is not None else None
+    return None if layout is None else (tags, layout)
+
+
+def _pixel_run(fh) -> tuple[int, tuple] | None:
+    """(offset of the pixels, layout) of an uncompressed TIFF whose strips are one run, else None."""
+    parsed = _parse(fh)
+    if parsed is None:
+        return None
+    tags, layout = parsed
+    h, w, spp, dtype = layout
+    offsets, counts = tags[_STRIP_OFFSETS], tags[_STRIP_COUNTS]
+    if len(offsets) != len(counts) or sum(counts) < h * w * spp * dtype.itemsize:
+        return None
+    if any(offsets[i] + counts[i] != offsets[i + 1] for i in range(len(offsets) - 1)):
+        return None
+    return offsets[0], layout
 
 
 def _read_ifd(fh, bo: str, offset: int) -> dict | None:

@@ -404,3 +404,22 @@ def test_a_take_still_in_hand_after_the_delay_is_named_in_the_status(tmp_path, c
         after = json.loads((tmp_path / "out" / "status.json").read_text())
     assert seen.get("state") == "processing" and seen.get("in_hand") == "take-slow"
     assert after["in_hand"] is None and after["last_update"]["take"] == "take-slow"
+
+
+def test_a_tiff_take_is_processed_from_mapped_frames_and_its_files_freed_after(tmp_path, cfg_file, tmp_path_factory):
+    from tests.test_daemon_takes import base_take as recorded
+
+    base_tif = recorded(tmp_path_factory.mktemp("tiff"), frame_format="tiff")
+    d = make_daemon(tmp_path, cfg_file)
+    src = copy_take(base_tif, tmp_path / "in" / "take-tif")
+    before = tree_digest(src)
+    with d:
+        d.run(until_idle=True)
+        assert d.status["counts"]["products"] == 1
+        # The leases are given up with the take: a program may rewrite the frames at once.
+        frames = sorted(src.glob("*.tif"))
+        code = "import os, sys; [os.close(os.open(p, os.O_WRONLY)) for p in sys.argv[1:]]"
+        done = subprocess.run([sys.executable, "-c", code, *map(str, frames)], timeout=20)
+        assert done.returncode == 0 and frames
+    assert_complete(tmp_path / "out")
+    assert tree_digest(src) == before

@@ -20,13 +20,14 @@ from processing.errors import LightrigError
 _CACHE: dict[str, Path] = {}
 
 
-def base_take(root: Path, probe_size: int = 64) -> Path:
+def base_take(root: Path, probe_size: int = 64, frame_format: str = "png") -> Path:
     """One recorded sim take (cached per session under ``root``)."""
-    key = f"{root}:{probe_size}"
+    key = f"{root}:{probe_size}:{frame_format}"
     if key not in _CACHE:
         from rig.record import record_sim_take
 
-        _CACHE[key] = record_sim_take(root / f"base-{probe_size}", seed=3, probe_size=probe_size, scene_size=(48, 32))
+        _CACHE[key] = record_sim_take(root / f"base-{probe_size}-{frame_format}", seed=3, probe_size=probe_size,
+                                      scene_size=(48, 32), frame_format=frame_format)
     return _CACHE[key]
 
 
@@ -183,3 +184,23 @@ def test_every_breaker_is_refused_for_its_reason(base, tmp_path, kind):
     assert msg, f"{kind} was accepted"
     assert BREAKERS[kind][1] in msg.lower(), msg
     assert "\n" not in msg
+
+
+def test_tiff_takes_are_mapped_and_broken_tiffs_refused(tmp_path_factory, tmp_path):
+    base_tif = base_take(tmp_path_factory.mktemp("tiff"), frame_format="tiff")
+    good = copy_take(base_tif, tmp_path / "good")
+    take = load_take(good)
+    assert len(take.mapped) == len(take.role("probe")) + len(take.role("scene"))  # every frame mapped, none read
+    png = load_take(base_take(tmp_path_factory.mktemp("png")))
+    for a, b in zip(take.role("probe"), png.role("probe")):
+        np.testing.assert_array_equal(take.image(a), png.image(b))  # the same pixels as the PNG take's
+    take.release()
+    assert take.mapped == []
+    assert refusal(good) == ""
+    cut = copy_take(base_tif, tmp_path / "cut")
+    f = cut / _probe_files(cut)[2]
+    f.write_bytes(f.read_bytes()[:-500])
+    assert "unreadable" in refusal(cut).lower()
+    junk = copy_take(base_tif, tmp_path / "junk")
+    (junk / _probe_files(junk)[1]).write_bytes(b"II*\x00" + os.urandom(600))
+    assert "unreadable" in refusal(junk).lower()

@@ -95,3 +95,54 @@ def test_what_it_does_not_take_goes_to_opencv(tmp_path):
     assert tiff.read_uncompressed(cut) is None
     (tmp_path / "junk.tif").write_bytes(b"II*\x00\xff\xff\xff\xff")
     assert tiff.read_uncompressed(tmp_path / "junk.tif") is None
+
+
+def _open_for_writing_in_child(path, timeout):
+    """Start a process that opens ``path`` for writing (as a program rewriting it would)."""
+    import subprocess
+    import sys
+
+    code = f"import os; fd = os.open({str(path)!r}, os.O_WRONLY); os.close(fd)"
+    return subprocess.Popen([sys.executable, "-c", code])
+
+
+def test_a_mapped_frame_is_the_read_one_read_only_and_its_file_kept_from_writers(tmp_path):
+    import time
+
+    rng = np.random.default_rng(4)
+    img = rng.integers(0, 256, (120, 90, 3), dtype=np.uint8)
+    p = tmp_path / "m.tif"
+    _cv_write(p, img)
+    frame = tiff.map_uncompressed(p)
+    assert frame is not None
+    np.testing.assert_array_equal(frame.pixels, tiff.read_uncompressed(p))
+    assert not frame.pixels.flags.writeable  # the file's pages: nothing may write to them
+    # While the lease is held a writer waits (a truncation would otherwise crash the reader) ...
+    child = _open_for_writing_in_child(p, 30)
+    time.sleep(0.5)
+    assert child.poll() is None, "the writer was not held back by the lease"
+    np.testing.assert_array_equal(frame.pixels, img)
+    # ... and goes on as soon as it is released; the array stays readable.
+    frame.release()
+    assert child.wait(30) == 0
+    np.testing.assert_array_equal(frame.pixels, img)
+
+
+def test_what_cannot_be_mapped_is_left_to_the_reader(tmp_path):
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    good = tmp_path / "good.tif"
+    _cv_write(good, img)
+    cut = tmp_path / "cut.tif"
+    cut.write_bytes(good.read_bytes()[:-100])
+    grey = tmp_path / "grey.tif"
+    _cv_write(grey, img[..., 0])
+    lzw = tmp_path / "lzw.tif"
+    _cv_write(lzw, img, compression=5)
+    be = tmp_path / "be.tif"
+    _big_endian_tiff(be, rng.integers(0, 65536, (23, 17, 3), dtype=np.uint16), rows_per_strip=5)
+    for p in (cut, grey, lzw, be, tmp_path / "missing.tif"):
+        assert tiff.map_uncompressed(p) is None, p
+    with open(good, "r+b"):  # open for writing elsewhere: no lease, so no mapping
+        assert tiff.map_uncompressed(good) is None
+    assert tiff.map_uncompressed(good) is not None
