@@ -150,7 +150,7 @@ def products_manifest(p: Products) -> dict:
         "skipped": p.skipped,
         "repairs": list(p.env.repairs),
         "unobserved_solid_angle_sr": float(4 * np.pi - p.env.observed_solid_angle()),
-        "clipped_pixels": int(p.env.clipped.sum()),
+        "clipped_pixels": np.count_nonzero(p.env.clipped),
         "light_threshold": float(ex.threshold),
         "timings_s": {k: round(v, 6) for k, v in p.timings_s.items()},
         **p.meta,

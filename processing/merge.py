@@ -249,7 +249,7 @@ def merge(
     for w in warnings:
         log.warning("%s", w)
     meta = {"frames_used": keep, "exposure_factors": factors, "white_level": br.white,
-            "usable_codes": [lo, hi], "clipped_pixels": int(clipped.sum()), "black_pixels": int(black.sum())}
+            "usable_codes": [lo, hi], "clipped_pixels": np.count_nonzero(clipped), "black_pixels": np.count_nonzero(black)}
     return Merged(rad, clipped, black, warnings, meta)
 
 

@@ -41,3 +41,22 @@ def run_bands(kernel, rows: int, *args, out, min_rows: int = 8) -> list:
     futures = [pool().submit(kernel, *args, cuts[k], cuts[k + 1], *outs) for k in range(1, n)]
     first = kernel(*args, cuts[0], cuts[1], *outs)
     return [first] + [f.result() for f in futures]
+
+
+_LIMITS = None
+
+
+def one_thread_per_library() -> None:
+    """Limit BLAS (OpenBLAS) and OpenCV to one thread each, for the whole process.
+
+    The kernels here split their own work over the cores (``run_bands``); BLAS and OpenCV pools on
+    top of that oversubscribe a small machine, and OpenBLAS's idle threads spin-wait on a core a
+    band needs. On 2 cores this took the daemon's diffuse + lights update from 51-64 ms to 45-47 ms.
+    Process-wide, so it is for entry points (``lightrig daemon``), not for library calls.
+    """
+    global _LIMITS
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    _LIMITS = threadpool_limits(1, user_api="blas")  # kept: the limit holds for the process's life
+    cv2.setNumThreads(1)

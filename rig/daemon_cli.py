@@ -57,6 +57,9 @@ def cmd_daemon(args) -> int:
     # interpreter's default 5 ms switch interval the computing thread can wait that long for the
     # GIL at each hand-over, several times per take. 0.5 ms bounds that wait (see docs/daemon.md).
     sys.setswitchinterval(0.0005)
+    from processing.threads import one_thread_per_library
+
+    one_thread_per_library()
     if args.live:
         if args.watch is not None:
             raise InputError("give either --watch IN or --live, not both")
