@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -142,29 +143,21 @@ def write_exr(path: str | os.PathLike, img: np.ndarray, half: bool = False, comp
     return p
 
 
-def _finite(obj: Any) -> Any:
-    """JSON has no NaN or Inf: such values (a ratio that could not be measured) become null."""
-    if isinstance(obj, float) or isinstance(obj, np.floating):
-        return float(obj) if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _finite(obj.tolist())
-    return obj
+# A JSON string, or a non-finite number as Python's encoder writes one (outside strings only).
+_STRING_OR_NON_FINITE = re.compile(r'"(?:[^"\\]|\\.)*"|(-?Infinity|NaN)')
 
 
 def dumps_json(obj: Any) -> str:
     """Strict JSON text (non-finite numbers as null), one line.
 
     One line because only then does the standard library use its C encoder: about 3x faster than
-    an indented document, which matters to the daemon (``python -m json.tool`` indents one).
+    an indented document, which matters to the daemon (``python -m json.tool`` indents one). The
+    encoder writes NaN and Infinity as bare words; outside strings they become null.
     """
-    try:
-        return json.dumps(obj, default=_json_default, allow_nan=False)
-    except ValueError:  # a NaN or Inf somewhere: rewrite them as null (slower, rare)
-        return json.dumps(_finite(obj), default=_json_default, allow_nan=False)
+    text = json.dumps(obj, default=_json_default)
+    if "NaN" in text or "Infinity" in text:
+        text = _STRING_OR_NON_FINITE.sub(lambda m: "null" if m.group(1) else m.group(0), text)
+    return text
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> Path:

@@ -22,15 +22,44 @@ def _srgb_lut() -> np.ndarray:
     return _SRGB_LUT
 
 
+def _tonemap_codes(x, scale, lut, out):
+    """out = lut[bin of Reinhard(max(x, 0) * scale)] in one pass (the numpy steps of ``tonemap``)."""
+    flat = x.reshape(-1)
+    res = out.reshape(-1)
+    top = lut.shape[0] - 1
+    for i in range(flat.shape[0]):
+        v = flat[i] * scale
+        if v > 0:  # False for NaN and for negatives: black
+            v = v / (np.float32(1.0) + v) * np.float32(lut.shape[0])
+            res[i] = lut[min(int(v), top)] if v == v else lut[0]  # Inf / Inf is NaN: black too
+        else:
+            res[i] = lut[0]
+
+
+try:  # numba is a dependency; numpy does the same where it is missing
+    from numba import njit
+
+    _tonemap_kernel = njit(nogil=True, cache=True)(_tonemap_codes)
+except ImportError:  # pragma: no cover
+    _tonemap_kernel = None
+
+
 def tonemap(img: np.ndarray, key: float | None = None) -> np.ndarray:
     """Scene-linear RGB -> sRGB uint8: exposure to a mid-grey key (the log-mean luminance unless
     given), Reinhard x / (1 + x), sRGB encoding. NaN, Inf and negative values show as black."""
-    x = np.maximum(np.asarray(img, dtype=np.float32), np.float32(0.0))  # a new array, worked on in place
     if key is None:
+        x = np.maximum(np.asarray(img, dtype=np.float32), np.float32(0.0))
         lum = equirect.luminance(x)
         pos = lum[(lum > 0) & (lum < np.inf)]
         key = float(np.exp(np.mean(np.log(pos), dtype=np.float64))) if pos.size else 1.0
-    x *= np.float32(0.18 / max(key, 1e-30))
+    scale = np.float32(0.18 / max(key, 1e-30))
+    if _tonemap_kernel is not None:
+        src = np.ascontiguousarray(img, dtype=np.float32)
+        out = np.empty(src.shape, np.uint8)
+        _tonemap_kernel(src, scale, _srgb_lut(), out)
+        return out
+    x = np.maximum(np.asarray(img, dtype=np.float32), np.float32(0.0))  # a new array, worked on in place
+    x *= scale
     with np.errstate(invalid="ignore"):  # Inf / Inf and NaN: sent to bin 0 (black) below
         x /= np.float32(1.0) + x  # Reinhard: [0, inf) -> [0, 1)
         x *= np.float32(_SRGB_BINS)

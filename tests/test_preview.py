@@ -24,3 +24,20 @@ def test_tonemap_is_within_one_code_of_the_exact_curve():
 def test_tonemap_default_key_is_the_log_mean_luminance():
     img = np.full((8, 8, 3), 3.0, np.float32)  # key 3: mid-grey 0.18 -> Reinhard 0.1525 -> sRGB 109
     assert (preview.tonemap(img) == _exact(img, 3.0)).all()
+
+
+def test_the_compiled_tonemap_matches_the_numpy_one_everywhere(monkeypatch):
+    from processing import preview
+
+    rng = np.random.default_rng(7)
+    img = (rng.lognormal(0.0, 3.0, (61, 47, 3)) * rng.choice([1.0, -1.0], (61, 47, 3), p=[0.9, 0.1])).astype(np.float32)
+    img[0, :5, 0] = [np.nan, np.inf, -np.inf, 3e38, 0.0]
+    img[1, 0] = [np.nan, 1.0, np.inf]
+    if preview._tonemap_kernel is None:
+        pytest.skip("numba missing: only the numpy tonemap exists here")
+    fast = [preview.tonemap(img), preview.tonemap(img, key=0.5), preview.tonemap(img[::2, ::3])]
+    monkeypatch.setattr(preview, "_tonemap_kernel", None)
+    slow = [preview.tonemap(img), preview.tonemap(img, key=0.5), preview.tonemap(img[::2, ::3])]
+    for a, b in zip(fast, slow):
+        assert a.dtype == np.uint8 and a.shape == b.shape
+        np.testing.assert_array_equal(a, b)

@@ -87,11 +87,12 @@ def test_json_is_strict_nan_and_inf_become_null_and_numpy_values_serialise(tmp_p
     from processing.io import write_json
 
     doc = {"a": float("nan"), "b": [1.0, float("inf"), np.float32(2.5)], "c": np.array([np.nan, 3.0]),
-           "d": {"e": np.int64(4), "f": (np.bool_(True), -float("inf"))}, "g": "NaN is a word here"}
+           "d": {"e": np.int64(4), "f": (np.bool_(True), -float("inf"))}, "g": "NaN is a word here",
+           "h": 'a "quoted" NaN, a backslash \\" and -Infinity'}
     write_json(tmp_path / "x.json", doc)
     text = (tmp_path / "x.json").read_text()
     back = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
     assert back == {"a": None, "b": [1.0, None, 2.5], "c": [None, 3.0], "d": {"e": 4, "f": [True, None]},
-                    "g": "NaN is a word here"}
+                    "g": "NaN is a word here", "h": 'a "quoted" NaN, a backslash \\" and -Infinity'}
     write_json(tmp_path / "y.json", {"plain": [1, 2.0, "x"]})  # the fast path: no non-finite value
     assert json.loads((tmp_path / "y.json").read_text()) == {"plain": [1, 2.0, "x"]}
