@@ -8,7 +8,7 @@ after lights and SH). Peer, measured in the same run on the same take: the one-s
 of ``lightrig process`` (read_take + process_take + write_products). Medians over --reps runs,
 with the per-stage medians of the daemon's own status so the slow stages can be seen.
 
-    .venv/bin/python benchmarks/daemon_latency.py [--reps 5] [--probe 1024] [--frame-format tiff]
+    .venv/bin/python benchmarks/daemon_latency.py [--reps 5] [--probe 1024] [--frame-format tiff|png]
         [--exr-compression none] [--work-dir /dev/shm]
 """
 from __future__ import annotations
@@ -123,8 +123,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--probe", type=int, default=1024)
-    ap.add_argument("--frame-format", choices=["png", "tiff"], default="png",
-                    help="how the take's frames are stored (tiff: uncompressed, fast to decode)")
+    ap.add_argument("--frame-format", choices=["png", "tiff"], default="tiff",
+                    help="how the take's frames are stored: tiff (default; uncompressed, mapped by the daemon, no "
+                         "decoding: the latency configuration) or png (compact; decoding five 1024^2 frames alone "
+                         "takes about 60 ms on 2 cores)")
     ap.add_argument("--exr-compression", choices=["zip", "none"], default="none",
                     help="how the products' EXR maps are written (none, the daemon's default: fastest)")
     ap.add_argument("--poll-s", type=float, default=0.25, help="the daemon's [daemon] poll_s (default 0.25, as shipped)")

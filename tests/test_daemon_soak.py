@@ -1,4 +1,5 @@
-"""Soak and fault test: 200 takes (25 broken in different ways) through the daemon as a subprocess,
+"""Soak and fault test: 200 takes (25 broken in different ways; a third of the good ones with TIFF
+frames, which the daemon maps) through the daemon as a subprocess,
 SIGKILLed midway and restarted; every good take is published exactly once, every bad one
 quarantined with its reason, no partial output is ever visible, and memory stays bounded."""
 from __future__ import annotations
@@ -86,6 +87,7 @@ def _wait(cond, timeout: float, what: str, proc: subprocess.Popen | None = None,
 
 def test_soak_with_kill_and_restart(tmp_path):
     base = base_take(tmp_path / "src")
+    base_tif = base_take(tmp_path / "src", frame_format="tiff")  # the same pixels, frames mapped under leases
     staging, watch, out = tmp_path / "staging", tmp_path / "in", tmp_path / "out"
     staging.mkdir()
     watch.mkdir()
@@ -101,7 +103,7 @@ def test_soak_with_kill_and_restart(tmp_path):
             broken_take(base, staging / name, bad_at[i])
             bad[name] = bad_at[i]
         else:
-            copy_take(base, staging / name, exposure_scale=scales[(i // 7) % len(scales)])
+            copy_take(base_tif if i % 3 == 1 else base, staging / name, exposure_scale=scales[(i // 7) % len(scales)])
             good.append(name)
     assert len(good) + len(bad) == N_TAKES and len(bad) >= 20
     names = sorted(os.listdir(staging))
