@@ -165,7 +165,8 @@ def hot_flux_share(radiance: np.ndarray, threshold_factor: float) -> float:
     """
     h, w = radiance.shape[:2]
     sa = equirect.solid_angle(h, w)
-    flux = equirect.luminance(radiance.astype(np.float64)) * sa
+    # Luminance in the map's float32 (1e-7 relative), the flux and its sums in float64.
+    flux = equirect.luminance(np.asarray(radiance, dtype=np.float32)) * sa
     total = float(flux.sum())
     if not total > 0:
         return 0.0

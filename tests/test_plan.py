@@ -86,5 +86,6 @@ def test_hot_flux_share_matches_a_direct_count():
     lum = equirect.luminance(img.astype(np.float64))
     flux = lum * sa
     mean = flux.sum() / (4 * np.pi)
-    assert plan.hot_flux_share(env.radiance, 8.0) == pytest.approx(flux[lum > 8 * mean].sum() / flux.sum(), rel=1e-9)
+    # float32 luminance (the map's own precision) against this float64 count: rounding only
+    assert plan.hot_flux_share(env.radiance, 8.0) == pytest.approx(flux[lum > 8 * mean].sum() / flux.sum(), rel=1e-6)
     assert plan.hot_flux_share(np.zeros((H, 2 * H, 3), np.float32), 8.0) == 0.0
