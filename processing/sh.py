@@ -9,6 +9,8 @@ environment maps": E_lm = A_l L_lm with A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4.
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from processing import equirect
@@ -37,23 +39,44 @@ def basis(d: np.ndarray) -> np.ndarray:
     )
 
 
-def _weighted_basis(h: int, w: int) -> np.ndarray:
-    # Y_i(d) * solid angle, flattened to (H*W, 9): projection becomes one matrix product.
-    return (basis(equirect.directions(h, w)) * equirect.solid_angle(h, w)[..., None]).reshape(-1, 9)
+@lru_cache(maxsize=8)
+def _separable(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """The basis times the pixel solid angle, split into column and row factors (cached).
 
-
-_CACHE: dict[tuple[int, int], np.ndarray] = {}
+    On the equirect grid x = sin t sin p, y = cos t, z = -sin t cos p (t the row's polar angle, p the
+    column's azimuth), so every Y_k(t, p) sa(t) is sum_m G[row, k, m] F[col, m] with the column
+    functions F = (1, cos p, sin p, cos 2p, sin 2p): projecting is then one pass of column sums
+    (H x 5 x 3) and a small contraction, with no per-pixel basis table to read.
+    """
+    t = (np.arange(h, dtype=np.float64) + 0.5) / h * np.pi
+    p = ((np.arange(w, dtype=np.float64) + 0.5) / w - 0.5) * 2.0 * np.pi
+    cols = np.stack([np.ones_like(p), np.cos(p), np.sin(p), np.cos(2 * p), np.sin(2 * p)], axis=1)
+    st, ct = np.sin(t), np.cos(t)
+    s2 = st * st
+    g = np.zeros((h, 9, 5))
+    g[:, 0, 0] = 0.282095
+    g[:, 1, 0] = 0.488603 * ct  # y
+    g[:, 2, 1] = -0.488603 * st  # z
+    g[:, 3, 2] = 0.488603 * st  # x
+    g[:, 4, 2] = 1.092548 * st * ct  # x y
+    g[:, 5, 1] = -1.092548 * st * ct  # y z
+    g[:, 6, 0], g[:, 6, 3] = 0.315392 * (1.5 * s2 - 1.0), 0.315392 * 1.5 * s2  # 3 z^2 - 1, z^2 = s2 (1 + cos 2p) / 2
+    g[:, 7, 4] = -0.546274 * s2  # x z = -s2 sin 2p / 2
+    g[:, 8, 0], g[:, 8, 3] = 0.546274 * (0.5 * s2 - ct * ct), -0.546274 * 0.5 * s2  # x^2 - y^2
+    g *= equirect.row_solid_angle(h, w)[:, None, None]
+    cols = cols.astype(np.float32)
+    cols.setflags(write=False)
+    g.setflags(write=False)
+    return cols, g
 
 
 def project(radiance: np.ndarray) -> np.ndarray:
     """Radiance SH coefficients (9, 3) of an equirect map, with exact per-pixel solid angles."""
     h, w = radiance.shape[:2]
-    key = (h, w)
-    if key not in _CACHE:
-        _CACHE.clear() if len(_CACHE) > 8 else None
-        _CACHE[key] = _weighted_basis(h, w).astype(np.float32)
-    yw = _CACHE[key]
-    return (yw.T @ radiance.reshape(-1, 3).astype(np.float32, copy=False)).astype(np.float64)
+    cols, g = _separable(int(h), int(w))
+    rad = np.asarray(radiance, dtype=np.float32).reshape(h, w, -1)
+    sums = np.matmul(cols.T, rad)  # (H, 5, 3): each row's column sums, float32 as the map
+    return np.einsum("hkm,hmc->kc", g, sums.astype(np.float64))
 
 
 def window(kind: str = "none", strength: float = 1.0) -> np.ndarray:

@@ -52,3 +52,14 @@ def test_window_scales_whole_bands():
 def test_webxr_layout_is_rgb_interleaved():
     c = np.arange(27, dtype=float).reshape(9, 3)
     assert sh.webxr(c) == list(map(float, range(27)))
+
+
+def test_projection_equals_the_per_pixel_basis_sum():
+    # The separable projection against the definition: sum over pixels of Y_k(d) L(d) dOmega.
+    rng = np.random.default_rng(11)
+    for h in (8, 33, 128):
+        img = rng.lognormal(0.0, 2.0, (h, 2 * h, 3)).astype(np.float32)
+        img[h // 3, h // 2] = 1e5  # a sun
+        d = equirect.directions(h)
+        ref = np.einsum("hwk,hwc->kc", sh.basis(d) * equirect.solid_angle(h)[..., None], img.astype(np.float64))
+        np.testing.assert_allclose(sh.project(img), ref, rtol=0, atol=2e-6 * np.abs(ref).max())
