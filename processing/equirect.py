@@ -141,7 +141,7 @@ def resample_area(img: np.ndarray, h_out: int) -> np.ndarray:
     h = img.shape[0]
     if h_out == h:
         return img
-    x = img.astype(np.float32)
+    x = np.asarray(img, dtype=np.float32)  # no copy of a float32 map: nothing below writes to x
     if h % h_out == 0 and x.ndim == 3 and x.shape[2] <= 4:
         # Integer factor: block means of rows weighted by their solid angle (cv2's area resize is an
         # exact block mean for integer factors), divided by each block's mean weight.

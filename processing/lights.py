@@ -248,7 +248,7 @@ def extract(env: EnvMap, threshold_factor: float = 8.0, max_lights: int = 16, mi
     return Extraction([t[0] for t in keep], residual.astype(np.float32), pixels, thr, notes)
 
 
-def irradiance_from_pixels(pix: LightPixels, normals: np.ndarray, chunk: int = 4096) -> np.ndarray:
+def irradiance_from_pixels(pix: LightPixels, normals: np.ndarray, chunk: int = 1024) -> np.ndarray:
     """Exact irradiance sum_p flux_p max(0, n . d_p) at normals (N, 3) -> (N, 3)."""
     out = np.zeros((len(normals), 3))
     if len(pix.flux) == 0:
