@@ -162,7 +162,8 @@ def extract(env: EnvMap, threshold_factor: float = 8.0, max_lights: int = 16, mi
     """
     import cv2
 
-    rad = env.radiance.astype(np.float64)
+    # The whole map stays in its float32 (luminance to 1e-7); each light's window is worked on in float64.
+    rad = np.asarray(env.radiance, dtype=np.float32)
     h, w = rad.shape[:2]
     sa = equirect.solid_angle(h, w)
     lum = equirect.luminance(rad)
@@ -193,11 +194,11 @@ def extract(env: EnvMap, threshold_factor: float = 8.0, max_lights: int = 16, mi
         sub = comp[y0:y1, x0:x1].astype(np.uint8)
         grown = cv2.dilate(sub, k3, iterations=1).astype(bool)
         ring = cv2.dilate(sub, k3, iterations=3).astype(bool) & ~grown & ~lit[y0:y1, x0:x1]
-        srad = rad[y0:y1, x0:x1]
+        srad = rad[y0:y1, x0:x1].astype(np.float64)
         bg = np.median(srad[ring], axis=0) if ring.sum() >= 3 else np.zeros(3)
         bg_lum = float(equirect.luminance(bg))
         # Include the soft edge around the seed pixels, but only where clearly above background.
-        member = grown & (lum[y0:y1, x0:x1] > 2.0 * bg_lum + 1e-30) | sub.astype(bool)
+        member = grown & (lum[y0:y1, x0:x1].astype(np.float64) > 2.0 * bg_lum + 1e-30) | sub.astype(bool)
         excess = np.maximum(srad - bg, 0.0) * member[..., None]
         ssa = sa[y0:y1, x0:x1]
         flux = excess * ssa[..., None]
@@ -245,7 +246,7 @@ def extract(env: EnvMap, threshold_factor: float = 8.0, max_lights: int = 16, mi
     pixels = (
         LightPixels(*(np.concatenate(a) for a in (dl, fl, sl, ll, rl, cl))) if keep else empty
     )
-    return Extraction([t[0] for t in keep], residual.astype(np.float32), pixels, thr, notes)
+    return Extraction([t[0] for t in keep], residual, pixels, thr, notes)
 
 
 def irradiance_from_pixels(pix: LightPixels, normals: np.ndarray, chunk: int = 1024) -> np.ndarray:
