@@ -217,8 +217,11 @@ class ProductsWriter:
         try:
             row = self._row.result() if self._row is not None else None
             env = self._env[1].result() if self._env is not None and self._env[0] == id(p.env.radiance) else None
-            # The preview is composed and encoded on another thread while the rest is written.
-            preview = _io_pool().submit(lambda: write_jpeg(tmp / "preview.jpg", contact_sheet(p, first_row=row, env=env)))
+            # The preview is composed here (many small steps, all needing the GIL: on another thread
+            # they would queue behind this one's) and encoded on another thread (OpenCV lets go of
+            # the GIL there) while the rest is written.
+            sheet = contact_sheet(p, first_row=row, env=env)
+            preview = _io_pool().submit(write_jpeg, tmp / "preview.jpg", sheet)
             half = bool(p.meta.get("half_float"))
             try:
                 for name, img in [("radiance.exr", p.env.radiance), ("irradiance.exr", p.irradiance)] + \
