@@ -9,7 +9,7 @@ of ``lightrig process`` (read_take + process_take + write_products). Medians ove
 with the per-stage medians of the daemon's own status so the slow stages can be seen.
 
     .venv/bin/python benchmarks/daemon_latency.py [--reps 5] [--probe 1024] [--frame-format tiff|png]
-        [--exr-compression none] [--work-dir /dev/shm]
+        [--exr-compression none] [--idle-s 0.5] [--work-dir /dev/shm]
 """
 from __future__ import annotations
 
@@ -43,7 +43,8 @@ _PROFILES = {  # scene-profile TOML per configuration (the [output] and [daemon]
 }
 
 
-def _daemon_run(base: Path, work: Path, profile_toml: str, reps: int, same_lighting: bool, poll_s: float) -> tuple[list, list]:
+def _daemon_run(base: Path, work: Path, profile_toml: str, reps: int, same_lighting: bool, poll_s: float,
+                idle_s: float = 0.0) -> tuple[list, list]:
     """Latencies (s) and stage timings of ``reps`` takes through ``lightrig daemon`` in its own process,
     as deployed: the clock is this process's, the daemon shares nothing with it but the disk."""
     watch, out = work / "in", work / "out"
@@ -68,6 +69,7 @@ def _daemon_run(base: Path, work: Path, profile_toml: str, reps: int, same_light
                     f["exposure_us"] = int(f["exposure_us"] * (1 + i % 2))
                 (staged / "manifest.json").write_text(json.dumps(m))
             target = out / staged.name / "maps.json"
+            time.sleep(idle_s)  # the daemon idle before the take arrives, as between takes on set
             deadline = time.monotonic() + 120
             t0 = time.perf_counter()
             os.rename(staged, watch / staged.name)
@@ -130,6 +132,9 @@ def main(argv=None) -> int:
     ap.add_argument("--exr-compression", choices=["zip", "none"], default="none",
                     help="how the products' EXR maps are written (none, the daemon's default: fastest)")
     ap.add_argument("--poll-s", type=float, default=0.25, help="the daemon's [daemon] poll_s (default 0.25, as shipped)")
+    ap.add_argument("--idle-s", type=float, default=0.0,
+                    help="seconds the daemon idles before each take arrives (on set takes come seconds apart, and "
+                         "an idle core comes back with cold caches); default 0")
     ap.add_argument("--work-dir", help="where IN and OUT live (default: the system's temporary folder); /dev/shm "
                                        "takes the disk out of the measurement")
     args = ap.parse_args(argv)
@@ -145,7 +150,7 @@ def main(argv=None) -> int:
         print(f"daemon: `lightrig daemon` in its own process, polling IN every {1e3 * args.poll_s:g} ms")
         for name, toml in _PROFILES.items():
             lat, stages = _daemon_run(base, tmp / name.split()[0], toml + output, args.reps, name.startswith("unchanged"),
-                                      args.poll_s)
+                                      args.poll_s, args.idle_s)
             med = statistics.median(lat) * 1e3
             target = TARGETS_MS.get(name)
             verdict = f", target {target:.0f} ms: {'met' if med <= target else f'missed by {med / target:.2f}x'}" if target else ""
