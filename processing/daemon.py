@@ -62,7 +62,7 @@ _TEMP_NAME = re.compile(r"(^[.~])|(\.(tmp|part|partial|incomplete|crdownload)$)|
 _DAEMON_TYPES: dict[str, dict[str, type | tuple[type, ...]]] = {
     "daemon": {"poll_s": (int, float), "settle_s": (int, float), "max_attempts": int, "retry_initial_s": (int, float),
                "retry_max_s": (int, float), "heartbeat_s": (int, float), "dark_fraction": (int, float),
-               "saturated_fraction": (int, float)},
+               "saturated_fraction": (int, float), "map_frames": bool},
     "http": {"enabled": bool, "port": int},
 }
 
@@ -77,7 +77,9 @@ class DaemonConfig:
     must not keep killing it). retry_initial_s / retry_max_s: backoff after a failed write (disk
     full). heartbeat_s: status refresh while idle. dark_fraction / saturated_fraction: share of the
     probe's footprint that, dark in the longest exposure / saturated in the shortest, makes a
-    bracket all-black / all-white. http: a JSON/preview endpoint on 127.0.0.1:port when enabled
+    bracket all-black / all-white. map_frames: uncompressed TIFF frames are mapped under a read
+    lease instead of read (``processing.tiff.map_uncompressed``); false reads them, for IN on a
+    network or removable filesystem. http: a JSON/preview endpoint on 127.0.0.1:port when enabled
     (port 0 picks a free port; the one used is in the status).
     """
 
@@ -89,6 +91,7 @@ class DaemonConfig:
     heartbeat_s: float = 5.0
     dark_fraction: float = 0.99
     saturated_fraction: float = 0.98
+    map_frames: bool = True
     http_enabled: bool = False
     http_port: int = 8765
 
@@ -238,11 +241,11 @@ def check_frames(take: Take, dark_fraction: float = 0.99, saturated_fraction: fl
                                    f"at the shortest exposure {min(ev):g} us x gain): no radiance can be measured")
 
 
-def load_take(path: str | os.PathLike) -> Take:
+def load_take(path: str | os.PathLike, map_frames: bool = True) -> Take:
     """``read_take`` with every frame decoded (in parallel); float EXR frames are read too, so NaN/Inf
-    can be named. Uncompressed TIFF frames are mapped, not read (``read_take(map_frames=True)``):
-    ``handle_take`` releases them when the take is done."""
-    return read_take(path, load_images=True, map_frames=True)
+    can be named. Uncompressed TIFF frames are mapped, not read, unless ``map_frames`` is false
+    (``read_take(map_frames=True)``): the daemon releases them once merged."""
+    return read_take(path, load_images=True, map_frames=map_frames)
 
 
 def read_journal(path: Path):
@@ -609,7 +612,8 @@ class Daemon:
             return self._quarantine(name, item.path, "output_occupied",
                                     f"take {name}: {dest} exists and is not a products directory; move it away or rename the take")
 
-        return self.handle_take(name, lambda: load_take(item.path), item.arrived, source_path=item.path)
+        return self.handle_take(name, lambda: load_take(item.path, self.config.map_frames), item.arrived,
+                                source_path=item.path)
 
     def handle_take(self, name: str, load: Callable[[], Take] | Take, arrived: float | None = None,
                     source_path: Path | None = None) -> Outcome:
@@ -622,16 +626,16 @@ class Daemon:
             self.start()
         arrived = time.time() if arrived is None else arrived
         t_start = time.time()
-        self.status["in_hand"] = name
-        # status.json names the take in hand only if it is still in hand after STATUS_IN_HAND_S: a
-        # write costs about a millisecond of the take's latency, and most takes finish sooner.
-        self.status["state"] = "processing"
-        self._status_later.arm(STATUS_IN_HAND_S)
         attempt = self.journal.starts(name) + 1
         try:
             self.journal.append({"event": "start", "take": name, "attempt": attempt})
         except OSError as exc:
             return self._defer(name, exc)
+        self.status["in_hand"] = name
+        # status.json names the take in hand only if it is still in hand after STATUS_IN_HAND_S: a
+        # write costs about a millisecond of the take's latency, and most takes finish sooner.
+        self.status["state"] = "processing"
+        self._status_later.arm(STATUS_IN_HAND_S)
         stages: dict[str, float] = {}
         loaded: list[Take] = []
 
@@ -694,6 +698,8 @@ class Daemon:
         stages["validate"] = time.perf_counter() - t0
         env, info = env_from_take(take, self.plan.env_height)
         stages["merge"], stages["unwrap"] = info["merge"], info["unwrap"]
+        preview_inputs(take, info)  # the brackets' thumbnails: after this the frames are not needed
+        take.release()  # mapped frames: their files may be rewritten again
         t0 = time.perf_counter()
         decision = plan.decide_lights(env, self.plan, self.profile.diffuse_target)
         stages["plan"] = time.perf_counter() - t0

@@ -161,10 +161,21 @@ def annotate_products(products: Products, take: Take, info: dict) -> Products:
     return products
 
 
+PREVIEW_FRAME_PX = 256  # the brackets are kept for the preview at about this size (its tiles are 128 px)
+
+
 def preview_inputs(take: Take, info: dict) -> dict:
-    """What the preview shows beyond the maps: the probe brackets (labelled) and the merged image."""
-    brackets = [(f"{r.exposure_us} us", take.image(r)) for r in take.role("probe")]
-    return {"brackets": brackets, "merged": info["merged"].radiance}
+    """What the preview shows beyond the maps: the probe brackets (labelled, as small copies: every
+    s-th pixel, about PREVIEW_FRAME_PX wide) and the merged image. Made once per take (kept in
+    ``info``), so the frames themselves are not needed after the merge."""
+    if "preview" not in info:
+        brackets = []
+        for r in take.role("probe"):
+            img = take.image(r)
+            step = max(1, max(img.shape[:2]) // PREVIEW_FRAME_PX)
+            brackets.append((f"{r.exposure_us} us", np.ascontiguousarray(img[::step, ::step])))
+        info["preview"] = {"brackets": brackets, "merged": info["merged"].radiance}
+    return info["preview"]
 
 
 def process_take(take: Take, options: BakeOptions | None = None, env_height: int | None = None) -> Products:

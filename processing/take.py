@@ -91,10 +91,16 @@ class Take:
         return self.root.name
 
     def release(self) -> None:
-        """Give up the leases of frames read with ``map_frames`` (their arrays stay readable, no
-        longer protected from a program rewriting the files): call once the take is processed."""
+        """Give up the leases of frames read with ``map_frames``: call once done with their pixels.
+
+        The mapped arrays are dropped from ``images`` (a later ``image`` reads the file again), since
+        once released nothing keeps a program from truncating the file under the mapping.
+        """
         for frame in self.mapped:
             frame.release()
+        mapped = {id(f.pixels) for f in self.mapped}
+        for name in [n for n, img in self.images.items() if id(img) in mapped]:
+            del self.images[name]
         self.mapped.clear()
 
     def role(self, role: str) -> list[FrameRecord]:
@@ -292,23 +298,23 @@ def read_take(path: str | os.PathLike, load_images: bool = True, map_frames: boo
         if not (root / rec.file).is_file():
             raise _fail(root, f"frame file {rec.file!r} is missing")
     if load_images and frames:
-        todo = frames
-        if map_frames:
-            from processing.tiff import map_uncompressed
-
-            todo = []
-            for rec in frames:
-                hit = map_uncompressed(root / rec.file) if rec.file.lower().endswith((".tif", ".tiff")) else None
-                if hit is None:
-                    todo.append(rec)
-                else:
-                    take.mapped.append(hit)
-                    take.images[rec.file] = hit.pixels
-        # Decoding dominates reading a take; OpenCV releases the GIL, so decode frames in parallel.
         from processing.threads import pool
 
-        decode = pool("decode", max(2, min(8, os.cpu_count() or 2)))
         try:
+            todo = frames
+            if map_frames:
+                from processing.tiff import map_uncompressed
+
+                todo = []
+                for rec in frames:
+                    hit = map_uncompressed(root / rec.file) if rec.file.lower().endswith((".tif", ".tiff")) else None
+                    if hit is None:
+                        todo.append(rec)
+                    else:
+                        take.mapped.append(hit)
+                        take.images[rec.file] = hit.pixels
+            # Decoding dominates reading a take; OpenCV releases the GIL, so decode frames in parallel.
+            decode = pool("decode", max(2, min(8, os.cpu_count() or 2)))
             for rec, img in zip(todo, decode.map(lambda r: read_image(root / r.file), todo)):
                 take.images[rec.file] = img
         except BaseException:

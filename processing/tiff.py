@@ -43,8 +43,8 @@ def read_uncompressed(path: str | os.PathLike) -> np.ndarray | None:
             tags, (h, w, spp, dtype) = parsed
             offsets, counts = tags[_STRIP_OFFSETS], tags[_STRIP_COUNTS]
             row_bytes = w * spp * dtype.itemsize
-            if len(offsets) != len(counts) or sum(counts) < h * row_bytes:
-                return None
+            if not _strips_exact(tags, h, row_bytes):
+                return None  # padded or odd strips: libtiff knows what to make of them
             if all(offsets[i] + counts[i] == offsets[i + 1] for i in range(len(offsets) - 1)):
                 fh.seek(offsets[0])
                 data = np.fromfile(fh, dtype=np.uint8, count=h * row_bytes)
@@ -82,11 +82,14 @@ class MappedFrame:
         self._fd = fd
 
     def release(self) -> None:
+        """Give the lease up (never raises: a lease the kernel already broke is gone anyway)."""
         fd, self._fd = self._fd, -1
         if fd >= 0:
             # Explicitly: the mapping keeps the open file (and with it the lease) alive past close.
             try:
                 fcntl.fcntl(fd, fcntl.F_SETLEASE, fcntl.F_UNLCK)
+            except OSError:  # broken after lease-break-time (EAGAIN): nothing left to give up
+                pass
             finally:
                 os.close(fd)
 
@@ -117,13 +120,18 @@ def map_uncompressed(path: str | os.PathLike) -> MappedFrame | None:
         if place is None:
             raise ValueError("not a layout this reader maps")
         offset, (h, w, spp, dtype) = place
-        if spp != 3 or not dtype.isnative or os.fstat(fd).st_size < offset + h * w * spp * dtype.itemsize:
-            raise ValueError("not mappable as it is (a truncated file is named by the reader)")
+        if spp != 3 or not dtype.isnative or offset % dtype.itemsize:
+            raise ValueError("not mappable as it is (byte order, samples or alignment)")
+        if os.fstat(fd).st_size < offset + h * w * spp * dtype.itemsize:
+            raise ValueError("truncated: the reader names it")
         mapped = mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
-    except (OSError, ValueError, struct.error):
-        os.close(fd)
+        pixels = np.frombuffer(mapped, dtype=dtype, count=h * w * spp, offset=offset).reshape(h, w, spp)
+    except (OSError, ValueError, struct.error, MemoryError, OverflowError):
+        os.close(fd)  # closing the only descriptor drops the lease
         return None
-    pixels = np.frombuffer(mapped, dtype=dtype, count=h * w * spp, offset=offset).reshape(h, w, spp)
+    except BaseException:
+        os.close(fd)
+        raise
     return MappedFrame(pixels, fd)
 
 
@@ -147,11 +155,22 @@ def _pixel_run(fh) -> tuple[int, tuple] | None:
     tags, layout = parsed
     h, w, spp, dtype = layout
     offsets, counts = tags[_STRIP_OFFSETS], tags[_STRIP_COUNTS]
-    if len(offsets) != len(counts) or sum(counts) < h * w * spp * dtype.itemsize:
+    if not _strips_exact(tags, h, w * spp * dtype.itemsize):
         return None
     if any(offsets[i] + counts[i] != offsets[i + 1] for i in range(len(offsets) - 1)):
         return None
     return offsets[0], layout
+
+
+def _strips_exact(tags: dict, h: int, row_bytes: int) -> bool:
+    """Whether every strip holds exactly its rows (RowsPerStrip, the last one the rest), no padding:
+    only then are the pixels the strips' bytes laid end to end."""
+    offsets, counts = tags[_STRIP_OFFSETS], tags[_STRIP_COUNTS]
+    rps = tags.get(_ROWS_PER_STRIP, [h])
+    rps = min(h, rps[0]) if len(rps) == 1 and rps[0] > 0 else 0
+    if not rps or len(offsets) != len(counts) or len(counts) != -(-h // rps):
+        return False
+    return all(n == min(rps, h - i * rps) * row_bytes for i, n in enumerate(counts))
 
 
 def _read_ifd(fh, bo: str, offset: int) -> dict | None:

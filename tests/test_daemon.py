@@ -406,20 +406,28 @@ def test_a_take_still_in_hand_after_the_delay_is_named_in_the_status(tmp_path, c
     assert after["in_hand"] is None and after["last_update"]["take"] == "take-slow"
 
 
-def test_a_tiff_take_is_processed_from_mapped_frames_and_its_files_freed_after(tmp_path, cfg_file, tmp_path_factory):
+def test_a_tiff_take_is_processed_from_mapped_frames_freed_once_merged(tmp_path, cfg_file, tmp_path_factory, monkeypatch):
     from tests.test_daemon_takes import base_take as recorded
 
     base_tif = recorded(tmp_path_factory.mktemp("tiff"), frame_format="tiff")
     d = make_daemon(tmp_path, cfg_file)
     src = copy_take(base_tif, tmp_path / "in" / "take-tif")
     before = tree_digest(src)
+    frames = sorted(src.glob("*.tif"))
+    code = "import os, sys; [os.close(os.open(p, os.O_WRONLY)) for p in sys.argv[1:]]"
+    opened = []
+    bake = dm.plan.bake_planned
+
+    def bake_and_check(*a, **k):
+        # The leases are given up once the frames are merged: while the maps bake, a program may
+        # already rewrite the frames (with a lease still held, this would wait 45 s and time out).
+        opened.append(subprocess.run([sys.executable, "-c", code, *map(str, frames)], timeout=20).returncode)
+        return bake(*a, **k)
+
+    monkeypatch.setattr(dm.plan, "bake_planned", bake_and_check)
     with d:
         d.run(until_idle=True)
         assert d.status["counts"]["products"] == 1
-        # The leases are given up with the take: a program may rewrite the frames at once.
-        frames = sorted(src.glob("*.tif"))
-        code = "import os, sys; [os.close(os.open(p, os.O_WRONLY)) for p in sys.argv[1:]]"
-        done = subprocess.run([sys.executable, "-c", code, *map(str, frames)], timeout=20)
-        assert done.returncode == 0 and frames
+    assert opened == [0] and frames
     assert_complete(tmp_path / "out")
     assert tree_digest(src) == before

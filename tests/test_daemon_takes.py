@@ -194,8 +194,12 @@ def test_tiff_takes_are_mapped_and_broken_tiffs_refused(tmp_path_factory, tmp_pa
     png = load_take(base_take(tmp_path_factory.mktemp("png")))
     for a, b in zip(take.role("probe"), png.role("probe")):
         np.testing.assert_array_equal(take.image(a), png.image(b))  # the same pixels as the PNG take's
+    first = take.role("probe")[0]
+    pixels = take.image(first).copy()
     take.release()
-    assert take.mapped == []
+    assert take.mapped == [] and first.file not in take.images  # no unprotected mapping is kept
+    np.testing.assert_array_equal(take.image(first), pixels)  # read again from the file
+    assert load_take(good, map_frames=False).mapped == []  # [daemon] map_frames = false: read, not mapped
     assert refusal(good) == ""
     cut = copy_take(base_tif, tmp_path / "cut")
     f = cut / _probe_files(cut)[2]

@@ -146,3 +146,42 @@ def test_what_cannot_be_mapped_is_left_to_the_reader(tmp_path):
     with open(good, "r+b"):  # open for writing elsewhere: no lease, so no mapping
         assert tiff.map_uncompressed(good) is None
     assert tiff.map_uncompressed(good) is not None
+
+
+def _padded_strips_tiff(path, rgb, rows_per_strip, pad):
+    """A little-endian RGB 8-bit TIFF whose strips each carry ``pad`` bytes past their rows, counted
+    in StripByteCounts and laid end to end (so the bytes form one run that is not the pixels)."""
+    h, w, _ = rgb.shape
+    strips = [rgb[r:r + rows_per_strip].tobytes() + b"\x00" * pad for r in range(0, h, rows_per_strip)]
+    offsets = [8 + sum(len(s) for s in strips[:i]) for i in range(len(strips))]
+    body = b"".join(strips)
+    ifd_at = 8 + len(body) + (len(body) & 1)
+    n_tags = 9
+    extra_at = ifd_at + 2 + 12 * n_tags + 4
+    extra = struct.pack("<" + "I" * len(strips), *offsets) + struct.pack("<" + "I" * len(strips), *map(len, strips))
+
+    def tag(t, typ, count, value):
+        return struct.pack("<HHI", t, typ, count) + value
+
+    short = lambda v: struct.pack("<HH", v, 0)  # noqa: E731
+    entries = [tag(256, 4, 1, struct.pack("<I", w)), tag(257, 4, 1, struct.pack("<I", h)),
+               tag(258, 3, 1, short(8)), tag(259, 3, 1, short(1)), tag(262, 3, 1, short(2)),
+               tag(273, 4, len(strips), struct.pack("<I", extra_at)), tag(277, 3, 1, short(3)),
+               tag(278, 4, 1, struct.pack("<I", rows_per_strip)),
+               tag(279, 4, len(strips), struct.pack("<I", extra_at + 4 * len(strips)))]
+    data = b"II*\x00" + struct.pack("<I", ifd_at) + body
+    data = data.ljust(ifd_at, b"\x00") + struct.pack("<H", n_tags) + b"".join(entries) + b"\x00" * 4 + extra
+    path.write_bytes(data)
+
+
+def test_strips_padded_past_their_rows_are_left_to_libtiff(tmp_path):
+    rng = np.random.default_rng(6)
+    img = rng.integers(0, 256, (9, 7, 3), dtype=np.uint8)
+    p = tmp_path / "padded.tif"
+    _padded_strips_tiff(p, img, rows_per_strip=2, pad=2)
+    assert tiff.read_uncompressed(p) is None and tiff.map_uncompressed(p) is None  # glued, they would be shifted
+    np.testing.assert_array_equal(io.decode_image(p), img)  # libtiff reads each strip's rows
+    exact = tmp_path / "exact.tif"
+    _padded_strips_tiff(exact, img, rows_per_strip=2, pad=0)  # the same layout without padding: taken
+    np.testing.assert_array_equal(tiff.read_uncompressed(exact), img)
+    np.testing.assert_array_equal(tiff.map_uncompressed(exact).pixels, img)
