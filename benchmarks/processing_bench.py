@@ -127,7 +127,7 @@ def bench_sh(quick: bool) -> list[dict]:
     img = sun_sky(256 if quick else 512, 1e3)
     ref = reference.irradiance(img, n) / np.pi
     t, c = timed(lambda: sh.project(img), 5)
-    rows.append(row("sh", "matrix product (exact solid angles)", {"h": img.shape[0]}, t,
+    rows.append(row("sh", "separable sums (exact solid angles)", {"h": img.shape[0]}, t,
                     reference.rel_rms(sh.evaluate(sh.irradiance_over_pi(c), n), ref), METRIC))
     try:
         import pyshtools  # noqa: F401
