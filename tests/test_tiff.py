@@ -128,6 +128,17 @@ def test_a_mapped_frame_is_the_read_one_read_only_and_its_file_kept_from_writers
     np.testing.assert_array_equal(frame.pixels, img)
 
 
+def test_16_bit_frames_map_as_they_read(tmp_path):
+    rng = np.random.default_rng(8)
+    img = rng.integers(0, 65536, (33, 21, 3), dtype=np.uint16)
+    p = tmp_path / "w.tif"
+    _cv_write(p, img)
+    frame = tiff.map_uncompressed(p)
+    assert frame is not None and frame.pixels.dtype == np.uint16 and frame.pixels.flags.aligned
+    np.testing.assert_array_equal(frame.pixels, tiff.read_uncompressed(p))
+    frame.release()
+
+
 def test_what_cannot_be_mapped_is_left_to_the_reader(tmp_path):
     rng = np.random.default_rng(5)
     img = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
