@@ -97,7 +97,7 @@ def test_what_it_does_not_take_goes_to_opencv(tmp_path):
     assert tiff.read_uncompressed(tmp_path / "junk.tif") is None
 
 
-def _open_for_writing_in_child(path, timeout):
+def _open_for_writing_in_child(path):
     """Start a process that opens ``path`` for writing (as a program rewriting it would)."""
     import subprocess
     import sys
@@ -106,19 +106,25 @@ def _open_for_writing_in_child(path, timeout):
     return subprocess.Popen([sys.executable, "-c", code])
 
 
+def _mapped(path, img):
+    """``img`` written as an uncompressed TIFF at ``path`` and mapped back, checked against the reader."""
+    _cv_write(path, img)
+    frame = tiff.map_uncompressed(path)
+    assert frame is not None and frame.pixels.dtype == img.dtype and frame.pixels.flags.aligned
+    np.testing.assert_array_equal(frame.pixels, tiff.read_uncompressed(path))
+    np.testing.assert_array_equal(frame.pixels, img)
+    return frame
+
+
 def test_a_mapped_frame_is_the_read_one_read_only_and_its_file_kept_from_writers(tmp_path):
     import time
 
-    rng = np.random.default_rng(4)
-    img = rng.integers(0, 256, (120, 90, 3), dtype=np.uint8)
+    img = np.random.default_rng(4).integers(0, 256, (120, 90, 3), dtype=np.uint8)
     p = tmp_path / "m.tif"
-    _cv_write(p, img)
-    frame = tiff.map_uncompressed(p)
-    assert frame is not None
-    np.testing.assert_array_equal(frame.pixels, tiff.read_uncompressed(p))
+    frame = _mapped(p, img)
     assert not frame.pixels.flags.writeable  # the file's pages: nothing may write to them
     # While the lease is held a writer waits (a truncation would otherwise crash the reader) ...
-    child = _open_for_writing_in_child(p, 30)
+    child = _open_for_writing_in_child(p)
     time.sleep(0.5)
     assert child.poll() is None, "the writer was not held back by the lease"
     np.testing.assert_array_equal(frame.pixels, img)
@@ -129,14 +135,7 @@ def test_a_mapped_frame_is_the_read_one_read_only_and_its_file_kept_from_writers
 
 
 def test_16_bit_frames_map_as_they_read(tmp_path):
-    rng = np.random.default_rng(8)
-    img = rng.integers(0, 65536, (33, 21, 3), dtype=np.uint16)
-    p = tmp_path / "w.tif"
-    _cv_write(p, img)
-    frame = tiff.map_uncompressed(p)
-    assert frame is not None and frame.pixels.dtype == np.uint16 and frame.pixels.flags.aligned
-    np.testing.assert_array_equal(frame.pixels, tiff.read_uncompressed(p))
-    frame.release()
+    _mapped(tmp_path / "w.tif", np.random.default_rng(8).integers(0, 65536, (33, 21, 3), dtype=np.uint16)).release()
 
 
 def test_what_cannot_be_mapped_is_left_to_the_reader(tmp_path):
