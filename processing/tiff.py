@@ -3,9 +3,11 @@
 libtiff through OpenCV takes about 1.7 ms to decode a 1024^2 RGB frame; an uncompressed frame is
 its header plus the pixels, which numpy reads in about 0.3 ms. This reader takes exactly that case:
 classic TIFF (either byte order), first image only, no compression, chunky 8- or 16-bit unsigned
-samples, RGB (3 samples) or grey (1 sample, expanded to 3), top-left orientation, no predictor
-and no extra samples. For anything else it answers None and the caller decodes with OpenCV, so it
-never has to be right about a file it does not fully understand.
+samples, RGB (3 samples) or grey (1 sample, expanded to 3), top-left orientation, no predictor,
+no extra samples, and strips that hold exactly their rows. For anything else it answers None and
+the caller decodes with OpenCV, so it never has to be right about a file it does not fully
+understand. ``map_uncompressed`` goes one step further for the daemon: an RGB frame in native byte
+order whose strips are one run is mapped from the file under a read lease, not read at all.
 
 Reference: Adobe, "TIFF Revision 6.0" (1992), sections 2 (structure) and 3-6 (baseline images).
 """
