@@ -170,7 +170,7 @@ def classify(message: str) -> str:
         ("path_escape", ("leaves the take",)),
         ("missing_frame", ("is missing", "no probe frames", "no 'frames'")),
         ("non_finite", ("nan", "inf")),
-        ("unreadable_image", ("unreadable", "not an image", "8- or 16-bit", "differ in size")),
+        ("unreadable_image", ("unreadable", "not an image", "8- or 16-bit", "differ in size", "differ in bit depth")),
         ("manifest", ("manifest", "frame ", "probe", "rotation", "format")),
     ):
         if any(w in m for w in words):
@@ -220,8 +220,9 @@ def check_frames(take: Take, dark_fraction: float = 0.99, saturated_fraction: fl
             raise BadTake("non_finite", f"take {take.name}: frame {rec.file} has {n} NaN or Inf pixels")
     probe = take.role("probe")
     imgs = [take.image(r) for r in probe]
-    if any(im.dtype not in (np.uint8, np.uint16) for im in imgs) or len({im.shape for im in imgs}) != 1:
-        return  # the merge refuses these with its own message
+    if any(im.dtype not in (np.uint8, np.uint16) for im in imgs) or len({im.shape for im in imgs}) != 1 \
+            or len({im.dtype for im in imgs}) != 1:
+        return  # the merge refuses these with its own message (mixed sizes or bit depths)
     top = float(np.iinfo(imgs[0].dtype).max)
     # The fractions are judged on a regular subsample of about 65k pixels: +-0.5% at worst, a
     # sixteenth of the work on a 1024^2 probe (this check is on the daemon's latency path).

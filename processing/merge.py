@@ -302,13 +302,29 @@ def _check_spans(spans, h: int, w: int) -> np.ndarray:
     return s
 
 
+def _kernel_frames(images) -> tuple:
+    """The frames as the compiled kernels take them: C-contiguous and all read-only.
+
+    numba types a read-only array (a frame mapped from its file) apart from a writable one, and a
+    tuple mixing the two cannot be indexed by frame number: a take with some frames mapped and some
+    decoded (an LZW or grey TIFF among plain ones) would not compile. Read-only views of them all
+    make one type, whatever was mapped.
+    """
+    out = []
+    for im in images:
+        v = np.ascontiguousarray(im).view()
+        v.flags.writeable = False
+        out.append(v)
+    return tuple(out)
+
+
 def _accumulate_kernel(images, t, g, inv, lo, hi, spans):
     """Radiance (H, W, 3) float32 with every sample filled, the clipped and black masks, and the
     number of samples with no usable code; bands of rows run on the thread pool."""
     from processing.merge_kernel import merge_rows
 
     value, expo, bound, floor = _kernel_tables(t, g, inv, lo, hi)
-    frames = tuple(images)
+    frames = _kernel_frames(images)
     h, w, _ = images[0].shape
     rad = np.empty((h, w, 3), np.float32)
     clipped = np.zeros((h, w), bool)
@@ -491,7 +507,7 @@ def exposure_factors(images, exposures_s, gains, inverse, lo: int, hi: int, max_
         ratios = np.empty((len(images), n_samples), np.float64)
         n_sel = np.zeros(len(images), np.int64)
         n_good = np.zeros(len(images), np.int64)
-        exposure_ratios(tuple(np.ascontiguousarray(im) for im in images), np.ascontiguousarray(inverse, np.float64),
+        exposure_ratios(_kernel_frames(images), np.ascontiguousarray(inverse, np.float64),
                         g, t, lo, hi, judge_lo, step, ratios, n_sel, n_good)
         return np.array([float(np.exp(np.median(ratios[j, :n_good[j]]))) if n_sel[j] >= 50 and n_good[j] >= 50
                          else np.nan for j in range(len(images))])

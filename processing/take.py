@@ -289,7 +289,7 @@ def read_take(path: str | os.PathLike, load_images: bool = True, map_frames: boo
     if not mpath.is_file():
         raise _fail(root, "no manifest.json")
     try:
-        m = json.loads(mpath.read_text(encoding="utf-8"))
+        m = json.loads(mpath.read_text(encoding="utf-8-sig"))  # a byte-order mark (some editors write one) is not an error
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise _fail(root, f"manifest.json is not valid JSON ({exc})") from None
     frames = parse_manifest(root, m)

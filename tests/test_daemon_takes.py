@@ -120,6 +120,13 @@ def _probe_key(key, value):
 
 
 # name -> (damage, words expected in the reason)
+def _as_16_bit(path: Path) -> None:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert cv2.imwrite(str(path), img.astype(np.uint16) * 257)  # the same picture, 16-bit among 8-bit frames
+
+
 BREAKERS = {
     "truncated_png": (lambda d: (d / _probe_files(d)[2]).write_bytes((d / _probe_files(d)[2]).read_bytes()[:600]), "unreadable"),
     "garbage_png": (lambda d: (d / _probe_files(d)[1]).write_bytes(os.urandom(700)), "unreadable"),
@@ -143,6 +150,7 @@ BREAKERS = {
     "zero_gain": (_frame0("gain", 0), "gain"),
     "duplicate_frame": (lambda d: _edit_frames(d, lambda fr: fr.append(dict(fr[0]))), "twice"),
     "size_mismatch": (_resize_one, "size"),
+    "mixed_bit_depth": (lambda d: _as_16_bit(d / _probe_files(d)[1]), "bit depth"),
     "ball_outside": (_probe_key("center_px", [500.0, 500.0]), "leaves"),
     "unknown_probe": (_probe_key("type", "cube"), "probe type"),
     "bad_rotation": (_set("probe_to_world", [[2, 0, 0], [0, 1, 0], [0, 0, 1]]), "rotation"),
@@ -208,3 +216,27 @@ def test_tiff_takes_are_mapped_and_broken_tiffs_refused(tmp_path_factory, tmp_pa
     junk = copy_take(base_tif, tmp_path / "junk")
     (junk / _probe_files(junk)[1]).write_bytes(b"II*\x00" + os.urandom(600))
     assert "unreadable" in refusal(junk).lower()
+
+
+def test_a_take_mixing_mapped_and_decoded_frames_merges_as_an_all_decoded_one(tmp_path_factory, tmp_path):
+    # An LZW frame among plain ones: some frames mapped (read-only arrays), one decoded (writable).
+    import cv2
+
+    from processing.pipeline import env_from_take
+
+    base_tif = base_take(tmp_path_factory.mktemp("tiff-mix"), frame_format="tiff")
+    mixed = copy_take(base_tif, tmp_path / "mixed")
+    f = mixed / _probe_files(mixed)[2]
+    assert cv2.imwrite(str(f), cv2.imread(str(f), cv2.IMREAD_UNCHANGED), [cv2.IMWRITE_TIFF_COMPRESSION, 5])
+    take = load_take(mixed)
+    assert 0 < len(take.mapped) < len(take.frames)
+    env, _ = env_from_take(take, 32)
+    ref, _ = env_from_take(load_take(mixed, map_frames=False), 32)
+    np.testing.assert_array_equal(env.radiance, ref.radiance)
+    take.release()
+
+
+def test_a_manifest_with_a_byte_order_mark_is_read(base, tmp_path):
+    d = copy_take(base, tmp_path / "bom")
+    (d / "manifest.json").write_bytes(b"\xef\xbb\xbf" + (d / "manifest.json").read_bytes())
+    assert refusal(d) == ""
