@@ -171,7 +171,7 @@ def classify(message: str) -> str:
         ("missing_frame", ("is missing", "no probe frames", "no 'frames'")),
         ("non_finite", ("nan", "inf")),
         ("unreadable_image", ("unreadable", "not an image", "8- or 16-bit", "differ in size", "differ in bit depth")),
-        ("manifest", ("manifest", "frame ", "probe", "rotation", "format")),
+        ("manifest", ("manifest", "frame ", "probe", "rotation", "format", "camera", "radiance_per_unit")),
     ):
         if any(w in m for w in words):
             return kind
@@ -208,10 +208,11 @@ def probe_footprint(take: Take, shape: tuple[int, int]) -> np.ndarray:
 def check_frames(take: Take, dark_fraction: float = 0.99, saturated_fraction: float = 0.98) -> None:
     """Refuse brackets no merge can use: NaN/Inf pixels, all black, all white (raises BadTake).
 
-    All-black: the frame with the largest exposure x gain is dark (at most 2% of full scale in every
-    channel) over ``dark_fraction`` of the probe's footprint; shorter frames can only be darker.
-    All-white: the frame with the smallest exposure x gain is saturated (within 2% of full scale
-    in some channel) over ``saturated_fraction`` of it; longer frames can only be brighter.
+    All-black: every frame is dark (at most 2% of full scale in every channel) over
+    ``dark_fraction`` of the probe's footprint. All-white: every frame is saturated (within 2% of
+    full scale in some channel) over ``saturated_fraction`` of it. Judged on each frame's pixels,
+    not on the exposures the manifest states: with the exposures wrong (all the same, reversed),
+    the bracket consistency check names that instead.
     """
     for rec in take.frames:
         img = take.image(rec)
@@ -229,17 +230,18 @@ def check_frames(take: Take, dark_fraction: float = 0.99, saturated_fraction: fl
     step = max(1, int(math.sqrt(imgs[0].shape[0] * imgs[0].shape[1] / 65536.0)))
     fp = probe_footprint(take, imgs[0].shape[:2])[::step, ::step]
     n_fp = max(int(np.count_nonzero(fp)), 1)
-    ev = [r.exposure_us * r.gain for r in probe]
-    longest, shortest = (imgs[int(f(ev))][::step, ::step] for f in (np.argmax, np.argmin))
     # Channel max <= dark level means every channel is dark; channel max >= the top means one is saturated.
-    dark = np.count_nonzero((_channel_max(longest) <= 0.02 * top) & fp) / n_fp
-    if dark >= dark_fraction:
-        raise BadTake("all_black", f"take {take.name}: the bracket is black ({100 * dark:.1f}% of the probe dark even "
-                                   f"at the longest exposure {max(ev):g} us x gain): lens cap, or lights off?")
-    sat = np.count_nonzero((_channel_max(shortest) >= 0.98 * top) & fp) / n_fp
-    if sat >= saturated_fraction:
-        raise BadTake("all_white", f"take {take.name}: the bracket is white ({100 * sat:.1f}% of the probe saturated even "
-                                   f"at the shortest exposure {min(ev):g} us x gain): no radiance can be measured")
+    chmax = [_channel_max(im[::step, ::step]) for im in imgs]
+    dark = [np.count_nonzero((c <= 0.02 * top) & fp) / n_fp for c in chmax]
+    if min(dark) >= dark_fraction:
+        r = probe[int(np.argmin(dark))]
+        raise BadTake("all_black", f"take {take.name}: the bracket is black ({100 * min(dark):.1f}% of the probe dark even "
+                                   f"in its brightest frame, {r.exposure_us:g} us x {r.gain:g}): lens cap, or lights off?")
+    sat = [np.count_nonzero((c >= 0.98 * top) & fp) / n_fp for c in chmax]
+    if min(sat) >= saturated_fraction:
+        r = probe[int(np.argmin(sat))]
+        raise BadTake("all_white", f"take {take.name}: the bracket is white ({100 * min(sat):.1f}% of the probe saturated "
+                                   f"even in its darkest frame, {r.exposure_us:g} us x {r.gain:g}): no radiance can be measured")
 
 
 def load_take(path: str | os.PathLike, map_frames: bool = True) -> Take:

@@ -8,7 +8,7 @@ import numpy as np
 from processing import envmap, merge, probe, response
 from processing.bake import BakeOptions, Products, bake
 from processing.envmap import EnvMap
-from processing.errors import TakeError
+from processing.errors import InputError, TakeError
 from processing.take import Take
 
 
@@ -47,7 +47,6 @@ def merge_role(take: Take, role: str = "probe", spans: np.ndarray | None = None)
         # No response recorded for this camera: recover it from the bracket itself (relative
         # radiance), falling back to sRGB only when the bracket cannot be calibrated.
         from processing import debevec1997
-        from processing.errors import InputError
 
         try:
             spec = debevec1997.calibrate(imgs, times, gains)
@@ -57,8 +56,17 @@ def merge_role(take: Take, role: str = "probe", spans: np.ndarray | None = None)
         except InputError as exc:
             spec = None
             source = {"source": "srgb assumed", "reason": f"the bracket could not be calibrated: {exc}"}
-    inv = response.inverse_table(spec, bits)
-    m = merge.merge(imgs, times, gains, inv, float(cam.get("radiance_per_unit", 1.0)), spans=spans)
+    try:  # the camera's response and calibration, as the manifest gives them
+        inv = response.inverse_table(spec, bits)
+        rpu = float(cam.get("radiance_per_unit", 1.0))
+    except (InputError, TypeError, ValueError) as exc:
+        raise TakeError(f"take {take.root}: cameras.{role}: {exc}") from None
+    try:
+        m = merge.merge(imgs, times, gains, inv, rpu, spans=spans)
+    except TakeError:
+        raise
+    except InputError as exc:  # the bracket itself (or radiance_per_unit's range): say which take
+        raise TakeError(f"take {take.root}: {exc}") from None
     m.meta["response"] = source
     if source.get("warnings"):
         m.warnings[:0] = [f"response calibration: {w}" for w in source["warnings"]]

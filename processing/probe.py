@@ -22,6 +22,9 @@ from processing import equirect
 from processing.errors import InputError
 
 
+DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)  # the coefficient counts OpenCV's camera models accept
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     fx: float
@@ -35,10 +38,14 @@ class Intrinsics:
     @classmethod
     def from_json(cls, d: dict, width: int, height: int) -> "Intrinsics":
         try:
-            return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d.get("width", width)),
-                       int(d.get("height", height)), tuple(float(v) for v in d.get("distortion", ()) or ()))
+            k = cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d.get("width", width)),
+                    int(d.get("height", height)), tuple(float(v) for v in d.get("distortion", ()) or ()))
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"camera intrinsics need fx, fy, cx, cy: {exc}") from None
+        if len(k.distortion) not in DISTORTION_LENGTHS:
+            raise InputError(f"camera intrinsics: {len(k.distortion)} distortion coefficients; OpenCV's models take "
+                             "4, 5, 8, 12 or 14, or none")
+        return k
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ import numpy as np
 
 from processing.errors import InputError, TakeError
 from processing.io import decode_image, temp_dir_beside, write_encoded
+from processing.probe import DISTORTION_LENGTHS
 
 FORMAT = "lightrig-take"
 VERSION = 1
@@ -224,6 +225,12 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
             dist = intr.get("distortion", [])
             if not (isinstance(dist, list) and all(_is_num(v) for v in dist)):
                 raise _fail(root, f"cameras.{role}.intrinsics.distortion must be a list of numbers")
+            if len(dist) not in DISTORTION_LENGTHS:
+                raise _fail(root, f"cameras.{role}.intrinsics.distortion has {len(dist)} coefficients; OpenCV's models "
+                                  f"take {', '.join(map(str, DISTORTION_LENGTHS[1:]))} (k1 k2 p1 p2 [k3 [k4 k5 k6 "
+                                  "[s1 s2 s3 s4 [tx ty]]]]), or none")
+            if not all(math.isfinite(float(v)) for v in dist):
+                raise _fail(root, f"cameras.{role}.intrinsics.distortion must be finite")
     frames = m.get("frames")
     if not isinstance(frames, list) or not frames:
         raise _fail(root, "manifest has no 'frames' list")

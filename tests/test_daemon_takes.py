@@ -120,6 +120,14 @@ def _probe_key(key, value):
 
 
 # name -> (damage, words expected in the reason)
+def _camera_key(key, value):
+    def fn(d: Path) -> None:
+        m = _manifest(d)
+        m.setdefault("cameras", {}).setdefault("probe", {})[key] = value
+        _write_manifest(d, m)
+    return fn
+
+
 def _as_16_bit(path: Path) -> None:
     import cv2
 
@@ -151,6 +159,11 @@ BREAKERS = {
     "duplicate_frame": (lambda d: _edit_frames(d, lambda fr: fr.append(dict(fr[0]))), "twice"),
     "size_mismatch": (_resize_one, "size"),
     "mixed_bit_depth": (lambda d: _as_16_bit(d / _probe_files(d)[1]), "bit depth"),
+    "distortion_count": (_camera_key("intrinsics", {"fx": 60.0, "fy": 60.0, "cx": 32.0, "cy": 32.0, "distortion": [0.1]}),
+                         "coefficients"),
+    "response_garbage": (_camera_key("response", {"model": "table", "table": [1, 2]}), "response"),
+    "radiance_per_unit_zero": (_camera_key("radiance_per_unit", 0), "radiance_per_unit"),
+    "same_exposures": (lambda d: _edit_frames(d, lambda fr: [f.__setitem__("exposure_us", 1000) for f in fr]), "contradicts"),
     "ball_outside": (_probe_key("center_px", [500.0, 500.0]), "leaves"),
     "unknown_probe": (_probe_key("type", "cube"), "probe type"),
     "bad_rotation": (_set("probe_to_world", [[2, 0, 0], [0, 1, 0], [0, 0, 1]]), "rotation"),
