@@ -194,8 +194,16 @@ def _small_map(ex: Extraction, roughness: float, oh: int, method: str) -> np.nda
     deposit = equirect.splat(d_src, w4, oh)  # flux and solid angle per output-texel solid angle
     kern = zonal.KERNELS[method](roughness)
     spec, _ = zonal.kernel_spectrum((method, round(float(roughness), 6)), oh, oh, 2 * oh, kern)
-    conv = zonal.convolve(deposit, spec, oh)
-    out = conv[..., :3] / np.maximum(conv[..., 3:], 1e-30)
+    conv = zonal.convolve(deposit, spec, oh).astype(np.float64)
+    num, wsum = conv[..., :3], conv[..., 3:]
+    # A lobe narrower than the output texels (roughness near 0) leaves the deposited points apart:
+    # between them both sums are ringing around 0 and their ratio means nothing. There the lobe's
+    # limit is taken instead, the map's own radiance in that direction.
+    meaningful = wsum > 1e-6 * max(float(wsum.max()), 1e-300)
+    out = np.divide(num, wsum, out=np.zeros_like(num), where=meaningful)
+    if not meaningful.all():
+        near = equirect.sample(src, equirect.directions(oh).reshape(-1, 3)).reshape(oh, 2 * oh, 3)
+        out = np.where(meaningful, out, near)
     return np.maximum(out, 0.0).astype(np.float32)
 
 

@@ -216,7 +216,13 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
     if not isinstance(cams, dict):
         raise _fail(root, "'cameras' must be an object")
     for role, cam in cams.items():
-        intr = cam.get("intrinsics") if isinstance(cam, dict) else None
+        if not isinstance(cam, dict):
+            raise _fail(root, f"cameras.{role} must be an object")
+        rpu = cam.get("radiance_per_unit")
+        if rpu is not None and not (_is_num(rpu) and rpu > 0):
+            raise _fail(root, f"cameras.{role}.radiance_per_unit must be a positive number (radiance of a normalised "
+                              f"value of 1 at 1 s, gain 1), got {rpu!r}")
+        intr = cam.get("intrinsics")
         if intr is not None:
             if not isinstance(intr, dict) or not all(_is_num(intr.get(k)) for k in ("fx", "fy", "cx", "cy")):
                 raise _fail(root, f"cameras.{role}.intrinsics needs numbers fx, fy, cx, cy")

@@ -163,6 +163,8 @@ BREAKERS = {
                          "coefficients"),
     "response_garbage": (_camera_key("response", {"model": "table", "table": [1, 2]}), "response"),
     "radiance_per_unit_zero": (_camera_key("radiance_per_unit", 0), "radiance_per_unit"),
+    "radiance_per_unit_text": (_camera_key("radiance_per_unit", "bright"), "radiance_per_unit"),
+    "camera_not_object": (lambda d: _set("cameras", {"probe": 7})(d), "must be an object"),
     "same_exposures": (lambda d: _edit_frames(d, lambda fr: [f.__setitem__("exposure_us", 1000) for f in fr]), "contradicts"),
     "ball_outside": (_probe_key("center_px", [500.0, 500.0]), "leaves"),
     "unknown_probe": (_probe_key("type", "cube"), "probe type"),

@@ -184,3 +184,13 @@ def test_all_black_or_all_white_brackets_are_refused(value):
     frames = [np.full((4, 4, 3), value, np.uint8) for _ in range(3)]
     with pytest.raises(InputError):
         merge.merge(frames, [1e-3, 1e-2, 1e-1])
+
+
+def test_a_lobe_narrower_than_the_texels_on_a_small_map_takes_the_maps_radiance():
+    # Found by the roughness property above: on a 16-row map a roughness of 1e-4 left the deposited
+    # pixels apart on the level's grid, and the ratio of two sums ringing around 0 overflowed.
+    img = np.ones((16, 32, 3), np.float32)
+    img[8, 16] = 1e7  # a sun
+    lvl = specular.prefilter_level(lights.extract(envmap.from_array(img)), 1e-4)
+    assert np.isfinite(lvl).all() and (lvl >= 0).all() and lvl.max() <= 1e7 * (1 + 1e-5)
+    assert np.median(lvl) == pytest.approx(1.0, rel=0.02)  # the sky, as the mirror sees it
