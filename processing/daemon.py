@@ -231,17 +231,28 @@ def check_frames(take: Take, dark_fraction: float = 0.99, saturated_fraction: fl
     fp = probe_footprint(take, imgs[0].shape[:2])[::step, ::step]
     n_fp = max(int(np.count_nonzero(fp)), 1)
     # Channel max <= dark level means every channel is dark; channel max >= the top means one is saturated.
-    chmax = [_channel_max(im[::step, ::step]) for im in imgs]
-    dark = [np.count_nonzero((c <= 0.02 * top) & fp) / n_fp for c in chmax]
-    if min(dark) >= dark_fraction:
-        r = probe[int(np.argmin(dark))]
-        raise BadTake("all_black", f"take {take.name}: the bracket is black ({100 * min(dark):.1f}% of the probe dark even "
-                                   f"in its brightest frame, {r.exposure_us:g} us x {r.gain:g}): lens cap, or lights off?")
-    sat = [np.count_nonzero((c >= 0.98 * top) & fp) / n_fp for c in chmax]
-    if min(sat) >= saturated_fraction:
-        r = probe[int(np.argmin(sat))]
-        raise BadTake("all_white", f"take {take.name}: the bracket is white ({100 * min(sat):.1f}% of the probe saturated "
-                                   f"even in its darkest frame, {r.exposure_us:g} us x {r.gain:g}): no radiance can be measured")
+    def dark(i):
+        return np.count_nonzero((_channel_max(imgs[i][::step, ::step]) <= 0.02 * top) & fp) / n_fp
+
+    def saturated(i):
+        return np.count_nonzero((_channel_max(imgs[i][::step, ::step]) >= 0.98 * top) & fp) / n_fp
+
+    # The frame that should be brightest (darkest) first: if it is not dark (saturated), the
+    # bracket is not black (white), and no other frame need be looked at.
+    ev = [r.exposure_us * r.gain for r in probe]
+    for test, frac, first, kind in ((dark, dark_fraction, int(np.argmax(ev)), "all_black"),
+                                    (saturated, saturated_fraction, int(np.argmin(ev)), "all_white")):
+        if test(first) < frac:
+            continue
+        shares = [test(i) for i in range(len(imgs))]
+        if min(shares) < frac:
+            continue
+        r = probe[int(np.argmin(shares))]
+        if kind == "all_black":
+            raise BadTake(kind, f"take {take.name}: the bracket is black ({100 * min(shares):.1f}% of the probe dark "
+                                f"even in its brightest frame, {r.exposure_us:g} us x {r.gain:g}): lens cap, or lights off?")
+        raise BadTake(kind, f"take {take.name}: the bracket is white ({100 * min(shares):.1f}% of the probe saturated even "
+                            f"in its darkest frame, {r.exposure_us:g} us x {r.gain:g}): no radiance can be measured")
 
 
 def load_take(path: str | os.PathLike, map_frames: bool = True) -> Take:
