@@ -47,7 +47,7 @@ def read_uncompressed(path: str | os.PathLike) -> np.ndarray | None:
             row_bytes = w * spp * dtype.itemsize
             if not _strips_exact(tags, h, row_bytes):
                 return None  # padded or odd strips: libtiff knows what to make of them
-            if all(offsets[i] + counts[i] == offsets[i + 1] for i in range(len(offsets) - 1)):
+            if _one_run(tags):
                 fh.seek(offsets[0])
                 data = np.fromfile(fh, dtype=np.uint8, count=h * row_bytes)
             else:
@@ -156,12 +156,15 @@ def _pixel_run(fh) -> tuple[int, tuple] | None:
         return None
     tags, layout = parsed
     h, w, spp, dtype = layout
+    if not (_strips_exact(tags, h, w * spp * dtype.itemsize) and _one_run(tags)):
+        return None
+    return tags[_STRIP_OFFSETS][0], layout
+
+
+def _one_run(tags: dict) -> bool:
+    """Whether each strip starts where the one before ends (the pixels are one run of bytes)."""
     offsets, counts = tags[_STRIP_OFFSETS], tags[_STRIP_COUNTS]
-    if not _strips_exact(tags, h, w * spp * dtype.itemsize):
-        return None
-    if any(offsets[i] + counts[i] != offsets[i + 1] for i in range(len(offsets) - 1)):
-        return None
-    return offsets[0], layout
+    return all(offsets[i] + counts[i] == offsets[i + 1] for i in range(len(offsets) - 1))
 
 
 def _strips_exact(tags: dict, h: int, row_bytes: int) -> bool:
