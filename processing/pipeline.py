@@ -56,13 +56,12 @@ def merge_role(take: Take, role: str = "probe", spans: np.ndarray | None = None)
         except InputError as exc:
             spec = None
             source = {"source": "srgb assumed", "reason": f"the bracket could not be calibrated: {exc}"}
-    try:  # the camera's response and calibration, as the manifest gives them
+    try:  # the camera's response, as the manifest gives it
         inv = response.inverse_table(spec, bits)
-        rpu = float(cam.get("radiance_per_unit", 1.0))
     except (InputError, TypeError, ValueError) as exc:
         raise TakeError(f"take {take.root}: cameras.{role}: {exc}") from None
-    try:
-        m = merge.merge(imgs, times, gains, inv, rpu, spans=spans)
+    try:  # radiance_per_unit was checked with the manifest (a positive number)
+        m = merge.merge(imgs, times, gains, inv, float(cam.get("radiance_per_unit", 1.0)), spans=spans)
     except TakeError:
         raise
     except InputError as exc:  # the bracket itself (or radiance_per_unit's range): say which take

@@ -235,8 +235,6 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
                 raise _fail(root, f"cameras.{role}.intrinsics.distortion has {len(dist)} coefficients; OpenCV's models "
                                   f"take {', '.join(map(str, DISTORTION_LENGTHS[1:]))} (k1 k2 p1 p2 [k3 [k4 k5 k6 "
                                   "[s1 s2 s3 s4 [tx ty]]]]), or none")
-            if not all(math.isfinite(float(v)) for v in dist):
-                raise _fail(root, f"cameras.{role}.intrinsics.distortion must be finite")
     frames = m.get("frames")
     if not isinstance(frames, list) or not frames:
         raise _fail(root, "manifest has no 'frames' list")
