@@ -653,14 +653,14 @@ class Daemon:
         stages: dict[str, float] = {}
         loaded: list[Take] = []
 
-        def load_once() -> Take:
+        def load_tracked() -> Take:  # loads, and keeps the take to release it whatever happens
             take = load() if callable(load) else load
             loaded.append(take)
             return take
 
         try:
             try:
-                result = self._compute(name, load_once, stages)
+                result = self._compute(name, load_tracked, stages)
             except LightrigError as exc:
                 kind = exc.kind if isinstance(exc, BadTake) else classify(str(exc))
                 return self._quarantine(name, source_path, kind, str(exc))
