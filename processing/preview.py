@@ -47,6 +47,7 @@ except ImportError:  # pragma: no cover
 def tonemap(img: np.ndarray, key: float | None = None) -> np.ndarray:
     """Scene-linear RGB -> sRGB uint8: exposure to a mid-grey key (the log-mean luminance unless
     given), Reinhard x / (1 + x), sRGB encoding. NaN, Inf and negative values show as black."""
+    x = None  # max(img, 0) as float32: a new array, worked on in place by the numpy path
     if key is None:
         x = np.maximum(np.asarray(img, dtype=np.float32), np.float32(0.0))
         lum = equirect.luminance(x)
@@ -58,7 +59,8 @@ def tonemap(img: np.ndarray, key: float | None = None) -> np.ndarray:
         out = np.empty(src.shape, np.uint8)
         _tonemap_kernel(src, scale, _srgb_lut(), out)
         return out
-    x = np.maximum(np.asarray(img, dtype=np.float32), np.float32(0.0))  # a new array, worked on in place
+    if x is None:
+        x = np.maximum(np.asarray(img, dtype=np.float32), np.float32(0.0))
     x *= scale
     with np.errstate(invalid="ignore"):  # Inf / Inf and NaN: sent to bin 0 (black) below
         x /= np.float32(1.0) + x  # Reinhard: [0, inf) -> [0, 1)
