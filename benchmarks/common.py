@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -33,7 +33,7 @@ def row(stage: str, method: str, params: dict, seconds: float, error: float | No
 
 def real_probes() -> dict[str, np.ndarray]:
     """The real probes in ../shared/data (empty when absent)."""
-    from processing.io import read_hdr_image
+    from processing.formats.image_files import read_hdr_image
 
     d = SHARED_DATA / "probes"
     if not d.is_dir():

@@ -27,10 +27,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from processing.bake import write_products  # noqa: E402
+from processing.formats.products import write_products  # noqa: E402
+from processing.formats.take import read_take  # noqa: E402
 from processing.pipeline import process_take  # noqa: E402
-from processing.take import read_take  # noqa: E402
-from rig.record import record_sim_take  # noqa: E402
+from rig.capture.record import record_sim_take  # noqa: E402
 
 TARGETS_MS = {"full": 150.0, "diffuse+lights": 50.0}
 

@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 import cv2  # noqa: E402
 
-from processing import debevec1997, merge, response  # noqa: E402
+from processing.hdr import debevec1997, merge, response  # noqa: E402
 from sim.sensor import Response, SensorModel  # noqa: E402
 
 S_CURVE = Response("filmic", gamma=2.2, contrast=1.5)  # an S-curve with a toe
@@ -272,8 +272,8 @@ def memorial(runs):
     cv5 = cv2.createMergeDebevec().process(f5, t[longest].astype(np.float32), box["cresp"])
     clip = m5.clipped & ~m.clipped
     if clip.any():
-        ours_ratio = float(np.median((m5.radiance[clip] / m.radiance[clip])))
-        cv_ratio = float(np.median((cv5[clip] / np.maximum(box["cv"][clip], 1e-30))))
+        ours_ratio = float(np.median(m5.radiance[clip] / m.radiance[clip]))
+        cv_ratio = float(np.median(cv5[clip] / np.maximum(box["cv"][clip], 1e-30)))
         print(f"  5 longest only, {int(clip.sum())} pixels clipped in all 5: lightrig {ours_ratio:.3f} x its 16-frame value "
               f"(a lower bound: <= 1 expected, never near 0), OpenCV {cv_ratio:.3f} x")
 

@@ -6,7 +6,7 @@ irradiance, windowed or not), ``irradiance`` (our exact map against SH9 and the 
 ``specular`` (our lobe integral against importance sampling without light removal), ``lights``
 (threshold + residual against median cut), ``scaling`` (cost against map width, fitted exponent).
 Errors are the acceptance metric: luminance RMS over the mean reference luminance, against
-brute-force integrals (processing.reference) on fixed directions.
+brute-force integrals (processing.bake.reference) on fixed directions.
 """
 from __future__ import annotations
 
@@ -14,8 +14,10 @@ import math
 
 import numpy as np
 
+from processing.bake import irradiance, lights, reference, specular
+from processing.sphere import envmap, equirect, sh
+
 from .common import real_probes, row, sun_sky, timed
-from processing import equirect, envmap, irradiance, lights, reference, sh, specular
 
 METRIC = "rel_rms_luminance"
 
@@ -99,7 +101,7 @@ def bench_specular(quick: bool) -> list[dict]:
 
 
 def bench_lights(quick: bool) -> list[dict]:
-    from processing.median_cut import median_cut
+    from processing.bake.median_cut import median_cut
 
     rows = []
     n = reference.fibonacci_sphere(150)
@@ -156,7 +158,7 @@ def _ball_image(n: int, world, dist: float = 12.0):
 
 
 def bench_unwrap(quick: bool) -> list[dict]:
-    from processing import probe
+    from processing.probe import unwrap
     from sim.world import World
 
     rows = []
@@ -167,7 +169,7 @@ def bench_unwrap(quick: bool) -> list[dict]:
     img, geo, intr = _ball_image(n, world)
     truth = world.render_equirect(out_h, supersample=2)
     rot = np.diag([1.0, -1.0, -1.0])
-    k = probe.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, n, n)
+    k = unwrap.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, n, n)
 
     def err(env, valid):
         d = equirect.directions(out_h)
@@ -175,13 +177,13 @@ def bench_unwrap(quick: bool) -> list[dict]:
         rel = np.abs(equirect.luminance(env[keep].astype(np.float64)) / equirect.luminance(truth[keep].astype(np.float64)) - 1)
         return float(np.sqrt(np.mean(rel**2)))
 
-    table = probe.ball_table(geo, k, rot, out_h, 1)
-    t, (env, valid) = timed(lambda: probe.apply(table, img, out_h), 7)
+    table = unwrap.ball_table(geo, k, rot, out_h, 1)
+    t, (env, valid) = timed(lambda: unwrap.apply(table, img, out_h), 7)
     rows.append(row("unwrap", "finite-distance ball, cached table", {"ball_px": n, "out": f"{2 * out_h}x{out_h}"}, t,
                     err(env, valid), "rel_rms_radiance"))
-    t, _ = timed(lambda: probe.ball_table(geo, k, rot, out_h + 1, 1), 1, 0)  # a size not cached
+    t, _ = timed(lambda: unwrap.ball_table(geo, k, rot, out_h + 1, 1), 1, 0)  # a size not cached
     rows.append(row("unwrap", "finite-distance ball, building the table", {"ball_px": n}, t, None, None))
-    t_o, (env_o, valid_o) = timed(lambda: probe.apply(probe.ball_table({**geo, "distance": None}, k, rot, out_h, 1), img, out_h), 5)
+    t_o, (env_o, valid_o) = timed(lambda: unwrap.apply(unwrap.ball_table({**geo, "distance": None}, k, rot, out_h, 1), img, out_h), 5)
     rows.append(row("unwrap", "orthographic ball, cached table", {"ball_px": n}, t_o, err(env_o, valid_o), "rel_rms_radiance",
                     peer="orthographic approximation"))
     try:
@@ -258,11 +260,12 @@ def bench_end_to_end(quick: bool) -> list[dict]:
     import tempfile
     from pathlib import Path
 
-    from processing.bake import BakeOptions, write_products
-    from processing.io import read_exr
+    from processing.bake.baker import BakeOptions
+    from processing.formats.image_files import read_exr
+    from processing.formats.products import write_products
+    from processing.formats.take import read_take
     from processing.pipeline import process_take
-    from processing.take import read_take
-    from rig.record import record_sim_take
+    from rig.capture.record import record_sim_take
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

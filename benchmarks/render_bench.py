@@ -12,7 +12,6 @@ renderer with no shadows and no sky occlusion, measured in the same run (``ratio
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 from pathlib import Path
@@ -27,8 +26,9 @@ except ImportError:  # run as a script: python benchmarks/render_bench.py
 
 
 def _products(tmp: Path) -> Path:
-    from processing import envmap
-    from processing.bake import bake, write_products
+    from processing.bake.baker import bake
+    from processing.formats.products import write_products
+    from processing.sphere import envmap
     from sim.world import World
 
     suns = [{"azimuth_deg": az, "elevation_deg": el, "angular_radius_deg": 0.8, "radiance": [r] * 3}
@@ -112,7 +112,7 @@ def main(argv=None) -> int:
         return 1
     _print(rows)
     if args.json:
-        from processing.io import write_json
+        from processing.formats.jsonio import write_json
 
         write_json(args.json, rows)
     return 0

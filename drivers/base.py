@@ -12,7 +12,7 @@ from abc import ABC, abstractmethod
 from dataclasses import asdict, dataclass
 
 from processing.errors import DeviceError
-from processing.take import Frame
+from processing.formats.take import Frame
 
 
 @dataclass(frozen=True)
@@ -136,7 +136,7 @@ class Camera(ABC):
         here (DepthAI, V4L2), so the whole bracket is captured at one rate.
         """
 
-    def __enter__(self) -> "Camera":
+    def __enter__(self) -> Camera:
         self.open()
         return self
 

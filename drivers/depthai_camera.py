@@ -26,8 +26,8 @@ import numpy as np
 from drivers.base import Camera, Capabilities, check_exposure
 from drivers.v4l2 import camera_entry
 from processing.errors import DeviceError
-from processing.io import swap_red_blue
-from processing.take import Frame, FrameMetadata
+from processing.formats.image_files import swap_red_blue
+from processing.formats.take import Frame, FrameMetadata
 
 log = logging.getLogger(__name__)
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from drivers.base import Camera, Capabilities, check_exposure, quantise_exposure
 from processing.errors import DeviceError, InputError, TakeError
-from processing.take import Frame, FrameMetadata, read_take
+from processing.formats.take import Frame, FrameMetadata, read_take
 
 _ROLES = ("probe", "scene")
 _FRAME_INTERVAL_NS = 33_333_333  # the sim's nominal 30 fps, for stale-frame timestamps
@@ -206,7 +206,7 @@ class SimCamera(Camera):
 class PlaybackCamera(Camera):
     """A recorded take played back: capture() returns the frame recorded at the current setting.
 
-    take_dir: a take directory (processing.take format). role: "probe" or "scene". Frames recorded
+    take_dir: a take directory (processing.formats.take format). role: "probe" or "scene". Frames recorded
     at the same exposure and gain are served in turn (cycling). Metadata comes from the manifest.
     """
 

@@ -11,7 +11,7 @@ The V4L2 backend passes control values through raw (range normalisation is off),
   bracket drains them plus ``settle_frames`` more.
 
 UVC reports no per-frame exposure: frames carry the control's read-back value and
-``has_frame_metadata=False``, so ``rig.bracket.capture_bracket`` verifies every frame by its
+``has_frame_metadata=False``, so ``rig.capture.bracket.capture_bracket`` verifies every frame by its
 brightness instead. Exposure is capped by the frame interval: a longer request first lowers the
 frame rate (and checks the rate read back).
 """
@@ -27,8 +27,8 @@ import numpy as np
 
 from drivers.base import Camera, Capabilities, check_exposure
 from processing.errors import DeviceError
-from processing.io import swap_red_blue
-from processing.take import Frame, FrameMetadata
+from processing.formats.image_files import swap_red_blue
+from processing.formats.take import Frame, FrameMetadata
 
 log = logging.getLogger(__name__)
 

@@ -5,11 +5,13 @@ import time
 
 import numpy as np
 
-from processing import envmap, merge, probe, response
-from processing.bake import BakeOptions, Products, bake
-from processing.envmap import EnvMap
+from processing.bake.baker import BakeOptions, Products, bake
 from processing.errors import InputError, TakeError
-from processing.take import Take
+from processing.formats.take import Take
+from processing.hdr import merge, response
+from processing.probe import unwrap
+from processing.sphere import envmap
+from processing.sphere.envmap import EnvMap
 
 
 def default_env_height(take: Take) -> int:
@@ -46,7 +48,7 @@ def merge_role(take: Take, role: str = "probe", spans: np.ndarray | None = None)
     if spec is None:
         # No response recorded for this camera: recover it from the bracket itself (relative
         # radiance), falling back to sRGB only when the bracket cannot be calibrated.
-        from processing import debevec1997
+        from processing.hdr import debevec1997
 
         try:
             spec = debevec1997.calibrate(imgs, times, gains)
@@ -107,17 +109,17 @@ def env_from_take(take: Take, env_height: int | None = None, supersample: int | 
     t0 = time.perf_counter()
     if supersample is None:
         density = p["radius_px"] ** 2 / 4.0 if p["type"] == "mirror_ball" else _fisheye_focal(p) ** 2
-        supersample = probe.auto_supersample(density, h)
+        supersample = unwrap.auto_supersample(density, h)
     if p["type"] == "mirror_ball":
         intr_json = take.camera("probe").get("intrinsics")
-        intr = probe.Intrinsics.from_json(intr_json, img_w, img_h) if intr_json else None
+        intr = unwrap.Intrinsics.from_json(intr_json, img_w, img_h) if intr_json else None
         cu, cv = p["center_px"]
         r = p["radius_px"]
         if cu - r < -0.5 or cv - r < -0.5 or cu + r > img_w - 0.5 or cv + r > img_h - 0.5:
             raise TakeError(f"take {take.root}: the ball (centre {cu:.1f},{cv:.1f}, radius {r:.1f} px) leaves the {img_w}x{img_h} frame")
-        table = probe.ball_table(p, intr, rot, h, supersample)
+        table = unwrap.ball_table(p, intr, rot, h, supersample)
     else:
-        table = probe.fisheye_table(p, rot, h, supersample)
+        table = unwrap.fisheye_table(p, rot, h, supersample)
     spans = table.footprint_spans(img_w, img_h)
     t_table = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -125,9 +127,9 @@ def env_from_take(take: Take, env_height: int | None = None, supersample: int | 
     t_merge = time.perf_counter() - t0
     check_bracket_consistency(take, m)
     t0 = time.perf_counter()
-    rad, valid = probe.apply(table, m.radiance, h)
-    clip = probe.apply_mask(table, m.clipped, h) if m.clipped.any() else np.zeros((h, 2 * h), bool)
-    rad, filled = probe.fill_unobserved(rad, valid)
+    rad, valid = unwrap.apply(table, m.radiance, h)
+    clip = unwrap.apply_mask(table, m.clipped, h) if m.clipped.any() else np.zeros((h, 2 * h), bool)
+    rad, filled = unwrap.fill_unobserved(rad, valid)
     t_unwrap = time.perf_counter() - t0 + t_table
     env = envmap.from_array(rad, f"take {take.name}")
     env.valid = valid

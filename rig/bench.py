@@ -3,7 +3,6 @@ Pareto plot. Stage modules live in benchmarks/ (importable as rig.benchmarks).""
 from __future__ import annotations
 
 import importlib
-import json
 import logging
 import math
 import platform
@@ -12,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from processing.errors import InputError
-from processing.io import write_json, write_png
+from processing.formats.image_files import write_png
+from processing.formats.jsonio import write_json
 
 log = logging.getLogger(__name__)
 

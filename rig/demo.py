@@ -8,9 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
-from processing import equirect, reference
+from processing.bake import reference
 from processing.errors import InputError
-from processing.io import publish_dir, read_exr, temp_dir_beside, write_json
+from processing.formats.atomic import publish_dir, temp_dir_beside
+from processing.formats.image_files import read_exr
+from processing.formats.jsonio import write_json
+from processing.sphere import equirect
 
 
 def _truth_main_light(take: Path) -> dict | None:
@@ -63,11 +66,11 @@ def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, ov
     from rich.console import Console
     from rich.table import Table
 
-    from processing.bake import write_products
+    from processing.formats.products import write_products
+    from processing.formats.take import read_take
     from processing.pipeline import process_take
     from processing.render import render_composite, save_result
-    from processing.take import read_take
-    from rig.record import record_sim_take
+    from rig.capture.record import record_sim_take
 
     console = console or Console(stderr=False)
     out = Path(out)

@@ -419,7 +419,7 @@ def intrinsics_poses(cam, spec, rng, n: int, min_visible: float = 0.5) -> list[t
         tries += 1
         k = len(poses)
         if isinstance(cam, FisheyeCamera):
-            theta = math.radians(min(75.0, cam.fov_deg / 2 - 10) * math.sqrt(((k * 0.618) % 1.0)))
+            theta = math.radians(min(75.0, cam.fov_deg / 2 - 10) * math.sqrt((k * 0.618) % 1.0))
             phi = 2 * math.pi * ((k * 0.382) % 1.0) + rng.uniform(-0.2, 0.2)
             r = cam.focal_px * theta
             target = (cam.cx + r * math.cos(phi), cam.cy + r * math.sin(phi))
@@ -497,8 +497,8 @@ def _expose(sensor: SensorModel, rad: np.ndarray, rng, exposure_us: int | None =
 def write_calibration_set(out: str | Path, spec=None, seed: int = 1, probe: str = "mirror_ball",
                           scale: float = 1.0, counts: dict | None = None, world: World | None = None) -> Path:
     """Render a complete calibration set with ground truth into a new directory ``out``."""
-    from processing import io
-    from rig.calib_board import BoardSpec
+    from processing.formats import atomic, image_files, jsonio
+    from rig.calibration.board import BoardSpec
 
     if probe not in ("mirror_ball", "fisheye"):
         raise InputError(f"unknown probe type {probe!r} (mirror_ball or fisheye)")
@@ -511,7 +511,7 @@ def write_calibration_set(out: str | Path, spec=None, seed: int = 1, probe: str 
         spec = BoardSpec.from_toml(None)
         if probe == "fisheye":
             # a fisheye's pixels cover ~4x the angle: a coarser, larger board keeps its markers readable
-            from rig.calib_board import BallMarker
+            from rig.calibration.board import BallMarker
 
             spec = BoardSpec(6, 5, 0.06, 0.045, "DICT_4X4_50", ball_marker=BallMarker(id=40))
     rng = np.random.default_rng(seed)
@@ -521,7 +521,7 @@ def write_calibration_set(out: str | Path, spec=None, seed: int = 1, probe: str 
 
         world = World.from_toml(Path(str(resources.files("rig.defaults") / "world.toml")))
     sensor = default_sensor()
-    tmp = io.temp_dir_beside(out)
+    tmp = atomic.temp_dir_beside(out)
     try:
         views: dict = {"scene_intrinsics": [], "probe_intrinsics": [], "ball": [], "shared": [], "response": []}
         truth: dict = {"scene": {"intrinsics": sc.scene_cam.to_dict()},
@@ -539,7 +539,7 @@ def write_calibration_set(out: str | Path, spec=None, seed: int = 1, probe: str 
                 rad = render_radiance(cam, [board_plane(spec, R, t, rng.uniform(2.0, 4.0))], supersample=ss)
                 codes, e = _expose(sensor, rad, rng)
                 name = f"{role}_intrinsics/{k:03d}.png"
-                io.write_png(tmp / name, codes)
+                image_files.write_png(tmp / name, codes)
                 views[f"{role}_intrinsics"].append(name)
                 rec.append({"file": name, "board_to_camera_R": R.tolist(), "board_to_camera_t": t.tolist(),
                             "exposure_us": e})
@@ -558,7 +558,7 @@ def write_calibration_set(out: str | Path, spec=None, seed: int = 1, probe: str 
                 rad = render_radiance(cam, [board_plane(spec, RR, tt, illum)], supersample=ss)
                 codes, _ = _expose(sensor, rad, rng)
                 name = f"shared/{role}_{k:03d}.png"
-                io.write_png(tmp / name, codes)
+                image_files.write_png(tmp / name, codes)
                 pair[role] = name
             views["shared"].append(pair)
             rec.append({**pair, "board_to_scene_R": R.tolist(), "board_to_scene_t": t.tolist()})
@@ -579,7 +579,7 @@ def write_calibration_set(out: str | Path, spec=None, seed: int = 1, probe: str 
                 rad = render_radiance(cam, [mplane], sc.ball, world, env_rot, supersample=ss)
                 codes, e = _expose(sensor, rad, rng)
                 name = f"ball/{k:03d}.png"
-                io.write_png(tmp / name, codes)
+                image_files.write_png(tmp / name, codes)
                 views["ball"].append(name)
                 rec.append({"file": name, "exposure_us": e})
                 if static is None:
@@ -601,15 +601,15 @@ def write_calibration_set(out: str | Path, spec=None, seed: int = 1, probe: str 
             e = max(10, int(round(base * 2.0 ** (k - half))))
             codes = sensor.expose(static[0], e, 1.0, rng)
             name = f"response/{k:03d}.png"
-            io.write_png(tmp / name, codes)
+            image_files.write_png(tmp / name, codes)
             views["response"].append({"file": name, "exposure_us": e, "gain": 1.0})
         truth["response"] = {"model": "table", "inverse": sensor.inverse_table().tolist()}
 
         manifest = {"format": "lightrig-calibration-set", "version": 1, "source": {"backend": "sim", "seed": seed},
                     "board": spec.to_dict(), "probe_type": sc.probe_type, "views": views, "truth": "truth.json"}
-        io.write_json(tmp / "truth.json", truth)
-        io.write_json(tmp / "calibration_set.json", manifest)
-        io.publish_dir(tmp, out)
+        jsonio.write_json(tmp / "truth.json", truth)
+        jsonio.write_json(tmp / "calibration_set.json", manifest)
+        atomic.publish_dir(tmp, out)
     except BaseException:
         import shutil
 

@@ -6,13 +6,13 @@ centre at image coordinates (u, v) = (j, i); intrinsics in pixels.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 import numpy as np
 
 from processing.errors import InputError
-from processing.poses import look_at  # noqa: F401  (re-exported for the simulator)
+from processing.sphere.poses import look_at  # noqa: F401  (re-exported for the simulator)
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ class Intrinsics:
                 "width": int(self.width), "height": int(self.height), "distortion": []}
 
     @classmethod
-    def from_vfov(cls, width: int, height: int, vfov_deg: float) -> "Intrinsics":
+    def from_vfov(cls, width: int, height: int, vfov_deg: float) -> Intrinsics:
         """Square pixels, principal point at the image centre, vertical field of view in degrees."""
         if not 0 < vfov_deg < 180:
             raise InputError(f"vertical fov must be in (0, 180) degrees, got {vfov_deg}")

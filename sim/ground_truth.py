@@ -1,6 +1,6 @@
 """Write the simulator's ground truth next to a take: environment map, lights, cameras.
 
-    truth/environment.exr  equirect (h, 2h) RGB float32 radiance (processing/equirect.py layout)
+    truth/environment.exr  equirect (h, 2h) RGB float32 radiance (processing/sphere/equirect.py layout)
     truth/lights.json      World.lights_truth()
     truth/cameras.json     per role: intrinsics, pose, sensor parameters and the manifest entries
 
@@ -11,9 +11,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
-
-from processing.io import write_exr, write_json
+from processing.formats.image_files import write_exr
+from processing.formats.jsonio import write_json
 from sim.rig import SimRig
 from sim.world import World
 

@@ -139,7 +139,7 @@ class SimRig:
         path = self.world_path if self.world_path is not None else resources.files("rig.defaults") / "world.toml"
         return World.from_toml(path)
 
-    def with_size(self, role: str, width: int, height: int) -> "SimRig":
+    def with_size(self, role: str, width: int, height: int) -> SimRig:
         """A copy with one camera resized (the probe keeps its ball fill, the scene its fov)."""
         if role == "probe":
             return replace(self, probe=replace(self.probe, width=int(width), height=int(height)))

@@ -1,7 +1,7 @@
 """A synthetic lighting world: an environment at infinity with exactly known radiance.
 
 Units: radiance is scene-linear RGB in absolute units (W sr^-1 m^-2-like); solid angle in sr;
-irradiance is radiance x sr. World frame as in ``processing/equirect.py``: right-handed, +Y up,
+irradiance is radiance x sr. World frame as in ``processing/sphere/equirect.py``: right-handed, +Y up,
 -Z forward. Azimuth is measured from -Z towards +X (so azimuth 90 deg is +X and equirect
 u = 0.5 + azimuth / 360 deg); elevation is the angle above the horizon plane y = 0.
 
@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from processing import equirect
 from processing.errors import InputError
+from processing.sphere import equirect
 
 _TOP_KEYS = {"sky", "ground", "sun", "area_light"}
 _SKY_KEYS = {"zenith", "horizon"}
@@ -213,7 +213,7 @@ class World:
 
     # ---------------------------------------------------------------- construction
     @classmethod
-    def from_toml(cls, path: str | Path) -> "World":
+    def from_toml(cls, path: str | Path) -> World:
         """Read a world file; raises InputError (one line) for a missing, unreadable or invalid file."""
         p = Path(path)
         try:
@@ -227,7 +227,7 @@ class World:
         return cls.from_dict(data)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "World":
+    def from_dict(cls, d: dict) -> World:
         """Validate a world description (the TOML's table structure) and build it."""
         _check_keys(d, _TOP_KEYS, "top level")
         sky = _check_keys(d.get("sky", {}), _SKY_KEYS, "[sky]")

@@ -19,7 +19,7 @@ def shared_data() -> Path:
 
 def disc_env(h: int, direction, radius_deg: float, radiance, sky=(0.5, 0.6, 0.8), ground=(0.2, 0.15, 0.1)):
     """A sky/ground map with a uniform disc: an analytic test world independent of the simulator."""
-    from processing import equirect
+    from processing.sphere import equirect
 
     d = equirect.directions(h)
     env = np.where(d[..., 1:2] > 0, np.asarray(sky, float), np.asarray(ground, float))
@@ -30,7 +30,7 @@ def disc_env(h: int, direction, radius_deg: float, radiance, sky=(0.5, 0.6, 0.8)
     return env.astype(np.float32), inside
 
 
-from processing.reference import fibonacci_sphere as fibonacci  # noqa: E402
-from processing.reference import ggx_prefilter as brute_ggx  # noqa: E402
-from processing.reference import irradiance as brute_irradiance  # noqa: E402
-from processing.reference import rel_rms  # noqa: E402
+from processing.bake.reference import fibonacci_sphere as fibonacci  # noqa: E402, F401 (re-exported to the tests)
+from processing.bake.reference import ggx_prefilter as brute_ggx  # noqa: E402, F401 (re-exported to the tests)
+from processing.bake.reference import irradiance as brute_irradiance  # noqa: E402, F401 (re-exported to the tests)
+from processing.bake.reference import rel_rms  # noqa: E402, F401 (re-exported to the tests)

@@ -26,7 +26,6 @@ import types
 
 import depthai as _dai
 import numpy as np
-
 from fake_cv2 import srgb_encode
 
 

@@ -5,10 +5,9 @@ import pytest
 from drivers.base import Capabilities
 from drivers.sim import SimCamera
 from processing.errors import DeviceError
-from processing.response import inverse_table
-from rig.bracket import (BracketPlan, MeterResult, brightness_ratio, capture_bracket, check_pair, plan_from_meter,
-                         quantise)
-from processing.take import Frame, FrameMetadata
+from processing.formats.take import Frame, FrameMetadata
+from processing.hdr.response import inverse_table
+from rig.capture.bracket import BracketPlan, MeterResult, brightness_ratio, capture_bracket, check_pair, plan_from_meter, quantise
 
 
 def test_plan_validation():

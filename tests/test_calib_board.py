@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from processing.errors import InputError
-from rig.calib_board import BallMarker, BoardSpec, board_image, write_board
-from rig.calib_intrinsics import detect_charuco
+from rig.calibration.board import BallMarker, BoardSpec, board_image, write_board
+from rig.calibration.intrinsics import detect_charuco
 
 
 def test_packaged_default_board_is_valid():

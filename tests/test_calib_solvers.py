@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from rig.calib_board import BallMarker, BoardSpec, CalibrationError
-from rig.calib_extrinsics import angle_deg, average_rotations, probe_to_scene, project_so3
-from rig.calib_intrinsics import Detection, calibrate_fisheye, calibrate_pinhole
+from rig.calibration.board import BoardSpec, CalibrationError
+from rig.calibration.extrinsics import angle_deg, average_rotations, probe_to_scene, project_so3
+from rig.calibration.intrinsics import Detection, calibrate_fisheye, calibrate_pinhole
 from sim.calibration_views import FisheyeCamera, PinholeCamera, intrinsics_poses, rotation
 
 SPEC = BoardSpec(8, 6, 0.03, 0.022, "DICT_5X5_100")

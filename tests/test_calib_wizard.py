@@ -7,10 +7,10 @@ import shutil
 import numpy as np
 import pytest
 
-from rig import calibrate as wiz
-from rig.calib_ball import locate_ball, marker_pose
-from rig.calib_board import BallMarker, BoardSpec, CalibrationError
-from rig.cli import main
+from rig.calibration import wizard as wiz
+from rig.calibration.ball import locate_ball, marker_pose
+from rig.calibration.board import BallMarker, BoardSpec, CalibrationError
+from rig.cli.main import main
 from sim.calibration_views import write_calibration_set
 
 # a coarse board keeps the markers readable in small test images
@@ -91,13 +91,13 @@ def test_marker_not_seen_is_guidance(small_set):
 def test_board_not_found_and_too_few_views(small_set, tmp_path, capsys):
     bad = tmp_path / "bad"
     shutil.copytree(small_set, bad)
-    from processing import io
+    from processing.formats import image_files, jsonio
 
     m = json.loads((bad / "calibration_set.json").read_text())
     for f in m["views"]["scene_intrinsics"][:9]:
-        io.write_png(bad / f, np.full(io.read_ldr_image(bad / f).shape, 128, np.uint8))
+        image_files.write_png(bad / f, np.full(image_files.read_ldr_image(bad / f).shape, 128, np.uint8))
     m["views"]["shared"] = m["views"]["shared"][:1]
-    io.write_json(bad / "calibration_set.json", m)
+    jsonio.write_json(bad / "calibration_set.json", m)
     rc, out, err = _run(capsys, "calibrate", "--non-interactive", str(bad), "--out", str(tmp_path / "cal"))
     assert rc != 0 and err.startswith("error: ") and err.count("\n") == 1
     rep = json.loads((tmp_path / "cal" / "report.json").read_text())
@@ -140,7 +140,7 @@ class _FakeCamera:
     """Serves saved views in order, as a camera would (metadata says what was used)."""
 
     def __init__(self, images):
-        from processing.take import Frame, FrameMetadata
+        from processing.formats.take import Frame, FrameMetadata
 
         self.frames = [Frame(im, FrameMetadata(1000, 1.0, i, i)) for i, im in enumerate(images)]
         self.i = 0

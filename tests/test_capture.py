@@ -6,11 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from processing import equirect, reference
-from processing.io import read_exr
+from processing.bake import reference
+from processing.formats.image_files import read_exr
+from processing.formats.take import read_take
 from processing.pipeline import process_take
-from processing.take import read_take
-from rig.cli import main
+from processing.sphere import equirect
+from rig.cli.main import main
 
 WORLD = Path(str(resources.files("rig.defaults") / "world.toml"))
 
@@ -97,7 +98,7 @@ def test_auto_plan_covers_the_range(tmp_path, sun_scale):
     """Shortest frame: the ball's brightest pixel unclipped (noise-free sensor truth) and not
     needlessly dark; longest: the shadow percentile well exposed."""
     from drivers.sim import SimCamera
-    from rig.bracket import camera_inverse, meter, plan_from_meter
+    from rig.capture.bracket import camera_inverse, meter, plan_from_meter
 
     world = _world(tmp_path, sun_scale)
     with SimCamera(role="probe", world=str(world), width=64, height=64, supersample=1, seed=2) as cam:

@@ -8,7 +8,7 @@ import os
 import pytest
 
 import drivers
-from rig.bracket import BracketPlan, capture_bracket
+from rig.capture.bracket import BracketPlan, capture_bracket
 
 pytestmark = pytest.mark.hardware
 

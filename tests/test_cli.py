@@ -6,9 +6,9 @@ import sys
 import numpy as np
 import pytest
 
-from processing import io
-from processing.take import FrameRecord, write_take
-from rig.cli import main
+from processing.formats import image_files
+from processing.formats.take import FrameRecord, write_take
+from rig.cli.main import main
 
 
 def _run(capsys, *argv):
@@ -21,7 +21,7 @@ def _map(tmp_path, name="env.exr", value=1.0, nan=False):
     img = np.full((16, 32, 3), value, np.float32)
     if nan:
         img[3, 4, 1] = np.nan
-    return io.write_exr(tmp_path / name, img)
+    return image_files.write_exr(tmp_path / name, img)
 
 
 def test_bake_writes_complete_products(tmp_path, capsys):
@@ -43,7 +43,7 @@ def test_bake_bad_input(tmp_path, capsys, case):
         (tmp_path / "x.png").write_bytes(b"")
         args[1] = str(tmp_path / "x.png")
     if case == "odd_aspect":
-        io.write_exr(tmp_path / "sq.exr", np.ones((16, 16, 3), np.float32))
+        image_files.write_exr(tmp_path / "sq.exr", np.ones((16, 16, 3), np.float32))
         args[1] = str(tmp_path / "sq.exr")
     if case == "exists":
         out.mkdir()

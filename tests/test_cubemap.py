@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from processing import cubemap, equirect
+from processing.sphere import cubemap, equirect
 
 
 def test_texel_solid_angles_sum_to_four_pi():

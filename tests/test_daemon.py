@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from processing import daemon as dm
-from processing.daemon import Daemon, DaemonConfig, load_config
+from processing.bake.plan import SceneProfile
+from processing.daemon import service as dm
+from processing.daemon.service import Daemon, DaemonConfig, load_config
 from processing.errors import InputError, LightrigError
-from processing.plan import SceneProfile
 from tests.test_daemon_takes import BREAKERS, base_take, broken_take, copy_take
 
 REPO = Path(__file__).resolve().parents[1]
@@ -163,7 +163,7 @@ def test_manifestless_dir_waits_for_settle_then_quarantined(tmp_path, cfg_file):
 
 
 def test_disk_full_defers_keeps_inputs_and_recovers(tmp_path, cfg_file, base, monkeypatch):
-    import processing.bake as bake
+    import processing.formats.products as bake
 
     d = make_daemon(tmp_path, cfg_file)
     copy_take(base, tmp_path / "in" / "t1")
@@ -271,7 +271,7 @@ def test_http_endpoint_on_loopback(tmp_path, cfg_file, base):
 
 
 def test_config_defaults_equal_packaged_profile_and_unknown_keys_rejected(tmp_path):
-    from rig.daemon_cli import load_daemon_config, packaged_profile
+    from rig.cli.daemon import load_daemon_config, packaged_profile
 
     assert load_daemon_config(None) == (SceneProfile(), DaemonConfig())
     assert packaged_profile().is_file()
@@ -316,9 +316,9 @@ def test_cli_once_processes_and_exits_zero(tmp_path, cfg_file, base):
 def test_a_quarantine_keeps_the_last_updates_latencies(tmp_path):
     import shutil as _sh
 
-    from processing.daemon import Daemon, DaemonConfig
-    from processing.plan import SceneProfile
-    from rig.record import record_sim_take
+    from processing.bake.plan import SceneProfile
+    from processing.daemon.service import Daemon, DaemonConfig
+    from rig.capture.record import record_sim_take
 
     watch, out = tmp_path / "in", tmp_path / "out"
     watch.mkdir()

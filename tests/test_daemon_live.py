@@ -4,9 +4,9 @@ from __future__ import annotations
 import json
 
 import drivers
-from processing.daemon import Daemon, load_config
+from processing.daemon.service import Daemon, load_config
 from processing.errors import DeviceError
-from rig.live import LiveSource
+from rig.capture.live import LiveSource
 from tests.test_daemon import FAST, assert_complete
 
 

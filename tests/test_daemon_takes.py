@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from processing.daemon import BadTake, check_frames, load_take
+from processing.daemon.service import BadTake, check_frames, load_take
 from processing.errors import LightrigError
 
 _CACHE: dict[str, Path] = {}
@@ -24,7 +24,7 @@ def base_take(root: Path, probe_size: int = 64, frame_format: str = "png") -> Pa
     """One recorded sim take (cached per session under ``root``)."""
     key = f"{root}:{probe_size}:{frame_format}"
     if key not in _CACHE:
-        from rig.record import record_sim_take
+        from rig.capture.record import record_sim_take
 
         _CACHE[key] = record_sim_take(root / f"base-{probe_size}-{frame_format}", seed=3, probe_size=probe_size,
                                       scene_size=(48, 32), frame_format=frame_format)
@@ -61,7 +61,7 @@ def _edit_frames(d: Path, fn) -> None:
 
 
 def _float_frames(d: Path, bad: float) -> None:
-    from processing.io import decode_image, write_exr
+    from processing.formats.image_files import decode_image, write_exr
 
     m = _manifest(d)
     for f in m["frames"]:

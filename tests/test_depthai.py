@@ -2,13 +2,13 @@
 real host-only pipeline where it can say something."""
 import datetime as dt
 
+import fake_depthai
 import numpy as np
 import pytest
 
 import drivers
-import fake_depthai
 from processing.errors import DeviceError
-from rig.bracket import BracketPlan, capture_bracket, capture_verified
+from rig.capture.bracket import BracketPlan, capture_bracket, capture_verified
 
 
 def _scene(h=24, w=32):

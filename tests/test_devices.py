@@ -5,7 +5,7 @@ import fake_depthai
 import numpy as np
 
 from drivers import discovery
-from rig.cli import main
+from rig.cli.main import main
 
 
 class _Intf:

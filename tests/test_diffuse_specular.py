@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from processing import equirect, envmap, irradiance, lights, specular, zonal
+from processing.bake import irradiance, lights, specular
+from processing.sphere import envmap, equirect, zonal
 from tests.conftest import brute_ggx, brute_irradiance, disc_env, fibonacci, rel_rms
 
 
@@ -129,7 +130,7 @@ def test_phong_option_matches_a_brute_force_phong_lobe():
 
 
 def test_auto_sh_window_removes_negative_irradiance():
-    from processing import sh
+    from processing.sphere import sh
 
     env, _ = disc_env(64, [0.0, 0.9, 0.3], 1.0, (1e5,) * 3, sky=(0.1, 0.1, 0.1), ground=(0.05,) * 3)
     c = sh.project(env)
@@ -168,14 +169,14 @@ def test_small_bright_sun_keeps_its_specular_peak():
 
 def test_very_small_roughness_stays_finite_and_both_light_sum_paths_agree(monkeypatch):
     # alpha^2 below float32's spacing near 0.5 (roughness < 0.013) once made the GGX denominator 0
-    from processing import light_kernel
+    from processing.bake import _light_kernel
 
     env, _ = disc_env(128, [0.3, 0.8, -0.5], 1.0, (5e4,) * 3)
     ex = lights.extract(envmap.from_array(env))
     assert len(ex.pixels)
     out = {}
-    for fast in ([True, False] if light_kernel.AVAILABLE else [False]):
-        monkeypatch.setattr(light_kernel, "AVAILABLE", fast)
+    for fast in ([True, False] if _light_kernel.AVAILABLE else [False]):
+        monkeypatch.setattr(_light_kernel, "AVAILABLE", fast)
         out[fast] = [specular.prefilter_level(ex, r) for r in (0.01, 0.012, 0.02, 0.05)]
         assert all(np.isfinite(lv).all() for lv in out[fast])
     if len(out) == 2:

@@ -1,11 +1,11 @@
-"""PlaybackCamera serves a take written by processing.take.write_take behind the same protocol."""
+"""PlaybackCamera serves a take written by processing.formats.take.write_take behind the same protocol."""
 import numpy as np
 import pytest
 
 import drivers
 from drivers.sim import SimCamera
 from processing.errors import DeviceError
-from processing.take import frame_records, read_take, write_take
+from processing.formats.take import frame_records, read_take, write_take
 
 
 @pytest.fixture

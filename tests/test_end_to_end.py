@@ -4,12 +4,13 @@ import json
 import numpy as np
 import pytest
 
-from processing import equirect, reference
-from processing.io import read_exr
+from processing.bake import reference
+from processing.formats.image_files import read_exr
+from processing.formats.take import read_take
 from processing.pipeline import process_take
-from processing.take import read_take
-from rig.cli import main
-from rig.record import record_sim_take
+from processing.sphere import equirect
+from rig.capture.record import record_sim_take
+from rig.cli.main import main
 
 
 def test_demo_recovers_the_sun(tmp_path, capsys):
@@ -87,11 +88,11 @@ def test_exposures_that_contradict_the_frames_are_refused(tmp_path, how, capsys)
 
 
 def test_render_diffuse_only_products(tmp_path):
-    from processing import io
+    from processing.formats import image_files
 
-    io.write_exr(tmp_path / "env.exr", np.full((16, 32, 3), 1.0, np.float32))
+    image_files.write_exr(tmp_path / "env.exr", np.full((16, 32, 3), 1.0, np.float32))
     assert main(["bake", str(tmp_path / "env.exr"), "--out", str(tmp_path / "p"), "--roughness", ""]) == 0
-    io.write_png(tmp_path / "bg.png", np.full((60, 80, 3), 128, np.uint8))
+    image_files.write_png(tmp_path / "bg.png", np.full((60, 80, 3), 128, np.uint8))
     assert main(["render", str(tmp_path / "p"), "--background", str(tmp_path / "bg.png"),
                  "--out", str(tmp_path / "new" / "c.png")]) == 0
     assert (tmp_path / "new" / "c.png").is_file()

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from processing import equirect
 from processing.errors import InputError
+from processing.sphere import equirect
 
 
 def test_solid_angles_sum_to_four_pi():

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from processing import align, merge, response
 from processing.errors import InputError
+from processing.hdr import align, merge
 from sim.sensor import Response, SensorModel
 
 

@@ -1,11 +1,11 @@
-"""Response calibration (processing.debevec1997) against the simulator's true camera response."""
+"""Response calibration (processing.hdr.debevec1997) against the simulator's true camera response."""
 import json
 
 import numpy as np
 import pytest
 
-from processing import debevec1997, merge, response
 from processing.errors import InputError
+from processing.hdr import debevec1997, merge, response
 from sim.sensor import Response, SensorModel
 
 

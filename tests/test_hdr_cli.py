@@ -5,8 +5,9 @@ import cv2
 import numpy as np
 import pytest
 
-from processing import io, response
-from rig.cli import main
+from processing.formats import image_files
+from processing.hdr import response
+from rig.cli.main import main
 from sim.sensor import Response, SensorModel
 
 
@@ -29,7 +30,7 @@ def bracket(tmp_path):
     paths = []
     for t in US:
         p = tmp_path / f"f{t}.png"
-        io.write_png(p, s.expose(L, t, 1.0, rng))
+        image_files.write_png(p, s.expose(L, t, 1.0, rng))
         paths.append(str(p))
     return s, L, paths
 
@@ -45,7 +46,7 @@ def test_calibrate_then_merge_with_the_response(bracket, tmp_path, capsys):
     out = tmp_path / "merged.exr"
     assert main(["hdr", "merge", *paths, "--exposure-us", ",".join(map(str, US)), "--response", str(resp),
                  "--out", str(out)]) == 0
-    rad = io.read_exr(out)
+    rad = image_files.read_exr(out)
     mask = cv2.imread(str(tmp_path / "merged.clipped.png"), cv2.IMREAD_GRAYSCALE)
     meta = json.loads((tmp_path / "merged.json").read_text())
     assert mask[5, 5] == 255 and mask[20, 20] == 0 and meta["response"]["source"] == "file"
@@ -64,7 +65,7 @@ def test_merge_without_response_calibrates_from_the_images(bracket, tmp_path):
     assert main(["hdr", "merge", *paths, "--exposure-us", ",".join(map(str, US)), "--out", str(out)]) == 0
     meta = json.loads((tmp_path / "m.json").read_text())
     assert meta["response"]["source"] == "calibrated from these images"
-    assert np.isfinite(io.read_exr(out)).all()
+    assert np.isfinite(image_files.read_exr(out)).all()
 
 
 @pytest.mark.parametrize("args, message", [
@@ -96,7 +97,7 @@ def test_existing_outputs_are_kept_and_mismatched_sizes_refused(bracket, tmp_pat
     assert out.read_bytes() == b"user data"
     assert main(["hdr", "calibrate", *paths, "--exposure-us", lst, "--out", paths[0]]) != 0
     small = tmp_path / "small.png"
-    io.write_png(small, np.zeros((10, 10, 3), np.uint8))
+    image_files.write_png(small, np.zeros((10, 10, 3), np.uint8))
     assert main(["hdr", "merge", *paths[:3], str(small), "--exposure-us", lst, "--out", str(tmp_path / "y.exr")]) != 0
     err = capsys.readouterr().err
     assert "already exists" in err and "input images" in err and "differ in size" in err
@@ -108,11 +109,11 @@ def test_a_16_bit_bracket_merges(tmp_path):
     paths = []
     for t in US:
         p = tmp_path / f"g{t}.png"
-        io.write_png(p, s.expose(L, t, 1.0, np.random.default_rng(t)))
+        image_files.write_png(p, s.expose(L, t, 1.0, np.random.default_rng(t)))
         paths.append(str(p))
     out = tmp_path / "h.exr"
     assert main(["hdr", "merge", *paths, "--exposure-us", ",".join(map(str, US)), "--out", str(out)]) == 0
-    rad = io.read_exr(out)
+    rad = image_files.read_exr(out)
     ok = cv2.imread(str(tmp_path / "h.clipped.png"), cv2.IMREAD_GRAYSCALE) == 0
     d = np.log(rad[ok]) - np.log(L[ok])
     assert np.sqrt(np.mean((d - d.mean()) ** 2)) < 0.03

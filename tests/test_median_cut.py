@@ -1,7 +1,7 @@
 import numpy as np
 
-from processing import envmap, equirect
-from processing.median_cut import median_cut
+from processing.bake.median_cut import median_cut
+from processing.sphere import envmap, equirect
 from tests.conftest import brute_irradiance, disc_env, fibonacci, rel_rms
 
 

@@ -1,14 +1,14 @@
 import numpy as np
 import pytest
 
-from processing import merge, merge_kernel, response
 from processing.errors import InputError
+from processing.hdr import _merge_kernel, merge, response
 
 
 @pytest.fixture(autouse=True, params=["kernel", "opencv"])
 def merge_path(request, monkeypatch):
     """Every test here runs on both merge paths: the compiled kernel and the OpenCV fallback."""
-    if request.param == "kernel" and not merge_kernel.AVAILABLE:
+    if request.param == "kernel" and not _merge_kernel.AVAILABLE:
         pytest.skip("numba is not installed: pip install numba")
     monkeypatch.setenv("LIGHTRIG_MERGE", request.param)
     return request.param
@@ -303,7 +303,7 @@ def test_both_merge_paths_agree_on_a_clipped_and_black_bracket(monkeypatch):
     frames, inv = _bracket(rad, [1e-4, 1e-3, 1e-2], noise=1.0, seed=3)
     out = {}
     for path in ("kernel", "opencv"):
-        if path == "kernel" and not merge_kernel.AVAILABLE:
+        if path == "kernel" and not _merge_kernel.AVAILABLE:
             pytest.skip("numba is not installed: pip install numba")
         monkeypatch.setenv("LIGHTRIG_MERGE", path)
         out[path] = merge.merge(frames, [1e-4, 1e-3, 1e-2], inverse=inv, on_mismatch="warn")
@@ -346,7 +346,7 @@ def test_an_all_black_footprint_is_called_black_not_over_exposed():
 
 @pytest.mark.parametrize("bits", [8, 16])
 def test_exposure_factors_agree_on_both_paths(monkeypatch, bits):
-    if not merge_kernel.AVAILABLE:
+    if not _merge_kernel.AVAILABLE:
         pytest.skip("numba is not installed: pip install numba")
     rng = np.random.default_rng(bits)
     rad = np.exp(rng.uniform(np.log(0.5), np.log(5e3), (90, 120, 3)))

@@ -4,8 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from processing import envmap, equirect, plan
-from processing.plan import SceneProfile
+from processing.bake import plan
+from processing.bake.plan import SceneProfile
+from processing.sphere import envmap, equirect
 from tests.conftest import brute_ggx, brute_irradiance, disc_env, fibonacci, rel_rms
 
 H = 64

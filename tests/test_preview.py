@@ -1,6 +1,6 @@
 import numpy as np
 
-from processing import preview
+from processing.formats import preview
 
 
 def _exact(img, key):
@@ -27,7 +27,7 @@ def test_tonemap_default_key_is_the_log_mean_luminance():
 
 
 def test_the_compiled_tonemap_matches_the_numpy_one_everywhere(monkeypatch):
-    from processing import preview
+    from processing.formats import preview
 
     rng = np.random.default_rng(7)
     img = (rng.lognormal(0.0, 3.0, (61, 47, 3)) * rng.choice([1.0, -1.0], (61, 47, 3), p=[0.9, 0.1])).astype(np.float32)

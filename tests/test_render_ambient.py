@@ -5,12 +5,12 @@ import math
 
 import numpy as np
 import pytest
+from test_render_helpers import UNIT_EXPOSURE, camera_rays, dirs, ray_sphere, write_products
 
 from processing.errors import InputError
 from processing.render import Material, Scene, SceneObject, load_scene, look_at, render_composite
 from processing.render.ambient import median_cut, residual_sky
 from processing.render.products import Light
-from test_render_helpers import UNIT_EXPOSURE, camera_rays, dirs, ray_sphere, write_products
 
 R = 0.5
 W, H, FOV = 200, 150, 50.0

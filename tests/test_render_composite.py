@@ -4,10 +4,18 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from test_render_helpers import (
+    UNIT_EXPOSURE,
+    camera_rays,
+    constant_products,
+    dirs,
+    ray_sphere,
+    save_exr,
+    sun_products,
+    write_products,
+)
 
 from processing.render import Material, Scene, SceneObject, look_at, render_composite, save_result
-from test_render_helpers import (UNIT_EXPOSURE, camera_rays, constant_products, dirs, ray_sphere, save_exr,
-                                 sun_products, write_products)
 
 W, H = 160, 120
 

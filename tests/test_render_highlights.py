@@ -10,9 +10,9 @@ import math
 
 import numpy as np
 import pytest
+from test_render_helpers import UNIT_EXPOSURE, camera_rays, dirs, ray_sphere, save_exr, write_products
 
 from processing.render import Material, Scene, SceneObject, look_at, render_composite
-from test_render_helpers import UNIT_EXPOSURE, camera_rays, dirs, ray_sphere, save_exr, write_products
 
 W, H, FOV = 128, 96, 30.0
 C2W = look_at((0, 0.5, 3), (0, 0.5, 0))

@@ -5,11 +5,11 @@ import json
 
 import numpy as np
 import pytest
+from test_render_helpers import UNIT_EXPOSURE, constant_products
 
 from processing.errors import InputError
-from processing.render import (Scene, SceneObject, load_products, load_scene, look_at, render_composite)
+from processing.render import Scene, SceneObject, load_products, load_scene, look_at, render_composite
 from processing.render.mesh import load_obj
-from test_render_helpers import UNIT_EXPOSURE, constant_products
 
 BG = np.full((60, 80, 3), 0.3, np.float32)
 

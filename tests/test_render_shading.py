@@ -3,10 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_render_helpers import UNIT_EXPOSURE, camera_rays, dirs, ray_sphere, save_exr, sh_basis, write_products
 
 from processing.render import Material, Scene, SceneObject, look_at, render_composite
-from test_render_helpers import (UNIT_EXPOSURE, camera_rays, dirs, ray_sphere, save_exr, sh_basis,
-                                 write_products)
 
 W, H, FOV = 160, 120, 30.0
 C2W = look_at((0, 0.5, 3), (0, 0.5, 0))

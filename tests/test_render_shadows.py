@@ -5,9 +5,9 @@ import math
 
 import numpy as np
 import pytest
+from test_render_helpers import UNIT_EXPOSURE, camera_rays, ray_sphere, sun_products
 
 from processing.render import Material, Scene, SceneObject, look_at, render_composite
-from test_render_helpers import UNIT_EXPOSURE, camera_rays, ray_sphere, sun_products
 
 W, H, FOV = 160, 120, 50.0
 C2W = look_at((0, 2.0, 3.0), (0, 0.2, 0))

@@ -1,8 +1,7 @@
 import numpy as np
-import pytest
 from numpy.polynomial import legendre
 
-from processing import equirect, sh
+from processing.sphere import equirect, sh
 from tests.conftest import disc_env
 
 

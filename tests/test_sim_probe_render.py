@@ -5,8 +5,15 @@ import numpy as np
 import pytest
 
 from sim.camera_model import Intrinsics
-from sim.probe_render import (ball_outline, fisheye_geometry, fisheye_rays, mirror_ball_geometry, mirror_ball_rays,
-                              render_fisheye, render_mirror_ball)
+from sim.probe_render import (
+    ball_outline,
+    fisheye_geometry,
+    fisheye_rays,
+    mirror_ball_geometry,
+    mirror_ball_rays,
+    render_fisheye,
+    render_mirror_ball,
+)
 from sim.world import World
 
 R_PW = np.diag([1.0, -1.0, -1.0])  # camera looks along world -Z

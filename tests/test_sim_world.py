@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from processing import equirect
 from processing.errors import InputError
+from processing.sphere import equirect
 from sim.world import World, azel_to_dir
 
 BLACK = {"sky": {"zenith": [0, 0, 0], "horizon": [0, 0, 0]}, "ground": {"radiance": [0, 0, 0]}}

@@ -8,9 +8,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from processing import envmap, equirect, irradiance, lights, probe, sh, specular
-from processing.bake import BakeOptions, bake
+from processing.bake import irradiance, lights, specular
+from processing.bake.baker import BakeOptions, bake
 from processing.errors import InputError
+from processing.probe import unwrap
+from processing.sphere import envmap, equirect, sh
 
 SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -102,10 +104,10 @@ def test_roughness_extremes(r, img):
 def test_ball_geometry_from_near_to_infinity(dist, radius_px):
     n = int(2 * radius_px + 6)
     geo = {"type": "mirror_ball", "center_px": [n / 2 - 0.5, n / 2 - 0.5], "radius_px": radius_px, "distance": dist}
-    t = probe.ball_table(geo, None, np.diag([1.0, -1.0, -1.0]), 16, 1)
+    t = unwrap.ball_table(geo, None, np.diag([1.0, -1.0, -1.0]), 16, 1)
     img = np.full((n, n, 3), 2.0, np.float32)
-    env, valid = probe.apply(t, img, 16)
-    filled, sr = probe.fill_unobserved(env, valid)
+    env, valid = unwrap.apply(t, img, 16)
+    filled, sr = unwrap.fill_unobserved(env, valid)
     assert np.isfinite(t.map_x).all() and np.isfinite(t.map_y).all()
     assert np.isfinite(filled).all() and np.allclose(filled[valid], 2.0, rtol=1e-4)
     # the blind cone shrinks with distance: never more than its half-angle asin(1/D) (plus a pixel)
@@ -134,8 +136,8 @@ def test_irradiance_of_a_single_pixel_light_is_exact():
 
 
 def test_half_float_outputs_clamp_past_65504(tmp_path):
-    from processing.bake import write_products
-    from processing.io import read_exr
+    from processing.formats.image_files import read_exr
+    from processing.formats.products import write_products
 
     img = np.full((16, 32, 3), 2.0, np.float32)
     img[3, 4] = 1e6  # a sun far beyond float16's range
@@ -154,7 +156,7 @@ def test_half_float_outputs_clamp_past_65504(tmp_path):
 def test_merge_of_any_bracket_is_finite_and_bounded(log_scale, ev_step, count, seed):
     """Noise-free brackets through sRGB at any scene brightness: the merge is finite and positive,
     clipped-everywhere pixels sit at or above the physical bound, never below it."""
-    from processing import merge, response
+    from processing.hdr import merge, response
 
     rng = np.random.default_rng(seed)
     inv = response.inverse_table({"model": "srgb"})
@@ -179,7 +181,7 @@ def test_merge_of_any_bracket_is_finite_and_bounded(log_scale, ev_step, count, s
 
 @pytest.mark.parametrize("value", [0, 255])
 def test_all_black_or_all_white_brackets_are_refused(value):
-    from processing import merge
+    from processing.hdr import merge
 
     frames = [np.full((4, 4, 3), value, np.uint8) for _ in range(3)]
     with pytest.raises(InputError):

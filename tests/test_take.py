@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from processing.errors import TakeError
-from processing.take import FrameRecord, read_take, write_take
+from processing.formats.take import FrameRecord, read_take, write_take
 
 R_PW = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]
 PROBE = {"type": "mirror_ball", "center_px": [16.0, 16.0], "radius_px": 14.0, "distance": 12.0}
@@ -84,7 +84,7 @@ def test_geometry_and_exposure_sanity(tmp_path, edit, match):
 
 
 def test_json_is_strict_nan_and_inf_become_null_and_numpy_values_serialise(tmp_path):
-    from processing.io import write_json
+    from processing.formats.jsonio import write_json
 
     doc = {"a": float("nan"), "b": [1.0, float("inf"), np.float32(2.5)], "c": np.array([np.nan, 3.0]),
            "d": {"e": np.int64(4), "f": (np.bool_(True), -float("inf"))}, "g": "NaN is a word here",

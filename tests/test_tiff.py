@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from processing import io, tiff
+from processing.formats import image_files, tiff
 
 
 def _cv_write(path, rgb, compression=1):
@@ -25,7 +25,7 @@ def test_uncompressed_tiffs_read_as_opencv_decodes_them(tmp_path, dtype, shape):
     ref = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     ref = np.repeat(ref[..., None], 3, axis=2) if ref.ndim == 2 else ref[..., ::-1]
     np.testing.assert_array_equal(fast, ref)
-    np.testing.assert_array_equal(io.decode_image(p), ref)
+    np.testing.assert_array_equal(image_files.decode_image(p), ref)
 
 
 def _big_endian_tiff(path, rgb16, rows_per_strip):
@@ -82,12 +82,12 @@ def test_what_it_does_not_take_goes_to_opencv(tmp_path):
     lzw = tmp_path / "lzw.tif"
     _cv_write(lzw, img, compression=5)
     assert tiff.read_uncompressed(lzw) is None
-    np.testing.assert_array_equal(io.decode_image(lzw), img)  # still read, by libtiff
+    np.testing.assert_array_equal(image_files.decode_image(lzw), img)  # still read, by libtiff
     rgba = tmp_path / "rgba.tif"
     assert cv2.imwrite(str(rgba), np.dstack([img[..., ::-1], np.full(img.shape[:2], 255, np.uint8)]),
                        [cv2.IMWRITE_TIFF_COMPRESSION, 1])
     assert tiff.read_uncompressed(rgba) is None
-    np.testing.assert_array_equal(io.decode_image(rgba), img)
+    np.testing.assert_array_equal(image_files.decode_image(rgba), img)
     cut = tmp_path / "cut.tif"
     good = tmp_path / "good.tif"
     _cv_write(good, img)
@@ -190,7 +190,7 @@ def test_strips_padded_past_their_rows_are_left_to_libtiff(tmp_path):
     p = tmp_path / "padded.tif"
     _padded_strips_tiff(p, img, rows_per_strip=2, pad=2)
     assert tiff.read_uncompressed(p) is None and tiff.map_uncompressed(p) is None  # glued, they would be shifted
-    np.testing.assert_array_equal(io.decode_image(p), img)  # libtiff reads each strip's rows
+    np.testing.assert_array_equal(image_files.decode_image(p), img)  # libtiff reads each strip's rows
     exact = tmp_path / "exact.tif"
     _padded_strips_tiff(exact, img, rows_per_strip=2, pad=0)  # the same layout without padding: taken
     np.testing.assert_array_equal(tiff.read_uncompressed(exact), img)

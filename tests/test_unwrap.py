@@ -1,12 +1,13 @@
 """The unwrap against the simulator: images rendered by sim/probe_render.py (real ray tracing,
-no code shared with processing/probe.py), unwrapped, compared with the world they came from."""
+no code shared with processing/probe/unwrap.py), unwrapped, compared with the world they came from."""
 import math
 
 import numpy as np
 import pytest
 
-from processing import equirect, probe
-from processing.reference import angle_deg
+from processing.bake.reference import angle_deg
+from processing.probe import unwrap
+from processing.sphere import equirect
 from sim.camera_model import Intrinsics
 from sim.probe_render import fisheye_geometry, mirror_ball_geometry, render_fisheye, render_mirror_ball
 from sim.world import World
@@ -31,9 +32,9 @@ def _ball(n, dist, center_off=(0.0, 0.0)):
 
 
 def _unwrap(img, geo, intr, out_h, rot=R_PW):
-    intr_p = probe.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
-    t = probe.ball_table(geo, intr_p, rot, out_h)
-    return probe.apply(t, img, out_h)
+    intr_p = unwrap.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    t = unwrap.ball_table(geo, intr_p, rot, out_h)
+    return unwrap.apply(t, img, out_h)
 
 
 def _sun_dir(env):
@@ -102,8 +103,8 @@ def test_fisheye_past_180_degrees():
     rot = R_PW
     img = render_fisheye(world, n, n, f, ((n - 1) / 2, (n - 1) / 2), fov, rot, supersample=3)
     geo = fisheye_geometry(f, ((n - 1) / 2, (n - 1) / 2), fov)
-    t = probe.fisheye_table(geo, rot, 48)
-    env, valid = probe.apply(t, img, 48)
+    t = unwrap.fisheye_table(geo, rot, 48)
+    env, valid = unwrap.apply(t, img, 48)
     truth = world.render_equirect(48, supersample=4)
     d = equirect.directions(48)
     off_axis = np.degrees(np.arccos(np.clip(d @ (rot @ [0, 0, 1.0]), -1, 1)))
@@ -119,7 +120,7 @@ def test_fill_unobserved_is_finite_and_reports_solid_angle():
     valid = np.ones((16, 32), bool)
     valid[6:9, 10:13] = False
     env[~valid] = 0
-    out, sr = probe.fill_unobserved(env, valid)
+    out, sr = unwrap.fill_unobserved(env, valid)
     assert np.allclose(out, 1.0) and sr == pytest.approx(equirect.solid_angle(16)[~valid].sum())
 
 
@@ -136,7 +137,7 @@ def test_opencv_fisheye_model_matches_cv2_fisheye():
     K = {"fx": 310.0, "fy": 305.0, "cx": 320.5, "cy": 240.2, "alpha": 0.001}
     D = [0.05, -0.01, 0.002, -0.0005]
     d = _directions()
-    u, v, ok = probe.fisheye_project(d, {"model": "opencv_fisheye", "K": K, "D": D, "fov_deg": 180})
+    u, v, ok = unwrap.fisheye_project(d, {"model": "opencv_fisheye", "K": K, "D": D, "fov_deg": 180})
     km = np.array([[K["fx"], K["alpha"] * K["fx"], K["cx"]], [0, K["fy"], K["cy"]], [0, 0, 1]])
     ref, _ = cv2.fisheye.projectPoints(d.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), km, np.array(D), alpha=K["alpha"])
     assert ok.all() and np.abs(np.stack([u, v], -1) - ref.reshape(-1, 2)).max() < 1e-6
@@ -149,7 +150,7 @@ def test_omnidir_model_matches_cv2_omnidir():
     D = [-0.1, 0.02, 0.001, -0.002]
     xi = 0.9
     d = _directions(max_deg=120)
-    u, v, ok = probe.fisheye_project(d, {"model": "omnidir", "K": K, "D": D, "xi": xi, "fov_deg": 250})
+    u, v, ok = unwrap.fisheye_project(d, {"model": "omnidir", "K": K, "D": D, "xi": xi, "fov_deg": 250})
     km = np.array([[K["fx"], K["s"], K["cx"]], [0, K["fy"], K["cy"]], [0, 0, 1]])
     ref, _ = cv2.omnidir.projectPoints(d.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), km, xi, np.array([D]))
     assert ok.all() and np.abs(np.stack([u, v], -1) - ref.reshape(-1, 2)).max() < 1e-6
@@ -171,7 +172,7 @@ def test_calibrated_fisheye_unwrap_against_the_world():
     rays = np.concatenate([und, np.ones((n, n, 1))], -1)
     img = world.radiance((rays / np.linalg.norm(rays, axis=-1, keepdims=True)) @ R_PW.T).astype(np.float32)
     geo = {"type": "fisheye", "model": "opencv_fisheye", "K": K, "D": D, "fov_deg": 150.0}
-    env, valid = probe.apply(probe.fisheye_table(geo, R_PW, 48, 1), img, 48)
+    env, valid = unwrap.apply(unwrap.fisheye_table(geo, R_PW, 48, 1), img, 48)
     truth = world.render_equirect(48, supersample=4)
     d = equirect.directions(48)
     sel = valid & (d @ sun < math.cos(math.radians(12)))
@@ -184,8 +185,8 @@ def test_calibrated_fisheye_unwrap_against_the_world():
 def test_ball_pixel_solid_angles_sum_to_what_the_ball_covers(dist):
     intr, c = _ball(241, dist)
     geo = mirror_ball_geometry(intr, c, 1.0)
-    k = probe.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
-    sa = probe.ball_pixel_solid_angles(geo, k)
+    k = unwrap.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    sa = unwrap.ball_pixel_solid_angles(geo, k)
     blind = 2 * np.pi * (1 - np.cos(np.arcsin(1 / dist)))
     covered = 4 * np.pi - blind
     # the rim's partial pixels see a sliver next to the blind cone: a little is lost, never gained
@@ -195,33 +196,33 @@ def test_ball_pixel_solid_angles_sum_to_what_the_ball_covers(dist):
 
     u, v = np.array([120.0, 150.3]), np.array([121.0, 80.7])
     d_sim, hit = mirror_ball_rays(intr, u, v, c, 1.0)
-    d_ours, hit2 = probe.ball_pixel_directions(geo, k, u, v)
+    d_ours, hit2 = unwrap.ball_pixel_directions(geo, k, u, v)
     assert hit.all() and hit2.all() and np.allclose(d_ours, d_sim, atol=1e-9)
 
 
 def test_ball_centre_ray_undoes_lens_distortion():
     import cv2
 
-    k = probe.Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480, (-0.2, 0.05, 0.001, -0.001, 0.0))
+    k = unwrap.Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480, (-0.2, 0.05, 0.001, -0.001, 0.0))
     c = np.array([0.4, -0.3, 12.0])
     uv, _ = cv2.projectPoints(c.reshape(1, 1, 3), np.zeros(3), np.zeros(3),
                               np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), np.array(k.distortion))
-    ray = probe._pixel_ray(*uv.reshape(2), k)
+    ray = unwrap._pixel_ray(*uv.reshape(2), k)
     assert angle_deg(ray, c) < 1e-4
 
 
 def _ss_table(n=200, out_h=32, ss=3):
     intr, c = _ball(n, 6.0)
     geo = mirror_ball_geometry(intr, c, 1.0)
-    intr_p = probe.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
-    return probe.ball_table(geo, intr_p, R_PW, out_h, ss)
+    intr_p = unwrap.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    return unwrap.ball_table(geo, intr_p, R_PW, out_h, ss)
 
 
 def test_supersampled_unwrap_of_a_constant_image_is_that_constant():
     # area average normalised by coverage: a constant stays exactly constant wherever seen
     t = _ss_table()
     img = np.full((200, 200, 3), 7.25, np.float32)
-    env, valid = probe.apply(t, img, 32)
+    env, valid = unwrap.apply(t, img, 32)
     assert valid.mean() > 0.95
     np.testing.assert_allclose(env[valid], 7.25, rtol=2e-5)
 
@@ -233,8 +234,8 @@ def test_mask_unwrap_flags_what_the_radiance_unwrap_touches():
     rng = np.random.default_rng(4)
     mask = rng.random((200, 200)) < 0.002
     mask[90:96, 120:123] = True  # a small clipped sun
-    reach = lambda m: probe.apply(t, m.astype(np.float32)[..., None], 32)[0][..., 0] > 0  # noqa: E731
-    new = probe.apply_mask(t, mask, 32)
+    reach = lambda m: unwrap.apply(t, m.astype(np.float32)[..., None], 32)[0][..., 0] > 0  # noqa: E731
+    new = unwrap.apply_mask(t, mask, 32)
     assert new.any() and (reach(mask) <= new).all()  # never misses a pixel the bilinear unwrap reads
     grown = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     assert (new <= reach(grown)).all()  # and flags nothing farther than one input pixel away
@@ -242,16 +243,16 @@ def test_mask_unwrap_flags_what_the_radiance_unwrap_touches():
 
 @pytest.mark.parametrize("ss", [2, 3])
 def test_sparse_operator_and_remap_paths_agree(monkeypatch, ss):
-    from processing import unwrap_kernel
+    from processing.probe import _unwrap_kernel
 
-    if not unwrap_kernel.AVAILABLE:
+    if not _unwrap_kernel.AVAILABLE:
         pytest.skip("numba is not installed: pip install numba")
     t = _ss_table(ss=ss)
     yy, xx = np.mgrid[0:200, 0:200]
     img = np.stack([1 + np.sin(xx / 9.0) ** 2, 2 + np.cos(yy / 13.0), 1 + (xx + yy) / 400.0], -1).astype(np.float32)
-    fast, valid_fast = probe.apply(t, img, 32)
-    monkeypatch.setattr(unwrap_kernel, "AVAILABLE", False)
-    slow, valid_slow = probe.apply(t, img, 32)
+    fast, valid_fast = unwrap.apply(t, img, 32)
+    monkeypatch.setattr(_unwrap_kernel, "AVAILABLE", False)
+    slow, valid_slow = unwrap.apply(t, img, 32)
     np.testing.assert_array_equal(valid_fast, valid_slow)
     # OpenCV's remap rounds bilinear weights to 1/32; the operator's are exact
     np.testing.assert_allclose(fast[valid_fast], slow[valid_slow], rtol=2e-3)
@@ -268,8 +269,8 @@ def test_footprint_spans_hold_every_pixel_the_unwrap_reads(ss):
     assert 0.3 < outside.mean() < 0.6  # a ball of 0.9 of the half-frame: the corners and the rim
     cut = img.copy()
     cut[outside] = 0.0
-    a, va = probe.apply(t, img, 32)
-    b, vb = probe.apply(t, cut, 32)
+    a, va = unwrap.apply(t, img, 32)
+    b, vb = unwrap.apply(t, cut, 32)
     np.testing.assert_array_equal(va, vb)
     np.testing.assert_array_equal(a, b)  # nothing outside the spans is ever read
 
@@ -277,4 +278,4 @@ def test_footprint_spans_hold_every_pixel_the_unwrap_reads(ss):
 def test_an_output_size_the_table_was_not_made_for_is_refused():
     t = _ss_table(ss=3)
     with pytest.raises(ValueError):
-        probe.apply(t, np.ones((200, 200, 3), np.float32), 16)  # the table is for 32 rows
+        unwrap.apply(t, np.ones((200, 200, 3), np.float32), 16)  # the table is for 32 rows

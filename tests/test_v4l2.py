@@ -2,13 +2,13 @@
 
 The truth is the fake's own record of the exposure each delivered frame really had.
 """
+import fake_cv2
 import numpy as np
 import pytest
 
 import drivers
-import fake_cv2
 from processing.errors import DeviceError
-from rig.bracket import BracketPlan, capture_bracket
+from rig.capture.bracket import BracketPlan, capture_bracket
 
 
 def _scene(h=24, w=32):

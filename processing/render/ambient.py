@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from processing import equirect
 from processing.render.products import Light
+from processing.sphere import equirect
 
 log = logging.getLogger(__name__)
 

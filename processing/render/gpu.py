@@ -11,11 +11,11 @@ from importlib import resources
 
 import numpy as np
 
+from processing.bake.specular import dfg_lut
 from processing.errors import InputError
 from processing.render import ambient, highlights
 from processing.render.context import get_context
 from processing.render.imageio import read_exr
-from processing.specular import dfg_lut
 from processing.render.products import Products, specular_bracket
 from processing.render.scene import Scene
 

@@ -1,6 +1,6 @@
 """A disc light's share of a prefiltered specular level, so a shadow can take its highlight out.
 
-The bake (``processing.specular``) stores, per roughness r, the split-sum prefiltered radiance
+The bake (``processing.bake.specular``) stores, per roughness r, the split-sum prefiltered radiance
 (Karis 2013, N = V = R)
 
     P(R) = integral L(l) K(R.l) dl / S,   K(c) = D(h) max(0, c),   S = integral K(R.l) dl.
@@ -24,7 +24,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from processing import zonal
+from processing.sphere import zonal
 
 BINS = 512                 # table length per (light, level)
 _QUAD = 384                # quadrature points across the disc, per bin

@@ -5,18 +5,18 @@ from pathlib import Path
 
 import numpy as np
 
-from processing import io as _io
 from processing.errors import InputError
+from processing.formats import image_files
 
 
 def read_exr(path: str | Path) -> np.ndarray:
     """Read an EXR as float32 (H, W, 3), refusing NaN or Inf (one-line InputError)."""
-    return _io.read_exr(path, require_finite=True)
+    return image_files.read_exr(path, require_finite=True)
 
 
-read_ldr = _io.read_ldr_image
-write_exr = _io.write_exr
-write_png = _io.write_png
+read_ldr = image_files.read_ldr_image
+write_exr = image_files.write_exr
+write_png = image_files.write_png
 
 
 # ---------------------------------------------------------------- transfer curves
@@ -53,7 +53,7 @@ class Response:
         self.inverse = np.maximum.accumulate(inv, axis=1)
 
     @classmethod
-    def from_json(cls, obj) -> "Response":
+    def from_json(cls, obj) -> Response:
         if obj is None:
             return cls()
         if not isinstance(obj, dict):

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from processing.errors import InputError
-from processing.poses import look_at
 from processing.render import mesh as meshes
+from processing.sphere.poses import look_at
 
 
 def euler_deg(rx: float, ry: float, rz: float) -> np.ndarray:

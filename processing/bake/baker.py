@@ -1,0 +1,119 @@
+"""Bake an environment map into the products a renderer needs (see docs/products.md).
+
+``bake(env)`` is a pure function from an EnvMap to a Products value;
+``processing.formats.products.write_products`` is the edge that puts it on disk.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from processing.bake import irradiance, lights, specular
+from processing.errors import InputError
+from processing.sphere import sh
+from processing.sphere.envmap import EnvMap
+
+
+@dataclass
+class BakeOptions:
+    roughness: tuple[float, ...] = specular.DEFAULT_ROUGHNESS
+    irradiance_height: int = 64
+    specular_max_height: int = 256
+    sh_window: str = "none"  # none | hanning | auto (weakest window with no negative irradiance)
+    light_threshold: float = 8.0
+    max_lights: int = 16
+    lights_method: str = "threshold"  # threshold | median_cut (lights.json only; maps stay exact)
+    median_cut_iterations: int = 4  # 2^n median-cut lights
+    specular_method: str = "ggx"  # ggx (split sum) | phong (the seed paper's Phong lobes)
+    half_float: bool = False  # write EXR maps as float16 (values past 65504 clamped and recorded)
+    exr_compression: str = "zip"  # zip | none | rle | piz (none: fastest writes, for latency)
+    extract_lights: bool = True  # False: no lights; every map integrates the whole map as its residual
+    skip_reason: str = "not requested"  # recorded in maps.json when extract_lights is False
+
+    def __post_init__(self) -> None:
+        r = tuple(float(x) for x in self.roughness)
+        if any(not (0.0 <= x <= 1.0) for x in r):
+            raise InputError(f"roughness values must lie in [0, 1], got {list(r)}")
+        if len(set(r)) != len(r):
+            raise InputError("roughness values must be distinct")
+        self.roughness = tuple(sorted(r))
+        if self.irradiance_height < 4:
+            raise InputError("irradiance height must be at least 4")
+        choices = {"sh_window": ("none", "hanning", "auto"), "lights_method": ("threshold", "median_cut"),
+                   "specular_method": ("ggx", "phong")}
+        for key, allowed in choices.items():
+            if getattr(self, key) not in allowed:
+                raise InputError(f"{key} must be one of {', '.join(allowed)}, got {getattr(self, key)!r}")
+        if not 0 <= self.median_cut_iterations <= 12:
+            raise InputError("median cut iterations must be between 0 and 12")
+
+
+@dataclass
+class Products:
+    env: EnvMap
+    irradiance: np.ndarray  # E/pi, equirect
+    specular: list[tuple[float, np.ndarray]]
+    sh_radiance: np.ndarray  # (9, 3)
+    sh_irradiance_over_pi: np.ndarray  # (9, 3)
+    extraction: lights.Extraction
+    dfg: np.ndarray | None  # None without specular levels
+    timings_s: dict = field(default_factory=dict)
+    skipped: dict = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)
+    preview_inputs: dict = field(default_factory=dict)  # brackets, merged camera image
+    listed_lights: list | None = None  # what lights.json lists (the extraction's, or median cut's)
+
+    @property
+    def lights(self) -> list:
+        return self.extraction.lights if self.listed_lights is None else self.listed_lights
+
+
+def bake(env: EnvMap, options: BakeOptions | None = None) -> Products:
+    """Lights, SH9, irradiance (E/pi) and the GGX specular levels of an environment map."""
+    o = options or BakeOptions()
+    t: dict[str, float] = {}
+    t0 = time.perf_counter()
+    skipped = {}
+    if o.extract_lights:
+        ex = lights.extract(env, threshold_factor=o.light_threshold, max_lights=o.max_lights)
+        t["lights"] = time.perf_counter() - t0
+    else:
+        ex = lights.no_lights(env, o.skip_reason)
+        skipped["lights"] = o.skip_reason
+    t0 = time.perf_counter()
+    coeffs = sh.project(env.radiance)
+    if o.sh_window == "auto":
+        band_window, strength = sh.auto_window(coeffs)
+    else:
+        band_window, strength = sh.window(o.sh_window), (1.0 if o.sh_window == "hanning" else 0.0)
+    irr_sh = sh.irradiance_over_pi(coeffs, band_window)
+    t["sh"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    irr = irradiance.irradiance_map(ex, out_h=o.irradiance_height)
+    t["irradiance"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    # Roughness 0 is the mirror: the radiance map itself (written as a link to radiance.exr).
+    spec = [(r, env.radiance if r <= 0 else specular.prefilter_level(ex, r, o.specular_max_height, method=o.specular_method))
+            for r in o.roughness]
+    if spec:
+        t["specular"] = time.perf_counter() - t0
+    else:
+        skipped["specular"] = "no roughness levels requested"
+    dfg = specular.dfg_lut() if spec else None
+    if dfg is None:
+        skipped["dfg"] = "no specular levels (the DFG table serves only them)"
+    listed = ex.lights
+    if o.lights_method == "median_cut":
+        from processing.bake.median_cut import median_cut
+
+        t0 = time.perf_counter()
+        listed = median_cut(env, o.median_cut_iterations)
+        t["median_cut"] = time.perf_counter() - t0
+    meta = {"sh_window": {"kind": o.sh_window, "strength": strength, "band_factors": [float(v) for v in band_window]},
+            "lights_method": o.lights_method, "specular_method": o.specular_method, "half_float": o.half_float,
+            "exr_compression": o.exr_compression}
+    return Products(env, irr, spec, coeffs, irr_sh, ex, dfg, t, skipped, meta, listed_lights=listed)
+
+

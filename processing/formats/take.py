@@ -1,0 +1,401 @@
+"""The take format: a directory with ``manifest.json`` and frame files (see docs/take-format.md).
+
+This module is the one piece that ``rig``, ``drivers.sim`` playback and ``processing`` all share, so
+it depends only on the standard library and numpy (OpenCV is imported lazily to read and write
+images). Reading validates everything once; writing goes to a temporary directory that is renamed
+into place, and never replaces an existing take.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from processing.errors import InputError, TakeError
+from processing.formats.atomic import temp_dir_beside
+from processing.formats.image_files import decode_image, write_encoded
+from processing.probe.unwrap import DISTORTION_LENGTHS
+
+FORMAT = "lightrig-take"
+VERSION = 1
+ROLES = ("probe", "scene")
+MAX_EXPOSURE_US = 3_600_000_000
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".exr", ".jpg", ".jpeg")
+
+
+@dataclass(frozen=True)
+class FrameMetadata:
+    """What a camera reports for one frame: the values actually used, never the ones requested.
+
+    exposure_us: exposure time in integer microseconds. gain: analogue gain as a multiplier (1 = base
+    sensitivity). sequence: the camera's frame counter. timestamp_ns: exposure start on the host's
+    monotonic clock, in nanoseconds.
+    """
+
+    exposure_us: int
+    gain: float
+    sequence: int
+    timestamp_ns: int
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One captured image (H, W, 3) RGB (uint8, uint16 or float32) with its metadata."""
+
+    image: np.ndarray
+    meta: FrameMetadata
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """A frame as listed in a manifest."""
+
+    role: str
+    file: str
+    exposure_us: int
+    gain: float
+    sequence: int
+    timestamp_ns: int
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        d = {
+            "role": self.role,
+            "file": self.file,
+            "exposure_us": int(self.exposure_us),
+            "gain": float(self.gain),
+            "sequence": int(self.sequence),
+            "timestamp_ns": int(self.timestamp_ns),
+        }
+        d.update(self.extra)
+        return d
+
+
+@dataclass
+class Take:
+    """A take read and validated once: manifest, frame records and (when loaded) their images."""
+
+    root: Path
+    manifest: dict
+    frames: list[FrameRecord]
+    images: dict[str, np.ndarray] = field(default_factory=dict)
+    mapped: list = field(default_factory=list, repr=False)  # processing.formats.tiff.MappedFrame of mapped frames
+
+    @property
+    def name(self) -> str:
+        return self.root.name
+
+    def release(self) -> None:
+        """Give up the leases of frames read with ``map_frames``: call once done with their pixels.
+
+        The mapped arrays are dropped from ``images`` (a later ``image`` reads the file again), since
+        once released nothing keeps a program from truncating the file under the mapping.
+        """
+        for frame in self.mapped:
+            frame.release()
+        mapped = {id(f.pixels) for f in self.mapped}
+        for name in [n for n, img in self.images.items() if id(img) in mapped]:
+            del self.images[name]
+        self.mapped.clear()
+
+    def role(self, role: str) -> list[FrameRecord]:
+        return [f for f in self.frames if f.role == role]
+
+    def image(self, rec: FrameRecord) -> np.ndarray:
+        if rec.file not in self.images:
+            self.images[rec.file] = read_image(self.root / rec.file)
+        return self.images[rec.file]
+
+    @property
+    def probe(self) -> dict:
+        return self.manifest["probe"]
+
+    @property
+    def probe_to_world(self) -> np.ndarray:
+        return np.asarray(self.manifest["probe_to_world"], dtype=np.float64)
+
+    def camera(self, role: str) -> dict:
+        return self.manifest.get("cameras", {}).get(role, {})
+
+
+def _fail(root: Path, msg: str) -> TakeError:
+    return TakeError(f"take {root}: {msg}")
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _safe_member(root: Path, name: Any) -> Path:
+    if not isinstance(name, str) or not name:
+        raise _fail(root, f"frame file name {name!r} is not a non-empty string")
+    p = Path(name)
+    if p.is_absolute() or ".." in p.parts or "\\" in name:
+        raise _fail(root, f"frame file {name!r} leaves the take directory")
+    full = (root / p).resolve()
+    if root.resolve() not in full.parents:
+        raise _fail(root, f"frame file {name!r} leaves the take directory")
+    return full
+
+
+def _rotation(root: Path, m: Any, key: str) -> None:
+    try:
+        r = np.asarray(m, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise _fail(root, f"'{key}' is not a 3x3 matrix") from None
+    if r.shape != (3, 3) or not np.isfinite(r).all():
+        raise _fail(root, f"'{key}' is not a finite 3x3 matrix")
+    if np.abs(r @ r.T - np.eye(3)).max() > 1e-4 or np.linalg.det(r) < 0:
+        raise _fail(root, f"'{key}' is not a rotation (orthonormal, det +1)")
+
+
+def validate_probe(root: Path, probe: Any) -> None:
+    if not isinstance(probe, dict):
+        raise _fail(root, "'probe' must be an object")
+    kind = probe.get("type")
+    if kind == "mirror_ball":
+        c = probe.get("center_px")
+        if not (isinstance(c, list) and len(c) == 2 and all(_is_num(v) for v in c)):
+            raise _fail(root, "probe 'center_px' must be [u, v] in pixels")
+        if not (_is_num(probe.get("radius_px")) and probe["radius_px"] > 0):
+            raise _fail(root, "probe 'radius_px' must be a positive number")
+        dist = probe.get("distance")
+        if dist is not None and not (_is_num(dist) and dist > 1.0):
+            raise _fail(root, "probe 'distance' (camera to ball centre, in ball radii) must be > 1, or null for orthographic")
+    elif kind == "fisheye":
+        model = probe.get("model", "equidistant")
+        if model not in ("equidistant", "opencv_fisheye", "omnidir"):
+            raise _fail(root, f"unknown fisheye model {model!r} (known: equidistant, opencv_fisheye, omnidir)")
+        if not (_is_num(probe.get("fov_deg")) and 0 < probe["fov_deg"] <= 360):
+            raise _fail(root, "fisheye 'fov_deg' must be in (0, 360]")
+        if model == "equidistant":
+            c = probe.get("center_px")
+            if not (isinstance(c, list) and len(c) == 2 and all(_is_num(v) for v in c)):
+                raise _fail(root, "fisheye 'center_px' must be [u, v] in pixels")
+            if not (_is_num(probe.get("focal_px")) and probe["focal_px"] > 0):
+                raise _fail(root, "fisheye 'focal_px' must be a positive number (pixels per radian)")
+        else:
+            k = probe.get("K")
+            if not (isinstance(k, dict) and all(_is_num(k.get(n)) for n in ("fx", "fy", "cx", "cy"))):
+                raise _fail(root, f"fisheye model {model} needs 'K' with fx, fy, cx, cy")
+            dist = probe.get("D", [])
+            if not (isinstance(dist, list) and len(dist) <= 4 and all(_is_num(v) for v in dist)):
+                raise _fail(root, f"fisheye model {model}: 'D' must be a list of up to 4 numbers")
+            if model == "omnidir" and not (_is_num(probe.get("xi")) and probe["xi"] >= 0):
+                raise _fail(root, "fisheye model omnidir needs a non-negative 'xi'")
+    else:
+        raise _fail(root, f"unknown probe type {kind!r} (known: mirror_ball, fisheye)")
+
+
+def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
+    """Validate a manifest dict; return its frame records. Raises TakeError with one line."""
+    if not isinstance(m, dict):
+        raise _fail(root, "manifest is not a JSON object")
+    if m.get("format") != FORMAT:
+        raise _fail(root, f"manifest format is {m.get('format')!r}, expected {FORMAT!r}")
+    v = m.get("version")
+    if v != VERSION:
+        raise _fail(root, f"unsupported take version {v!r} (this lightrig reads version {VERSION})")
+    validate_probe(root, m.get("probe"))
+    # Required: assuming the identity would silently turn the world upside down (OpenCV's camera
+    # y axis points down, the world's up).
+    if "probe_to_world" not in m:
+        raise _fail(root, "manifest has no 'probe_to_world' rotation (camera frame to world; see docs/take-format.md)")
+    _rotation(root, m["probe_to_world"], "probe_to_world")
+    cams = m.get("cameras", {})
+    if not isinstance(cams, dict):
+        raise _fail(root, "'cameras' must be an object")
+    for role, cam in cams.items():
+        if not isinstance(cam, dict):
+            raise _fail(root, f"cameras.{role} must be an object")
+        rpu = cam.get("radiance_per_unit")
+        if rpu is not None and not (_is_num(rpu) and rpu > 0):
+            raise _fail(root, f"cameras.{role}.radiance_per_unit must be a positive number (radiance of a normalised "
+                              f"value of 1 at 1 s, gain 1), got {rpu!r}")
+        intr = cam.get("intrinsics")
+        if intr is not None:
+            if not isinstance(intr, dict) or not all(_is_num(intr.get(k)) for k in ("fx", "fy", "cx", "cy")):
+                raise _fail(root, f"cameras.{role}.intrinsics needs numbers fx, fy, cx, cy")
+            if not (intr["fx"] > 0 and intr["fy"] > 0):
+                raise _fail(root, f"cameras.{role}.intrinsics: focal lengths fx, fy must be positive")
+            dist = intr.get("distortion", [])
+            if not (isinstance(dist, list) and all(_is_num(v) for v in dist)):
+                raise _fail(root, f"cameras.{role}.intrinsics.distortion must be a list of numbers")
+            if len(dist) not in DISTORTION_LENGTHS:
+                raise _fail(root, f"cameras.{role}.intrinsics.distortion has {len(dist)} coefficients; OpenCV's models "
+                                  f"take {', '.join(map(str, DISTORTION_LENGTHS[1:]))} (k1 k2 p1 p2 [k3 [k4 k5 k6 "
+                                  "[s1 s2 s3 s4 [tx ty]]]]), or none")
+    frames = m.get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise _fail(root, "manifest has no 'frames' list")
+    out: list[FrameRecord] = []
+    seen: set[str] = set()
+    for i, f in enumerate(frames):
+        if not isinstance(f, dict):
+            raise _fail(root, f"frame {i} is not an object")
+        role = f.get("role")
+        if role not in ROLES:
+            raise _fail(root, f"frame {i}: role {role!r} is not one of {', '.join(ROLES)}")
+        _safe_member(root, f.get("file"))
+        if f["file"] in seen:
+            raise _fail(root, f"frame {i}: file {f['file']!r} is listed twice")
+        seen.add(f["file"])
+        if not (_is_int(f.get("exposure_us")) and 0 < f["exposure_us"] <= MAX_EXPOSURE_US):
+            raise _fail(root, f"frame {i}: 'exposure_us' must be a positive integer of microseconds, at most {MAX_EXPOSURE_US} (1 hour)")
+        if not (_is_num(f.get("gain")) and f["gain"] > 0):
+            raise _fail(root, f"frame {i}: 'gain' must be a positive number (multiplier)")
+        for k in ("sequence", "timestamp_ns"):
+            if not _is_int(f.get(k)):
+                raise _fail(root, f"frame {i}: '{k}' must be an integer")
+        known = {"role", "file", "exposure_us", "gain", "sequence", "timestamp_ns"}
+        out.append(
+            FrameRecord(role, f["file"], f["exposure_us"], float(f["gain"]), f["sequence"], f["timestamp_ns"],
+                        {k: f[k] for k in f if k not in known})
+        )
+    if not any(r.role == "probe" for r in out):
+        raise _fail(root, "take has no probe frames")
+    return out
+
+
+def read_image(path: Path) -> np.ndarray:
+    """Read a frame as RGB (uint8, uint16 or float32). Raises TakeError if missing or unreadable."""
+    if not path.is_file():
+        raise TakeError(f"frame file {path} is missing")
+    if path.suffix.lower() == ".exr":
+        # Float frames (linear cameras, tests); NaN/Inf are kept here for the checks to name.
+        from processing.formats.image_files import read_exr
+
+        try:
+            return read_exr(path)
+        except InputError as exc:
+            raise TakeError(f"frame file {path} is unreadable ({exc})") from None
+    img = decode_image(path)
+    if img is None:
+        raise TakeError(f"frame file {path} is unreadable or not an image")
+    return img
+
+
+def read_take(path: str | os.PathLike, load_images: bool = True, map_frames: bool = False) -> Take:
+    """Read and validate a take directory. With ``load_images`` every frame is decoded now.
+
+    ``map_frames``: uncompressed TIFF frames are mapped from their files instead of copied (no read
+    at all: the merge reads the page cache), each under a read lease that keeps other programs from
+    rewriting the file until ``Take.release`` (``processing.formats.tiff.map_uncompressed``); frames that
+    cannot be mapped are read as usual. For a caller that releases the take when done (the daemon).
+    """
+    root = Path(path)
+    if not root.is_dir():
+        raise TakeError(f"take {root}: not a directory")
+    mpath = root / "manifest.json"
+    if not mpath.is_file():
+        raise _fail(root, "no manifest.json")
+    try:
+        m = json.loads(mpath.read_text(encoding="utf-8-sig"))  # a byte-order mark (some editors write one) is not an error
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise _fail(root, f"manifest.json is not valid JSON ({exc})") from None
+    frames = parse_manifest(root, m)
+    take = Take(root, m, frames)
+    for rec in frames:
+        if not (root / rec.file).is_file():
+            raise _fail(root, f"frame file {rec.file!r} is missing")
+    if load_images and frames:
+        from processing.threads import pool
+
+        try:
+            todo = frames
+            if map_frames:
+                from processing.formats.tiff import map_uncompressed
+
+                todo = []
+                for rec in frames:
+                    hit = map_uncompressed(root / rec.file) if rec.file.lower().endswith((".tif", ".tiff")) else None
+                    if hit is None:
+                        todo.append(rec)
+                    else:
+                        take.mapped.append(hit)
+                        take.images[rec.file] = hit.pixels
+            # Decoding dominates reading a take; OpenCV releases the GIL, so decode frames in parallel.
+            decode = pool("decode", max(2, min(8, os.cpu_count() or 2)))
+            for rec, img in zip(todo, decode.map(lambda r: read_image(root / r.file), todo)):
+                take.images[rec.file] = img
+        except BaseException:
+            take.release()
+            raise
+        take.images = {rec.file: take.images[rec.file] for rec in frames}  # the manifest's order
+    return take
+
+
+FRAME_FORMATS = ("png", "tiff")
+
+
+def _write_image(path: Path, img: np.ndarray) -> None:
+    import cv2
+
+    # TIFF frames are stored uncompressed: ten times faster to read than PNG, for latency-bound rigs.
+    params = [cv2.IMWRITE_TIFF_COMPRESSION, 1] if path.suffix.lower() in (".tif", ".tiff") else []
+    try:
+        write_encoded(path, np.ascontiguousarray(img), path.suffix.lower(), params)
+    except InputError:
+        raise TakeError(f"could not write frame {path}") from None
+
+
+def write_take(path: str | os.PathLike, manifest: dict, frames: Sequence[tuple[FrameRecord, np.ndarray]],
+               extras=None) -> Path:
+    """Write a take atomically: into a temporary sibling directory, then renamed to ``path``.
+
+    ``manifest`` holds everything but ``format``, ``version`` and ``frames``. ``extras``, if given,
+    is called with the temporary directory to add files (ground truth, logs) before the rename.
+    Refuses to replace an existing path: nothing a user captured is ever overwritten.
+    """
+    root = Path(path)
+    if root.exists():
+        raise TakeError(f"take {root} already exists; choose another --out (existing takes are never overwritten)")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    full = {"format": FORMAT, "version": VERSION, **manifest, "frames": [r.to_json() for r, _ in frames]}
+    parse_manifest(root, full)  # never write what we could not read back
+    tmp = temp_dir_beside(root)
+    try:
+        for rec, img in frames:
+            _write_image(tmp / rec.file, img)
+        with open(tmp / "manifest.json", "w", encoding="utf-8") as fh:
+            json.dump(full, fh, indent=1)
+            fh.flush()
+            os.fsync(fh.fileno())
+        if extras is not None:
+            extras(tmp)
+        os.rename(tmp, root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return root
+
+
+def frame_records(role: str, frames: Iterable[Frame], prefix: str | None = None,
+                  frame_format: str = "png") -> list[tuple[FrameRecord, np.ndarray]]:
+    """Name a camera's frames ``{prefix}_{i:03d}.png`` (or ``.tif``) and turn their metadata into records.
+
+    ``frame_format``: ``png`` (lossless, compact) or ``tiff`` (uncompressed: about 3x the disk, but
+    decoding a take is ten times faster, which matters to a latency-bound daemon).
+    """
+    if frame_format not in FRAME_FORMATS:
+        raise TakeError(f"unknown frame format {frame_format!r} (known: {', '.join(FRAME_FORMATS)})")
+    ext = ".tif" if frame_format == "tiff" else ".png"
+    out = []
+    prefix = prefix or role
+    for i, fr in enumerate(frames):
+        m = fr.meta
+        out.append((FrameRecord(role, f"{prefix}_{i:03d}{ext}", int(m.exposure_us), float(m.gain), int(m.sequence),
+                                int(m.timestamp_ns), dict(m.extra)), fr.image))
+    return out

@@ -1,0 +1,311 @@
+"""Locate the mirror ball in the probe camera: predicted from an ArUco marker, refined on its outline.
+
+1. Prediction (the seed paper's method): the camera-to-marker pose from the marker's four corners
+   (``cv2.solvePnP`` with ``SOLVEPNP_IPPE_SQUARE``, Collins & Bartoli, "Infinitesimal plane-based
+   pose estimation", IJCV 2014; corners in OpenCV's order: top-left, top-right, bottom-right,
+   bottom-left of a marker frame with x right, y up, z out of the face) times the ball's known offset
+   in the marker frame gives the ball centre; with the ball radius that predicts its outline.
+2. Radial edge search: along rays from the predicted centre through the predicted outline, the
+   strongest derivative-of-Gaussian response is found to a fraction of a pixel (twice, the second
+   time in a narrow band round the first fit).
+3. Fit: the outline of a sphere seen by a calibrated camera is a cone of viewing rays, i.e. a small
+   circle on the sphere of directions: unit rays r with r . a = cos(alpha). The edge points are
+   undistorted to rays and that circle is fitted robustly (RANSAC, then least squares on the inliers
+   and Gauss-Newton on the angular residuals). This is the ellipse fit constrained to the three
+   degrees of freedom a sphere's image has; a free five-parameter ellipse (``cv2.fitEllipseAMS``) is
+   fitted as well and reported in the probe record's ``ellipse``.
+
+Results follow the take manifest's probe record: ``center_px`` (the projection of the ball's
+centre, through the lens distortion), ``radius_px`` = sqrt(fx fy) tan(alpha), ``distance`` =
+1 / sin(alpha) in ball radii, plus ``center_m`` and ``distance_m`` when the ball radius is known.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rig.calibration.board import BoardSpec, CalibrationError
+from rig.calibration.intrinsics import normalised_points, to_gray
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class BallResult:
+    name: str
+    axis: np.ndarray           # unit direction of the ball centre, camera frame
+    alpha: float               # half-angle of the outline cone, radians
+    center_px: np.ndarray      # projection of the centre (distorted image)
+    radius_px: float
+    distance: float            # ball radii
+    predicted_center_px: np.ndarray
+    prediction_error_px: float  # marker prediction vs the fitted outline's centre
+    edge_rms_px: float          # edge points about the fitted outline
+    edges_used: int
+    edges_searched: int
+    ellipse: dict | None
+    marker_reprojection_px: float
+    warnings: list[str] = field(default_factory=list)
+
+
+def _project(dirs: np.ndarray, K: np.ndarray, dist: np.ndarray, model: str) -> np.ndarray:
+    import cv2
+
+    p = np.asarray(dirs, np.float64).reshape(-1, 1, 3)
+    if model == "fisheye":
+        uv, _ = cv2.fisheye.projectPoints(p, np.zeros(3), np.zeros(3), K, np.asarray(dist, float).reshape(-1, 1))
+    else:
+        uv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), K, np.asarray(dist, float))
+    return uv.reshape(-1, 2)
+
+
+def _rays(points_px: np.ndarray, K, dist, model) -> np.ndarray:
+    xy = normalised_points(points_px, model, K, dist)
+    d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def marker_pose(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinhole", name: str = ""):
+    """Marker-to-camera (R, t) from the ball marker's corners, and the corners' reprojection RMS (px)."""
+    import cv2
+
+    gray = to_gray(image)
+    dp = cv2.aruco.DetectorParameters()
+    dp.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    det = cv2.aruco.ArucoDetector(spec.aruco_dictionary(), dp)
+    corners, ids, _ = det.detectMarkers(gray)
+    mid = spec.ball_marker.id
+    seen = [] if ids is None else [int(i) for i in np.ravel(ids)]
+    if mid not in seen:
+        others = f" (saw ids {', '.join(map(str, sorted(seen)[:8]))})" if seen else ""
+        raise CalibrationError(f"{name}: ball marker id {mid} ({spec.dictionary}) not seen{others}: keep the marker beside "
+                               f"the ball in view, flat, sharp and evenly lit, with its white margin visible")
+    c = np.asarray(corners[seen.index(mid)], np.float64).reshape(4, 2)
+    half = spec.ball_marker.length_m / 2.0
+    obj = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]], np.float64)
+    if model == "fisheye":
+        pts, Kp, Dp = normalised_points(c, model, K, dist), np.eye(3), None
+    else:
+        pts, Kp, Dp = c, K, np.asarray(dist, float)
+    ok, rv, tv = cv2.solvePnP(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    if not ok:
+        raise CalibrationError(f"{name}: the ball marker's pose could not be solved: show it less obliquely")
+    R, _ = cv2.Rodrigues(rv)
+    t = tv.reshape(3)
+    proj = _project(obj @ R.T + t, K, dist, model)
+    return R, t, float(np.sqrt(np.mean(np.sum((proj - c) ** 2, axis=1))))
+
+
+def _basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    h = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(a, h)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(a, e1)
+
+
+def _outline_dirs(a: np.ndarray, alpha: float, phi: np.ndarray) -> np.ndarray:
+    e1, e2 = _basis(a)
+    return (math.cos(alpha) * a + math.sin(alpha) * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2))
+
+
+def _edge_search(gray: np.ndarray, centre_px: np.ndarray, outline_px: np.ndarray, half_width: float,
+                 step: float = 0.2, sigma: float = 0.8, outermost: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Along each line from ``centre_px`` through ``outline_px[k]``, the sub-pixel position of the
+    strongest derivative-of-Gaussian response within +-half_width px of the outline point.
+
+    outermost: instead, the outermost response of at least 35% of the strongest. Near its rim a
+    mirror ball reflects, compressed into a few pixels, what lies just behind its silhouette: the
+    sharpest edge there is often such a reflection a pixel inside the rim, never outside it.
+    Returns the edge points (K, 2) and their response strength (K,) (0 where none)."""
+    import cv2
+
+    n = outline_px - centre_px
+    nn = np.linalg.norm(n, axis=1, keepdims=True)
+    n = n / np.where(nn > 1e-9, nn, 1.0)
+    pad = 4.0 * sigma
+    s = np.arange(-half_width - pad, half_width + pad + 1e-9, step)
+    q = outline_px[:, None, :] + s[None, :, None] * n[:, None, :]
+    prof = cv2.remap(gray, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    h, w = gray.shape
+    inside = ((q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)).all(axis=1)
+    k = np.arange(-int(round(4 * sigma / step)), int(round(4 * sigma / step)) + 1) * step
+    dog = -k * np.exp(-0.5 * (k / sigma) ** 2)
+    dog /= np.sum(np.abs(dog)) / 2.0
+    gs = np.apply_along_axis(lambda r: np.convolve(r, dog, mode="same"), 1, prof)  # d/ds of the smoothed profile
+    core = np.abs(s) <= half_width
+    if outermost:
+        g = np.abs(gs)
+        gc = np.where(core[None, :], g, -np.inf)
+        peak = (gc[:, 1:-1] >= gc[:, :-2]) & (gc[:, 1:-1] >= gc[:, 2:])
+        strong = gc[:, 1:-1] >= 0.35 * np.max(gc, axis=1, keepdims=True)
+        cand = peak & strong
+        last = cand.shape[1] - 1 - np.argmax(cand[:, ::-1], axis=1)
+        i = np.where(cand.any(axis=1), last + 1, np.argmax(gc, axis=1))
+        inside_ok = cand.any(axis=1)
+    else:
+        g = np.abs(gs)
+        i = np.argmax(np.where(core[None, :], g, -1.0), axis=1)
+        inside_ok = np.ones(len(i), bool)
+    i = np.clip(i, 1, len(s) - 2)
+    rows = np.arange(len(i))
+    y0, y1, y2 = g[rows, i - 1], g[rows, i], g[rows, i + 1]
+    den = y0 - 2 * y1 + y2
+    off = np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / np.where(np.abs(den) > 1e-12, den, 1.0), 0.0)
+    off = np.clip(off, -1.0, 1.0)
+    pos = s[i] + off * step
+    pts = outline_px + pos[:, None] * n
+    strength = np.where(inside & inside_ok, np.maximum(y1, 0.0), 0.0)
+    return pts, strength
+
+
+def _circle_lsq(r: np.ndarray) -> tuple[np.ndarray, float]:
+    """Small circle r . a = cos(alpha) through unit rays: linear least squares for w = a / cos(alpha)."""
+    w, *_ = np.linalg.lstsq(r, np.ones(len(r)), rcond=None)
+    nw = float(np.linalg.norm(w))
+    if not nw > 1.0:
+        raise ValueError("degenerate outline")
+    return w / nw, math.acos(min(1.0, 1.0 / nw))
+
+
+def _circle_gn(r: np.ndarray, a: np.ndarray, alpha: float, iters: int = 10) -> tuple[np.ndarray, float]:
+    """Gauss-Newton on the angular residuals acos(r . a) - alpha over (a on the sphere, alpha)."""
+    for _ in range(iters):
+        e1, e2 = _basis(a)
+        c = np.clip(r @ a, -1.0, 1.0)
+        th = np.arccos(c)
+        sn = np.sqrt(np.maximum(1 - c * c, 1e-18))
+        res = th - alpha
+        # d theta / d a along e1, e2: -(r . e) / sin(theta)
+        J = np.stack([-(r @ e1) / sn, -(r @ e2) / sn, -np.ones(len(r))], axis=1)
+        delta, *_ = np.linalg.lstsq(J, -res, rcond=None)
+        a = a + delta[0] * e1 + delta[1] * e2
+        a /= np.linalg.norm(a)
+        alpha += float(delta[2])
+        if np.abs(delta).max() < 1e-12:
+            break
+    return a, alpha
+
+
+def _fit_outline(rays: np.ndarray, px_per_rad: float, rng: np.random.Generator, tol_px: float
+                 ) -> tuple[np.ndarray, float, np.ndarray]:
+    """Robust small-circle fit: RANSAC over triples, least squares and Gauss-Newton on the inliers,
+    then trimming at 3 robust sigmas. Returns axis, alpha and the inlier mask."""
+    n = len(rays)
+    best, best_in = None, None
+    for _ in range(300):
+        idx = rng.choice(n, 3, replace=False)
+        try:
+            a, al = _circle_lsq(rays[idx])
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        err = np.abs(np.arccos(np.clip(rays @ a, -1, 1)) - al) * px_per_rad
+        inl = err < tol_px
+        if best_in is None or inl.sum() > best_in.sum():
+            best, best_in = (a, al), inl
+    if best_in is None or best_in.sum() < max(12, n // 4):
+        raise ValueError("no consistent outline")
+    inl = best_in
+    for _ in range(4):
+        a, al = _circle_lsq(rays[inl])
+        a, al = _circle_gn(rays[inl], a, al)
+        err = (np.arccos(np.clip(rays @ a, -1, 1)) - al) * px_per_rad
+        sig = 1.4826 * np.median(np.abs(err[inl]))
+        new = np.abs(err) < max(3.0 * sig, 0.1)
+        if (new == inl).all():
+            break
+        inl = new
+        if inl.sum() < 12:
+            raise ValueError("too few outline points")
+    return a, al, inl
+
+
+def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndarray, model: str = "pinhole",
+                name: str = "", n_rays: int = 360, seed: int = 0) -> BallResult:
+    """Find the ball in one probe view (see the module docstring). Raises CalibrationError with
+    guidance when the marker is not seen or no outline is found near its prediction."""
+    import cv2
+
+    K = np.asarray(K, float)
+    dist = np.asarray(dist, float)
+    R, t, mk_rms = marker_pose(image, spec, K, dist, model, name)
+    bm = spec.ball_marker
+    c_pred = R @ np.asarray(bm.ball_offset_m, float) + t
+    dc = float(np.linalg.norm(c_pred))
+    if not (c_pred[2] > 0 and dc > bm.ball_radius_m):
+        raise CalibrationError(f"{name}: the marker places the ball behind the camera: check [ball_marker] "
+                               f"ball_offset_m (marker frame: x right, y up, z out of the face)")
+    a0 = c_pred / dc
+    alpha0 = math.asin(bm.ball_radius_m / dc)
+    f = math.sqrt(K[0, 0] * K[1, 1])
+    r_px0 = f * math.tan(alpha0)
+    gray = to_gray(image).astype(np.float32)
+    phi = np.arange(n_rays) * (2 * math.pi / n_rays)
+    rng = np.random.default_rng(seed)
+    a, alpha = a0, alpha0
+    warnings: list[str] = []
+    inl = None
+    # wide search round the marker's prediction, then a narrow one round the first fit
+    for half_width, tol, outer in ((max(5.0, 0.15 * r_px0), 1.5, False), (2.5, 0.5, True)):
+        ctr = _project(a[None], K, dist, model)[0]
+        outline = _project(_outline_dirs(a, alpha, phi), K, dist, model)
+        pts, strength = _edge_search(gray, ctr, outline, half_width, outermost=outer)
+        ok = strength > 0
+        if ok.sum() < 24:
+            raise CalibrationError(f"{name}: the ball's outline is mostly outside the image: centre the ball in the "
+                                   f"probe camera's view")
+        # weak responses (flat regions) are not edges: keep those above a robust floor
+        floor = 0.25 * np.median(strength[ok])
+        ok &= strength > floor
+        rays = _rays(pts[ok], K, dist, model)
+        try:
+            a, alpha, inl_ok = _fit_outline(rays, f, rng, tol)
+        except (ValueError, np.linalg.LinAlgError):
+            raise CalibrationError(f"{name}: no ball outline found near the marker's prediction ({r_px0:.0f} px radius): "
+                                   f"check ball_radius_m and ball_offset_m, and give the ball a contrasting backdrop") from None
+        inl = np.zeros(len(pts), bool)
+        inl[np.nonzero(ok)[0][inl_ok]] = True
+    err = (np.arccos(np.clip(rays @ a, -1, 1)) - alpha) * f
+    edge_rms = float(np.sqrt(np.mean(err[inl_ok] ** 2)))
+    used = int(inl.sum())
+    if used < n_rays // 3:
+        warnings.append(f"{name}: only {used} of {n_rays} outline points agree: part of the rim has no contrast "
+                        f"(a darker or lighter backdrop behind the ball helps)")
+    ctr = _project(a[None], K, dist, model)[0]
+    pred = _project(a0[None], K, dist, model)[0]
+    ellipse = None
+    ideal = normalised_points(pts[inl], model, K, dist) * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+    if len(ideal) >= 6:
+        (ex, ey), (ew, eh), ang = cv2.fitEllipseAMS(ideal.astype(np.float32))
+        major, minor = max(ew, eh) / 2.0, min(ew, eh) / 2.0
+        ang = ang if ew >= eh else ang + 90.0
+        ellipse = {"center_px": [float(ex), float(ey)], "semi_axes_px": [float(major), float(minor)],
+                   "angle_deg": float(ang % 180.0), "coordinates": "undistorted"}
+    return BallResult(name, a, float(alpha), ctr, float(f * math.tan(alpha)), float(1.0 / math.sin(alpha)), pred,
+                      float(np.linalg.norm(pred - ctr)), edge_rms, used, n_rays, ellipse, mk_rms, warnings)
+
+
+def combine(results: list[BallResult], K, dist, model: str, radius_m: float | None) -> dict:
+    """The manifest probe record from several views of the same ball (median axis and angle)."""
+    axes = np.array([r.axis for r in results])
+    a = np.median(axes, axis=0)
+    a /= np.linalg.norm(a)
+    alpha = float(np.median([r.alpha for r in results]))
+    ctr = _project(a[None], np.asarray(K, float), np.asarray(dist, float), model)[0]
+    f = math.sqrt(K[0][0] * K[1][1])
+    rec = {"type": "mirror_ball", "center_px": [float(ctr[0]), float(ctr[1])], "radius_px": float(f * math.tan(alpha)),
+           "distance": float(1.0 / math.sin(alpha))}
+    best = min(results, key=lambda r: r.edge_rms_px)
+    if best.ellipse is not None:
+        rec["ellipse"] = best.ellipse
+    if radius_m:
+        d_m = radius_m / math.sin(alpha)
+        rec["center_m"] = (a * d_m).tolist()
+        rec["distance_m"] = float(d_m)
+        rec["radius_m"] = float(radius_m)
+    spread = max(float(np.linalg.norm(r.center_px - ctr)) for r in results)
+    rec["center_spread_px"] = spread
+    return rec

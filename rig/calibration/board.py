@@ -1,0 +1,378 @@
+"""The ChArUco calibration board and the ball marker: definition, validation and true-size printing.
+
+A board is given by flags or a TOML file (``config/board.toml`` is the packaged default)::
+
+    [board]
+    squares_x = 8            # squares across
+    squares_y = 6            # squares down
+    square_length_m = 0.030  # chessboard square side, metres (as printed)
+    marker_length_m = 0.022  # ArUco marker side inside a white square, metres
+    dictionary = "DICT_5X5_100"
+    legacy_pattern = false   # boards made with OpenCV < 4.6
+
+    [ball_marker]            # the ArUco marker fixed beside the mirror ball (calibration step 3)
+    id = 50
+    length_m = 0.040
+    ball_offset_m = [0.1, 0.0, -0.02]   # ball centre in the marker frame (x right, y up, z out of the marker)
+    ball_radius_m = 0.05
+
+Board frame (OpenCV's): origin at the outer top-left corner of the printed board, x along the
+squares across, y down the page, z into the page. ChArUco corners are the inner chessboard
+corners.
+
+Printing: PNG at a chosen DPI (the pHYs chunk records the DPI so "actual size" printing is exact)
+and a minimal single-image PDF whose page is in points (1/72 inch), written here without any
+PDF library.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import tomllib
+import zlib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from processing.errors import InputError
+
+log = logging.getLogger(__name__)
+
+METRES_PER_INCH = 0.0254
+PAPER_MM = {"a4": (210.0, 297.0), "a3": (297.0, 420.0), "letter": (215.9, 279.4)}
+
+_BOARD_KEYS = {"squares_x": int, "squares_y": int, "square_length_m": (int, float),
+               "marker_length_m": (int, float), "dictionary": str, "legacy_pattern": bool}
+_MARKER_KEYS = {"id": int, "length_m": (int, float), "ball_offset_m": list, "ball_radius_m": (int, float)}
+
+
+def dictionary_names() -> list[str]:
+    import cv2
+
+    return sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
+
+
+def _dictionary(name: str):
+    import cv2
+
+    if not name.startswith("DICT_") or not hasattr(cv2.aruco, name):
+        raise InputError(f"unknown ArUco dictionary {name!r} (e.g. DICT_4X4_50, DICT_5X5_100, DICT_6X6_250, "
+                         f"DICT_APRILTAG_36h11)")
+    return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
+
+
+def _dictionary_size(name: str) -> int:
+    return int(_dictionary(name).bytesList.shape[0])
+
+
+@dataclass(frozen=True)
+class BallMarker:
+    """The ArUco marker beside the ball: id, side length (m), the ball centre in the marker frame (m)
+    and the ball radius (m). Marker frame: x right, y up, z out of the printed face (OpenCV's
+    SOLVEPNP_IPPE_SQUARE convention)."""
+
+    id: int = 50
+    length_m: float = 0.04
+    ball_offset_m: tuple[float, float, float] = (0.1, 0.0, -0.02)
+    ball_radius_m: float = 0.05
+
+    def to_dict(self) -> dict:
+        return {"id": self.id, "length_m": self.length_m, "ball_offset_m": list(self.ball_offset_m),
+                "ball_radius_m": self.ball_radius_m}
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    """A ChArUco board: squares across and down, square and marker side in metres, dictionary name."""
+
+    squares_x: int = 8
+    squares_y: int = 6
+    square_length_m: float = 0.03
+    marker_length_m: float = 0.022
+    dictionary: str = "DICT_5X5_100"
+    legacy_pattern: bool = False
+    ball_marker: BallMarker = field(default_factory=BallMarker)
+
+    def __post_init__(self) -> None:
+        if self.squares_x < 3 or self.squares_y < 3:
+            raise InputError(f"board needs at least 3 x 3 squares, got {self.squares_x} x {self.squares_y}")
+        for name in ("square_length_m", "marker_length_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 < v < 10):
+                raise InputError(f"board {name} must be a positive length in metres, got {v}")
+        if not self.marker_length_m < self.square_length_m:
+            raise InputError(f"board marker_length_m ({self.marker_length_m}) must be smaller than "
+                             f"square_length_m ({self.square_length_m})")
+        need = self.n_markers
+        have = _dictionary_size(self.dictionary)
+        if need > have:
+            raise InputError(f"a {self.squares_x} x {self.squares_y} board needs {need} markers but "
+                             f"{self.dictionary} has only {have}: choose a larger dictionary")
+        bm = self.ball_marker
+        if not 0 <= bm.id < have:
+            raise InputError(f"ball marker id {bm.id} is not in {self.dictionary} (ids 0..{have - 1})")
+        if not (math.isfinite(bm.length_m) and bm.length_m > 0 and math.isfinite(bm.ball_radius_m)
+                and bm.ball_radius_m > 0):
+            raise InputError("ball marker length_m and ball_radius_m must be positive lengths in metres")
+        if len(bm.ball_offset_m) != 3 or not all(math.isfinite(v) for v in bm.ball_offset_m):
+            raise InputError("ball marker ball_offset_m must be three finite numbers (metres)")
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def from_dict(cls, d: dict, ctx: str = "board") -> BoardSpec:
+        kw: dict = {}
+        board = d.get("board", {})
+        if not isinstance(board, dict):
+            raise InputError(f"{ctx}: [board] must be a table")
+        for key, v in board.items():
+            kw[key] = _typed(v, key, _BOARD_KEYS, f"{ctx}: [board]")
+        unknown = set(d) - {"board", "ball_marker"}
+        if unknown:
+            raise InputError(f"{ctx}: unknown table [{sorted(unknown)[0]}] (known: board, ball_marker)")
+        bm = d.get("ball_marker", {})
+        if not isinstance(bm, dict):
+            raise InputError(f"{ctx}: [ball_marker] must be a table")
+        mk: dict = {}
+        for key, v in bm.items():
+            v = _typed(v, key, _MARKER_KEYS, f"{ctx}: [ball_marker]")
+            if key == "ball_offset_m":
+                if len(v) != 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+                    raise InputError(f"{ctx}: [ball_marker] ball_offset_m must be [x, y, z] in metres")
+                v = tuple(float(x) for x in v)
+            mk[key] = v
+        for key in ("square_length_m", "marker_length_m"):
+            if key in kw:
+                kw[key] = float(kw[key])
+        for key in ("length_m", "ball_radius_m"):
+            if key in mk:
+                mk[key] = float(mk[key])
+        return cls(**kw, ball_marker=BallMarker(**mk))
+
+    @classmethod
+    def from_toml(cls, path: str | Path | None = None) -> BoardSpec:
+        """The packaged default board (``path`` None) or a user TOML file."""
+        if path is None:
+            text = (resources.files("rig.defaults") / "board.toml").read_text(encoding="utf-8")
+            return cls.from_dict(tomllib.loads(text), "board.toml (packaged default)")
+        p = Path(path)
+        if not p.is_file():
+            raise InputError(f"{p}: no such board file")
+        try:
+            return cls.from_dict(tomllib.loads(p.read_text(encoding="utf-8")), str(p))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"{p}: not valid TOML ({exc})") from None
+
+    def with_overrides(self, **kw) -> BoardSpec:
+        """Flags override the file: only keys whose value is not None."""
+        kw = {k: v for k, v in kw.items() if v is not None}
+        return replace(self, **kw) if kw else self
+
+    def to_dict(self) -> dict:
+        return {"squares_x": self.squares_x, "squares_y": self.squares_y, "square_length_m": self.square_length_m,
+                "marker_length_m": self.marker_length_m, "dictionary": self.dictionary,
+                "legacy_pattern": self.legacy_pattern, "ball_marker": self.ball_marker.to_dict()}
+
+    # ---------------------------------------------------------------- OpenCV objects
+    @property
+    def n_markers(self) -> int:
+        return (self.squares_x * self.squares_y) // 2
+
+    @property
+    def n_corners(self) -> int:
+        return (self.squares_x - 1) * (self.squares_y - 1)
+
+    @property
+    def size_m(self) -> tuple[float, float]:
+        return self.squares_x * self.square_length_m, self.squares_y * self.square_length_m
+
+    def aruco_dictionary(self):
+        return _dictionary(self.dictionary)
+
+    def cv_board(self):
+        import cv2
+
+        b = cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), float(self.square_length_m),
+                                   float(self.marker_length_m), self.aruco_dictionary())
+        if self.legacy_pattern:
+            b.setLegacyPattern(True)
+        return b
+
+    def corner_points(self) -> np.ndarray:
+        """(N, 3) float64 ChArUco corner positions in the board frame (metres), index = corner id."""
+        return np.asarray(self.cv_board().getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
+
+    def texture(self, px_per_square: int) -> np.ndarray:
+        """uint8 (rows, cols) image of the board, exactly ``px_per_square`` pixels per square, no margin."""
+        return self.cv_board().generateImage((self.squares_x * px_per_square, self.squares_y * px_per_square),
+                                             marginSize=0, borderBits=1)
+
+
+def _typed(v, key: str, schema: dict, ctx: str):
+    if key not in schema:
+        raise InputError(f"{ctx}: unknown key '{key}' (known: {', '.join(schema)})")
+    want = schema[key]
+    if isinstance(v, bool) and want is not bool or not isinstance(v, want):
+        raise InputError(f"{ctx}: {key} = {v!r} has the wrong type")
+    return v
+
+
+# ------------------------------------------------------------------------------------ printing
+def board_image(spec: BoardSpec, dpi: float, margin_mm: float = 10.0, label: bool = True) -> np.ndarray:
+    """uint8 grey image of the board at ``dpi`` with a white margin (and a size label in it).
+
+    The board occupies exactly round(size x dpi / 25.4 mm) pixels; the label states the square size
+    the print must measure.
+    """
+    import cv2
+
+    if not (math.isfinite(dpi) and 50 <= dpi <= 2400):
+        raise InputError(f"dpi must be in [50, 2400], got {dpi}")
+    if not (math.isfinite(margin_mm) and 0 <= margin_mm <= 200):
+        raise InputError(f"margin must be in [0, 200] mm, got {margin_mm}")
+    ppm = dpi / METRES_PER_INCH
+    bw, bh = (int(round(s * ppm)) for s in spec.size_m)
+    m = int(round(margin_mm * 1e-3 * ppm))
+    board = spec.cv_board().generateImage((bw, bh), marginSize=0, borderBits=1)
+    img = np.full((bh + 2 * m, bw + 2 * m), 255, np.uint8)
+    img[m:m + bh, m:m + bw] = board[:bh, :bw]
+    if label and m >= 12:
+        text = (f"ChArUco {spec.squares_x}x{spec.squares_y} {spec.dictionary}: square "
+                f"{spec.square_length_m * 1e3:.1f} mm, marker {spec.marker_length_m * 1e3:.1f} mm "
+                f"- measure a square after printing")
+        scale = 1.0
+        (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        scale = min(0.6 * m / max(th, 1), 0.95 * img.shape[1] / max(tw, 1))
+        (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        y = m + bh + (m + th) // 2
+        cv2.putText(img, text, (m, min(y, img.shape[0] - 2)), cv2.FONT_HERSHEY_SIMPLEX, scale, 0,
+                    max(1, int(round(scale))), cv2.LINE_AA)
+    return img
+
+
+def marker_image(spec: BoardSpec, dpi: float, margin_mm: float = 10.0) -> np.ndarray:
+    """uint8 image of the ball marker at true size with a white margin (the quiet zone it needs)."""
+    import cv2
+
+    ppm = dpi / METRES_PER_INCH
+    side = int(round(spec.ball_marker.length_m * ppm))
+    m = int(round(margin_mm * 1e-3 * ppm))
+    mk = cv2.aruco.generateImageMarker(spec.aruco_dictionary(), spec.ball_marker.id, side, borderBits=1)
+    img = np.full((side + 2 * m, side + 2 * m), 255, np.uint8)
+    img[m:m + side, m:m + side] = mk
+    return img
+
+
+def png_with_dpi(gray: np.ndarray, dpi: float) -> bytes:
+    """Encode a grey uint8 image as PNG carrying a pHYs chunk (pixels per metre), so printers and
+    viewers know its physical size."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", gray)
+    if not ok:
+        raise InputError("could not encode the board image as PNG")
+    data = buf.tobytes()
+    ppm = int(round(dpi / METRES_PER_INCH))
+    body = b"pHYs" + struct.pack(">IIB", ppm, ppm, 1)
+    chunk = struct.pack(">I", 9) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
+    # pHYs must come before the first IDAT: right after IHDR (8-byte signature + 25-byte IHDR chunk).
+    return data[:33] + chunk + data[33:]
+
+
+def pdf_single_image(gray: np.ndarray, width_pt: float, height_pt: float, page_pt: tuple[float, float]) -> bytes:
+    """A one-page PDF (1.4) holding one grey image drawn ``width_pt`` x ``height_pt`` points,
+    centred on a page of ``page_pt`` points. Written from the PDF specification's object syntax."""
+    h, w = gray.shape
+    pw, ph = page_pt
+    x0, y0 = (pw - width_pt) / 2.0, (ph - height_pt) / 2.0
+    img = zlib.compress(np.ascontiguousarray(gray, np.uint8).tobytes(), 9)
+    content = f"q {width_pt:.4f} 0 0 {height_pt:.4f} {x0:.4f} {y0:.4f} cm /Im0 Do Q".encode()
+    objs = [
+        b"<< /Type /Catalog /Pages 2 0 R >>",
+        b"<< /Type /Pages /Kids [3 0 R] /Count 1 >>",
+        (f"<< /Type /Page /Parent 2 0 R /MediaBox [0 0 {pw:.4f} {ph:.4f}] "
+         f"/Resources << /XObject << /Im0 4 0 R >> >> /Contents 5 0 R >>").encode(),
+        (f"<< /Type /XObject /Subtype /Image /Width {w} /Height {h} /ColorSpace /DeviceGray "
+         f"/BitsPerComponent 8 /Interpolate false /Filter /FlateDecode /Length {len(img)} >>\nstream\n").encode()
+        + img + b"\nendstream",
+        f"<< /Length {len(content)} >>\nstream\n".encode() + content + b"\nendstream",
+    ]
+    out = bytearray(b"%PDF-1.4\n%\xe2\xe3\xcf\xd3\n")
+    offsets = []
+    for i, body in enumerate(objs, start=1):
+        offsets.append(len(out))
+        out += f"{i} 0 obj\n".encode() + body + b"\nendobj\n"
+    xref = len(out)
+    out += f"xref\n0 {len(objs) + 1}\n0000000000 65535 f \n".encode()
+    for off in offsets:
+        out += f"{off:010d} 00000 n \n".encode()
+    out += f"trailer\n<< /Size {len(objs) + 1} /Root 1 0 R >>\nstartxref\n{xref}\n%%EOF\n".encode()
+    return bytes(out)
+
+
+def write_board(spec: BoardSpec, out: str | Path, dpi: float = 300.0, paper: str = "fit",
+                margin_mm: float = 10.0, what: str = "board", overwrite: bool = False) -> Path:
+    """Write the board (or the ball marker, ``what="marker"``) at true size to ``out`` (.png or .pdf).
+
+    paper: 'fit' (the page is the image), or a4/a3/letter (either orientation, the one it fits);
+    a board too large for the paper is refused rather than scaled (a scaled board is a wrong board).
+    """
+    import os
+
+    from processing.formats.atomic import temp_path_beside
+
+    p = Path(out)
+    suffix = p.suffix.lower()
+    if suffix not in (".png", ".pdf"):
+        raise InputError(f"{p}: choose a .png or .pdf output")
+    if p.exists() and not overwrite:
+        raise InputError(f"{p} already exists (choose another name, or pass --overwrite)")
+    if not p.parent.is_dir():
+        raise InputError(f"{p.parent}: no such directory")
+    img = marker_image(spec, dpi, margin_mm) if what == "marker" else board_image(spec, dpi, margin_mm)
+    if suffix == ".png":
+        data = png_with_dpi(img, dpi)
+    else:
+        pt_per_px = 72.0 / dpi
+        wpt, hpt = img.shape[1] * pt_per_px, img.shape[0] * pt_per_px
+        if paper == "fit":
+            page = (wpt, hpt)
+        else:
+            if paper not in PAPER_MM:
+                raise InputError(f"unknown paper {paper!r} (fit, {', '.join(PAPER_MM)})")
+            a, b = (v / 25.4 * 72.0 for v in PAPER_MM[paper])
+            if wpt <= a and hpt <= b:
+                page = (a, b)
+            elif wpt <= b and hpt <= a:
+                page = (b, a)
+            else:
+                raise InputError(f"the {what} ({wpt / 72 * 25.4:.0f} x {hpt / 72 * 25.4:.0f} mm with margins) does "
+                                 f"not fit {paper}: use --paper fit, a larger paper or smaller squares")
+        data = pdf_single_image(img, wpt, hpt, page)
+    tmp = temp_path_beside(p)
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    log.info("wrote %s (%d x %d px at %g dpi)", p, img.shape[1], img.shape[0], dpi)
+    return p
+
+
+class CalibrationError(InputError):
+    """A calibration step cannot go on (too few views, no board, marker not seen): the message says
+    what the operator should do."""
+
+
+def make_charuco_detector(spec: BoardSpec):
+    """A ChArUco detector for ``spec`` with sub-pixel marker corners."""
+    import cv2
+
+    dp = cv2.aruco.DetectorParameters()
+    dp.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    cp = cv2.aruco.CharucoParameters()
+    cp.minMarkers = 1
+    return cv2.aruco.CharucoDetector(spec.cv_board(), cp, dp)

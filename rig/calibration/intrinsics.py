@@ -1,0 +1,456 @@
+"""Camera intrinsics from ChArUco views: pinhole with distortion, or a fisheye.
+
+Pinhole: Zhang's method ("A flexible new technique for camera calibration", IEEE TPAMI 2000) as
+implemented by ``cv2.calibrateCamera``, with the Brown-Conrady distortion k1, k2, p1, p2, k3.
+Fisheye: the Kannala-Brandt model ("A generic camera model and calibration method for conventional,
+wide-angle, and fish-eye lenses", IEEE TPAMI 2006) in ``cv2.fisheye``: theta_d = theta (1 + k1
+theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8), r = f theta_d, so the equidistant lens is k = 0.
+
+Views whose reprojection error stands far above the others (a misdetection, motion blur) are
+dropped and the calibration repeated, and the operator is told which ones.
+
+Results use the take manifest's intrinsics record: fx, fy, cx, cy, width, height (pixels),
+distortion (OpenCV's order) and ``model`` ("pinhole" or "fisheye").
+"""
+from __future__ import annotations
+
+import logging
+import math
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rig.calibration.board import BoardSpec, CalibrationError, make_charuco_detector
+
+log = logging.getLogger(__name__)
+
+MIN_CORNERS = 8          # per view: fewer gives an unstable pose
+MIN_VIEWS = 5            # per camera
+COVERAGE_GRID = (8, 6)   # image cells counted for field-of-view coverage
+MAX_FISHEYE_DEG = 80.0   # corners farther off-axis are left out of a cv2.fisheye calibration
+
+
+@dataclass
+class Detection:
+    """ChArUco corners found in one view: ids (N,), image points (N, 2) px, board points (N, 3) m."""
+
+    name: str
+    size: tuple[int, int]  # (width, height)
+    ids: np.ndarray
+    image_points: np.ndarray
+    object_points: np.ndarray
+    markers: int
+
+    @property
+    def n(self) -> int:
+        return int(len(self.ids))
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """uint8 grey from RGB/grey 8- or 16-bit codes."""
+    import cv2
+
+    img = np.asarray(image)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise CalibrationError(f"calibration views must be 8- or 16-bit images, got {img.dtype}")
+    if img.ndim == 3:
+        img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
+    return img
+
+
+def detect_charuco(image: np.ndarray, spec: BoardSpec, name: str = "", detector=None) -> Detection:
+    """Detect the board's ChArUco corners (sub-pixel) in one view; zero corners when not found."""
+    gray = to_gray(image)
+    det = detector or make_charuco_detector(spec)
+    corners, ids, mcorners, mids = det.detectBoard(gray)
+    h, w = gray.shape
+    nm = 0 if mids is None else int(len(mids))
+    if ids is None or corners is None or len(ids) == 0:
+        return Detection(name, (w, h), np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 3)), nm)
+    ids = ids.reshape(-1).astype(int)
+    obj = spec.corner_points()[ids]
+    pts = refine_corners(gray, corners.reshape(-1, 2).astype(np.float64), ids, spec)
+    return Detection(name, (w, h), ids, pts, obj, nm)
+
+
+def refine_corners(gray: np.ndarray, pts: np.ndarray, ids: np.ndarray, spec: BoardSpec) -> np.ndarray:
+    """A second sub-pixel pass with a window fitted to each corner's size in the image.
+
+    The saddle-point refinement (Foerstner & Guelch 1987, ``cv2.cornerSubPix``) is most accurate
+    with the largest window that still holds only the two touching squares: the markers' edges
+    start (square - marker) / 2 from the corner, so the half-window is that margin in pixels.
+    """
+    import cv2
+
+    if len(pts) == 0:
+        return pts
+    nx = spec.squares_x - 1
+    pos = {int(i): p for i, p in zip(ids, pts)}
+    local = np.empty(len(pts))
+    for k, (i, p) in enumerate(zip(ids, pts)):
+        nb = [pos.get(j) for j in ((i - 1) if i % nx else None, (i + 1) if (i + 1) % nx else None, i - nx, i + nx)
+              if j is not None]
+        dists = [float(np.linalg.norm(q - p)) for q in nb if q is not None]
+        local[k] = np.median(dists) if dists else np.nan
+    fallback = np.nanmedian(local) if np.isfinite(local).any() else 20.0
+    local = np.where(np.isfinite(local), local, fallback)
+    margin = (spec.square_length_m - spec.marker_length_m) / 2.0 / spec.square_length_m
+    half = np.clip(np.floor(0.75 * margin * local), 2, 8).astype(int)
+    out = pts.copy()
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    for hw in np.unique(half):
+        sel = half == hw
+        c = np.ascontiguousarray(pts[sel], np.float32).reshape(-1, 1, 2)
+        c = cv2.cornerSubPix(gray, c, (int(hw), int(hw)), (-1, -1), crit).reshape(-1, 2).astype(np.float64)
+        # a corner that wandered more than a window away found something else: keep the first estimate
+        moved = np.linalg.norm(c - pts[sel], axis=1) > hw
+        c[moved] = pts[sel][moved]
+        out[sel] = c
+    return out
+
+
+def coverage(detections: list[Detection], size: tuple[int, int], grid: tuple[int, int] = COVERAGE_GRID,
+             circle: bool = False) -> tuple[float, np.ndarray]:
+    """Fraction of image cells (grid columns x rows) holding at least one detected corner, and the
+    (rows, cols) count map (for the operator's live coverage display). circle: count only the
+    cells whose centre lies inside the image's inscribed circle (a circular fisheye sees nothing
+    beyond it)."""
+    w, h = size
+    gx, gy = grid
+    counts = np.zeros((gy, gx), int)
+    for d in detections:
+        if d.n == 0:
+            continue
+        cx = np.clip((d.image_points[:, 0] / max(w, 1) * gx).astype(int), 0, gx - 1)
+        cy = np.clip((d.image_points[:, 1] / max(h, 1) * gy).astype(int), 0, gy - 1)
+        np.add.at(counts, (cy, cx), 1)
+    if circle:
+        yc = (np.arange(gy) + 0.5) / gy * h
+        xc = (np.arange(gx) + 0.5) / gx * w
+        inside = np.hypot(xc[None, :] - w / 2, yc[:, None] - h / 2) <= min(w, h) / 2
+        return float((counts[inside] > 0).mean()), counts
+    return float((counts > 0).mean()), counts
+
+
+def coverage_map_text(counts: np.ndarray) -> str:
+    """The coverage grid as text: '#' covered, '.' empty."""
+    return "\n".join("".join("#" if c else "." for c in row) for row in counts)
+
+
+@dataclass
+class IntrinsicsResult:
+    """A camera's calibration: K (3x3), distortion, reprojection RMS (px), per-view RMS, standard
+    deviations of fx and fy (px), coverage fraction, the views used and those rejected."""
+
+    model: str
+    K: np.ndarray
+    dist: np.ndarray
+    size: tuple[int, int]
+    rms_px: float
+    per_view_rms: dict[str, float]
+    std_fx_px: float
+    std_fy_px: float
+    coverage: float
+    coverage_counts: np.ndarray
+    used: list[str]
+    rejected: list[tuple[str, str]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        """The take manifest's ``cameras.<role>.intrinsics`` record."""
+        return {"model": self.model, "fx": float(self.K[0, 0]), "fy": float(self.K[1, 1]), "cx": float(self.K[0, 2]),
+                "cy": float(self.K[1, 2]), "width": int(self.size[0]), "height": int(self.size[1]),
+                "distortion": [float(v) for v in np.ravel(self.dist)]}
+
+    def summary(self) -> dict:
+        return {"model": self.model, "reprojection_px": self.rms_px, "views_used": len(self.used),
+                "views_rejected": [{"file": f, "reason": r} for f, r in self.rejected],
+                "std_fx_px": self.std_fx_px, "std_fy_px": self.std_fy_px, "coverage": self.coverage,
+                "per_view_reprojection_px": self.per_view_rms}
+
+
+def usable(detections: list[Detection], role: str) -> tuple[list[Detection], list[tuple[str, str]]]:
+    """Views with enough corners, and the reasons for the rest."""
+    good, bad = [], []
+    for d in detections:
+        if d.n == 0:
+            bad.append((d.name, "board not found" + (f" ({d.markers} markers but no corners)" if d.markers else "")))
+        elif d.n < MIN_CORNERS:
+            bad.append((d.name, f"only {d.n} corners (need {MIN_CORNERS}): bring the board closer or face it to the camera"))
+        else:
+            good.append(d)
+    return good, bad
+
+
+def _check_enough(good: list[Detection], bad, role: str) -> None:
+    if len(good) < MIN_VIEWS:
+        why = "; ".join(f"{f}: {r}" for f, r in bad[:3])
+        raise CalibrationError(f"{role} camera: only {len(good)} usable board views (need {MIN_VIEWS}): capture more "
+                               f"views with the whole board sharp and well lit" + (f" ({why})" if why else ""))
+    sizes = {d.size for d in good}
+    if len(sizes) > 1:
+        raise CalibrationError(f"{role} camera: views have different image sizes {sorted(sizes)}: use one resolution")
+
+
+def _per_view_rms_pinhole(d: Detection, rvec, tvec, K, dist) -> float:
+    import cv2
+
+    proj, _ = cv2.projectPoints(d.object_points, rvec, tvec, K, dist)
+    e = proj.reshape(-1, 2) - d.image_points
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+
+
+def _outliers(rms: dict[str, float]) -> list[str]:
+    vals = np.array(list(rms.values()))
+    med = float(np.median(vals))
+    lim = max(3.0 * med, 1.0)
+    return [k for k, v in rms.items() if v > lim]
+
+
+def calibrate_pinhole(detections: list[Detection], role: str = "scene", rational: bool = False,
+                      fix_k3: bool = False) -> IntrinsicsResult:
+    """Pinhole intrinsics with Brown-Conrady distortion (k1, k2, p1, p2, k3) from ChArUco views.
+
+    Raises CalibrationError (with what to do) for too few usable views or a failed solve.
+    """
+    import cv2
+
+    good, bad = usable(detections, role)
+    _check_enough(good, bad, role)
+    size = good[0].size
+    rejected = list(bad)
+    flags = (cv2.CALIB_RATIONAL_MODEL if rational else 0) | (cv2.CALIB_FIX_K3 if fix_k3 else 0)
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    for attempt in range(3):
+        obj = [d.object_points.astype(np.float32).reshape(-1, 1, 3) for d in good]
+        img = [d.image_points.astype(np.float32).reshape(-1, 1, 2) for d in good]
+        try:
+            rms, K, dist, rvecs, tvecs, std_int, _, per_view = cv2.calibrateCameraExtended(
+                obj, img, size, None, None, flags=flags, criteria=crit)
+        except cv2.error as exc:
+            raise CalibrationError(f"{role} camera: calibration failed ({str(exc).strip().splitlines()[-1]}): "
+                                   f"capture views with the board tilted in different directions") from None
+        per = {d.name: float(e) for d, e in zip(good, np.ravel(per_view))}
+        out = _outliers(per)
+        if not out or attempt == 2 or len(good) - len(out) < MIN_VIEWS:
+            break
+        rejected += [(n, f"reprojection {per[n]:.2f} px, far above the others (misdetection or blur)") for n in out]
+        good = [d for d in good if d.name not in out]
+    if not (np.isfinite(K).all() and np.isfinite(dist).all() and K[0, 0] > 0 and K[1, 1] > 0):
+        raise CalibrationError(f"{role} camera: calibration diverged: capture more varied views")
+    cov, counts = coverage(good, size)
+    std = np.ravel(std_int)
+    res = IntrinsicsResult("pinhole", K, np.ravel(dist), size, float(rms), per, float(std[0]), float(std[1]), cov, counts,
+                           [d.name for d in good], rejected)
+    return res
+
+
+def calibrate_fisheye(detections: list[Detection], role: str = "probe") -> IntrinsicsResult:
+    """Kannala-Brandt fisheye intrinsics (cv2.fisheye, k1..k4) from ChArUco views.
+
+    Views are removed one at a time when the solver reports them ill-conditioned, and the operator
+    is told which.
+    """
+    import cv2
+
+    good, bad = usable(detections, role)
+    _check_enough(good, bad, role)
+    size = good[0].size
+    rejected = list(bad)
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
+    K0 = _equidistant_guess(good, size)
+    # cv2.fisheye works on undistorted pinhole coordinates: corners near 90 degrees off-axis break it
+    trimmed = []
+    for d in good:
+        theta = np.hypot(d.image_points[:, 0] - K0[0, 2], d.image_points[:, 1] - K0[1, 2]) / K0[0, 0]
+        k = theta < math.radians(MAX_FISHEYE_DEG)
+        if k.sum() >= MIN_CORNERS:
+            trimmed.append(Detection(d.name, d.size, d.ids[k], d.image_points[k], d.object_points[k], d.markers))
+        else:
+            rejected.append((d.name, f"the board lies beyond {MAX_FISHEYE_DEG:.0f} degrees off-axis"))
+    good = trimmed
+    _check_enough(good, rejected, role)
+    for attempt in range(12):
+        obj = [d.object_points.reshape(-1, 1, 3).astype(np.float64) for d in good]
+        img = [d.image_points.reshape(-1, 1, 2).astype(np.float64) for d in good]
+        try:
+            rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(obj, img, size, K0.copy(), np.zeros((4, 1)), flags=flags,
+                                                            criteria=crit)
+        except cv2.error as exc:
+            msg = str(exc)
+            m = re.search(r"input array (\d+)", msg)
+            if m and int(m.group(1)) < len(good) and len(good) > MIN_VIEWS:
+                # the solver names the view it cannot start from: drop it and go on
+                bad_view = good.pop(int(m.group(1)))
+                rejected.append((bad_view.name, "the fisheye solver could not initialise its pose (too oblique or "
+                                                "too far off-axis for a first guess)"))
+                continue
+            if len(good) > MIN_VIEWS:
+                # no view named: leave out the one reaching farthest off-axis and try again
+                far = int(np.argmax([np.hypot(*(d.image_points - K0[:2, 2]).T).max() for d in good]))
+                rejected.append((good.pop(far).name, "left out: the fisheye solver failed with it"))
+                continue
+            raise CalibrationError(f"{role} camera: fisheye calibration failed ({msg.strip().splitlines()[-1]}): "
+                                   f"capture views spread over the whole image circle") from None
+        per = {}
+        for d, rv, tv in zip(good, rvecs, tvecs):
+            proj, _ = cv2.fisheye.projectPoints(d.object_points.reshape(-1, 1, 3), rv, tv, K, D)
+            e = proj.reshape(-1, 2) - d.image_points
+            per[d.name] = float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+        out = _outliers(per)
+        if not out or len(good) - len(out) < MIN_VIEWS:
+            break
+        rejected += [(n, f"reprojection {per[n]:.2f} px, far above the others (misdetection or blur)") for n in out]
+        good = [d for d in good if d.name not in out]
+    if not (np.isfinite(K).all() and np.isfinite(D).all() and K[0, 0] > 0):
+        raise CalibrationError(f"{role} camera: fisheye calibration diverged: capture more varied views")
+    tot, cnt = 0.0, 0
+    for d in good:
+        tot += per[d.name] ** 2 * d.n
+        cnt += d.n
+    rms_all = math.sqrt(tot / max(cnt, 1))
+    cov, counts = coverage(good, size, circle=True)
+    std_f = _fisheye_focal_std(good, K, D, rms_all)
+    return IntrinsicsResult("fisheye", K, np.ravel(D), size, rms_all, per, std_f, std_f, cov, counts,
+                            [d.name for d in good], rejected)
+
+
+def _equidistant_guess(good: list[Detection], size: tuple[int, int]) -> np.ndarray:
+    """A starting K for the fisheye solver: the equidistant lens (k = 0) centred on the image whose
+    focal length best explains the views (board poses by PnP, focal lengths scanned in log steps).
+    cv2.fisheye's own start fails when many corners lie far off-axis."""
+    import cv2
+
+    w, h = size
+    best, best_e = None, np.inf
+    for f in np.geomspace(min(w, h) / (2.5 * math.pi), min(w, h) * 1.5, 40):
+        K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]], float)
+        tot, cnt = 0.0, 0
+        for d in good:
+            theta = np.hypot(d.image_points[:, 0] - K[0, 2], d.image_points[:, 1] - K[1, 2]) / f
+            k = theta < math.radians(75)  # a pinhole PnP cannot start from corners near 90 degrees
+            if k.sum() < 6:
+                continue
+            xy = _fisheye_normalised(d.image_points[k], K, np.zeros(4))
+            ok, rv, tv = cv2.solvePnP(d.object_points[k], xy, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE)
+            if not ok:
+                continue
+            proj, _ = cv2.fisheye.projectPoints(d.object_points[k].reshape(-1, 1, 3), rv, tv, K, np.zeros((4, 1)))
+            tot += float(np.sum((proj.reshape(-1, 2) - d.image_points[k]) ** 2))
+            cnt += int(k.sum())
+        # the mean error over the corners a candidate can use, provided it can use most of them
+        total = sum(d.n for d in good)
+        tot = tot / cnt if cnt >= 0.6 * total else np.inf
+        if tot < best_e:
+            best, best_e = K, tot
+    if best is None:
+        return np.array([[min(w, h) / math.pi, 0, (w - 1) / 2], [0, min(w, h) / math.pi, (h - 1) / 2], [0, 0, 1]], float)
+    return best
+
+
+def _fisheye_focal_std(good: list[Detection], K, D, sigma_px: float) -> float:
+    """A first-order standard deviation of f: sigma / sqrt(sum (d u / d f)^2) over all corners, with
+    the poses held (cv2.fisheye reports none of its own)."""
+    import cv2
+
+    s = 0.0
+    for d in good:
+        ok, rv, tv = cv2.solvePnP(d.object_points, _fisheye_normalised(d.image_points, K, D), np.eye(3), None)
+        if not ok:
+            continue
+        proj, _ = cv2.fisheye.projectPoints(d.object_points.reshape(-1, 1, 3), rv, tv, K, D)
+        # u - cx = fx * (normalised distorted x): the derivative of u by fx is that normalised value
+        s += float(np.sum(((proj.reshape(-1, 2)[:, 0] - K[0, 2]) / K[0, 0]) ** 2))
+    return float(sigma_px / math.sqrt(s)) if s > 0 else float("inf")
+
+
+def _fisheye_normalised(pts: np.ndarray, K, D) -> np.ndarray:
+    import cv2
+
+    return cv2.fisheye.undistortPoints(pts.reshape(-1, 1, 2).astype(np.float64), K,
+                                       np.asarray(D, float).reshape(-1, 1)).reshape(-1, 2)
+
+
+def normalised_points(points_px: np.ndarray, model: str, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Undistorted normalised image coordinates (x/z, y/z) of pixels, for either model."""
+    import cv2
+
+    pts = np.asarray(points_px, np.float64).reshape(-1, 1, 2)
+    if model == "fisheye":
+        return cv2.fisheye.undistortPoints(pts, K, np.asarray(dist, float).reshape(-1, 1)).reshape(-1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+    return cv2.undistortPoints(pts, K, np.asarray(dist, float), criteria=crit).reshape(-1, 2)
+
+
+
+def _pnp_inputs(det: Detection, model: str, K: np.ndarray, dist) -> tuple:
+    """Object points, image points and the camera matrix/distortion to hand to OpenCV's PnP.
+
+    cv2.fisheye has no pixel-space PnP, so fisheye views are solved on undistorted normalised
+    coordinates (identity camera matrix, no distortion).
+    """
+    if det.n < 4:
+        raise CalibrationError(f"{det.name}: only {det.n} corners, cannot solve the board pose")
+    obj = det.object_points.astype(np.float64)
+    if model == "fisheye":
+        return obj, normalised_points(det.image_points, model, K, dist), np.eye(3), None
+    return obj, det.image_points.astype(np.float64), K, np.asarray(dist, float)
+
+def board_pose_candidates(det: Detection, model: str, K: np.ndarray, dist: np.ndarray, slack: float = 1.5
+                          ) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """Both IPPE solutions of a planar board's pose (each refined by Levenberg-Marquardt) whose
+    reprojection RMS is within ``slack`` x the best (+0.05 px), best first. A small or distant
+    board is nearly ambiguous (Collins & Bartoli 2014): the wrong twin can fit the corners as well."""
+    import cv2
+
+    obj, pts, Kp, Dp = _pnp_inputs(det, model, K, dist)
+    try:
+        n, rvs, tvs, _ = cv2.solvePnPGeneric(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_IPPE)
+    except cv2.error:
+        n = 0
+    out = []
+    for rv, tv in zip(rvs[:n] if n else [], tvs[:n] if n else []):
+        rv, tv = cv2.solvePnPRefineLM(obj, pts, Kp, Dp, rv, tv)
+        R, _ = cv2.Rodrigues(rv)
+        e = _reprojection_rms(det, model, K, dist, obj, rv, tv)
+        if tv.reshape(3)[2] > 0:
+            out.append((R, tv.reshape(3), e))
+    if not out:
+        return [board_pose(det, model, K, dist)]
+    out.sort(key=lambda c: c[2])
+    return [c for c in out if c[2] <= slack * out[0][2] + 0.05]
+
+
+def board_pose(det: Detection, model: str, K: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Board-to-camera rotation (3x3), translation (m) and reprojection RMS (px) for one view.
+
+    The pixels are first undistorted to normalised coordinates for either camera model, so the
+    same PnP serves a pinhole and a fisheye; the pose is refined by Levenberg-Marquardt.
+    """
+    import cv2
+
+    obj, pts, Kp, Dp = _pnp_inputs(det, model, K, dist)
+    ok, rv, tv = cv2.solvePnP(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        ok, rv, tv = cv2.solvePnP(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        raise CalibrationError(f"{det.name}: the board pose could not be solved")
+    rv, tv = cv2.solvePnPRefineLM(obj, pts, Kp, Dp, rv, tv)
+    R, _ = cv2.Rodrigues(rv)
+    return R, tv.reshape(3), _reprojection_rms(det, model, K, dist, obj, rv, tv)
+
+
+def _reprojection_rms(det: Detection, model: str, K: np.ndarray, dist: np.ndarray, obj, rv, tv) -> float:
+    """RMS (px) between the detected corners and the board's points projected with pose (rv, tv)."""
+    import cv2
+
+    if model == "fisheye":
+        proj, _ = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rv, tv, K, np.asarray(dist, float).reshape(-1, 1))
+    else:
+        proj, _ = cv2.projectPoints(obj, rv, tv, K, np.asarray(dist, float))
+    e = proj.reshape(-1, 2) - det.image_points
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))

@@ -1,0 +1,100 @@
+"""``lightrig daemon``: watch a folder of takes (or the rig's cameras, ``--live``) and keep products current.
+
+The first SIGTERM or SIGINT lets the take in hand finish, then the daemon exits 0; a second one
+exits at once (status 130). Outputs are published by rename, so either way nothing half-written
+is ever visible, and a restart resumes where the last run stopped.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+from importlib import resources
+from pathlib import Path
+
+from processing.errors import InputError
+
+log = logging.getLogger(__name__)
+
+
+def packaged_profile() -> Path:
+    """The packaged scene profile (config/scene.toml, shipped as rig.defaults)."""
+    return Path(str(resources.files("rig.defaults") / "scene.toml"))
+
+
+def load_daemon_config(path: str | os.PathLike | None):
+    """(SceneProfile, DaemonConfig) from ``path``, or from the packaged profile when None."""
+    from processing.daemon.service import load_config
+
+    return load_config(path if path is not None else packaged_profile())
+
+
+def install_signal_handlers(stop) -> None:
+    """First SIGTERM/SIGINT calls ``stop()``; a second exits the process at once."""
+    count = {"n": 0}
+
+    def handler(signum, frame):
+        count["n"] += 1
+        if count["n"] == 1:
+            log.warning("signal %d: finishing the take in hand, then exiting (send again to exit now)", signum)
+            stop()
+        else:
+            os._exit(130)  # outputs are atomic: leaving now loses only the take in hand, redone on restart
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def cmd_daemon(args) -> int:
+    from processing.daemon.service import Daemon
+
+    # A daemon's log is read later: timestamps, and progress (INFO) unless -v asked for more.
+    level = min(logging.getLogger().level or logging.INFO, logging.INFO)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
+    profile, config = load_daemon_config(args.config)
+    # The products writer's threads (maps, preview) run beside the take's computation; with the
+    # interpreter's default 5 ms switch interval the computing thread can wait that long for the
+    # GIL at each hand-over, several times per take. 0.5 ms bounds that wait (see docs/daemon.md).
+    sys.setswitchinterval(0.0005)
+    from processing.threads import one_thread_per_library
+
+    one_thread_per_library()
+    if args.live:
+        if args.watch is not None:
+            raise InputError("give either --watch IN or --live, not both")
+        from rig.capture.live import LiveSource
+
+        daemon = Daemon(None, args.out, profile, config)
+        source = LiveSource(daemon, rig_config=args.rig_config, interval_s=args.interval, max_updates=args.max_updates,
+                            keep_captures=args.keep_captures)
+        install_signal_handlers(daemon.request_stop)
+        with daemon:
+            return source.run()
+    if args.watch is None:
+        raise InputError("give --watch IN (a folder where takes arrive) or --live")
+    daemon = Daemon(args.watch, args.out, profile, config)
+    install_signal_handlers(daemon.request_stop)
+    with daemon:
+        log.info("watching %s, publishing to %s", args.watch, args.out)
+        return daemon.run(until_idle=args.once)
+
+
+def add_parser(subparsers, sim_subparsers=None) -> None:
+    p = subparsers.add_parser("daemon", help="watch for takes and keep products current (see docs/daemon.md)")
+    p.add_argument("--watch", help="folder where takes arrive, each renamed into it in whole")
+    p.add_argument("--out", required=True, help="products folder: OUT/<take>/, OUT/latest, OUT/status.json")
+    p.add_argument("--config", help="scene profile TOML (default: the packaged config/scene.toml)")
+    p.add_argument("--once", action="store_true", help="process what is waiting, then exit")
+    p.add_argument("--live", action="store_true", help="capture brackets from the rig's cameras instead of a folder")
+    p.add_argument("--rig-config", help="rig TOML for --live (default: the packaged rig.toml)")
+    p.add_argument("--interval", type=float, default=2.0, help="--live: seconds between brackets (default 2)")
+    p.add_argument("--max-updates", type=int, help="--live: stop after this many brackets")
+    p.add_argument("--keep-captures", help="--live: also write every bracket as a take into this folder")
+    p.set_defaults(func=cmd_daemon)
+
+
+if __name__ == "__main__":  # pragma: no cover - `python -m rig.cli.daemon` for debugging
+    from rig.cli.main import main
+
+    sys.exit(main(["daemon", *sys.argv[1:]]))

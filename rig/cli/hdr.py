@@ -1,0 +1,188 @@
+"""`lightrig hdr calibrate` and `lightrig hdr merge`: response calibration and bracket merging from files.
+
+    lightrig hdr calibrate IMAGES... --exposure-us LIST --out response.json
+    lightrig hdr merge IMAGES... --exposure-us LIST [--response response.json] --out merged.exr
+
+LIST is comma-separated integer microseconds, one per image in the same order. ``merge`` without
+``--response`` calibrates from the same images first. It writes the merged radiance (float32
+OpenEXR), ``<stem>.clipped.png`` (8-bit mask: 255 where a pixel had no unclipped sample, so its
+value is a lower bound; 128 where it was black in every frame; 0 elsewhere) and ``<stem>.json``
+(exposures, response used, frames used, warnings). Existing outputs are kept unless ``--overwrite``.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from processing.errors import InputError
+
+log = logging.getLogger(__name__)
+
+
+def _exposure_list(text: str) -> list[int]:
+    out = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            v = int(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"exposures are integer microseconds, got {part!r}") from None
+        out.append(v)
+    if not out:
+        raise argparse.ArgumentTypeError("empty exposure list")
+    return out
+
+
+def _gain_list(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"gains are comma-separated numbers, got {text!r}") from None
+
+
+def _load(args) -> tuple[list[np.ndarray], np.ndarray, np.ndarray | None, list[str]]:
+    from processing.formats.image_files import read_ldr_image
+
+    paths = [Path(p) for p in args.images]
+    us = args.exposure_us
+    if len(us) != len(paths):
+        raise InputError(f"{len(paths)} images but {len(us)} exposures in --exposure-us")
+    bad = [v for v in us if v <= 0]
+    if bad:
+        raise InputError(f"exposures must be positive integer microseconds, got {bad[0]}")
+    gains = None
+    if args.gains is not None:
+        if len(args.gains) != len(paths):
+            raise InputError(f"{len(paths)} images but {len(args.gains)} gains in --gains")
+        gains = np.asarray(args.gains, dtype=np.float64)
+    images = [read_ldr_image(p) for p in paths]
+    warnings: list[str] = []
+    if getattr(args, "align", False):
+        from processing.hdr.align import align_bracket
+
+        images, shifts = align_bracket(images, us)
+        if any(s != (0, 0) for s in shifts):
+            warnings.append(f"aligned with shifts (dx, dy) {shifts}")
+    return images, np.asarray(us, dtype=np.float64) * 1e-6, gains, warnings
+
+
+def _refuse_existing(paths: list[Path], inputs: list[str], overwrite: bool) -> None:
+    ins = {Path(p).resolve() for p in inputs}
+    for p in paths:
+        if p.resolve() in ins:
+            raise InputError(f"{p} is one of the input images; choose another --out")
+        if p.exists() and not overwrite:
+            raise InputError(f"{p} already exists (choose another --out, or pass --overwrite)")
+        if not p.parent.is_dir():
+            raise InputError(f"{p.parent}: no such directory")
+
+
+def _say_warnings(warnings: list[str]) -> None:
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+
+
+def cmd_calibrate(args) -> int:
+    from processing.formats import jsonio
+    from processing.hdr import debevec1997, response
+
+    out = Path(args.out)
+    _refuse_existing([out], args.images, args.overwrite)
+    t0 = time.perf_counter()
+    images, t, g, notes = _load(args)
+    extra = {} if args.samples is None else {"samples": args.samples}
+    spec = debevec1997.calibrate(images, t, g, **extra, smoothness=args.smoothness,
+                                 seed=args.seed, on_mismatch=args.on_mismatch)
+    spec["warnings"] = notes + spec["warnings"]
+    spec["images"] = [Path(p).name for p in args.images]
+    if args.camera:
+        spec["camera"] = args.camera
+    inv = response.inverse_table(spec, spec["bits"])
+    jsonio.write_json(out, spec)
+    _say_warnings(spec["warnings"])
+    print(f"wrote {out}: {spec['bits']}-bit response from {len(spec['frames_used'])} of {len(images)} frames, "
+          f"monotonic {response.is_monotonic(inv, strict=True)}, residual RMS "
+          f"{', '.join(f'{v:.3f}' for v in spec['residual_rms'])} (log), {time.perf_counter() - t0:.2f} s")
+    return 0
+
+
+def cmd_merge(args) -> int:
+    from processing.formats import image_files, jsonio
+    from processing.hdr import debevec1997, merge, response
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".exr":
+        raise InputError(f"{out}: the merged image is written as OpenEXR; use a .exr name")
+    mask_path = out.with_name(out.stem + ".clipped.png")
+    meta_path = out.with_name(out.stem + ".json")
+    _refuse_existing([out, mask_path, meta_path], args.images, args.overwrite)
+    t0 = time.perf_counter()
+    images, t, g, notes = _load(args)
+    bits = 8 if images[0].dtype == np.uint8 else 16
+    if args.response:
+        spec = response.load_response_file(args.response)
+        source = {"source": "file", "path": str(args.response)}
+    else:
+        spec = debevec1997.calibrate(images, t, g, on_mismatch=args.on_mismatch)
+        notes += spec["warnings"]
+        source = {"source": "calibrated from these images", "method": spec["method"],
+                  "frames_used": spec["frames_used"]}
+    inv = response.inverse_table(spec, bits)
+    m = merge.merge(images, t, g, inv, args.radiance_per_unit, on_mismatch=args.on_mismatch)
+    warnings = notes + m.warnings
+    mask = np.where(m.clipped, 255, np.where(m.black, 128, 0)).astype(np.uint8)
+    meta = {"images": [Path(p).name for p in args.images], "exposures_us": args.exposure_us,
+            "gains": None if g is None else g.tolist(), "response": source,
+            "radiance_per_unit": args.radiance_per_unit, "mask": mask_path.name,
+            "mask_values": {"255": "no unclipped sample: the value is a lower bound", "128": "black in every frame"},
+            "warnings": warnings, **m.meta}
+    jsonio.write_json(meta_path, meta)
+    image_files.write_png(mask_path, np.repeat(mask[..., None], 3, axis=2))
+    image_files.write_exr(out, m.radiance)  # last: its presence means the set is complete
+    _say_warnings(warnings)
+    h, w = m.radiance.shape[:2]
+    print(f"wrote {out} ({w}x{h}), {mask_path.name}, {meta_path.name}: {len(m.meta['frames_used'])} frames, "
+          f"{int(m.clipped.sum())} clipped and {int(m.black.sum())} black pixels, "
+          f"radiance {float(m.radiance.min()):.4g} .. {float(m.radiance.max()):.4g}, {time.perf_counter() - t0:.2f} s")
+    return 0
+
+
+def add_parser(subparsers, sim_subparsers=None) -> None:
+    from processing.hdr.merge import MISMATCH_ACTIONS
+
+    p = subparsers.add_parser("hdr", help="calibrate a camera response and merge exposure brackets")
+    ss = p.add_subparsers(dest="hdr_command", required=True, metavar="SUBCOMMAND")
+
+    def common(q):
+        q.add_argument("images", nargs="+", help="8- or 16-bit frames of one bracket")
+        q.add_argument("--exposure-us", required=True, type=_exposure_list, metavar="LIST",
+                       help="comma-separated exposure of each image, integer microseconds")
+        q.add_argument("--gains", type=_gain_list, metavar="LIST", help="comma-separated gain multipliers (default 1)")
+        q.add_argument("--out", required=True)
+        q.add_argument("--align", action="store_true", help="align a handheld bracket first (median threshold bitmaps)")
+        q.add_argument("--on-mismatch", choices=MISMATCH_ACTIONS, default="exclude",
+                       help="a frame whose brightness contradicts its exposure: leave out (default), warn, or fail")
+        q.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+
+    q = ss.add_parser("calibrate", help="recover the response curve (JSON) from a bracket")
+    common(q)
+    q.add_argument("--camera", help="camera name recorded in the JSON")
+    q.add_argument("--samples", type=int, default=None,
+                   help="pixels sampled per channel (default: the calibration's own, 2000)")
+    q.add_argument("--smoothness", type=float, default=1.0, help="curve smoothness weight (default 1)")
+    q.add_argument("--seed", type=int, default=0, help="pixel sampling order (default 0)")
+    q.set_defaults(func=cmd_calibrate)
+
+    q = ss.add_parser("merge", help="merge a bracket to scene-linear radiance (OpenEXR)")
+    common(q)
+    q.add_argument("--response", help="response JSON (from `lightrig hdr calibrate`); default: calibrate from the images")
+    q.add_argument("--radiance-per-unit", type=float, default=1.0,
+                   help="absolute calibration: radiance of linear value 1 at 1 s, gain 1 (default 1)")
+    q.set_defaults(func=cmd_merge)
