@@ -27,6 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from processing.bake.plan import file_profile  # noqa: E402
 from processing.formats.products import write_products  # noqa: E402
 from processing.formats.take import read_take  # noqa: E402
 from processing.pipeline import process_take  # noqa: E402
@@ -108,8 +109,8 @@ def _peer(base: Path, work: Path, reps: int) -> list:
     out = []
     for i in range(reps + 1):
         t0 = time.perf_counter()
-        take = read_take(base)
-        products = process_take(take)
+        with read_take(base) as take:
+            products = process_take(take, file_profile())
         write_products(products, work / f"peer{i}")
         if i:
             out.append(time.perf_counter() - t0)

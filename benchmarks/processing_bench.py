@@ -15,11 +15,18 @@ import math
 import numpy as np
 
 from processing.bake import irradiance, lights, reference, specular
+from processing.probe.geometry import probe_from_json
+from processing.probe.intrinsics import Intrinsics as CameraIntrinsics
 from processing.sphere import envmap, equirect, sh
 
 from .common import real_probes, row, sun_sky, timed
 
 METRIC = "rel_rms_luminance"
+
+def _ball_table(geo: dict, intr, rot, out_h: int, supersample: int = 2):
+    """The unwrap's table of a mirror-ball record, through its typed geometry."""
+    return probe_from_json(geo).remap_table(rot, out_h, supersample, intr)
+
 
 
 def _scenes(quick: bool) -> dict[str, np.ndarray]:
@@ -169,7 +176,7 @@ def bench_unwrap(quick: bool) -> list[dict]:
     img, geo, intr = _ball_image(n, world)
     truth = world.render_equirect(out_h, supersample=2)
     rot = np.diag([1.0, -1.0, -1.0])
-    k = unwrap.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, n, n)
+    k = CameraIntrinsics(intr.fx, intr.fy, intr.cx, intr.cy, n, n)
 
     def err(env, valid):
         d = equirect.directions(out_h)
@@ -177,13 +184,13 @@ def bench_unwrap(quick: bool) -> list[dict]:
         rel = np.abs(equirect.luminance(env[keep].astype(np.float64)) / equirect.luminance(truth[keep].astype(np.float64)) - 1)
         return float(np.sqrt(np.mean(rel**2)))
 
-    table = unwrap.ball_table(geo, k, rot, out_h, 1)
+    table = _ball_table(geo, k, rot, out_h, 1)
     t, (env, valid) = timed(lambda: unwrap.apply(table, img, out_h), 7)
     rows.append(row("unwrap", "finite-distance ball, cached table", {"ball_px": n, "out": f"{2 * out_h}x{out_h}"}, t,
                     err(env, valid), "rel_rms_radiance"))
-    t, _ = timed(lambda: unwrap.ball_table(geo, k, rot, out_h + 1, 1), 1, 0)  # a size not cached
+    t, _ = timed(lambda: _ball_table(geo, k, rot, out_h + 1, 1), 1, 0)  # a size not cached
     rows.append(row("unwrap", "finite-distance ball, building the table", {"ball_px": n}, t, None, None))
-    t_o, (env_o, valid_o) = timed(lambda: unwrap.apply(unwrap.ball_table({**geo, "distance": None}, k, rot, out_h, 1), img, out_h), 5)
+    t_o, (env_o, valid_o) = timed(lambda: unwrap.apply(_ball_table({**geo, "distance": None}, k, rot, out_h, 1), img, out_h), 5)
     rows.append(row("unwrap", "orthographic ball, cached table", {"ball_px": n}, t_o, err(env_o, valid_o), "rel_rms_radiance",
                     peer="orthographic approximation"))
     try:
@@ -258,9 +265,10 @@ def run(quick: bool = False, stages: tuple[str, ...] | None = None) -> list[dict
 def bench_end_to_end(quick: bool) -> list[dict]:
     """A simulated take (probe bracket + scene frame) to published products, and its accuracy."""
     import tempfile
+    from dataclasses import replace
     from pathlib import Path
 
-    from processing.bake.baker import BakeOptions
+    from processing.bake.plan import file_profile
     from processing.formats.image_files import read_exr
     from processing.formats.products import write_products
     from processing.formats.take import read_take
@@ -275,10 +283,12 @@ def bench_end_to_end(quick: bool) -> list[dict]:
         n = reference.fibonacci_sphere(150)
         e_ref = reference.irradiance(truth, n) / np.pi
         counter = iter(range(1_000_000))
-        for label, opts in (("full product set", BakeOptions()), ("diffuse + lights only", BakeOptions(roughness=()))):
+        full = file_profile()
+        for label, profile in (("full product set", full), ("diffuse + lights only", replace(full, roughness=()))):
 
             def once():
-                p = process_take(read_take(take_dir), opts)
+                with read_take(take_dir) as take:
+                    p = process_take(take, profile)
                 write_products(p, Path(tmp) / f"out{next(counter)}")
                 return p
 

@@ -20,3 +20,12 @@ class DeviceError(LightrigError):
     """A camera could not be opened, configured or read."""
 
     exit_code = 3
+
+
+class BracketError(TakeError):
+    """A bracket no merge can use (all black, all white, NaN pixels, exposures that contradict the
+    frames). ``kind`` names the failure for the daemon's error counts and quarantine."""
+
+    def __init__(self, kind: str, message: str):
+        super().__init__(message)
+        self.kind = kind

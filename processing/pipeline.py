@@ -1,144 +1,278 @@
-"""From a take to products: merge the probe bracket, unwrap, bake."""
+"""The one orchestrator: from a probe bracket to products, the same way through every door.
+
+``process`` takes arrays (a ``ProbeCapture``: frames, exposures, gains, response, geometry and
+rotation); ``process_take`` is the thin adapter for a take directory. ``lightrig process``, the
+daemon (watch and live) and every later entry point call them with the same planner
+(``processing.bake.plan``) and the same checks (``processing.hdr.checks``). The stages:
+
+1. check: refuse a black or white bracket (and, for a take, NaN/Inf pixels);
+2. unwrap: the probe's remap table first, then the merge of just the pixels it reads, the
+   consistency of the frames with their exposures, the resampling and the fill of what the
+   probe cannot see;
+3. plan: which stages the scene profile needs, and whether light extraction can be skipped;
+4. lights: the extraction (or its planned absence);
+5. bake: SH9, irradiance, specular levels.
+
+``Hooks`` lets a caller act between the stages without a second path: the daemon releases the
+take's mapped frames once unwrapped, compares the lighting with its last products after the
+lights (and stops there when nothing changed), and starts writing while the rest is baked.
+"""
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from processing.bake.baker import BakeOptions, Products, bake
-from processing.errors import InputError, TakeError
+from processing.bake import plan as planner
+from processing.bake.baker import BakeOptions, Products
+from processing.bake.lights import Extraction
+from processing.errors import BracketError, InputError, TakeError
 from processing.formats.take import Take
-from processing.hdr import merge, response
+from processing.hdr import checks
+from processing.hdr.merge import Merged, merge
+from processing.hdr.response import inverse_table
 from processing.probe import unwrap
-from processing.sphere import envmap
-from processing.sphere.envmap import EnvMap
+from processing.probe.geometry import ProbeGeometry
+from processing.probe.intrinsics import Intrinsics
+from processing.sphere.envmap import EnvMap, from_array
+
+PREVIEW_FRAME_PX = 256  # the brackets are kept for the preview at about this size (its tiles are 128 px)
 
 
-def default_env_height(take: Take) -> int:
-    """A power of two near the probe's angular resolution (ball radius or fisheye focal length)."""
-    p = take.probe
-    size = float(p.get("radius_px") or _fisheye_focal(p) * 1.57)
-    h = 64
-    while h * 2 <= size and h < 1024:
-        h *= 2
-    return h
+@dataclass(frozen=True)
+class FrameChecks:
+    """Thresholds of the bracket checks (``processing.hdr.checks.check_black_white``): the share of
+    the probe's footprint that, dark in the longest exposure (saturated in the shortest), makes
+    the bracket all-black (all-white)."""
+
+    dark_fraction: float = 0.99
+    saturated_fraction: float = 0.98
 
 
-def _fisheye_focal(p: dict) -> float:
-    """Pixels per radian near the axis, whatever the fisheye model."""
-    if "focal_px" in p:
-        return float(p["focal_px"])
-    k = p.get("K", {})
-    return float(np.sqrt(float(k.get("fx", 256.0)) * float(k.get("fy", 256.0))))
+@dataclass
+class ProbeCapture:
+    """A probe bracket as arrays: everything the pipeline needs, no files.
+
+    frames: (H, W, 3) uint8 or uint16 RGB codes, one per exposure. exposures_s: exposure times in
+    seconds, exact as the camera reported them. gains: analogue gain multipliers. geometry: the
+    probe (``processing.probe.geometry``). probe_to_world: 3x3 rotation from the probe camera's
+    OpenCV frame to the world (+Y up, -Z forward). response: the camera response record
+    (``processing.hdr.response.inverse_table``); None calibrates it from the bracket itself
+    (Debevec 1997), or assumes sRGB when that fails. intrinsics: the probe camera's (the mirror
+    ball's unwrap uses them; None infers a focal length from the ball). radiance_per_unit: the
+    absolute scale, radiance of a normalised code of 1 at 1 s and gain 1. labels: one per frame,
+    for messages and the preview. name: what messages call the capture.
+    """
+
+    frames: Sequence[np.ndarray]
+    exposures_s: Sequence[float]
+    gains: Sequence[float]
+    geometry: ProbeGeometry
+    probe_to_world: np.ndarray
+    response: dict | None = None
+    intrinsics: Intrinsics | None = None
+    radiance_per_unit: float = 1.0
+    labels: Sequence[str] | None = None
+    name: str = "capture"
+
+    def frame_labels(self) -> list[str]:
+        return list(self.labels) if self.labels is not None else [f"{1e6 * t:g} us" for t in self.exposures_s]
 
 
-def merge_role(take: Take, role: str = "probe", spans: np.ndarray | None = None) -> merge.Merged:
-    recs = take.role(role)
-    if not recs:
-        raise TakeError(f"take {take.root}: no {role} frames")
-    imgs = [take.image(r) for r in recs]
-    cam = take.camera(role)
-    bits = 16 if imgs[0].dtype == np.uint16 else 8
-    if imgs[0].dtype not in (np.uint8, np.uint16):
-        raise TakeError(f"take {take.root}: {role} frames must be 8- or 16-bit images")
-    times = [r.exposure_us * 1e-6 for r in recs]
-    gains = [r.gain for r in recs]
-    spec = cam.get("response")
-    source: dict = {"source": "manifest"}
+@dataclass
+class Unwrapped:
+    """The unwrap stage's result: the world-frame map, the merge it came from, and what the
+    preview shows of the bracket (small copies, so the frames are not needed afterwards)."""
+
+    env: EnvMap
+    merged: Merged
+    filled_sr: float
+    preview: dict
+    timings_s: dict = field(default_factory=dict)
+
+
+class Hooks:
+    """Called by ``process`` between its stages; the defaults do nothing."""
+
+    def unwrapped(self, u: Unwrapped) -> None:
+        """The map is final (the frames are no longer needed)."""
+
+    def lights(self, env: EnvMap, extraction: Extraction) -> bool:
+        """The lights are known; return False to stop here (``process`` then returns None)."""
+        return True
+
+
+def preview_brackets(frames: Sequence[np.ndarray], labels: Sequence[str]) -> list[tuple[str, np.ndarray]]:
+    """Labelled small copies of the brackets for the preview: every s-th pixel, about PREVIEW_FRAME_PX wide."""
+    out = []
+    for label, img in zip(labels, frames):
+        step = max(1, max(img.shape[:2]) // PREVIEW_FRAME_PX)
+        out.append((label, np.ascontiguousarray(img[::step, ::step])))
+    return out
+
+
+def _inverse_response(capture: ProbeCapture, bits: int) -> tuple[np.ndarray, dict, list[str]]:
+    """The inverse response table, where it came from, and the calibration's warnings."""
+    spec, source = capture.response, {"source": "manifest"}
     if spec is None:
-        # No response recorded for this camera: recover it from the bracket itself (relative
-        # radiance), falling back to sRGB only when the bracket cannot be calibrated.
         from processing.hdr import debevec1997
 
         try:
-            spec = debevec1997.calibrate(imgs, times, gains)
+            spec = debevec1997.calibrate(list(capture.frames), list(capture.exposures_s), list(capture.gains))
             source = {"source": "calibrated from the bracket", "method": spec["method"],
                       "frames_used": spec["frames_used"], "residual_rms": spec["residual_rms"],
                       "warnings": spec["warnings"]}
         except InputError as exc:
             spec = None
             source = {"source": "srgb assumed", "reason": f"the bracket could not be calibrated: {exc}"}
-    try:  # the camera's response, as the manifest gives it
-        inv = response.inverse_table(spec, bits)
+    try:
+        inv = inverse_table(spec, bits)
     except (InputError, TypeError, ValueError) as exc:
-        raise TakeError(f"take {take.root}: cameras.{role}: {exc}") from None
-    try:  # radiance_per_unit was checked with the manifest (a positive number)
-        m = merge.merge(imgs, times, gains, inv, float(cam.get("radiance_per_unit", 1.0)), spans=spans)
-    except TakeError:
-        raise
-    except InputError as exc:  # the bracket itself (or radiance_per_unit's range): say which take
-        raise TakeError(f"take {take.root}: {exc}") from None
-    m.meta["response"] = source
-    if source.get("warnings"):
-        m.warnings[:0] = [f"response calibration: {w}" for w in source["warnings"]]
-    return m
+        raise TakeError(f"{capture.name}: the probe camera's response: {exc}") from None
+    return inv, source, [f"response calibration: {w}" for w in source.get("warnings", [])]
 
 
-def check_bracket_consistency(take: Take, m: merge.Merged, tolerance: float = 1.5) -> None:
-    """Refuse a bracket whose frames disagree with their stated exposures in more than one frame.
-
-    One outlier is a camera that ignored one request: the merge leaves it out and says so. Two or
-    more mean the manifest's exposure times themselves are wrong (reversed, duplicated, in the
-    wrong unit), and any radiance computed from them would be silently wrong.
-    """
-    factors = np.asarray((getattr(m, "meta", None) or {}).get("exposure_factors") or [], dtype=np.float64)
-    ok = np.isfinite(factors)
-    bad = ok & ((factors > tolerance) | (factors < 1.0 / tolerance))
-    if bad.sum() >= 2:
-        recs = take.role("probe")
-        worst = [f"frame {i} ({recs[i].exposure_us} us looks like {recs[i].exposure_us * factors[i]:.0f} us)"
-                 for i in np.nonzero(bad)[0][:3]]
-        raise TakeError(f"take {take.root}: the probe frames' brightness contradicts their exposure times in "
-                        f"{int(bad.sum())} frames ({'; '.join(worst)}): check the manifest's exposure_us values")
+def check_capture(capture: ProbeCapture, frame_checks: FrameChecks | None = None) -> None:
+    """Refuse a bracket that is black or white over the probe's footprint (``BracketError``)."""
+    fc = frame_checks or FrameChecks()
+    frames = list(capture.frames)
+    if frames:
+        checks.check_black_white(frames, capture.exposures_s, capture.gains,
+                                 capture.geometry.footprint(*frames[0].shape[:2]), capture.frame_labels(), capture.name,
+                                 fc.dark_fraction, fc.saturated_fraction)
 
 
-def env_from_take(take: Take, env_height: int | None = None, supersample: int | None = None) -> tuple[EnvMap, dict]:
-    """Merge the probe bracket and unwrap it into the world-frame equirect map.
+def unwrap_capture(capture: ProbeCapture, env_height: int | None = None, supersample: int | None = None) -> Unwrapped:
+    """Merge the bracket and unwrap it into the world-frame equirect map.
 
     The unwrap's table comes first: the merge then covers only the pixels the unwrap reads (the
     ball's disc or the fisheye's circle, about two thirds of a frame-filling ball).
     """
-    recs = take.role("probe")
-    if not recs:
-        raise TakeError(f"take {take.root}: no probe frames")
-    first = take.image(recs[0])
-    img_h, img_w = first.shape[:2]
-    h = env_height or default_env_height(take)
-    p = take.probe
-    rot = take.probe_to_world
+    frames = list(capture.frames)
+    if not frames:
+        raise TakeError(f"{capture.name}: no probe frames")
+    img_h, img_w = frames[0].shape[:2]
+    geo = capture.geometry
+    h = env_height or geo.default_env_height()
     t0 = time.perf_counter()
-    if supersample is None:
-        density = p["radius_px"] ** 2 / 4.0 if p["type"] == "mirror_ball" else _fisheye_focal(p) ** 2
-        supersample = unwrap.auto_supersample(density, h)
-    if p["type"] == "mirror_ball":
-        intr_json = take.camera("probe").get("intrinsics")
-        intr = unwrap.Intrinsics.from_json(intr_json, img_w, img_h) if intr_json else None
-        cu, cv = p["center_px"]
-        r = p["radius_px"]
-        if cu - r < -0.5 or cv - r < -0.5 or cu + r > img_w - 0.5 or cv + r > img_h - 0.5:
-            raise TakeError(f"take {take.root}: the ball (centre {cu:.1f},{cv:.1f}, radius {r:.1f} px) leaves the {img_w}x{img_h} frame")
-        table = unwrap.ball_table(p, intr, rot, h, supersample)
-    else:
-        table = unwrap.fisheye_table(p, rot, h, supersample)
+    try:
+        geo.check_frame(img_w, img_h)
+    except InputError as exc:
+        raise TakeError(f"{capture.name}: {exc}") from None
+    ss = supersample or unwrap.auto_supersample(geo.pixels_per_sr, h)
+    intr = capture.intrinsics
+    if intr is not None and not (intr.width and intr.height):
+        intr = Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, img_w, img_h, intr.distortion, intr.model)
+    table = geo.remap_table(capture.probe_to_world, h, ss, intr)
     spans = table.footprint_spans(img_w, img_h)
     t_table = time.perf_counter() - t0
     t0 = time.perf_counter()
-    m = merge_role(take, "probe", spans=spans)
+    if frames[0].dtype not in (np.uint8, np.uint16):
+        raise TakeError(f"{capture.name}: probe frames must be 8- or 16-bit images")
+    inv, source, notes = _inverse_response(capture, 16 if frames[0].dtype == np.uint16 else 8)
+    try:
+        m = merge(frames, list(capture.exposures_s), list(capture.gains), inv, float(capture.radiance_per_unit),
+                  spans=spans)
+    except TakeError:
+        raise
+    except InputError as exc:  # the bracket itself (or radiance_per_unit's range): say which capture
+        raise TakeError(f"{capture.name}: {exc}") from None
+    m.meta["response"] = source
+    m.warnings[:0] = notes
     t_merge = time.perf_counter() - t0
-    check_bracket_consistency(take, m)
+    checks.check_consistency(m.meta.get("exposure_factors"), [1e6 * t for t in capture.exposures_s], capture.name)
     t0 = time.perf_counter()
     rad, valid = unwrap.apply(table, m.radiance, h)
     clip = unwrap.apply_mask(table, m.clipped, h) if m.clipped.any() else np.zeros((h, 2 * h), bool)
     rad, filled = unwrap.fill_unobserved(rad, valid)
-    t_unwrap = time.perf_counter() - t0 + t_table
-    env = envmap.from_array(rad, f"take {take.name}")
+    env = from_array(rad, capture.name)
     env.valid = valid
     env.clipped = clip
-    info = {"merge": t_merge, "unwrap": t_unwrap, "filled_sr": filled, "merged": m}
-    return env, info
+    preview = {"brackets": preview_brackets(frames, capture.frame_labels()), "merged": m.radiance}
+    timings = {"merge": t_merge, "unwrap": time.perf_counter() - t0 + t_table}
+    return Unwrapped(env, m, filled, preview, timings)
+
+
+def process(capture: ProbeCapture, profile: planner.SceneProfile | None = None, *, options: BakeOptions | None = None,
+            hooks: Hooks | None = None, frame_checks: FrameChecks | None = None,
+            timings: dict[str, float] | None = None) -> Products | None:
+    """Products from a probe bracket: checks, unwrap, plan, lights, bake.
+
+    ``profile``: what the scene needs (``processing.bake.plan.SceneProfile``; default: every
+    stage). ``options``: the bake's choices the profile does not make (SH window, lobe, light
+    listing, half floats). ``timings``: filled with each stage's seconds as it completes (the
+    products' ``timings_s`` hold them too). Returns None only when ``hooks.lights`` stopped it.
+    """
+    hooks = hooks or Hooks()
+    profile = profile or planner.SceneProfile()
+    stages: dict[str, float] = {} if timings is None else timings
+    t0 = time.perf_counter()
+    check_capture(capture, frame_checks)
+    stages["validate"] = time.perf_counter() - t0
+    u = unwrap_capture(capture, profile.env_height)
+    stages.update(u.timings_s)
+    hooks.unwrapped(u)
+    products = bake_env(u.env, profile, options=options, hooks=hooks, timings=stages)
+    if products is None:
+        return None
+    if u.merged.meta:
+        products.meta["merge"] = u.merged.meta
+    if u.merged.warnings:
+        products.meta["warnings"] = list(u.merged.warnings)
+    products.preview_inputs = u.preview
+    return products
+
+
+def bake_env(env: EnvMap, profile: planner.SceneProfile | None = None, *, options: BakeOptions | None = None,
+             hooks: Hooks | None = None, timings: dict[str, float] | None = None) -> Products | None:
+    """The planned bake of an environment map (``process``'s stages 3-5; ``lightrig bake`` starts
+    here from a map file). Arguments as ``process``'s."""
+    hooks = hooks or Hooks()
+    profile = profile or planner.SceneProfile()
+    stages: dict[str, float] = {} if timings is None else timings
+    p = planner.plan_stages(profile, options)
+    t0 = time.perf_counter()
+    decision = planner.decide_lights(env, p, profile.diffuse_target)
+    stages["plan"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ex = planner.extraction(env, p, decision)
+    if decision.extract:
+        stages["lights"] = time.perf_counter() - t0
+    if not hooks.lights(env, ex):
+        return None
+    products = planner.bake_planned(env, p, decision, ex)
+    stages.update(products.timings_s)
+    products.timings_s = dict(stages)
+    return products
+
+
+# ------------------------------------------------------------------------------ the take adapter
+def capture_from_take(take: Take) -> ProbeCapture:
+    """The probe bracket of a take, as arrays (its frames decoded now, or mapped)."""
+    recs = take.role("probe")
+    if not recs:
+        raise TakeError(f"take {take.root}: no probe frames")
+    for rec in take.frames:
+        img = take.image(rec)
+        if img.dtype.kind == "f" and not np.isfinite(img).all():
+            n = int((~np.isfinite(img)).any(axis=-1).sum())
+            raise BracketError("non_finite", f"take {take.name}: frame {rec.file} has {n} NaN or Inf pixels")
+    cam = take.camera("probe")
+    try:
+        intr = take.intrinsics("probe")
+    except InputError as exc:
+        raise TakeError(f"take {take.root}: cameras.probe.{exc}") from None
+    return ProbeCapture(
+        frames=[take.image(r) for r in recs], exposures_s=[r.exposure_us * 1e-6 for r in recs],
+        gains=[r.gain for r in recs], geometry=take.probe, probe_to_world=take.probe_to_world,
+        response=cam.get("response"), intrinsics=intr, radiance_per_unit=float(cam.get("radiance_per_unit", 1.0)),
+        labels=[f"{r.exposure_us} us" for r in recs], name=f"take {take.root}")
 
 
 def scene_exposure(take: Take) -> dict | None:
+    """The scene frame's exposure record for the renderer (None without a scene frame)."""
     recs = take.role("scene")
     if not recs:
         return None
@@ -149,16 +283,15 @@ def scene_exposure(take: Take) -> dict | None:
             "response": cam.get("response", {"model": "srgb"})}
 
 
-def annotate_products(products: Products, take: Take, info: dict) -> Products:
-    """What a take tells the products beyond the maps: source, merge record and warnings, the scene
-    camera's exposure and pose (for the renderer), and the preview's brackets."""
-    products.meta["source"] = {"take": str(take.root), "probe": take.probe.get("type")}
-    merge_meta = getattr(info["merged"], "meta", None)
-    if merge_meta:
-        products.meta["merge"] = merge_meta
-    warnings = list(getattr(info["merged"], "warnings", []) or [])
-    if warnings:
-        products.meta["warnings"] = warnings
+def take_source(take: Take) -> dict:
+    """``maps.json`` ``source`` of a take's products."""
+    return {"take": str(take.root), "probe": take.probe.type}
+
+
+def annotate_products(products: Products, take: Take) -> Products:
+    """What a take tells the products beyond the maps: its source, the scene camera's exposure and
+    pose (for the renderer)."""
+    products.meta["source"] = take_source(take)
     se = scene_exposure(take)
     if se is not None:
         products.meta["scene_exposure"] = se
@@ -166,29 +299,13 @@ def annotate_products(products: Products, take: Take, info: dict) -> Products:
     if scam.get("intrinsics") and scam.get("camera_to_world") is not None:
         # The renderer's default scene is then seen through the real scene camera.
         products.meta["scene_camera"] = {"intrinsics": scam["intrinsics"], "camera_to_world": scam["camera_to_world"]}
-    products.preview_inputs = preview_inputs(take, info)
     return products
 
 
-PREVIEW_FRAME_PX = 256  # the brackets are kept for the preview at about this size (its tiles are 128 px)
-
-
-def preview_inputs(take: Take, info: dict) -> dict:
-    """What the preview shows beyond the maps: the probe brackets (labelled, as small copies: every
-    s-th pixel, about PREVIEW_FRAME_PX wide) and the merged image. Made once per take (kept in
-    ``info``), so the frames themselves are not needed after the merge."""
-    if "preview" not in info:
-        brackets = []
-        for r in take.role("probe"):
-            img = take.image(r)
-            step = max(1, max(img.shape[:2]) // PREVIEW_FRAME_PX)
-            brackets.append((f"{r.exposure_us} us", np.ascontiguousarray(img[::step, ::step])))
-        info["preview"] = {"brackets": brackets, "merged": info["merged"].radiance}
-    return info["preview"]
-
-
-def process_take(take: Take, options: BakeOptions | None = None, env_height: int | None = None) -> Products:
-    env, info = env_from_take(take, env_height)
-    products = bake(env, options)
-    products.timings_s = {"merge": info["merge"], "unwrap": info["unwrap"], **products.timings_s}
-    return annotate_products(products, take, info)
+def process_take(take: Take, profile: planner.SceneProfile | None = None, *, options: BakeOptions | None = None,
+                 hooks: Hooks | None = None, frame_checks: FrameChecks | None = None,
+                 timings: dict[str, float] | None = None) -> Products | None:
+    """``process`` on a take's probe bracket, with the take's source and scene camera recorded."""
+    products = process(capture_from_take(take), profile, options=options, hooks=hooks, frame_checks=frame_checks,
+                       timings=timings)
+    return None if products is None else annotate_products(products, take)

@@ -66,6 +66,7 @@ def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, ov
     from rich.console import Console
     from rich.table import Table
 
+    from processing.bake.plan import file_profile
     from processing.formats.products import write_products
     from processing.formats.take import read_take
     from processing.pipeline import process_take
@@ -92,7 +93,7 @@ def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, ov
             status.update("merging, unwrapping and baking...")
             t0 = time.perf_counter()
             take = read_take(take_dir)
-            products = process_take(take)
+            products = process_take(take, file_profile())
             write_products(products, tmp / "products")
             timings["process"] = time.perf_counter() - t0
             status.update("rendering the composite...")

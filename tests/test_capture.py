@@ -195,7 +195,7 @@ distance = {ball['distance']}
     take = read_take(out)
     x0, y0, x1, y1 = take.manifest["bracket"]["one_camera"]["crop"]
     p = take.probe
-    assert np.allclose(p["center_px"], [ball["center_px"][0] - x0, ball["center_px"][1] - y0])
+    assert np.allclose(p.center_px, [ball["center_px"][0] - x0, ball["center_px"][1] - y0])
     k = take.camera("probe")["intrinsics"]
     full = truth_cam.describe()["camera"]["intrinsics"]
     assert np.isclose(k["cx"], full["cx"] - x0) and np.isclose(k["cy"], full["cy"] - y0)

@@ -397,7 +397,7 @@ def test_a_take_still_in_hand_after_the_delay_is_named_in_the_status(tmp_path, c
                 seen.update(st)
                 break
             time.sleep(0.01)
-        return dm.load_take(base)
+        return dm.read_take(base, map_frames=True)
 
     with d:
         assert d.handle_take("take-slow", slow_load).outcome == "products"

@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from processing.daemon.service import BadTake, check_frames, load_take
 from processing.errors import LightrigError
+from processing.formats.take import read_take
+from processing.pipeline import capture_from_take, check_capture, unwrap_capture
 
 _CACHE: dict[str, Path] = {}
 
@@ -180,13 +181,12 @@ def broken_take(src: Path, dst: Path, kind: str) -> Path:
 
 def refusal(path: Path) -> str:
     """The daemon's loader + bracket check + merge/unwrap on a take: the error text, or '' if accepted."""
-    from processing.pipeline import env_from_take
-
     try:
-        take = load_take(path)
-        check_frames(take)
-        env_from_take(take, 32)
-    except (LightrigError, BadTake) as exc:
+        with read_take(path, map_frames=True) as take:
+            capture = capture_from_take(take)
+            check_capture(capture)
+            unwrap_capture(capture, 32)
+    except LightrigError as exc:
         return str(exc)
     return ""
 
@@ -212,9 +212,9 @@ def test_every_breaker_is_refused_for_its_reason(base, tmp_path, kind):
 def test_tiff_takes_are_mapped_and_broken_tiffs_refused(tmp_path_factory, tmp_path):
     base_tif = base_take(tmp_path_factory.mktemp("tiff"), frame_format="tiff")
     good = copy_take(base_tif, tmp_path / "good")
-    take = load_take(good)
+    take = read_take(good, map_frames=True)
     assert len(take.mapped) == len(take.role("probe")) + len(take.role("scene"))  # every frame mapped, none read
-    png = load_take(base_take(tmp_path_factory.mktemp("png")))
+    png = read_take(base_take(tmp_path_factory.mktemp("png")), map_frames=True)
     for a, b in zip(take.role("probe"), png.role("probe")):
         np.testing.assert_array_equal(take.image(a), png.image(b))  # the same pixels as the PNG take's
     first = take.role("probe")[0]
@@ -222,7 +222,7 @@ def test_tiff_takes_are_mapped_and_broken_tiffs_refused(tmp_path_factory, tmp_pa
     take.release()
     assert take.mapped == [] and first.file not in take.images  # no unprotected mapping is kept
     np.testing.assert_array_equal(take.image(first), pixels)  # read again from the file
-    assert load_take(good, map_frames=False).mapped == []  # [daemon] map_frames = false: read, not mapped
+    assert read_take(good, map_frames=False).mapped == []  # [daemon] map_frames = false: read, not mapped
     assert refusal(good) == ""
     cut = copy_take(base_tif, tmp_path / "cut")
     f = cut / _probe_files(cut)[2]
@@ -237,16 +237,15 @@ def test_a_take_mixing_mapped_and_decoded_frames_merges_as_an_all_decoded_one(tm
     # An LZW frame among plain ones: some frames mapped (read-only arrays), one decoded (writable).
     import cv2
 
-    from processing.pipeline import env_from_take
 
     base_tif = base_take(tmp_path_factory.mktemp("tiff-mix"), frame_format="tiff")
     mixed = copy_take(base_tif, tmp_path / "mixed")
     f = mixed / _probe_files(mixed)[2]
     assert cv2.imwrite(str(f), cv2.imread(str(f), cv2.IMREAD_UNCHANGED), [cv2.IMWRITE_TIFF_COMPRESSION, 5])
-    take = load_take(mixed)
+    take = read_take(mixed, map_frames=True)
     assert 0 < len(take.mapped) < len(take.frames)
-    env, _ = env_from_take(take, 32)
-    ref, _ = env_from_take(load_take(mixed, map_frames=False), 32)
+    env = unwrap_capture(capture_from_take(take), 32).env
+    ref = unwrap_capture(capture_from_take(read_take(mixed, map_frames=False)), 32).env
     np.testing.assert_array_equal(env.radiance, ref.radiance)
     take.release()
 

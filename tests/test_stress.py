@@ -12,9 +12,15 @@ from processing.bake import irradiance, lights, specular
 from processing.bake.baker import BakeOptions, bake
 from processing.errors import InputError
 from processing.probe import unwrap
+from processing.probe.geometry import probe_from_json
 from processing.sphere import envmap, equirect, sh
 
 SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+def _ball_table(geo: dict, intr, rot, out_h: int, supersample: int = 2):
+    """The unwrap's table of a mirror-ball record, through its typed geometry."""
+    return probe_from_json(geo).remap_table(rot, out_h, supersample, intr)
+
 
 
 @st.composite
@@ -104,7 +110,7 @@ def test_roughness_extremes(r, img):
 def test_ball_geometry_from_near_to_infinity(dist, radius_px):
     n = int(2 * radius_px + 6)
     geo = {"type": "mirror_ball", "center_px": [n / 2 - 0.5, n / 2 - 0.5], "radius_px": radius_px, "distance": dist}
-    t = unwrap.ball_table(geo, None, np.diag([1.0, -1.0, -1.0]), 16, 1)
+    t = _ball_table(geo, None, np.diag([1.0, -1.0, -1.0]), 16, 1)
     img = np.full((n, n, 3), 2.0, np.float32)
     env, valid = unwrap.apply(t, img, 16)
     filled, sr = unwrap.fill_unobserved(env, valid)

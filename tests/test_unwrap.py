@@ -7,12 +7,21 @@ import pytest
 
 from processing.bake.reference import angle_deg
 from processing.probe import unwrap
+from processing.probe.geometry import probe_from_json
+from processing.probe.intrinsics import Intrinsics as CameraIntrinsics
+from processing.probe.intrinsics import pixel_ray
+from processing.probe.mirror_ball import ball_pixel_directions, ball_pixel_solid_angles
 from processing.sphere import equirect
 from sim.camera_model import Intrinsics
 from sim.probe_render import fisheye_geometry, mirror_ball_geometry, render_fisheye, render_mirror_ball
 from sim.world import World
 
 R_PW = np.diag([1.0, -1.0, -1.0])  # camera looks along world -Z, image up = world +Y
+
+def _ball_table(geo: dict, intr, rot, out_h: int, supersample: int = 2):
+    """The unwrap's table of a mirror-ball record, through its typed geometry."""
+    return probe_from_json(geo).remap_table(rot, out_h, supersample, intr)
+
 
 
 def _world(sun_dir):
@@ -32,8 +41,8 @@ def _ball(n, dist, center_off=(0.0, 0.0)):
 
 
 def _unwrap(img, geo, intr, out_h, rot=R_PW):
-    intr_p = unwrap.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
-    t = unwrap.ball_table(geo, intr_p, rot, out_h)
+    intr_p = CameraIntrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    t = _ball_table(geo, intr_p, rot, out_h)
     return unwrap.apply(t, img, out_h)
 
 
@@ -103,7 +112,7 @@ def test_fisheye_past_180_degrees():
     rot = R_PW
     img = render_fisheye(world, n, n, f, ((n - 1) / 2, (n - 1) / 2), fov, rot, supersample=3)
     geo = fisheye_geometry(f, ((n - 1) / 2, (n - 1) / 2), fov)
-    t = unwrap.fisheye_table(geo, rot, 48)
+    t = probe_from_json(geo).remap_table(rot, 48)
     env, valid = unwrap.apply(t, img, 48)
     truth = world.render_equirect(48, supersample=4)
     d = equirect.directions(48)
@@ -137,7 +146,7 @@ def test_opencv_fisheye_model_matches_cv2_fisheye():
     K = {"fx": 310.0, "fy": 305.0, "cx": 320.5, "cy": 240.2, "alpha": 0.001}
     D = [0.05, -0.01, 0.002, -0.0005]
     d = _directions()
-    u, v, ok = unwrap.fisheye_project(d, {"model": "opencv_fisheye", "K": K, "D": D, "fov_deg": 180})
+    u, v, ok = probe_from_json({"type": "fisheye", "model": "opencv_fisheye", "K": K, "D": D, "fov_deg": 180}).project(d)
     km = np.array([[K["fx"], K["alpha"] * K["fx"], K["cx"]], [0, K["fy"], K["cy"]], [0, 0, 1]])
     ref, _ = cv2.fisheye.projectPoints(d.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), km, np.array(D), alpha=K["alpha"])
     assert ok.all() and np.abs(np.stack([u, v], -1) - ref.reshape(-1, 2)).max() < 1e-6
@@ -150,7 +159,7 @@ def test_omnidir_model_matches_cv2_omnidir():
     D = [-0.1, 0.02, 0.001, -0.002]
     xi = 0.9
     d = _directions(max_deg=120)
-    u, v, ok = unwrap.fisheye_project(d, {"model": "omnidir", "K": K, "D": D, "xi": xi, "fov_deg": 250})
+    u, v, ok = probe_from_json({"type": "fisheye", "model": "omnidir", "K": K, "D": D, "xi": xi, "fov_deg": 250}).project(d)
     km = np.array([[K["fx"], K["s"], K["cx"]], [0, K["fy"], K["cy"]], [0, 0, 1]])
     ref, _ = cv2.omnidir.projectPoints(d.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), km, xi, np.array([D]))
     assert ok.all() and np.abs(np.stack([u, v], -1) - ref.reshape(-1, 2)).max() < 1e-6
@@ -172,7 +181,7 @@ def test_calibrated_fisheye_unwrap_against_the_world():
     rays = np.concatenate([und, np.ones((n, n, 1))], -1)
     img = world.radiance((rays / np.linalg.norm(rays, axis=-1, keepdims=True)) @ R_PW.T).astype(np.float32)
     geo = {"type": "fisheye", "model": "opencv_fisheye", "K": K, "D": D, "fov_deg": 150.0}
-    env, valid = unwrap.apply(unwrap.fisheye_table(geo, R_PW, 48, 1), img, 48)
+    env, valid = unwrap.apply(probe_from_json(geo).remap_table(R_PW, 48, 1), img, 48)
     truth = world.render_equirect(48, supersample=4)
     d = equirect.directions(48)
     sel = valid & (d @ sun < math.cos(math.radians(12)))
@@ -185,8 +194,8 @@ def test_calibrated_fisheye_unwrap_against_the_world():
 def test_ball_pixel_solid_angles_sum_to_what_the_ball_covers(dist):
     intr, c = _ball(241, dist)
     geo = mirror_ball_geometry(intr, c, 1.0)
-    k = unwrap.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
-    sa = unwrap.ball_pixel_solid_angles(geo, k)
+    k = CameraIntrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    sa = ball_pixel_solid_angles(probe_from_json(geo), k)
     blind = 2 * np.pi * (1 - np.cos(np.arcsin(1 / dist)))
     covered = 4 * np.pi - blind
     # the rim's partial pixels see a sliver next to the blind cone: a little is lost, never gained
@@ -196,26 +205,26 @@ def test_ball_pixel_solid_angles_sum_to_what_the_ball_covers(dist):
 
     u, v = np.array([120.0, 150.3]), np.array([121.0, 80.7])
     d_sim, hit = mirror_ball_rays(intr, u, v, c, 1.0)
-    d_ours, hit2 = unwrap.ball_pixel_directions(geo, k, u, v)
+    d_ours, hit2 = ball_pixel_directions(probe_from_json(geo), k, u, v)
     assert hit.all() and hit2.all() and np.allclose(d_ours, d_sim, atol=1e-9)
 
 
 def test_ball_centre_ray_undoes_lens_distortion():
     import cv2
 
-    k = unwrap.Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480, (-0.2, 0.05, 0.001, -0.001, 0.0))
+    k = CameraIntrinsics(500.0, 500.0, 320.0, 240.0, 640, 480, (-0.2, 0.05, 0.001, -0.001, 0.0))
     c = np.array([0.4, -0.3, 12.0])
     uv, _ = cv2.projectPoints(c.reshape(1, 1, 3), np.zeros(3), np.zeros(3),
                               np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), np.array(k.distortion))
-    ray = unwrap._pixel_ray(*uv.reshape(2), k)
+    ray = pixel_ray(*uv.reshape(2), k)
     assert angle_deg(ray, c) < 1e-4
 
 
 def _ss_table(n=200, out_h=32, ss=3):
     intr, c = _ball(n, 6.0)
     geo = mirror_ball_geometry(intr, c, 1.0)
-    intr_p = unwrap.Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
-    return unwrap.ball_table(geo, intr_p, R_PW, out_h, ss)
+    intr_p = CameraIntrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    return _ball_table(geo, intr_p, R_PW, out_h, ss)
 
 
 def test_supersampled_unwrap_of_a_constant_image_is_that_constant():

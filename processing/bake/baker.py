@@ -70,18 +70,25 @@ class Products:
         return self.extraction.lights if self.listed_lights is None else self.listed_lights
 
 
-def bake(env: EnvMap, options: BakeOptions | None = None) -> Products:
-    """Lights, SH9, irradiance (E/pi) and the GGX specular levels of an environment map."""
+def bake(env: EnvMap, options: BakeOptions | None = None, extraction: lights.Extraction | None = None) -> Products:
+    """Lights, SH9, irradiance (E/pi) and the GGX specular levels of an environment map.
+
+    ``extraction``: the map's light extraction when the caller has made it already (as
+    ``options`` asks for it: ``lights.extract`` or ``lights.no_lights``); otherwise it is made here.
+    """
     o = options or BakeOptions()
     t: dict[str, float] = {}
     t0 = time.perf_counter()
     skipped = {}
-    if o.extract_lights:
+    if not o.extract_lights:
+        skipped["lights"] = o.skip_reason
+    if extraction is not None:
+        ex = extraction
+    elif o.extract_lights:
         ex = lights.extract(env, threshold_factor=o.light_threshold, max_lights=o.max_lights)
         t["lights"] = time.perf_counter() - t0
     else:
         ex = lights.no_lights(env, o.skip_reason)
-        skipped["lights"] = o.skip_reason
     t0 = time.perf_counter()
     coeffs = sh.project(env.radiance)
     if o.sh_window == "auto":

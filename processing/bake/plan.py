@@ -135,6 +135,12 @@ class SceneProfile:
         )
 
 
+def file_profile() -> SceneProfile:
+    """The defaults for products kept as files (``lightrig process``/``bake``, the demo): every
+    stage, EXR maps ZIP-compressed (the daemon's defaults write them uncompressed, for latency)."""
+    return SceneProfile(exr_compression="zip")
+
+
 @dataclass(frozen=True)
 class Plan:
     """Static part of a plan: bake options for the stages that run, and what is skipped and why."""
@@ -146,15 +152,20 @@ class Plan:
     env_height: int | None
 
 
-def plan_stages(profile: SceneProfile) -> Plan:
-    """Decide from the profile alone which stages run."""
+def plan_stages(profile: SceneProfile, base: BakeOptions | None = None) -> Plan:
+    """Decide from the profile alone which stages run.
+
+    ``base``: the bake's own choices the profile does not make (SH window, lobe, how lights are
+    listed, half floats, the light threshold); the profile's roughness levels, resolutions and
+    EXR compression replace base's.
+    """
     skipped: dict[str, str] = {}
     if not profile.roughness:
         skipped["specular"] = "scene profile: diffuse materials only"
     if not profile.shadows:
         skipped["shadows"] = "scene profile: no shadows wanted"
-    opts = BakeOptions(roughness=profile.roughness, irradiance_height=profile.irradiance_height,
-                       specular_max_height=profile.specular_max_height, exr_compression=profile.exr_compression)
+    opts = replace(base or BakeOptions(), roughness=profile.roughness, irradiance_height=profile.irradiance_height,
+                   specular_max_height=profile.specular_max_height, exr_compression=profile.exr_compression)
     return Plan(opts, profile.shadows, skipped, profile.casters, profile.env_height)
 
 
@@ -244,10 +255,12 @@ def sh_irradiance(env: EnvMap) -> np.ndarray:
     return sh.irradiance_over_pi(sh.project(env.radiance))
 
 
-def bake_planned(env: EnvMap, p: Plan, decision: LightsDecision) -> Products:
-    """``processing.bake.baker.bake`` with the planned options; skipped stages recorded in ``skipped``."""
+def bake_planned(env: EnvMap, p: Plan, decision: LightsDecision, extraction: lights.Extraction | None = None) -> Products:
+    """``processing.bake.baker.bake`` with the planned options; skipped stages recorded in ``skipped``.
+
+    ``extraction``: ``extraction(env, p, decision)`` when the caller has it already."""
     o = p.options if decision.extract else replace(p.options, extract_lights=False, skip_reason=decision.reason)
-    products = bake(env, o)
+    products = bake(env, o, extraction)
     products.skipped.update(p.skipped)
     if not decision.extract:
         mean = float((equirect.luminance(env.radiance.astype(np.float64)) * env.solid_angle()).sum()) / (4 * np.pi)

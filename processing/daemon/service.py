@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import errno
 import fcntl
-import functools
 import http.server
 import json
 import logging
@@ -39,8 +38,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from processing.bake import plan
 from processing.daemon import change
 from processing.errors import InputError, LightrigError
@@ -48,7 +45,7 @@ from processing.formats.atomic import temp_dir_beside
 from processing.formats.jsonio import write_json
 from processing.formats.products import ProductsWriter, write_products
 from processing.formats.take import Take, read_take
-from processing.pipeline import annotate_products, env_from_take, preview_inputs, scene_exposure
+from processing.pipeline import FrameChecks, Hooks, Unwrapped, process_take, scene_exposure, take_source
 
 log = logging.getLogger(__name__)
 
@@ -148,14 +145,6 @@ def load_config(path: str | os.PathLike | None) -> tuple[plan.SceneProfile, Daem
     return plan.SceneProfile.from_dict(scene, name), DaemonConfig.from_dict(daemon, name)
 
 
-class BadTake(InputError):
-    """A take that cannot give products; ``kind`` classifies it for the error counts."""
-
-    def __init__(self, kind: str, message: str):
-        super().__init__(message)
-        self.kind = kind
-
-
 class OutputBlocked(Exception):
     """Writing to OUT failed for a reason of the environment (disk full, permissions)."""
 
@@ -179,90 +168,6 @@ def classify(message: str) -> str:
         if any(w in m for w in words):
             return kind
     return "other"
-
-
-@functools.lru_cache(maxsize=8)
-def _disc(h: int, w: int, cu: float, cv: float, r: float) -> np.ndarray:
-    yy = (np.arange(h, dtype=np.float32) - cv)[:, None] ** 2
-    xx = (np.arange(w, dtype=np.float32) - cu)[None, :] ** 2
-    mask = xx + yy <= r * r
-    mask.setflags(write=False)
-    return mask
-
-
-def _channel_max(img: np.ndarray) -> np.ndarray:
-    # Elementwise maxima of the channel planes: much faster than a reduction over the last axis.
-    out = img[..., 0].copy()
-    for c in range(1, img.shape[-1]):
-        np.maximum(out, img[..., c], out=out)
-    return out
-
-
-def probe_footprint(take: Take, shape: tuple[int, int]) -> np.ndarray:
-    """Pixels of the probe image that see the environment: the ball's disc or the fisheye circle (cached)."""
-    h, w = shape
-    p = take.probe
-    cu, cv = (float(v) for v in p["center_px"])
-    r = float(p["radius_px"]) if p["type"] == "mirror_ball" else float(p["focal_px"]) * math.radians(float(p["fov_deg"])) / 2
-    mask = _disc(int(h), int(w), cu, cv, r)
-    return mask if mask.any() else np.ones((h, w), dtype=bool)
-
-
-def check_frames(take: Take, dark_fraction: float = 0.99, saturated_fraction: float = 0.98) -> None:
-    """Refuse brackets no merge can use: NaN/Inf pixels, all black, all white (raises BadTake).
-
-    All-black: every frame is dark (at most 2% of full scale in every channel) over
-    ``dark_fraction`` of the probe's footprint. All-white: every frame is saturated (within 2% of
-    full scale in some channel) over ``saturated_fraction`` of it. Judged on each frame's pixels,
-    not on the exposures the manifest states: with the exposures wrong (all the same, reversed),
-    the bracket consistency check names that instead.
-    """
-    for rec in take.frames:
-        img = take.image(rec)
-        if img.dtype.kind == "f" and not np.isfinite(img).all():
-            n = int((~np.isfinite(img)).any(axis=-1).sum())
-            raise BadTake("non_finite", f"take {take.name}: frame {rec.file} has {n} NaN or Inf pixels")
-    probe = take.role("probe")
-    imgs = [take.image(r) for r in probe]
-    if any(im.dtype not in (np.uint8, np.uint16) for im in imgs) or len({im.shape for im in imgs}) != 1 \
-            or len({im.dtype for im in imgs}) != 1:
-        return  # the merge refuses these with its own message (mixed sizes or bit depths)
-    top = float(np.iinfo(imgs[0].dtype).max)
-    # The fractions are judged on a regular subsample of about 65k pixels: +-0.5% at worst, a
-    # sixteenth of the work on a 1024^2 probe (this check is on the daemon's latency path).
-    step = max(1, int(math.sqrt(imgs[0].shape[0] * imgs[0].shape[1] / 65536.0)))
-    fp = probe_footprint(take, imgs[0].shape[:2])[::step, ::step]
-    n_fp = max(int(np.count_nonzero(fp)), 1)
-    # Channel max <= dark level means every channel is dark; channel max >= the top means one is saturated.
-    def dark(i):
-        return np.count_nonzero((_channel_max(imgs[i][::step, ::step]) <= 0.02 * top) & fp) / n_fp
-
-    def saturated(i):
-        return np.count_nonzero((_channel_max(imgs[i][::step, ::step]) >= 0.98 * top) & fp) / n_fp
-
-    # The frame that should be brightest (darkest) first: if it is not dark (saturated), the
-    # bracket is not black (white), and no other frame need be looked at.
-    ev = [r.exposure_us * r.gain for r in probe]
-    for test, frac, first, kind in ((dark, dark_fraction, int(np.argmax(ev)), "all_black"),
-                                    (saturated, saturated_fraction, int(np.argmin(ev)), "all_white")):
-        if test(first) < frac:
-            continue
-        shares = [test(i) for i in range(len(imgs))]
-        if min(shares) < frac:
-            continue
-        r = probe[int(np.argmin(shares))]
-        if kind == "all_black":
-            raise BadTake(kind, f"take {take.name}: the bracket is black ({100 * min(shares):.1f}% of the probe dark "
-                                f"even in its brightest frame, {r.exposure_us:g} us x {r.gain:g}): lens cap, or lights off?")
-        raise BadTake(kind, f"take {take.name}: the bracket is white ({100 * min(shares):.1f}% of the probe saturated even "
-                            f"in its darkest frame, {r.exposure_us:g} us x {r.gain:g}): no radiance can be measured")
-
-
-def load_take(path: str | os.PathLike, map_frames: bool = True) -> Take:
-    """``read_take`` with every frame decoded (in parallel); float EXR frames are read too, so NaN/Inf
-    can be named. Uncompressed TIFF frames are mapped, not read, unless ``map_frames`` is false
-    (``read_take(map_frames=True)``): the daemon releases them once merged."""
-    return read_take(path, load_images=True, map_frames=map_frames)
 
 
 def read_journal(path: Path):
@@ -395,6 +300,33 @@ class Outcome:
     outcome: str
     detail: str = ""
     stages_s: dict = field(default_factory=dict)
+
+
+class _DaemonHooks(Hooks):
+    """What the daemon does between the pipeline's stages (``processing.pipeline.Hooks``)."""
+
+    def __init__(self, daemon: Daemon, name: str, take: Take, stages: dict):
+        self.daemon, self.name, self.take, self.stages = daemon, name, take, stages
+        self.unwrapped_result: Unwrapped | None = None
+        self.comparison: change.Comparison | None = None
+        self.writer: ProductsWriter | None = None
+
+    def unwrapped(self, u: Unwrapped) -> None:
+        self.unwrapped_result = u
+        self.take.release()  # mapped frames: their files may be rewritten again (the preview has copies)
+
+    def lights(self, env, extraction) -> bool:
+        d = self.daemon
+        if d.profile.change.enabled and d.reference is not None:
+            # Lights and SH first: if the lighting has not changed, nothing else is computed.
+            t0 = time.perf_counter()
+            sig = change.Signature.from_lights(plan.sh_irradiance(env), extraction.lights, self.name)
+            self.comparison = change.compare(d.reference, sig, d.profile.change)
+            self.stages["change"] = time.perf_counter() - t0
+            if not self.comparison.changed:
+                return False
+        self.writer = d._early_writer(self.name, self.unwrapped_result)
+        return True
 
 
 class Daemon:
@@ -629,7 +561,7 @@ class Daemon:
             return self._quarantine(name, item.path, "output_occupied",
                                     f"take {name}: {dest} exists and is not a products directory; move it away or rename the take")
 
-        return self.handle_take(name, lambda: load_take(item.path, self.config.map_frames), item.arrived,
+        return self.handle_take(name, lambda: read_take(item.path, map_frames=self.config.map_frames), item.arrived,
                                 source_path=item.path)
 
     def handle_take(self, name: str, load: Callable[[], Take] | Take, arrived: float | None = None,
@@ -665,7 +597,7 @@ class Daemon:
             try:
                 result = self._compute(name, load_tracked, stages)
             except LightrigError as exc:
-                kind = exc.kind if isinstance(exc, BadTake) else classify(str(exc))
+                kind = getattr(exc, "kind", None) or classify(str(exc))
                 return self._quarantine(name, source_path, kind, str(exc))
             except MemoryError:
                 return self._quarantine(name, source_path, "too_large", f"take {name}: too large to process in memory")
@@ -707,48 +639,34 @@ class Daemon:
         return outcome
 
     def _compute(self, name: str, load, stages: dict) -> dict:
+        """The pipeline on one take, with the daemon's hooks: the frames are released once unwrapped,
+        the lighting is compared with the last products after the lights, and the products
+        directory is started while the rest is baked."""
         t0 = time.perf_counter()
         take = load()
         stages["read"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        check_frames(take, self.config.dark_fraction, self.config.saturated_fraction)
-        stages["validate"] = time.perf_counter() - t0
-        env, info = env_from_take(take, self.plan.env_height)
-        stages["merge"], stages["unwrap"] = info["merge"], info["unwrap"]
-        preview_inputs(take, info)  # the brackets' thumbnails: after this the frames are not needed
-        take.release()  # mapped frames: their files may be rewritten again
-        t0 = time.perf_counter()
-        decision = plan.decide_lights(env, self.plan, self.profile.diffuse_target)
-        stages["plan"] = time.perf_counter() - t0
         if self.reference is not None and not (self.out / self.reference.take / "maps.json").is_file():
             self.reference = None  # the reference products were removed: compute in full
-        cmp = None
-        if self.profile.change.enabled and self.reference is not None:
-            # Lights and SH first: if the lighting has not changed, nothing else is computed.
-            t0 = time.perf_counter()
-            ex = plan.extraction(env, self.plan, decision)
-            sig = change.Signature.from_lights(plan.sh_irradiance(env), ex.lights, name)
-            cmp = change.compare(self.reference, sig, self.profile.change)
-            stages["change"] = time.perf_counter() - t0
-            if not cmp.changed:
-                return {"take": take, "comparison": cmp}
-        writer = self._early_writer(name, env, take, info)
+        hooks = _DaemonHooks(self, name, take, stages)
+        checks = FrameChecks(self.config.dark_fraction, self.config.saturated_fraction)
         try:
-            products = plan.bake_planned(env, self.plan, decision)
-            stages.update(products.timings_s)
-            products.timings_s = dict(stages)
-            annotate_products(products, take, info)
+            products = process_take(take, self.profile, hooks=hooks, frame_checks=checks, timings=stages)
         except BaseException:
-            if writer is not None:
-                writer.abort()
+            if hooks.writer is not None:
+                hooks.writer.abort()
             raise
-        products.meta["change"] = cmp.to_json() if cmp is not None else {"changed": True, "reason": "no earlier products to compare with" if self.profile.change.enabled else "change detection disabled"}
-        return {"take": take, "comparison": cmp, "products": products, "writer": writer}
+        if products is None:
+            return {"take": take, "comparison": hooks.comparison}
+        cmp = hooks.comparison
+        products.meta["change"] = cmp.to_json() if cmp is not None else {
+            "changed": True,
+            "reason": "no earlier products to compare with" if self.profile.change.enabled else "change detection disabled"}
+        return {"take": take, "comparison": cmp, "products": products, "writer": hooks.writer}
 
-    def _early_writer(self, name: str, env, take: Take, info: dict) -> ProductsWriter | None:
+    def _early_writer(self, name: str, u: Unwrapped) -> ProductsWriter | None:
         """Start the products directory now: the radiance map is final and the preview's first row
-        needs only the frames, so both are written while the other maps are baked. None when OUT
-        cannot take it yet (the publish step then reports why, and defers)."""
+        needs only the brackets' thumbnails, so both are written while the other maps are baked.
+        None when OUT cannot take it yet (the publish step then reports why, and defers)."""
         dest = self.out / name
         if dest.exists() or dest.is_symlink():
             return None
@@ -757,8 +675,8 @@ class Daemon:
         except (OSError, LightrigError):
             return None
         o = self.plan.options
-        writer.write_map("radiance.exr", env.radiance, half=o.half_float, compression=o.exr_compression)
-        writer.start_preview(preview_inputs(take, info), env.radiance)
+        writer.write_map("radiance.exr", u.env.radiance, half=o.half_float, compression=o.exr_compression)
+        writer.start_preview(u.preview, u.env.radiance)
         return writer
 
     def _publish(self, name: str, result: dict, stages: dict, run_id: str, attempt: int) -> Outcome:
@@ -806,7 +724,7 @@ class Daemon:
                     if exc.errno in _DISK_FULL:
                         raise
                     shutil.copy2(entry.path, tmp / entry.name)  # filesystems without hard links
-            maps["source"] = {"take": str(take.root), "probe": take.probe.get("type")}
+            maps["source"] = take_source(take)
             se = scene_exposure(take)
             if se is not None:
                 maps["scene_exposure"] = se

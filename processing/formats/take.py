@@ -8,7 +8,6 @@ into place, and never replaces an existing take.
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 from collections.abc import Iterable, Sequence
@@ -21,7 +20,8 @@ import numpy as np
 from processing.errors import InputError, TakeError
 from processing.formats.atomic import temp_dir_beside
 from processing.formats.image_files import decode_image, write_encoded
-from processing.probe.unwrap import DISTORTION_LENGTHS
+from processing.probe.geometry import ProbeGeometry, probe_from_json
+from processing.probe.intrinsics import Intrinsics, is_number
 
 FORMAT = "lightrig-take"
 VERSION = 1
@@ -81,13 +81,18 @@ class FrameRecord:
 
 @dataclass
 class Take:
-    """A take read and validated once: manifest, frame records and (when loaded) their images."""
+    """A take read and validated once: manifest, frame records and (when loaded) their images.
+
+    A context manager: leaving the ``with`` block releases frames mapped with ``map_frames``
+    (``release``), so their files may be rewritten again.
+    """
 
     root: Path
     manifest: dict
     frames: list[FrameRecord]
     images: dict[str, np.ndarray] = field(default_factory=dict)
     mapped: list = field(default_factory=list, repr=False)  # processing.formats.tiff.MappedFrame of mapped frames
+    _probe: ProbeGeometry | None = field(default=None, repr=False, compare=False)
 
     @property
     def name(self) -> str:
@@ -106,6 +111,12 @@ class Take:
             del self.images[name]
         self.mapped.clear()
 
+    def __enter__(self) -> Take:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
     def role(self, role: str) -> list[FrameRecord]:
         return [f for f in self.frames if f.role == role]
 
@@ -115,8 +126,21 @@ class Take:
         return self.images[rec.file]
 
     @property
-    def probe(self) -> dict:
-        return self.manifest["probe"]
+    def probe(self) -> ProbeGeometry:
+        """The probe's geometry (``processing.probe.geometry``), read from the manifest once."""
+        if self._probe is None:
+            self._probe = probe_from_json(self.manifest["probe"])
+        return self._probe
+
+    def intrinsics(self, role: str) -> Intrinsics | None:
+        """A camera's intrinsics from the manifest (None when it records none); ``width`` and
+        ``height`` default to its first frame's size."""
+        rec = self.camera(role).get("intrinsics")
+        if not rec:
+            return None
+        frames = self.role(role)
+        h, w = self.image(frames[0]).shape[:2] if frames else (0, 0)
+        return Intrinsics.from_json(rec, w, h)
 
     @property
     def probe_to_world(self) -> np.ndarray:
@@ -132,10 +156,6 @@ def _fail(root: Path, msg: str) -> TakeError:
 
 def _is_int(x: Any) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
-
-
-def _is_num(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
 def _safe_member(root: Path, name: Any) -> Path:
@@ -161,44 +181,6 @@ def _rotation(root: Path, m: Any, key: str) -> None:
         raise _fail(root, f"'{key}' is not a rotation (orthonormal, det +1)")
 
 
-def validate_probe(root: Path, probe: Any) -> None:
-    if not isinstance(probe, dict):
-        raise _fail(root, "'probe' must be an object")
-    kind = probe.get("type")
-    if kind == "mirror_ball":
-        c = probe.get("center_px")
-        if not (isinstance(c, list) and len(c) == 2 and all(_is_num(v) for v in c)):
-            raise _fail(root, "probe 'center_px' must be [u, v] in pixels")
-        if not (_is_num(probe.get("radius_px")) and probe["radius_px"] > 0):
-            raise _fail(root, "probe 'radius_px' must be a positive number")
-        dist = probe.get("distance")
-        if dist is not None and not (_is_num(dist) and dist > 1.0):
-            raise _fail(root, "probe 'distance' (camera to ball centre, in ball radii) must be > 1, or null for orthographic")
-    elif kind == "fisheye":
-        model = probe.get("model", "equidistant")
-        if model not in ("equidistant", "opencv_fisheye", "omnidir"):
-            raise _fail(root, f"unknown fisheye model {model!r} (known: equidistant, opencv_fisheye, omnidir)")
-        if not (_is_num(probe.get("fov_deg")) and 0 < probe["fov_deg"] <= 360):
-            raise _fail(root, "fisheye 'fov_deg' must be in (0, 360]")
-        if model == "equidistant":
-            c = probe.get("center_px")
-            if not (isinstance(c, list) and len(c) == 2 and all(_is_num(v) for v in c)):
-                raise _fail(root, "fisheye 'center_px' must be [u, v] in pixels")
-            if not (_is_num(probe.get("focal_px")) and probe["focal_px"] > 0):
-                raise _fail(root, "fisheye 'focal_px' must be a positive number (pixels per radian)")
-        else:
-            k = probe.get("K")
-            if not (isinstance(k, dict) and all(_is_num(k.get(n)) for n in ("fx", "fy", "cx", "cy"))):
-                raise _fail(root, f"fisheye model {model} needs 'K' with fx, fy, cx, cy")
-            dist = probe.get("D", [])
-            if not (isinstance(dist, list) and len(dist) <= 4 and all(_is_num(v) for v in dist)):
-                raise _fail(root, f"fisheye model {model}: 'D' must be a list of up to 4 numbers")
-            if model == "omnidir" and not (_is_num(probe.get("xi")) and probe["xi"] >= 0):
-                raise _fail(root, "fisheye model omnidir needs a non-negative 'xi'")
-    else:
-        raise _fail(root, f"unknown probe type {kind!r} (known: mirror_ball, fisheye)")
-
-
 def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
     """Validate a manifest dict; return its frame records. Raises TakeError with one line."""
     if not isinstance(m, dict):
@@ -208,7 +190,10 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
     v = m.get("version")
     if v != VERSION:
         raise _fail(root, f"unsupported take version {v!r} (this lightrig reads version {VERSION})")
-    validate_probe(root, m.get("probe"))
+    try:
+        probe_from_json(m.get("probe"))
+    except InputError as exc:
+        raise _fail(root, str(exc)) from None
     # Required: assuming the identity would silently turn the world upside down (OpenCV's camera
     # y axis points down, the world's up).
     if "probe_to_world" not in m:
@@ -221,22 +206,14 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
         if not isinstance(cam, dict):
             raise _fail(root, f"cameras.{role} must be an object")
         rpu = cam.get("radiance_per_unit")
-        if rpu is not None and not (_is_num(rpu) and rpu > 0):
+        if rpu is not None and not (is_number(rpu) and rpu > 0):
             raise _fail(root, f"cameras.{role}.radiance_per_unit must be a positive number (radiance of a normalised "
                               f"value of 1 at 1 s, gain 1), got {rpu!r}")
-        intr = cam.get("intrinsics")
-        if intr is not None:
-            if not isinstance(intr, dict) or not all(_is_num(intr.get(k)) for k in ("fx", "fy", "cx", "cy")):
-                raise _fail(root, f"cameras.{role}.intrinsics needs numbers fx, fy, cx, cy")
-            if not (intr["fx"] > 0 and intr["fy"] > 0):
-                raise _fail(root, f"cameras.{role}.intrinsics: focal lengths fx, fy must be positive")
-            dist = intr.get("distortion", [])
-            if not (isinstance(dist, list) and all(_is_num(v) for v in dist)):
-                raise _fail(root, f"cameras.{role}.intrinsics.distortion must be a list of numbers")
-            if len(dist) not in DISTORTION_LENGTHS:
-                raise _fail(root, f"cameras.{role}.intrinsics.distortion has {len(dist)} coefficients; OpenCV's models "
-                                  f"take {', '.join(map(str, DISTORTION_LENGTHS[1:]))} (k1 k2 p1 p2 [k3 [k4 k5 k6 "
-                                  "[s1 s2 s3 s4 [tx ty]]]]), or none")
+        if cam.get("intrinsics") is not None:
+            try:
+                Intrinsics.from_json(cam["intrinsics"])
+            except InputError as exc:
+                raise _fail(root, f"cameras.{role}.{exc}") from None
     frames = m.get("frames")
     if not isinstance(frames, list) or not frames:
         raise _fail(root, "manifest has no 'frames' list")
@@ -254,7 +231,7 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
         seen.add(f["file"])
         if not (_is_int(f.get("exposure_us")) and 0 < f["exposure_us"] <= MAX_EXPOSURE_US):
             raise _fail(root, f"frame {i}: 'exposure_us' must be a positive integer of microseconds, at most {MAX_EXPOSURE_US} (1 hour)")
-        if not (_is_num(f.get("gain")) and f["gain"] > 0):
+        if not (is_number(f.get("gain")) and f["gain"] > 0):
             raise _fail(root, f"frame {i}: 'gain' must be a positive number (multiplier)")
         for k in ("sequence", "timestamp_ns"):
             if not _is_int(f.get(k)):

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from processing.probe.geometry import MirrorBall
 from rig.calibration.board import BoardSpec, CalibrationError
 from rig.calibration.intrinsics import normalised_points, to_gray
 
@@ -288,19 +289,19 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
                       float(np.linalg.norm(pred - ctr)), edge_rms, used, n_rays, ellipse, mk_rms, warnings)
 
 
-def combine(results: list[BallResult], K, dist, model: str, radius_m: float | None) -> dict:
-    """The manifest probe record from several views of the same ball (median axis and angle)."""
+def combine(results: list[BallResult], K, dist, model: str, radius_m: float | None) -> tuple[MirrorBall, dict]:
+    """The ball from several views of it (median axis and angle), and what else the views tell:
+    its centre and distance in metres (given its radius) and how far the views' centres spread."""
     axes = np.array([r.axis for r in results])
     a = np.median(axes, axis=0)
     a /= np.linalg.norm(a)
     alpha = float(np.median([r.alpha for r in results]))
     ctr = _project(a[None], np.asarray(K, float), np.asarray(dist, float), model)[0]
     f = math.sqrt(K[0][0] * K[1][1])
-    rec = {"type": "mirror_ball", "center_px": [float(ctr[0]), float(ctr[1])], "radius_px": float(f * math.tan(alpha)),
-           "distance": float(1.0 / math.sin(alpha))}
     best = min(results, key=lambda r: r.edge_rms_px)
-    if best.ellipse is not None:
-        rec["ellipse"] = best.ellipse
+    ball = MirrorBall((float(ctr[0]), float(ctr[1])), float(f * math.tan(alpha)), float(1.0 / math.sin(alpha)),
+                      best.ellipse)
+    rec: dict = {}
     if radius_m:
         d_m = radius_m / math.sin(alpha)
         rec["center_m"] = (a * d_m).tolist()
@@ -308,4 +309,4 @@ def combine(results: list[BallResult], K, dist, model: str, radius_m: float | No
         rec["radius_m"] = float(radius_m)
     spread = max(float(np.linalg.norm(r.center_px - ctr)) for r in results)
     rec["center_spread_px"] = spread
-    return rec
+    return ball, rec

@@ -26,13 +26,15 @@ import re
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from processing.errors import InputError, LightrigError
 from processing.formats import atomic, image_files, jsonio
+from processing.probe.geometry import MirrorBall, OpenCVFisheye, probe_from_json
+from processing.probe.intrinsics import Intrinsics
 from rig.calibration.board import BoardSpec, CalibrationError
 
 log = logging.getLogger(__name__)
@@ -268,7 +270,7 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
     if cset.probe_type == "fisheye":
         if "probe" in cal["cameras"]:
             intr = cal["cameras"]["probe"]["intrinsics"]
-            cal["probe"] = fisheye_probe_record(intr, image_circle_fov(cset, intr))
+            cal["probe"] = fisheye_probe(intr, image_circle_fov(cset, intr)).to_json()
         return StepResult("ball", "skipped", "fisheye probe: no ball to locate")
     say(f"step 3: mirror ball from {len(files)} views (marker id {cset.board.ball_marker.id})")
     if probe_res is None:
@@ -290,47 +292,46 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
             say(f"  {exc}")
     if not found:
         return StepResult("ball", "error", errors[0] if errors else "ball not found", guidance=errors)
-    rec = calib_ball.combine(found, probe_res.K, probe_res.dist, probe_res.model, cset.board.ball_marker.ball_radius_m)
-    cal["probe"] = rec
+    ball, facts = calib_ball.combine(found, probe_res.K, probe_res.dist, probe_res.model, cset.board.ball_marker.ball_radius_m)
+    cal["probe"] = {**ball.to_json(), **facts}
     # the camera that sees the ball, for readers of a one-camera calibration (rig.capture)
     cal["intrinsics"] = cal["cameras"]["probe"]["intrinsics"]
     edge = max(r.edge_rms_px for r in found)
-    m = {"views_used": len(found), "edge_rms_px": edge, "center_spread_px": rec["center_spread_px"],
+    spread = facts["center_spread_px"]
+    m = {"views_used": len(found), "edge_rms_px": edge, "center_spread_px": spread,
          "marker_prediction_error_px": [r.prediction_error_px for r in found],
-         "marker_reprojection_px": [r.marker_reprojection_px for r in found], "center_px": rec["center_px"],
-         "radius_px": rec["radius_px"], "distance": rec["distance"]}
+         "marker_reprojection_px": [r.marker_reprojection_px for r in found], "center_px": list(ball.center_px),
+         "radius_px": ball.radius_px, "distance": ball.distance}
     guide = errors + [w for r in found for w in r.warnings]
     fails = []
     if edge > th.ball_edge_px:
         fails.append(f"edge RMS {edge:.3f} px > {th.ball_edge_px} px")
         guide.append("give the ball a plain backdrop that contrasts with its reflection, and focus on its rim")
-    if rec["center_spread_px"] > th.ball_views_px:
-        fails.append(f"views disagree by {rec['center_spread_px']:.2f} px")
+    if spread > th.ball_views_px:
+        fails.append(f"views disagree by {spread:.2f} px")
         guide.append("the ball or the camera moved between views: fix both and capture again")
     pe = max(r.prediction_error_px for r in found)
-    if pe > 0.25 * rec["radius_px"]:
+    if pe > 0.25 * ball.radius_px:
         guide.append(f"the marker predicted the ball {pe:.1f} px away from its outline: re-measure ball_offset_m")
     status = "fail" if fails else "pass"
-    msg = (f"centre ({rec['center_px'][0]:.2f}, {rec['center_px'][1]:.2f}) px, radius {rec['radius_px']:.2f} px, "
-           f"distance {rec['distance']:.2f} ball radii" + ("; " + "; ".join(fails) if fails else ""))
+    msg = (f"centre ({ball.center_px[0]:.2f}, {ball.center_px[1]:.2f}) px, radius {ball.radius_px:.2f} px, "
+           f"distance {ball.distance:.2f} ball radii" + ("; " + "; ".join(fails) if fails else ""))
     say(f"  {status.upper()} {msg}")
     return StepResult("ball", status, msg, m, guide)
 
 
-def fisheye_probe_record(intr: dict, fov_deg: float | None = None) -> dict:
-    """The manifest's fisheye record from cv2.fisheye intrinsics: the ``opencv_fisheye`` model
-    (Kannala-Brandt, K and D = k1..k4), which the unwrap evaluates exactly, also past 180 deg."""
-    f = math.sqrt(intr["fx"] * intr["fy"])
+def fisheye_probe(intr: dict, fov_deg: float | None = None) -> OpenCVFisheye:
+    """The fisheye probe from cv2.fisheye intrinsics: the ``opencv_fisheye`` model (Kannala-Brandt,
+    K and D = k1..k4), which the unwrap evaluates exactly, also past 180 deg. ``fov_deg``: the image
+    circle's (``image_circle_fov``); None takes the widest angle the sensor reaches."""
+    k = Intrinsics.from_json(intr)
+    lens = OpenCVFisheye(k.fx, k.fy, k.cx, k.cy, 0.0, tuple((list(k.distortion) + [0.0] * 4)[:4]), 360.0)
     if fov_deg is None:
-        # the widest angle the sensor reaches: the farthest image corner from the centre
-        w, h, cx, cy = intr["width"], intr["height"], intr["cx"], intr["cy"]
-        far = max(math.hypot(x - cx, y - cy) for x in (0, w - 1) for y in (0, h - 1))
-        fov_deg = min(360.0, 2.0 * math.degrees(far / f))
-        # a circular fisheye's image circle is smaller than the sensor: the caller may know better
-    d = [float(v) for v in (list(intr.get("distortion", [])) + [0.0] * 4)[:4]]
-    return {"type": "fisheye", "model": "opencv_fisheye",
-            "K": {"fx": float(intr["fx"]), "fy": float(intr["fy"]), "cx": float(intr["cx"]), "cy": float(intr["cy"])},
-            "D": d, "fov_deg": fov_deg, "center_px": [intr["cx"], intr["cy"]], "focal_px": f}
+        # the widest angle the sensor reaches: the farthest image corner from the centre, through r = f theta
+        # (a circular fisheye's image circle is smaller than the sensor: the caller may know better)
+        far = max(math.hypot(x - k.cx, y - k.cy) for x in (0, k.width - 1) for y in (0, k.height - 1))
+        fov_deg = min(360.0, 2.0 * math.degrees(far / lens.focal))
+    return replace(lens, fov_deg=float(fov_deg))
 
 
 def image_circle_fov(cset, intr: dict, dark: float = 4.0) -> float | None:
@@ -437,11 +438,12 @@ def compare_with_truth(cal: dict, truth: dict) -> dict:
             out[f"{role}_intrinsics"] = e
             ferr += [e["fx"], e["fy"]]
     out["focal_error_rel"] = max(ferr) if ferr else None
-    if "probe" in cal and "ball" in truth and cal["probe"].get("type") == "mirror_ball":
-        c, tc = cal["probe"]["center_px"], truth["ball"]["center_px"]
-        out["ball_center_error_px"] = math.hypot(c[0] - tc[0], c[1] - tc[1])
-        out["ball"] = {"radius_error_px": cal["probe"]["radius_px"] - truth["ball"]["radius_px"],
-                       "distance_error_rel": (cal["probe"]["distance"] - truth["ball"]["distance"]) / truth["ball"]["distance"]}
+    ball = probe_from_json(cal["probe"]) if "probe" in cal else None
+    if isinstance(ball, MirrorBall) and "ball" in truth:
+        c, tb = ball.center_px, truth["ball"]
+        out["ball_center_error_px"] = math.hypot(c[0] - tb["center_px"][0], c[1] - tb["center_px"][1])
+        out["ball"] = {"radius_error_px": ball.radius_px - tb["radius_px"],
+                       "distance_error_rel": (ball.distance - tb["distance"]) / tb["distance"]}
     else:
         out["ball_center_error_px"] = None
     if "probe_to_scene" in cal and "probe_to_scene" in truth:
@@ -512,6 +514,11 @@ def load_calibration(path: str | Path) -> dict:
         raise InputError(f"{p}: not valid JSON ({exc})") from None
     if not isinstance(d, dict) or d.get("format") != FORMAT or d.get("version") != 1:
         raise InputError(f"{p}: not a {FORMAT} version 1 file")
+    if "probe" in d:
+        try:
+            probe_from_json(d["probe"])
+        except InputError as exc:
+            raise InputError(f"{p}: {exc}") from None
     return d
 
 
@@ -526,8 +533,7 @@ def apply_to_manifest(manifest: dict, cal: dict, scene_camera_to_world=None) -> 
             if k in c:
                 dst[k] = c[k]
     if "probe" in cal:
-        m["probe"] = {k: v for k, v in cal["probe"].items()
-                      if k in ("type", "center_px", "radius_px", "distance", "ellipse", "model", "focal_px", "fov_deg")}
+        m["probe"] = probe_from_json(cal["probe"]).to_json()  # the model's own keys, K and D included
     if "probe_to_scene" in cal:
         pose = scene_camera_to_world
         if pose is None:

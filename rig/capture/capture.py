@@ -28,7 +28,8 @@ import numpy as np
 
 import drivers
 from processing.errors import DeviceError, InputError
-from processing.formats.take import FRAME_FORMATS, Frame, FrameMetadata, frame_records, validate_probe, write_take
+from processing.formats.take import FRAME_FORMATS, Frame, FrameMetadata, frame_records, write_take
+from processing.probe.geometry import MirrorBall, ProbeGeometry, probe_from_json
 from rig.capture import bracket as br
 from rig.capture.config import load_rig_config
 
@@ -63,29 +64,20 @@ def _open(stack: ExitStack, cfg: dict, role: str):
     return cam
 
 
-def _ball_mask(shape: tuple[int, int], center, radius: float) -> np.ndarray:
-    h, w = shape
-    v, u = np.mgrid[0:h, 0:w]
-    return (u - float(center[0])) ** 2 + (v - float(center[1])) ** 2 <= float(radius) ** 2
-
-
-def probe_mask(probe: dict | None, shape: tuple[int, int]) -> np.ndarray | None:
-    """Pixels of the probe image that see the environment (the ball's disc, the fisheye circle)."""
-    if not probe:
-        return None
-    if probe.get("type") == "mirror_ball":
-        m = _ball_mask(shape, probe["center_px"], probe["radius_px"])
-    elif probe.get("type") == "fisheye":
-        r = float(probe["focal_px"]) * math.radians(float(probe["fov_deg"])) / 2
-        m = _ball_mask(shape, probe["center_px"], r)
-    else:
-        return None
-    return m if m.any() else None
+def probe_geometry(desc: dict, backend: str) -> ProbeGeometry:
+    """The probe geometry a probe camera's backend reports (``describe()["probe"]``)."""
+    if "probe" not in desc:
+        raise InputError(f"[probe] backend {backend!r} does not know the probe geometry: give it as "
+                         "options.probe = {type = \"mirror_ball\", center_px = [u, v], radius_px = r, distance = D}")
+    try:
+        return probe_from_json(desc["probe"])
+    except InputError as exc:
+        raise InputError(f"[probe] backend {backend!r}: {exc}") from None
 
 
 # ---------------------------------------------------------------------------------------- one camera
 def ball_calibration(oc: dict) -> dict:
-    """The ball for one-camera mode: ``probe`` (mirror_ball record), optional ``intrinsics`` and
+    """The ball for one-camera mode: ``probe`` (a ``MirrorBall``), optional ``intrinsics`` and
     ``probe_to_world``, from the calibration file (if named) overlaid with the config's keys."""
     out: dict = {}
     probe: dict = {"type": "mirror_ball"}
@@ -107,46 +99,39 @@ def ball_calibration(oc: dict) -> dict:
     for k in ("center_px", "radius_px", "distance"):
         if k in oc:
             probe[k] = oc[k]
-    probe.setdefault("distance", None)
     if "center_px" not in probe or "radius_px" not in probe:
         raise InputError("[one_camera] the ball needs center_px and radius_px (in the config or the calibration file)")
-    probe["center_px"] = [float(v) for v in probe["center_px"]]
-    probe["radius_px"] = float(probe["radius_px"])
-    validate_probe(Path("[one_camera]"), probe)
+    try:
+        out["probe"] = MirrorBall.from_json(probe)
+    except InputError as exc:
+        raise InputError(f"[one_camera] {exc}") from None
     if "probe_to_world" in oc:
         out["probe_to_world"] = oc["probe_to_world"]
-    out["probe"] = probe
     return out
 
 
-def crop_box(center, radius: float, margin: float, width: int, height: int) -> tuple[int, int, int, int]:
+def crop_box(ball: MirrorBall, margin: float, width: int, height: int) -> tuple[int, int, int, int]:
     """(x0, y0, x1, y1), x1/y1 exclusive: a square of side ``2 radius margin`` around the ball,
     clipped to the frame; InputError when the ball itself leaves the frame."""
-    u, v = float(center[0]), float(center[1])
-    r = float(radius)
-    if u - r < -0.5 or v - r < -0.5 or u + r > width - 0.5 or v + r > height - 0.5:
-        raise InputError(f"[one_camera] the ball (centre {u:.1f},{v:.1f}, radius {r:.1f} px) leaves the "
-                         f"{width}x{height} frame")
-    half = r * float(margin)
+    try:
+        ball.check_frame(width, height)
+    except InputError as exc:
+        raise InputError(f"[one_camera] {exc}") from None
+    (u, v), half = ball.center_px, ball.radius_px * float(margin)
     x0, y0 = max(0, int(math.floor(u - half))), max(0, int(math.floor(v - half)))
     x1, y1 = min(width, int(math.ceil(u + half)) + 1), min(height, int(math.ceil(v + half)) + 1)
     return x0, y0, x1, y1
 
 
-def crop_probe(probe: dict, intrinsics: dict | None, box: tuple[int, int, int, int]) -> tuple[dict, dict | None]:
-    """The ball record and pinhole intrinsics re-expressed in the crop's pixel coordinates."""
+def crop_probe(ball: MirrorBall, intrinsics: dict | None, box: tuple[int, int, int, int]) -> tuple[MirrorBall, dict | None]:
+    """The ball and pinhole intrinsics re-expressed in the crop's pixel coordinates."""
     x0, y0, x1, y1 = box
-    p = json.loads(json.dumps(probe))
-    p["center_px"] = [p["center_px"][0] - x0, p["center_px"][1] - y0]
-    if isinstance(p.get("ellipse"), dict) and "center" in p["ellipse"]:
-        c = p["ellipse"]["center"]
-        p["ellipse"]["center"] = [c[0] - x0, c[1] - y0]
     k = None
     if intrinsics:
         k = dict(intrinsics)
         k["cx"], k["cy"] = float(k["cx"]) - x0, float(k["cy"]) - y0
         k["width"], k["height"] = x1 - x0, y1 - y0
-    return p, k
+    return ball.cropped(x0, y0), k
 
 
 def _crop_frames(frames: list[Frame], box) -> list[Frame]:
@@ -226,17 +211,14 @@ def capture_take(out: str | Path, config: str | Path | None = None, progress: Pr
             ball = ball_calibration(cfg["one_camera"])
             probe_cam, pdesc = scene_cam, sdesc
             caps = scene_cam.capabilities()
-            box = crop_box(ball["probe"]["center_px"], ball["probe"]["radius_px"], cfg["one_camera"]["crop_margin"],
-                           caps.width, caps.height)
-            roi = _ball_mask((caps.height, caps.width), ball["probe"]["center_px"], ball["probe"]["radius_px"])
+            box = crop_box(ball["probe"], cfg["one_camera"]["crop_margin"], caps.width, caps.height)
+            roi = ball["probe"].footprint(caps.height, caps.width)
         else:
             probe_cam = _open(stack, cfg, "probe")
             pdesc = probe_cam.describe()
-            if "probe" not in pdesc:
-                raise InputError(f"[probe] backend {cfg['probe']['backend']!r} does not know the probe geometry: give it as "
-                                 "options.probe = {type = \"mirror_ball\", center_px = [u, v], radius_px = r, distance = D}")
+            geometry = probe_geometry(pdesc, cfg["probe"]["backend"])
             caps = probe_cam.capabilities()
-            roi = probe_mask(pdesc["probe"], (caps.height, caps.width))
+            roi = geometry.footprint(caps.height, caps.width)
         inverse, known = br.camera_inverse(probe_cam)
         plan, info = make_plan(cfg, probe_cam, inverse, roi, progress)
         step = (lambda i, n: progress("probe bracket", i, n)) if progress else None
@@ -266,7 +248,7 @@ def capture_take(out: str | Path, config: str | Path | None = None, progress: Pr
     info["warnings"] = list(warnings)
 
     if one:
-        probe, intr = crop_probe(ball["probe"], ball.get("intrinsics") or sdesc["camera"].get("intrinsics"), box)
+        geometry, intr = crop_probe(ball["probe"], ball.get("intrinsics") or sdesc["camera"].get("intrinsics"), box)
         pcam = {k: v for k, v in sdesc["camera"].items() if k not in ("intrinsics", "camera_to_world")}
         if intr:
             pcam["intrinsics"] = intr
@@ -282,7 +264,7 @@ def capture_take(out: str | Path, config: str | Path | None = None, progress: Pr
         info["one_camera"] = {"crop": list(box), "source": "scene camera bracket"}
         cameras = {"probe": pcam, "scene": sdesc["camera"]}
     else:
-        probe, rot = pdesc["probe"], pdesc.get("probe_to_world", np.eye(3).tolist())
+        rot = pdesc.get("probe_to_world", np.eye(3).tolist())
         probe_frames = frames
         cameras = {"probe": pdesc["camera"], "scene": sdesc["camera"]}
     manifest = {
@@ -290,7 +272,7 @@ def capture_take(out: str | Path, config: str | Path | None = None, progress: Pr
         "source": {"command": "capture", "config": cfg["_source"], "one_camera": one,
                    "probe": {"backend": pdesc["backend"], "id": pdesc.get("id"), "model": pdesc.get("model")},
                    "scene": {"backend": sdesc["backend"], "id": sdesc.get("id"), "model": sdesc.get("model")}},
-        "probe": probe,
+        "probe": geometry.to_json(),
         "probe_to_world": rot,
         "cameras": cameras,
         "bracket": info,

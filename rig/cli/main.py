@@ -30,12 +30,33 @@ def _floats(text: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def _scene_profile(args):
+    """The scene profile of a one-shot ``bake``/``process``: ``--config`` (the daemon's profile
+    file; its [daemon] and [http] sections are not used here) or the defaults with ZIP-compressed
+    EXR, overridden by ``--roughness`` and ``--env-height``."""
+    from dataclasses import replace
+
+    from processing.bake.plan import file_profile
+
+    if getattr(args, "config", None):
+        from processing.daemon.service import load_config
+
+        profile = load_config(args.config)[0]
+    else:
+        profile = file_profile()
+    kw = {}
+    if getattr(args, "roughness", None) is not None:
+        kw["roughness"] = tuple(args.roughness)
+    if getattr(args, "env_height", None):
+        kw["env_height"] = args.env_height
+    return replace(profile, **kw)
+
+
 def _bake_options(args):
+    """The bake's own choices from the command line (the profile gives roughness and sizes)."""
     from processing.bake.baker import BakeOptions
 
     kw = {}
-    if getattr(args, "roughness", None) is not None:
-        kw["roughness"] = args.roughness
     for key in ("sh_window", "specular_method"):
         if getattr(args, key, None):
             kw[key] = args[key] if isinstance(args, dict) else getattr(args, key)
@@ -55,14 +76,14 @@ def _log2_lights(n: int) -> int:
 
 
 def cmd_bake(args) -> int:
-    from processing.bake.baker import bake
     from processing.formats import image_files
     from processing.formats.products import write_products
+    from processing.pipeline import bake_env
     from processing.sphere import envmap
 
     t0 = time.perf_counter()
     env = envmap.from_array(image_files.read_hdr_image(args.env), str(args.env))
-    products = bake(env, _bake_options(args))
+    products = bake_env(env, _scene_profile(args), options=_bake_options(args))
     products.meta["source"] = {"map": str(args.env)}
     write_products(products, args.out, overwrite=args.overwrite)
     _report_products(products, args.out, time.perf_counter() - t0)
@@ -75,8 +96,9 @@ def cmd_process(args) -> int:
     from processing.pipeline import process_take
 
     t0 = time.perf_counter()
-    take = read_take(args.take)
-    products = process_take(take, _bake_options(args), env_height=args.env_height)
+    profile, options = _scene_profile(args), _bake_options(args)
+    with read_take(args.take) as take:
+        products = process_take(take, profile, options=options)
     write_products(products, args.out, overwrite=args.overwrite)
     _report_products(products, args.out, time.perf_counter() - t0)
     return 0
@@ -149,6 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="list N median-cut lights (Debevec 2005) in lights.json instead of the extracted lights")
         p.add_argument("--half", action="store_true", help="write EXR maps as half floats (values past 65504 clamped, recorded)")
         p.add_argument("--overwrite", action="store_true", help="replace an existing products directory")
+        p.add_argument("--config", help="scene profile TOML, as the daemon's (materials, shadows, output sizes); "
+                                        "--roughness overrides its roughness")
 
     p = sub.add_parser("demo", help="simulated capture, processing and render, compared with ground truth")
     p.add_argument("--out", default="demo-out", help="output directory (default demo-out)")
