@@ -8,6 +8,8 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -42,3 +44,39 @@ def publish_dir(tmp: Path, out: Path) -> Path:
     else:
         os.rename(tmp, out)
     return out
+
+
+@contextmanager
+def atomic_dir(dest: str | os.PathLike, replace: bool = False) -> Iterator[Path]:
+    """A directory written whole or not at all.
+
+    Yields a hidden temporary directory beside ``dest``; when the block ends normally it becomes
+    ``dest`` by one rename (an existing ``dest`` is swapped out only with ``replace``, and only then;
+    without it an existing non-empty ``dest`` makes the rename fail). On any exception, a signal's
+    KeyboardInterrupt included, the temporary is removed and the exception goes on.
+    """
+    dest = Path(dest)
+    tmp = temp_dir_beside(dest)
+    try:
+        yield tmp
+        if replace:
+            publish_dir(tmp, dest)
+        else:
+            os.rename(tmp, dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+@contextmanager
+def atomic_file(dest: str | os.PathLike) -> Iterator[Path]:
+    """A file written whole or not at all: yields a temporary name beside ``dest`` to write, renamed
+    onto ``dest`` when the block ends normally and removed on any exception."""
+    dest = Path(dest)
+    tmp = temp_path_beside(dest)
+    try:
+        yield tmp
+        os.replace(tmp, dest)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

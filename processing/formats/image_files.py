@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from processing.errors import InputError
-from processing.formats.atomic import temp_path_beside
+from processing.formats.atomic import atomic_file
 
 HDR_SUFFIXES = (".hdr", ".exr", ".pic")
 
@@ -106,15 +106,8 @@ def write_exr(path: str | os.PathLike, img: np.ndarray, half: bool = False, comp
     arr = np.ascontiguousarray(to_half(img)[0] if half else np.asarray(img, dtype=np.float32))
     if arr.ndim != 3 or arr.shape[2] != 3:
         raise ValueError(f"write_exr expects H x W x 3, got {arr.shape}")
-    tmp = temp_path_beside(p)
-    try:
-        hdr = {"compression": comp, "type": OpenEXR.scanlineimage}
-        with OpenEXR.File(hdr, {"RGB": arr}) as f:
-            f.write(str(tmp))
-        os.replace(tmp, p)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_file(p) as tmp, OpenEXR.File({"compression": comp, "type": OpenEXR.scanlineimage}, {"RGB": arr}) as f:
+        f.write(str(tmp))
     return p
 
 
@@ -124,18 +117,13 @@ def write_encoded(path: str | os.PathLike, rgb: np.ndarray, ext: str, params: li
     import cv2
 
     p = Path(path)
-    tmp = temp_path_beside(p)
-    try:
-        arr = np.asarray(rgb)
-        arr = swap_red_blue(arr) if arr.ndim == 3 else arr
-        ok, buf = cv2.imencode(ext, arr, params)
-        if not ok:
-            raise InputError(f"could not write {p}")
+    arr = np.asarray(rgb)
+    arr = swap_red_blue(arr) if arr.ndim == 3 else arr
+    ok, buf = cv2.imencode(ext, arr, params)
+    if not ok:
+        raise InputError(f"could not write {p}")
+    with atomic_file(p) as tmp:
         tmp.write_bytes(buf.tobytes())
-        os.replace(tmp, p)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return p
 
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from processing.formats.atomic import temp_path_beside
+from processing.formats.atomic import atomic_file
 
 # A JSON string, or a non-finite number as Python's encoder writes one (outside strings only).
 _STRING_OR_NON_FINITE = re.compile(r'"(?:[^"\\]|\\.)*"|(-?Infinity|NaN)')
@@ -31,15 +31,9 @@ def dumps_json(obj: Any) -> str:
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
     """Write strict JSON (non-finite numbers as null), atomically."""
     p = Path(path)
-    tmp = temp_path_beside(p)
     text = dumps_json(obj) + "\n"
-    try:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, p)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_file(p) as tmp:
+        tmp.write_text(text, encoding="utf-8")
     return p
 
 
