@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from processing import schema
 from processing.bake import lights, specular
 from processing.bake.baker import BakeOptions, Products, bake
 from processing.errors import InputError
@@ -37,8 +38,8 @@ _TYPES: dict[str, dict[str, type | tuple[type, ...]]] = {
     "materials": {"diffuse_only": bool, "roughness": list},
     "shadows": {"enabled": bool, "casters": int},
     "output": {"env_height": int, "irradiance_height": int, "specular_max_height": int, "exr_compression": str},
-    "accuracy": {"diffuse_rel_rms": (int, float)},
-    "change": {"enabled": bool, "sh_rel": (int, float), "light_angle_deg": (int, float), "light_rel": (int, float)},
+    "accuracy": {"diffuse_rel_rms": schema.NUMBER},
+    "change": {"enabled": bool, "sh_rel": schema.NUMBER, "light_angle_deg": schema.NUMBER, "light_rel": schema.NUMBER},
 }
 
 SCENE_SECTIONS = tuple(_TYPES)
@@ -87,18 +88,8 @@ class SceneProfile:
     def from_dict(cls, doc: dict, source: str = "scene profile") -> SceneProfile:
         """Validate a profile (missing keys take the defaults; unknown keys are rejected by name)."""
         merged = {s: dict(v) for s, v in DEFAULTS.items()}
-        for section, values in doc.items():
-            if section not in _TYPES:
-                raise InputError(f"{source}: unknown section [{section}] (known: {', '.join(_TYPES)})")
-            if not isinstance(values, dict):
-                raise InputError(f"{source}: [{section}] must be a table")
-            for key, v in values.items():
-                if key not in _TYPES[section]:
-                    raise InputError(f"{source}: unknown key '{key}' in [{section}] (known: {', '.join(_TYPES[section])})")
-                want = _TYPES[section][key]
-                if (isinstance(v, bool) and want is not bool) or not isinstance(v, want):
-                    raise InputError(f"{source}: [{section}] {key} = {v!r} has the wrong type")
-                merged[section][key] = v
+        for section, values in schema.check_sections(doc, _TYPES, source).items():
+            merged[section].update(values)
         m, s, o, a, c = (merged[k] for k in SCENE_SECTIONS)
         rough = m["roughness"]
         if not all(isinstance(r, (int, float)) and not isinstance(r, bool) and 0.0 <= r <= 1.0 for r in rough):

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from processing.errors import InputError, TakeError
-from processing.formats.atomic import temp_dir_beside
+from processing.formats.atomic import atomic_dir
 from processing.formats.image_files import decode_image, write_encoded
 from processing.probe.geometry import ProbeGeometry, probe_from_json
 from processing.probe.intrinsics import Intrinsics, is_number
@@ -342,8 +341,7 @@ def write_take(path: str | os.PathLike, manifest: dict, frames: Sequence[tuple[F
     root.parent.mkdir(parents=True, exist_ok=True)
     full = {"format": FORMAT, "version": VERSION, **manifest, "frames": [r.to_json() for r, _ in frames]}
     parse_manifest(root, full)  # never write what we could not read back
-    tmp = temp_dir_beside(root)
-    try:
+    with atomic_dir(root) as tmp:
         for rec, img in frames:
             _write_image(tmp / rec.file, img)
         with open(tmp / "manifest.json", "w", encoding="utf-8") as fh:
@@ -352,10 +350,6 @@ def write_take(path: str | os.PathLike, manifest: dict, frames: Sequence[tuple[F
             os.fsync(fh.fileno())
         if extras is not None:
             extras(tmp)
-        os.rename(tmp, root)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return root
 
 

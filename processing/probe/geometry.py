@@ -125,7 +125,7 @@ class MirrorBall(ProbeGeometry):
     center_px: tuple[float, float]
     radius_px: float
     distance: float | None = None
-    ellipse: dict | None = field(default=None, compare=False)
+    ellipse: dict | None = field(default=None, compare=False, repr=False)
 
     type: ClassVar[str] = "mirror_ball"
     model: ClassVar[str] = "mirror_ball"

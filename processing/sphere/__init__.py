@@ -1,1 +1,20 @@
-"""processing/sphere"""
+"""Functions on the sphere of directions: the equirect grid and everything defined on it.
+
+- ``equirect``: the world frame's equirect mapping (docs/conventions.md), solid angles, resampling;
+- ``envmap``: ``EnvMap``, a radiance map with its observed and clipped masks;
+- ``cubemap``: cube faces to and from equirect; ``poses``: look-at rotations;
+- ``sh``: real SH9 projection and the irradiance of Ramamoorthi & Hanrahan (2001);
+- ``zonal``: convolution with zonal kernels (cosine, GGX split sum) by FFT along azimuth.
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from processing._lazy import attach
+
+__getattr__, __dir__, __all__ = attach(__name__, {
+    "EnvMap": "processing.sphere.envmap", "from_array": "processing.sphere.envmap",
+})
+
+if TYPE_CHECKING:
+    from processing.sphere.envmap import EnvMap, from_array

@@ -1,0 +1,84 @@
+"""The daemon's journal: append-only JSON lines of every attempt and outcome, fsynced.
+
+It counts the attempts on a take (a take the daemon died on ``max_attempts`` times is a poison
+take) and orders the updates; whether a take is finished is read from OUT itself.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+BOOT = uuid.uuid4().hex[:12]  # tells this process from an earlier one that had the same pid
+
+
+def read_journal(path: Path):
+    """The journal's events in order (lines cut short by a kill, or not about a take, skipped)."""
+    if not path.is_file():
+        return
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        try:
+            ev = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(ev, dict) and isinstance(ev.get("take"), str):
+            yield ev
+
+
+class Journal:
+    """Append-only JSON lines, fsynced: the attempts and outcomes of every take.
+
+    A line cut short by a kill is ignored on reading. The filesystem, not the journal, says
+    whether a take is finished; the journal counts attempts (for poison takes) and orders updates.
+    In memory it keeps only the takes without a recorded outcome and the last one published, so a
+    daemon running for days neither grows nor slows with the number of takes it has done.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._open: dict[str, list[tuple]] = {}  # take -> [(pid, boot, event)] until its outcome
+        self._last_published: str | None = None
+        for ev in read_journal(path):
+            self._note(ev)
+        self._fh = None
+
+    def _note(self, ev: dict) -> None:
+        take, kind = ev["take"], ev.get("event")
+        if kind in ("published", "quarantined"):
+            self._open.pop(take, None)
+            if kind == "published" and ev.get("outcome") == "products":
+                self._last_published = take
+        else:
+            self._open.setdefault(take, []).append((ev.get("pid"), ev.get("boot"), kind or ""))
+
+    def starts(self, take: str) -> int:
+        return sum(1 for _, _, kind in self._open.get(take, ()) if kind == "start")
+
+    def deaths(self, take: str, pid: int) -> int:
+        """Earlier processes that started ``take`` and never recorded an outcome for it (killed or crashed)."""
+        last: dict[Any, str] = {}
+        for p, boot, kind in self._open.get(take, ()):
+            if p is not None:
+                last[p, boot] = kind
+        return sum(1 for (p, b), ev in last.items() if ev == "start" and (p, b) != (pid, BOOT))
+
+    def last_published(self) -> str | None:
+        return self._last_published
+
+    def append(self, event: dict) -> None:
+        event = {"time": round(time.time(), 6), "pid": os.getpid(), "boot": BOOT, **event}
+        line = json.dumps(event, default=str) + "\n"
+        if self._fh is None:
+            self._fh = open(self.path, "a", encoding="utf-8")
+        self._fh.write(line)
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self._note(event)
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None

@@ -1,0 +1,79 @@
+"""What the daemon publishes in OUT besides a fresh products directory: the ``latest`` pointer,
+and the products of a take whose lighting did not change (the reference's files, hard-linked,
+under a maps.json of its own)."""
+from __future__ import annotations
+
+import errno
+import json
+import logging
+import os
+import shutil
+from collections.abc import Iterable
+from pathlib import Path
+
+from processing.daemon.change import Comparison
+from processing.daemon.status import now_iso
+from processing.formats.atomic import atomic_dir
+from processing.formats.jsonio import write_json
+from processing.formats.take import Take
+from processing.pipeline import scene_exposure, take_source
+
+log = logging.getLogger(__name__)
+
+DISK_FULL = {errno.ENOSPC, errno.EDQUOT}
+
+
+def point_latest(out: Path, name: str) -> None:
+    """Repoint ``OUT/latest`` (a symlink, replaced by rename) and ``OUT/latest.json`` (written atomically)."""
+    link = out / "latest"
+    tmp = out / f".latest.tmp-{os.getpid()}"
+    if tmp.is_symlink() or tmp.exists():
+        tmp.unlink()
+    os.symlink(name, tmp)
+    os.replace(tmp, link)
+    write_json(out / "latest.json", {"take": name, "path": name, "maps": f"{name}/maps.json", "updated": now_iso()})
+
+
+def unchanged_maps(ref_dir: Path, take: Take, cmp: Comparison, ref: str) -> dict:
+    """The reference's maps.json as the unchanged take's: its own source and scene exposure, why
+    nothing was recomputed, and whose files these are."""
+    maps = json.loads((ref_dir / "maps.json").read_text(encoding="utf-8"))
+    maps["source"] = take_source(take)
+    se = scene_exposure(take)
+    if se is not None:
+        maps["scene_exposure"] = se
+    maps["unchanged"] = {"products_of": ref, **cmp.to_json()}
+    maps["skipped"] = {**maps.get("skipped", {}),
+                       "reprocessing": f"lighting {cmp.reason} (SH irradiance {100 * cmp.sh_rel:.3g}%, main lights "
+                                       f"{cmp.light_angle_deg:.3g} deg / {100 * cmp.light_rel:.3g}%); the product "
+                                       f"files are those of {ref}"}
+    return maps
+
+
+def publish_unchanged(ref_dir: Path, dest: Path, maps: dict) -> None:
+    """A complete products directory at ``dest``: the reference's files (hard links, copies where the
+    filesystem has none) and ``maps``, appearing by one rename."""
+    with atomic_dir(dest) as tmp:
+        for entry in os.scandir(ref_dir):
+            if entry.name == "maps.json" or not entry.is_file(follow_symlinks=False):
+                continue
+            try:
+                os.link(entry.path, tmp / entry.name)
+            except OSError as exc:
+                if exc.errno in DISK_FULL:
+                    raise
+                shutil.copy2(entry.path, tmp / entry.name)  # filesystems without hard links
+        write_json(tmp / "maps.json", maps)
+
+
+def remove_stale_temporaries(dirs: Iterable[Path]) -> None:
+    """Our own unpublished temporaries (``.<name>.tmp-*``) left in ``dirs`` by a run that was
+    killed; never a user's file."""
+    for parent in dirs:
+        for entry in os.scandir(parent):
+            if entry.name.startswith(".") and ".tmp-" in entry.name:
+                if entry.is_dir(follow_symlinks=False):
+                    shutil.rmtree(entry.path, ignore_errors=True)
+                else:
+                    os.unlink(entry.path)
+                log.info("removed the unpublished temporary %s left by an earlier run", entry.path)
