@@ -6,6 +6,7 @@ import pytest
 
 from processing.bake import plan
 from processing.bake.plan import SceneProfile
+from processing.pipeline import bake_env
 from processing.sphere import envmap, equirect
 from tests.conftest import brute_ggx, brute_irradiance, disc_env, fibonacci, rel_rms
 
@@ -28,7 +29,7 @@ def test_diffuse_only_no_shadows_profile_skips_specular_and_shadows():
     assert p.options.roughness == ()
     assert set(p.skipped) == {"specular", "shadows"} and not p.lights_required
     env, img = _env(0.0)
-    prod = plan.execute(env, SceneProfile(roughness=(), shadows=False, casters=0))
+    prod = bake_env(env, SceneProfile(roughness=(), shadows=False, casters=0))
     assert prod.specular == [] and "specular" in prod.skipped
     assert "lights" in prod.skipped  # no pixel above the threshold
     assert _irr_error(prod, img) < 0.01
@@ -39,7 +40,7 @@ def test_faint_hot_spot_without_shadows_skips_lights_within_target():
     share = plan.hot_flux_share(env.radiance, 8.0)
     assert 0 < share and plan.diffuse_error_bound(share) <= 0.005
     prof = SceneProfile(roughness=(0.5,), shadows=False, casters=0)
-    prod = plan.execute(env, prof)
+    prod = bake_env(env, prof)
     assert "lights" in prod.skipped and prod.extraction.lights == []
     assert "diffuse error bound" in prod.skipped["lights"]
     assert _irr_error(prod, img) < prof.diffuse_target
@@ -53,7 +54,7 @@ def test_strong_sun_without_shadows_still_extracts_for_diffuse_accuracy():
     env, img = _env(3000.0)
     share = plan.hot_flux_share(env.radiance, 8.0)
     assert plan.diffuse_error_bound(share) > 0.005
-    prod = plan.execute(env, SceneProfile(roughness=(), shadows=False, casters=0))
+    prod = bake_env(env, SceneProfile(roughness=(), shadows=False, casters=0))
     assert "lights" not in prod.skipped and len(prod.extraction.lights) == 1
     assert "diffuse accuracy" in prod.meta["plan"]["lights_extracted_for"]
     assert _irr_error(prod, img) < 0.01
@@ -61,7 +62,7 @@ def test_strong_sun_without_shadows_still_extracts_for_diffuse_accuracy():
 
 def test_shadows_always_extract_lights():
     env, img = _env(4.0)
-    prod = plan.execute(env, SceneProfile(roughness=(), shadows=True, casters=2))
+    prod = bake_env(env, SceneProfile(roughness=(), shadows=True, casters=2))
     assert "lights" not in prod.skipped and len(prod.extraction.lights) == 1
     L = prod.extraction.lights[0]
     true = np.array([0.3, 0.6, -0.74]) / np.linalg.norm([0.3, 0.6, -0.74])

@@ -3,8 +3,9 @@
 A scene profile (``config/scene.toml``) says which materials exist (GGX roughness values, or
 diffuse only), whether shadows are wanted and from how many casters, and the output resolutions.
 ``plan_stages`` turns it into a static plan (which specular levels, whether lights are required);
-``execute`` runs the plan on an unwrapped environment map and decides the one data-dependent
-question, whether light extraction can be skipped, with an error bound (see ``diffuse_error_bound``).
+``decide_lights`` answers, per map, the one data-dependent question, whether light extraction can
+be skipped, with an error bound (see ``diffuse_error_bound``); ``bake_planned`` bakes to the plan.
+``processing.pipeline`` runs these for every entry point.
 Every skipped stage is recorded, with its reason, in ``Products.skipped`` (``maps.json`` ``skipped``).
 """
 from __future__ import annotations
@@ -258,9 +259,3 @@ def bake_planned(env: EnvMap, p: Plan, decision: LightsDecision, extraction: lig
         products.extraction.threshold = p.options.light_threshold * mean  # the threshold the lights would have used
     products.meta["plan"] = {"shadow_casters": p.casters, "roughness": list(p.options.roughness), **decision.notes}
     return products
-
-
-def execute(env: EnvMap, profile: SceneProfile) -> Products:
-    """Every planned stage on one map (no change detection): the planner's products."""
-    p = plan_stages(profile)
-    return bake_planned(env, p, decide_lights(env, p, profile.diffuse_target))

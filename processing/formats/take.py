@@ -26,7 +26,6 @@ FORMAT = "lightrig-take"
 VERSION = 1
 ROLES = ("probe", "scene")
 MAX_EXPOSURE_US = 3_600_000_000
-IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".exr", ".jpg", ".jpeg")
 
 
 @dataclass(frozen=True)
