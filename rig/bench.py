@@ -1,5 +1,8 @@
-"""``lightrig bench``: run time against error for every stage, beside peers, as a table, JSON and a
-Pareto plot. Stage modules live in benchmarks/ (importable as rig.benchmarks)."""
+"""Benchmarks of every stage: run time against error, beside peers, as a table, JSON and a Pareto plot.
+
+Stage modules live in benchmarks/ (importable as rig.benchmarks); ``run_bench`` runs the chosen
+stages and reports them. The command line is ``lightrig bench`` (``rig.cli.bench``).
+"""
 from __future__ import annotations
 
 import importlib
@@ -103,7 +106,8 @@ def pareto_plot(rows: list[dict], path: Path) -> None:
         for e in range(ya, yb + 1):
             p = px(xa, e)
             cv2.putText(img, f"1e{e}", (p[0] - 40, p[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.putText(img, f"{st}: time (x) vs error (y)", (x0 + m, y0 + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{st}: time (x) vs error (y)", (x0 + m, y0 + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
+                    cv2.LINE_AA)
         for r, a, b in zip(pts, lx, ly):
             colour = (230, 120, 20) if r.get("peer") else (40, 160, 40)  # RGB
             cv2.circle(img, px(a, b), 4, colour, -1, cv2.LINE_AA)
@@ -136,11 +140,3 @@ def run_bench(quick: bool = False, stages: list[str] | None = None, json_path: s
         console.print(f"wrote {plot_path}")
     return 0
 
-
-def add_parser(sub, sim_sub) -> None:
-    p = sub.add_parser("bench", help="run time against error for every stage, beside peers")
-    p.add_argument("--quick", action="store_true", help="small sizes and few repeats (a smoke test)")
-    p.add_argument("--stage", action="append", choices=list(STAGE_MODULES), help="only these stages (repeatable)")
-    p.add_argument("--json", help="write the rows as JSON")
-    p.add_argument("--plot", help="write a Pareto plot (time against error per stage) as PNG")
-    p.set_defaults(func=lambda a: run_bench(a.quick, a.stage, a.json, a.plot))

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from pathlib import Path
 
@@ -10,7 +9,7 @@ import numpy as np
 
 from processing.bake import reference
 from processing.errors import InputError
-from processing.formats.atomic import publish_dir, temp_dir_beside
+from processing.formats.atomic import atomic_dir
 from processing.formats.image_files import read_exr
 from processing.formats.jsonio import write_json
 from processing.sphere import equirect
@@ -63,15 +62,14 @@ def compare_with_truth(take: Path, products) -> dict:
 
 def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, overwrite: bool = False,
              console=None) -> int:
-    from rich.console import Console
-    from rich.table import Table
+    """The whole cycle on the simulated rig into a new directory ``out``: a take (``take/``), its
+    products (``products/``), a composite (``composite.png``, ``.exr``) and ``summary.json``, compared
+    with the simulator's ground truth and printed as a table.
 
-    from processing.bake.plan import file_profile
-    from processing.formats.products import write_products
-    from processing.formats.take import read_take
-    from processing.pipeline import process_take
-    from processing.render import render_composite, save_result
-    from rig.capture.record import record_sim_take
+    An existing ``out`` is replaced only with ``overwrite``, and only if it is an earlier demo's;
+    nothing is published unless every stage succeeds.
+    """
+    from rich.console import Console
 
     console = console or Console(stderr=False)
     out = Path(out)
@@ -81,40 +79,55 @@ def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, ov
         if not (out / "summary.json").is_file():
             raise InputError(f"{out} exists and is not a lightrig demo directory; refusing to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_dir_beside(out)
+    with atomic_dir(out, replace=overwrite) as tmp:
+        summary = _run_cycle(tmp, seed, world, console)
+        write_json(tmp / "summary.json", summary)
+    _print_summary(summary, out, console)
+    return 0
+
+
+def _run_cycle(tmp: Path, seed: int, world: str | Path | None, console) -> dict:
+    """Capture, process, render and compare into ``tmp``; returns the summary record."""
+    from processing.bake.plan import file_profile
+    from processing.formats.products import write_products
+    from processing.formats.take import read_take
+    from processing.pipeline import process_take
+    from processing.render import render_composite, save_result
+    from rig.capture.record import record_sim_take
+
     t_all = time.perf_counter()
     timings: dict[str, float] = {}
-    try:
-        with console.status("recording a take from the simulated rig...") as status:
-            t0 = time.perf_counter()
-            take_dir = record_sim_take(tmp / "take", seed=seed, world=world,
-                                       progress=lambda what, i, n: status.update(f"capturing {what} {i}/{n}..."))
-            timings["capture"] = time.perf_counter() - t0
-            status.update("merging, unwrapping and baking...")
-            t0 = time.perf_counter()
-            take = read_take(take_dir)
-            products = process_take(take, file_profile())
-            write_products(products, tmp / "products")
-            timings["process"] = time.perf_counter() - t0
-            status.update("rendering the composite...")
-            t0 = time.perf_counter()
-            scene_rec = take.role("scene")[0]
-            res = render_composite(tmp / "products", take_dir / scene_rec.file)
-            save_result(res, tmp / "composite.png")
-            save_result(res, tmp / "composite.exr")
-            timings["render"] = time.perf_counter() - t0
-            status.update("comparing with ground truth...")
-            cmp = compare_with_truth(take_dir, products)
-        timings["total"] = time.perf_counter() - t_all
-        summary = {"seed": seed, "timings_s": timings, "stage_timings_s": products.timings_s,
-                   "frame_time_s": res.frame_time_s, "comparison": cmp,
-                   "outputs": {"take": "take", "products": "products", "composite": "composite.png"}}
-        write_json(tmp / "summary.json", summary)
-        publish_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    table = Table(title=f"lightrig demo (seed {seed}) vs simulator ground truth")
+    with console.status("recording a take from the simulated rig...") as status:
+        t0 = time.perf_counter()
+        take_dir = record_sim_take(tmp / "take", seed=seed, world=world,
+                                   progress=lambda what, i, n: status.update(f"capturing {what} {i}/{n}..."))
+        timings["capture"] = time.perf_counter() - t0
+        status.update("merging, unwrapping and baking...")
+        t0 = time.perf_counter()
+        take = read_take(take_dir)
+        products = process_take(take, file_profile())
+        write_products(products, tmp / "products")
+        timings["process"] = time.perf_counter() - t0
+        status.update("rendering the composite...")
+        t0 = time.perf_counter()
+        scene_rec = take.role("scene")[0]
+        res = render_composite(tmp / "products", take_dir / scene_rec.file)
+        save_result(res, tmp / "composite.png")
+        save_result(res, tmp / "composite.exr")
+        timings["render"] = time.perf_counter() - t0
+        status.update("comparing with ground truth...")
+        cmp = compare_with_truth(take_dir, products)
+    timings["total"] = time.perf_counter() - t_all
+    return {"seed": seed, "timings_s": timings, "stage_timings_s": products.timings_s,
+            "frame_time_s": res.frame_time_s, "comparison": cmp,
+            "outputs": {"take": "take", "products": "products", "composite": "composite.png"}}
+
+
+def _print_summary(summary: dict, out: Path, console) -> None:
+    from rich.table import Table
+
+    cmp, timings = summary["comparison"], summary["timings_s"]
+    table = Table(title=f"lightrig demo (seed {summary['seed']}) vs simulator ground truth")
     table.add_column("quantity")
     table.add_column("recovered", justify="right")
     table.add_column("truth", justify="right")
@@ -123,10 +136,12 @@ def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, ov
     ml = cmp.get("main_light")
     if ml:
         fmt = lambda v: "(" + ", ".join(f"{x:+.3f}" for x in v) + ")"  # noqa: E731
-        table.add_row("main light direction", fmt(ml["direction"]), fmt(ml["true_direction"]), f"{ml['direction_error_deg']:.3f} deg")
-        table.add_row("main light irradiance (lum.)", f"{ml['irradiance_luminance']:.4g}", f"{ml['true_irradiance_luminance']:.4g}",
-                      f"{100 * ml['irradiance_error_rel']:+.2f} %")
-        table.add_row("main light angular radius", f"{ml['angular_radius_deg']:.2f} deg", f"{ml['true_angular_radius_deg']:.2f} deg", "")
+        table.add_row("main light direction", fmt(ml["direction"]), fmt(ml["true_direction"]),
+                      f"{ml['direction_error_deg']:.3f} deg")
+        table.add_row("main light irradiance (lum.)", f"{ml['irradiance_luminance']:.4g}",
+                      f"{ml['true_irradiance_luminance']:.4g}", f"{100 * ml['irradiance_error_rel']:+.2f} %")
+        table.add_row("main light angular radius", f"{ml['angular_radius_deg']:.2f} deg",
+                      f"{ml['true_angular_radius_deg']:.2f} deg", "")
     table.add_row("irradiance map (rel. RMS)", "", "", f"{100 * cmp['irradiance_rel_rms_vs_truth']:.2f} %",
                   f"{100 * cmp['irradiance_rel_rms_bake']:.2f} %")
     for k, v in cmp.items():
@@ -138,6 +153,5 @@ def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, ov
     console.print("error vs truth: the whole chain (capture, merge, unwrap, bake) against the simulated world; "
                   "bake alone: the products against exact integrals of the unwrapped map they were baked from")
     console.print(f"capture {timings['capture']:.2f} s, process {timings['process']:.2f} s, render {timings['render']:.2f} s "
-                  f"(frame {1e3 * res.frame_time_s:.0f} ms), total {timings['total']:.2f} s")
+                  f"(frame {1e3 * summary['frame_time_s']:.0f} ms), total {timings['total']:.2f} s")
     console.print(f"outputs in {out}/: take/, products/maps.json, products/preview.jpg, composite.png, summary.json")
-    return 0

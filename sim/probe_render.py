@@ -17,6 +17,8 @@ from processing.errors import InputError
 from sim.camera_model import Intrinsics, pixel_chunks, subpixel_offsets
 from sim.world import World
 
+_IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))  # a tuple: a default nobody can modify
+
 
 def _check_rotation(r: np.ndarray) -> np.ndarray:
     r = np.asarray(r, dtype=np.float64)
@@ -57,7 +59,7 @@ def mirror_ball_rays(intr: Intrinsics, u: np.ndarray, v: np.ndarray, center: np.
 
 
 def render_mirror_ball(world: World, intr: Intrinsics, center, radius: float = 1.0,
-                       probe_to_world=np.eye(3), supersample: int = 3, jitter: bool = False,
+                       probe_to_world=_IDENTITY, supersample: int = 3, jitter: bool = False,
                        seed: int = 0, reflectivity=1.0) -> np.ndarray:
     """Radiance image (H, W, 3) float32 of a mirror ball seen by a pinhole camera.
 
@@ -134,7 +136,7 @@ def fisheye_rays(u: np.ndarray, v: np.ndarray, focal_px: float, center_px, fov_d
 
 
 def render_fisheye(world: World, width: int, height: int, focal_px: float, center_px, fov_deg: float,
-                   probe_to_world=np.eye(3), supersample: int = 3, jitter: bool = False,
+                   probe_to_world=_IDENTITY, supersample: int = 3, jitter: bool = False,
                    seed: int = 0) -> np.ndarray:
     """Radiance image (H, W, 3) float32 through an equidistant fisheye; outside the fov is black."""
     if not 0 < fov_deg <= 360:

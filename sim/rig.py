@@ -10,11 +10,11 @@ import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from processing.errors import InputError
+from processing.schema import NUMBER, check_keys, check_value, read_toml
 from sim.camera_model import Intrinsics, look_at
 from sim.scene_render import GroundTexture
 from sim.sensor import Response, SensorModel
@@ -34,14 +34,8 @@ _KEYS = {
 
 
 def _table(d: dict, key: str, ctx: str) -> dict:
-    v = d.get(key, {})
-    if not isinstance(v, dict):
-        raise InputError(f"sim rig: [{ctx}] must be a table")
     known = _KEYS["sensor.*"] if ctx.startswith("sensor.") else _KEYS[ctx]
-    for k in v:
-        if k not in known:
-            raise InputError(f"sim rig: [{ctx}]: unknown key '{k}' (known: {', '.join(sorted(known))})")
-    return v
+    return check_keys(d.get(key, {}), sorted(known), f"[{ctx}]", "sim rig")
 
 
 @dataclass(frozen=True)
@@ -148,17 +142,21 @@ class SimRig:
         raise InputError(f"unknown camera role {role!r} (known: probe, scene)")
 
 
+def _what(ctx: str, k: str) -> str:
+    return f"[{ctx}] {k}" if ctx else k
+
+
 def _int(d: dict, k: str, default: int, ctx: str, lo: int = 1) -> int:
-    v = d.get(k, default)
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+    v = check_value(d.get(k, default), int, _what(ctx, k), "sim rig")
+    if v < lo:
         raise InputError(f"sim rig: [{ctx}] '{k}' must be an integer >= {lo}, got {v!r}")
     return v
 
 
 def _float(d: dict, k: str, default: float, ctx: str, positive: bool = True) -> float:
-    v = d.get(k, default)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (positive and v <= 0):
-        raise InputError(f"sim rig: [{ctx}] '{k}' must be a {'positive ' if positive else ''}number, got {v!r}")
+    v = check_value(d.get(k, default), NUMBER, _what(ctx, k), "sim rig")
+    if positive and v <= 0:
+        raise InputError(f"sim rig: [{ctx}] '{k}' must be a positive number, got {v!r}")
     return float(v)
 
 
@@ -177,9 +175,7 @@ def _vec(d: dict, k: str, default, ctx: str, n: int = 3) -> tuple:
 
 def sim_rig_from_dict(d: dict, base_dir: Path | None = None) -> SimRig:
     """Validate a rig description (the TOML's tables); relative world paths resolve against base_dir."""
-    for k in d:
-        if k not in _KEYS[""]:
-            raise InputError(f"sim rig: unknown key '{k}' (known: {', '.join(sorted(_KEYS['']))})")
+    check_keys(d, sorted(_KEYS[""]), "the top level", "sim rig")
     p = _table(d, "probe", "probe")
     mb = _table(p, "mirror_ball", "probe.mirror_ball")
     fe = _table(p, "fisheye", "probe.fisheye")
@@ -217,7 +213,7 @@ def sim_rig_from_dict(d: dict, base_dir: Path | None = None) -> SimRig:
                      _float(s, "vfov_deg", ds.vfov_deg, "scene"), _vec(s, "position", ds.position, "scene"),
                      _vec(s, "look_at", ds.look_at, "scene"), _vec(s, "up", ds.up, "scene"),
                      _int(s, "supersample", ds.supersample, "scene"), texture)
-    scene.camera_to_world  # validates the pose now
+    _ = scene.camera_to_world  # refuses a degenerate pose now, not at the first render
     c = _table(d, "camera", "camera")
     dc = CameraLimits()
     cam = CameraLimits(_int(c, "exposure_min_us", dc.exposure_min_us, "camera"),
@@ -255,25 +251,14 @@ def load_sim_rig(path: str | Path | None = None) -> SimRig:
     """Read a sim rig TOML (None: the packaged ``config/sim_rig.toml``). Raises InputError, one line."""
     if path is None:
         res = resources.files("rig.defaults") / "sim_rig.toml"
-        text = res.read_text(encoding="utf-8")
-        data = _parse(text, "packaged sim_rig.toml")
-        rig = sim_rig_from_dict(data, None)
+        rig = sim_rig_from_dict(tomllib.loads(res.read_text(encoding="utf-8")), None)
         if rig.world_path is not None and not rig.world_path.is_absolute():
             # the packaged world sits beside the packaged rig file
             rig = replace(rig, world_path=Path(str(resources.files("rig.defaults") / rig.world_path.name)))
         return rig
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"sim rig file {p} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
+        data = read_toml(p, "sim rig file")
+    except OSError as exc:  # there but unreadable (permissions): still one line
         raise InputError(f"sim rig file {p} is unreadable ({exc})") from None
-    return sim_rig_from_dict(_parse(text, str(p)), p.parent)
-
-
-def _parse(text: str, name: str) -> dict[str, Any]:
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"sim rig file {name} is not valid TOML ({exc})") from None
+    return sim_rig_from_dict(data, p.parent)

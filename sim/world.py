@@ -19,14 +19,16 @@ from typing import Any
 import numpy as np
 
 from processing.errors import InputError
+from processing.schema import NUMBER, check_keys, check_value, number_list
 from processing.sphere import equirect
 
-_TOP_KEYS = {"sky", "ground", "sun", "area_light"}
-_SKY_KEYS = {"zenith", "horizon"}
-_GROUND_KEYS = {"radiance", "albedo"}
-_SUN_KEYS = {"name", "direction", "azimuth_deg", "elevation_deg", "angular_radius_deg", "radiance"}
-_AREA_KEYS = {"name", "center", "half_u", "half_v", "radiance",
-              "azimuth_deg", "elevation_deg", "width_deg", "height_deg"}
+# the keys of each table, in the order error messages list them
+_TOP_KEYS = ("area_light", "ground", "sky", "sun")
+_SKY_KEYS = ("horizon", "zenith")
+_GROUND_KEYS = ("albedo", "radiance")
+_SUN_KEYS = ("angular_radius_deg", "azimuth_deg", "direction", "elevation_deg", "name", "radiance")
+_AREA_KEYS = ("azimuth_deg", "center", "elevation_deg", "half_u", "half_v", "height_deg", "name", "radiance",
+              "width_deg")
 
 
 def _unit_rows(d: np.ndarray) -> np.ndarray:
@@ -58,30 +60,16 @@ def _err(ctx: str, msg: str) -> InputError:
     return InputError(f"world: {ctx}: {msg}")
 
 
-def _check_keys(d: Any, known: set[str], ctx: str) -> dict:
-    if not isinstance(d, dict):
-        raise _err(ctx, "must be a table")
-    for k in d:
-        if k not in known:
-            raise _err(ctx, f"unknown key '{k}' (known: {', '.join(sorted(known))})")
-    return d
-
-
 def _num(d: dict, key: str, ctx: str) -> float:
-    v = d.get(key)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise _err(ctx, f"'{key}' must be a finite number, got {v!r}")
-    return float(v)
+    if key not in d:
+        raise _err(ctx, f"missing '{key}'")
+    return float(check_value(d[key], NUMBER, f"{ctx} {key}", "world"))
 
 
 def _vec3(d: dict, key: str, ctx: str, nonneg: bool = False) -> np.ndarray:
-    v = d.get(key)
-    if (not isinstance(v, (list, tuple)) or len(v) != 3
-            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
-        raise _err(ctx, f"'{key}' must be a list of 3 finite numbers, got {v!r}")
-    a = np.array(v, dtype=np.float64)
+    a = np.array(number_list(d.get(key), 3, f"{ctx} {key}", "world"), dtype=np.float64)
     if nonneg and np.any(a < 0):
-        raise _err(ctx, f"'{key}' must not be negative, got {v!r}")
+        raise _err(ctx, f"'{key}' must not be negative, got {d[key]!r}")
     return a
 
 
@@ -229,14 +217,14 @@ class World:
     @classmethod
     def from_dict(cls, d: dict) -> World:
         """Validate a world description (the TOML's table structure) and build it."""
-        _check_keys(d, _TOP_KEYS, "top level")
-        sky = _check_keys(d.get("sky", {}), _SKY_KEYS, "[sky]")
+        check_keys(d, _TOP_KEYS, "the top level", "world")
+        sky = check_keys(d.get("sky", {}), _SKY_KEYS, "[sky]", "world")
         for k in _SKY_KEYS:
             if k not in sky:
                 raise _err("[sky]", f"missing '{k}'")
         zen = _vec3(sky, "zenith", "[sky]", nonneg=True)
         hor = _vec3(sky, "horizon", "[sky]", nonneg=True)
-        ground = _check_keys(d.get("ground", {}), _GROUND_KEYS, "[ground]")
+        ground = check_keys(d.get("ground", {}), _GROUND_KEYS, "[ground]", "world")
         if ("radiance" in ground) == ("albedo" in ground):
             raise _err("[ground]", "give exactly one of 'radiance' or 'albedo'")
         suns = [_parse_sun(s, i) for i, s in enumerate(_list_of_tables(d, "sun"))]
@@ -422,7 +410,7 @@ def _list_of_tables(d: dict, key: str) -> list:
 
 def _parse_sun(s: Any, i: int) -> Sun:
     ctx = f"[[sun]] #{i + 1}"
-    _check_keys(s, _SUN_KEYS, ctx)
+    check_keys(s, _SUN_KEYS, ctx, "world")
     has_dir = "direction" in s
     has_ang = "azimuth_deg" in s or "elevation_deg" in s
     if has_dir == has_ang:
@@ -446,7 +434,7 @@ def _parse_sun(s: Any, i: int) -> Sun:
 
 def _parse_area(a: Any, i: int) -> AreaLight:
     ctx = f"[[area_light]] #{i + 1}"
-    _check_keys(a, _AREA_KEYS, ctx)
+    check_keys(a, _AREA_KEYS, ctx, "world")
     quad = {"center", "half_u", "half_v"}
     ang = {"azimuth_deg", "elevation_deg", "width_deg", "height_deg"}
     given_q, given_a = quad & a.keys(), ang & a.keys()

@@ -7,7 +7,9 @@ from drivers.sim import SimCamera
 from processing.errors import DeviceError
 from processing.formats.take import Frame, FrameMetadata
 from processing.hdr.response import inverse_table
-from rig.capture.bracket import BracketPlan, MeterResult, brightness_ratio, capture_bracket, check_pair, plan_from_meter, quantise
+from rig.capture.bracket import BracketPlan, capture_bracket, quantise
+from rig.capture.brightness import brightness_ratio, check_pair
+from rig.capture.metering import MeterResult, plan_from_meter
 
 
 def test_plan_validation():

@@ -8,7 +8,8 @@ import pytest
 from rig.calibration.board import BoardSpec, CalibrationError
 from rig.calibration.extrinsics import angle_deg, average_rotations, probe_to_scene, project_so3
 from rig.calibration.intrinsics import Detection, calibrate_fisheye, calibrate_pinhole
-from sim.calibration_views import FisheyeCamera, PinholeCamera, intrinsics_poses, rotation
+from sim.calibration_cameras import FisheyeCamera, PinholeCamera, rotation
+from sim.calibration_rig import intrinsics_poses
 
 SPEC = BoardSpec(8, 6, 0.03, 0.022, "DICT_5X5_100")
 

@@ -7,7 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
-from rig.calibration import wizard as wiz
+from rig import calibration as wiz
+from rig.calibration.interactive import interactive
 from rig.calibration.ball import locate_ball, marker_pose
 from rig.calibration.board import BallMarker, BoardSpec, CalibrationError
 from rig.cli.main import main
@@ -158,7 +159,7 @@ def test_interactive_wizard_keeps_views_and_abandons_cleanly(small_set, tmp_path
     said = []
     keys = iter(["", "", "u", "q"])
     with pytest.raises(CalibrationError, match="abandoned"):
-        wiz.interactive(tmp_path / "cal", SPEC, {"scene": scene, "probe": probe}, input_fn=lambda _: next(keys),
+        interactive(tmp_path / "cal", SPEC, {"scene": scene, "probe": probe}, input_fn=lambda _: next(keys),
                         say=said.append)
     assert not (tmp_path / "cal").exists()
     kept = [p for p in tmp_path.iterdir() if p.name.startswith("cal-views-")]

@@ -98,7 +98,8 @@ def test_auto_plan_covers_the_range(tmp_path, sun_scale):
     """Shortest frame: the ball's brightest pixel unclipped (noise-free sensor truth) and not
     needlessly dark; longest: the shadow percentile well exposed."""
     from drivers.sim import SimCamera
-    from rig.capture.bracket import camera_inverse, meter, plan_from_meter
+    from rig.capture.brightness import camera_inverse
+    from rig.capture.metering import meter, plan_from_meter
 
     world = _world(tmp_path, sun_scale)
     with SimCamera(role="probe", world=str(world), width=64, height=64, supersample=1, seed=2) as cam:

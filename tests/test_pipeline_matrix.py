@@ -128,7 +128,7 @@ def test_every_model_and_format_gives_the_same_products_through_process_and_the_
 
 
 def test_a_fisheye_calibration_applied_to_a_manifest_validates_and_processes(tmp_path, capsys):
-    from rig.calibration import wizard as wiz
+    from rig import calibration as wiz
     from sim.calibration_views import write_calibration_set
     from tests.test_calib_wizard import COUNTS, SPEC
 

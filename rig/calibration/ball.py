@@ -196,7 +196,7 @@ def _fit_outline(rays: np.ndarray, px_per_rad: float, rng: np.random.Generator, 
     """Robust small-circle fit: RANSAC over triples, least squares and Gauss-Newton on the inliers,
     then trimming at 3 robust sigmas. Returns axis, alpha and the inlier mask."""
     n = len(rays)
-    best, best_in = None, None
+    best_in = None
     for _ in range(300):
         idx = rng.choice(n, 3, replace=False)
         try:
@@ -206,7 +206,7 @@ def _fit_outline(rays: np.ndarray, px_per_rad: float, rng: np.random.Generator, 
         err = np.abs(np.arccos(np.clip(rays @ a, -1, 1)) - al) * px_per_rad
         inl = err < tol_px
         if best_in is None or inl.sum() > best_in.sum():
-            best, best_in = (a, al), inl
+            best_in = inl
     if best_in is None or best_in.sum() < max(12, n // 4):
         raise ValueError("no consistent outline")
     inl = best_in

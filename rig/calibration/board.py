@@ -38,15 +38,16 @@ from pathlib import Path
 import numpy as np
 
 from processing.errors import InputError
+from processing.schema import NUMBER, check_table, number_list, read_toml
 
 log = logging.getLogger(__name__)
 
 METRES_PER_INCH = 0.0254
 PAPER_MM = {"a4": (210.0, 297.0), "a3": (297.0, 420.0), "letter": (215.9, 279.4)}
 
-_BOARD_KEYS = {"squares_x": int, "squares_y": int, "square_length_m": (int, float),
-               "marker_length_m": (int, float), "dictionary": str, "legacy_pattern": bool}
-_MARKER_KEYS = {"id": int, "length_m": (int, float), "ball_offset_m": list, "ball_radius_m": (int, float)}
+_BOARD_KEYS = {"squares_x": int, "squares_y": int, "square_length_m": NUMBER, "marker_length_m": NUMBER,
+               "dictionary": str, "legacy_pattern": bool}
+_MARKER_KEYS = {"id": int, "length_m": NUMBER, "ball_offset_m": list, "ball_radius_m": NUMBER}
 
 
 def dictionary_names() -> list[str]:
@@ -123,26 +124,14 @@ class BoardSpec:
     # ---------------------------------------------------------------- construction
     @classmethod
     def from_dict(cls, d: dict, ctx: str = "board") -> BoardSpec:
-        kw: dict = {}
-        board = d.get("board", {})
-        if not isinstance(board, dict):
-            raise InputError(f"{ctx}: [board] must be a table")
-        for key, v in board.items():
-            kw[key] = _typed(v, key, _BOARD_KEYS, f"{ctx}: [board]")
+        """A board from its tables (``[board]``, ``[ball_marker]``, both optional); ``ctx`` names the source."""
+        kw = dict(check_table(d.get("board", {}), _BOARD_KEYS, "[board]", ctx))
         unknown = set(d) - {"board", "ball_marker"}
         if unknown:
             raise InputError(f"{ctx}: unknown table [{sorted(unknown)[0]}] (known: board, ball_marker)")
-        bm = d.get("ball_marker", {})
-        if not isinstance(bm, dict):
-            raise InputError(f"{ctx}: [ball_marker] must be a table")
-        mk: dict = {}
-        for key, v in bm.items():
-            v = _typed(v, key, _MARKER_KEYS, f"{ctx}: [ball_marker]")
-            if key == "ball_offset_m":
-                if len(v) != 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-                    raise InputError(f"{ctx}: [ball_marker] ball_offset_m must be [x, y, z] in metres")
-                v = tuple(float(x) for x in v)
-            mk[key] = v
+        mk = dict(check_table(d.get("ball_marker", {}), _MARKER_KEYS, "[ball_marker]", ctx))
+        if "ball_offset_m" in mk:
+            mk["ball_offset_m"] = tuple(number_list(mk["ball_offset_m"], 3, "[ball_marker] ball_offset_m", ctx))
         for key in ("square_length_m", "marker_length_m"):
             if key in kw:
                 kw[key] = float(kw[key])
@@ -157,13 +146,7 @@ class BoardSpec:
         if path is None:
             text = (resources.files("rig.defaults") / "board.toml").read_text(encoding="utf-8")
             return cls.from_dict(tomllib.loads(text), "board.toml (packaged default)")
-        p = Path(path)
-        if not p.is_file():
-            raise InputError(f"{p}: no such board file")
-        try:
-            return cls.from_dict(tomllib.loads(p.read_text(encoding="utf-8")), str(p))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(f"{p}: not valid TOML ({exc})") from None
+        return cls.from_dict(read_toml(path, "board file"), str(Path(path)))
 
     def with_overrides(self, **kw) -> BoardSpec:
         """Flags override the file: only keys whose value is not None."""
@@ -208,15 +191,6 @@ class BoardSpec:
         """uint8 (rows, cols) image of the board, exactly ``px_per_square`` pixels per square, no margin."""
         return self.cv_board().generateImage((self.squares_x * px_per_square, self.squares_y * px_per_square),
                                              marginSize=0, borderBits=1)
-
-
-def _typed(v, key: str, schema: dict, ctx: str):
-    if key not in schema:
-        raise InputError(f"{ctx}: unknown key '{key}' (known: {', '.join(schema)})")
-    want = schema[key]
-    if isinstance(v, bool) and want is not bool or not isinstance(v, want):
-        raise InputError(f"{ctx}: {key} = {v!r} has the wrong type")
-    return v
 
 
 # ------------------------------------------------------------------------------------ printing

@@ -274,7 +274,7 @@ def calibrate_fisheye(detections: list[Detection], role: str = "probe") -> Intri
             rejected.append((d.name, f"the board lies beyond {MAX_FISHEYE_DEG:.0f} degrees off-axis"))
     good = trimmed
     _check_enough(good, rejected, role)
-    for attempt in range(12):
+    for _ in range(12):  # each round leaves out a view the solver failed on or the outliers
         obj = [d.object_points.reshape(-1, 1, 3).astype(np.float64) for d in good]
         img = [d.image_points.reshape(-1, 1, 2).astype(np.float64) for d in good]
         try:

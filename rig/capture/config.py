@@ -1,32 +1,32 @@
 """Rig configuration (config/rig.toml): camera roles, the bracket plan and the gain policy.
 
 The packaged defaults are overlaid with the user's file one table at a time; every key is checked
-against ``SCHEMA`` so a misspelt key is refused by name rather than silently ignored. Units:
-exposure in integer microseconds, gain a multiplier (1 = base sensitivity). See docs/rig-config.md.
+against ``SCHEMA`` (by ``processing.schema``) so a misspelt key is refused by name rather than
+silently ignored. Units: exposure in integer microseconds, gain a multiplier (1 = base
+sensitivity). See docs/rig-config.md.
 """
 from __future__ import annotations
 
-import math
 import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from processing.errors import InputError
+from processing.schema import NUMBER, check_sections, number_list, read_toml
 
-_NUM = (int, float)
 _CAMERA = {"backend": str, "device": str, "options": dict}
 
 SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
     "probe": dict(_CAMERA),
     "scene": dict(_CAMERA),
-    "bracket": {"mode": str, "count": int, "base_exposure_us": int, "ev_step": _NUM, "max_count": int,
-                "highlight_headroom": _NUM, "shadow_target": _NUM, "shadow_percentile": _NUM,
+    "bracket": {"mode": str, "count": int, "base_exposure_us": int, "ev_step": NUMBER, "max_count": int,
+                "highlight_headroom": NUMBER, "shadow_target": NUMBER, "shadow_percentile": NUMBER,
                 "ignore_brightest_pixels": int, "meter_start_us": int, "on_verify_fail": str, "retries": int},
-    "gain": {"policy": str, "value": _NUM, "max": _NUM},
-    "scene_exposure": {"auto": bool, "exposure_us": int, "target": _NUM},
-    "one_camera": {"enabled": bool, "calibration": str, "center_px": list, "radius_px": _NUM, "distance": _NUM,
-                   "crop_margin": _NUM, "probe_to_world": list},
+    "gain": {"policy": str, "value": NUMBER, "max": NUMBER},
+    "scene_exposure": {"auto": bool, "exposure_us": int, "target": NUMBER},
+    "one_camera": {"enabled": bool, "calibration": str, "center_px": list, "radius_px": NUMBER, "distance": NUMBER,
+                   "crop_margin": NUMBER, "probe_to_world": list},
 }
 
 BRACKET_MODES = ("fixed", "auto")
@@ -38,40 +38,11 @@ def _read(path: str | Path | None) -> tuple[dict, str]:
     if path is None:
         res = resources.files("rig.defaults") / "rig.toml"
         return tomllib.loads(res.read_text(encoding="utf-8")), "rig.toml (packaged default)"
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such rig configuration file")
-    try:
-        return tomllib.loads(p.read_text(encoding="utf-8")), str(p)
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{p}: not valid TOML ({exc})") from None
+    return read_toml(path, "rig configuration file"), str(Path(path))
 
 
 def _fail(name: str, msg: str) -> InputError:
     return InputError(f"{name}: {msg}")
-
-
-def _check_types(name: str, cfg: dict) -> None:
-    for section, values in cfg.items():
-        if section not in SCHEMA:
-            raise _fail(name, f"unknown section [{section}] (known: {', '.join(SCHEMA)})")
-        if not isinstance(values, dict):
-            raise _fail(name, f"[{section}] must be a table")
-        for key, v in values.items():
-            if key not in SCHEMA[section]:
-                raise _fail(name, f"unknown key '{key}' in [{section}] (known: {', '.join(SCHEMA[section])})")
-            want = SCHEMA[section][key]
-            if (isinstance(v, bool) and want is not bool) or not isinstance(v, want):
-                raise _fail(name, f"[{section}] {key} = {v!r} has the wrong type")
-            if isinstance(v, float) and not math.isfinite(v):
-                raise _fail(name, f"[{section}] {key} must be finite")
-
-
-def _number_list(name: str, key: str, v: Any, n: int) -> list[float]:
-    if not (isinstance(v, list) and len(v) == n and all(isinstance(x, _NUM) and not isinstance(x, bool)
-                                                         and math.isfinite(x) for x in v)):
-        raise _fail(name, f"[one_camera] {key} must be a list of {n} finite numbers")
-    return [float(x) for x in v]
 
 
 def _check_values(name: str, cfg: dict) -> None:
@@ -102,7 +73,7 @@ def _check_values(name: str, cfg: dict) -> None:
         raise _fail(name, "[scene_exposure] needs exposure_us >= 1 and 0 < target < 1")
     oc = cfg["one_camera"]
     if "center_px" in oc:
-        _number_list(name, "center_px", oc["center_px"], 2)
+        number_list(oc["center_px"], 2, "[one_camera] center_px", name)
     if "radius_px" in oc and not oc["radius_px"] > 0:
         raise _fail(name, "[one_camera] radius_px must be positive (pixels)")
     if "distance" in oc and not oc["distance"] > 1:
@@ -114,7 +85,7 @@ def _check_values(name: str, cfg: dict) -> None:
         if not (isinstance(m, list) and len(m) == 3 and all(isinstance(r, list) for r in m)):
             raise _fail(name, "[one_camera] probe_to_world must be a 3x3 matrix")
         for r in m:
-            _number_list(name, "probe_to_world row", r, 3)
+            number_list(r, 3, "[one_camera] probe_to_world row", name)
     if oc["enabled"] and not oc["calibration"] and not ("center_px" in oc and "radius_px" in oc):
         raise _fail(name, "[one_camera] enabled needs the ball: calibration = FILE, or center_px and radius_px")
 
@@ -126,11 +97,11 @@ def load_rig_config(path: str | Path | None = None) -> dict[str, Any]:
     the directory of the file that names it; ``_source`` records where the configuration came from.
     """
     base, _ = _read(None)
-    _check_types("rig.toml (packaged default)", base)
+    check_sections(base, SCHEMA, "rig.toml (packaged default)")
     name = "rig config"
     if path is not None:
         user, name = _read(path)
-        _check_types(name, user)
+        check_sections(user, SCHEMA, name)
         for section, values in user.items():
             base.setdefault(section, {}).update(values)
         cal = user.get("one_camera", {}).get("calibration")

@@ -30,14 +30,16 @@ def _board_given(args) -> bool:
 
 
 def cmd_calibrate(args) -> int:
-    from rig.calibration import wizard as wiz
+    from rig.calibration.calibration_set import load_set
+    from rig.calibration.records import write_outcome
+    from rig.calibration.steps import Thresholds, run_calibration
 
-    th = wiz.Thresholds(**({"reprojection_px": args.max_reprojection} if args.max_reprojection else {}))
+    th = Thresholds(**({"reprojection_px": args.max_reprojection} if args.max_reprojection else {}))
     t0 = time.perf_counter()
     if args.non_interactive:
-        cset = wiz.load_set(args.non_interactive, _board(args) if _board_given(args) else None)
-        outcome = wiz.run_calibration(cset, th, print)
-        wiz.write_outcome(outcome, args.out, overwrite=args.overwrite)
+        cset = load_set(args.non_interactive, _board(args) if _board_given(args) else None)
+        outcome = run_calibration(cset, th, print)
+        write_outcome(outcome, args.out, overwrite=args.overwrite)
     else:
         outcome = _interactive(args, th)
     _summary(outcome, args.out, time.perf_counter() - t0)
@@ -49,18 +51,19 @@ def cmd_calibrate(args) -> int:
 
 
 def _interactive(args, th):
-    from rig.calibration import wizard as wiz
-    from rig.capture.capture import _open
+    from rig.calibration.interactive import interactive
+    from rig.capture.capture import open_role
     from rig.capture.config import load_rig_config
 
     cfg = load_rig_config(args.config)
     with ExitStack() as stack:
         try:
-            cams = {role: _open(stack, cfg, role) for role in ("scene", "probe")}
+            cams = {role: open_role(stack, cfg, role) for role in ("scene", "probe")}
         except DeviceError as exc:
-            raise DeviceError(f"{exc} (to calibrate from saved views: lightrig calibrate --non-interactive DIR --out CAL)") from None
+            raise DeviceError(f"{exc} (to calibrate from saved views: "
+                              "lightrig calibrate --non-interactive DIR --out CAL)") from None
         probe_type = args.probe or "mirror_ball"
-        return wiz.interactive(args.out, _board(args), cams, probe_type, th, overwrite=args.overwrite)
+        return interactive(args.out, _board(args), cams, probe_type, th, overwrite=args.overwrite)
 
 
 def _summary(outcome, out, seconds: float) -> None:

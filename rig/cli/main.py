@@ -19,7 +19,7 @@ log = logging.getLogger("lightrig")
 # Command groups that live in their own modules: each exposes add_parser(subparsers), which adds
 # its sub-command(s) with ``set_defaults(func=...)``.
 COMMAND_MODULES: tuple[str, ...] = (
-    "rig.cli.daemon", "rig.capture.capture", "rig.cli.devices", "rig.bench", "rig.cli.hdr", "rig.cli.calibrate",
+    "rig.cli.daemon", "rig.cli.capture", "rig.cli.devices", "rig.cli.bench", "rig.cli.hdr", "rig.cli.calibrate",
 )
 
 
@@ -136,7 +136,8 @@ def cmd_render(args) -> int:
     save_result(res, out)
     if args.exr:
         save_result(res, out.with_suffix(".exr"))
-    print(f"wrote {out} ({res.composite_srgb.shape[1]}x{res.composite_srgb.shape[0]}), frame time {res.frame_time_s * 1e3:.1f} ms")
+    h, w = res.composite_srgb.shape[:2]
+    print(f"wrote {out} ({w}x{h}), frame time {res.frame_time_s * 1e3:.1f} ms")
     return 0
 
 

@@ -1,0 +1,336 @@
+"""The calibration's steps and ``run_calibration``, which runs them on a calibration set.
+
+Steps (each reports pass or fail against ``Thresholds`` and tells the operator what to do next):
+
+1. ``scene_intrinsics``  pinhole with distortion from ChArUco views of the scene camera;
+2. ``probe_intrinsics``  pinhole (mirror-ball rig) or fisheye (fisheye probe) for the probe camera;
+3. ``ball``              the mirror ball's centre, radius and distance (mirror-ball rigs only);
+4. ``probe_to_scene``    the probe-to-scene rotation from boards seen by both cameras at once;
+5. ``response``          the probe camera's response curve from a bracket of a still scene
+                         (``processing.hdr.debevec1997.calibrate``).
+
+The result (``Outcome``) holds the manifest-shaped records of ``calibration.json``, the metrics
+and guidance of ``report.json`` (``rig.calibration.records`` writes both) and each step's result.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from processing.errors import LightrigError
+from processing.probe.geometry import OpenCVFisheye
+from processing.probe.intrinsics import Intrinsics
+from rig.calibration import ball, extrinsics, intrinsics
+from rig.calibration.board import CalibrationError, make_charuco_detector
+from rig.calibration.calibration_set import STEPS, CalibrationSet
+from rig.calibration.records import FORMAT, compare_with_truth
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Pass/fail limits shown to the operator.
+
+    reprojection_px: RMS reprojection error of an intrinsic calibration. coverage: fraction of the
+    image's 8 x 6 cells holding a corner. focal_std_rel: standard deviation of the focal length
+    relative to it. ball_edge_px: RMS distance of the ball's edge points from the fitted outline.
+    ball_views_px: largest disagreement between the ball views' centres. rotation_uncertainty_deg:
+    standard error of the averaged rotation (the views' RMS deviation over the square root of
+    their number).
+    """
+
+    reprojection_px: float = 0.5
+    coverage: float = 0.6
+    focal_std_rel: float = 0.005
+    ball_edge_px: float = 0.5
+    ball_views_px: float = 0.5
+    rotation_uncertainty_deg: float = 0.3
+
+
+@dataclass
+class StepResult:
+    """One step's result: its status, a one-line message, its metrics and what to do next."""
+
+    name: str
+    status: str                 # "pass", "fail", "error", "skipped"
+    message: str = ""
+    metrics: dict = field(default_factory=dict)
+    guidance: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"status": self.status, "message": self.message, "metrics": self.metrics, "guidance": self.guidance}
+
+
+@dataclass
+class Outcome:
+    """A calibration run: the records of ``calibration.json``, the ``report.json`` and the steps' results."""
+
+    calibration: dict
+    report: dict
+    steps: list[StepResult]
+
+    @property
+    def ok(self) -> bool:
+        return all(s.status in ("pass", "skipped") for s in self.steps)
+
+
+Progress = Callable[[str], None]
+
+
+class _Detections:
+    """ChArUco detections of a set's views, each detected once (the shared views serve three steps)."""
+
+    def __init__(self, cset: CalibrationSet):
+        self.cset, self.detector, self.cache = cset, None, {}
+
+    def __call__(self, rel: str) -> intrinsics.Detection:
+        if rel not in self.cache:
+            self.detector = self.detector or make_charuco_detector(self.cset.board)
+            self.cache[rel] = intrinsics.detect_charuco(self.cset.image(rel), self.cset.board, rel, self.detector)
+        return self.cache[rel]
+
+
+def run_calibration(cset: CalibrationSet, thresholds: Thresholds = Thresholds(), progress: Progress | None = None,
+                    steps: tuple[str, ...] = STEPS, use_shared: bool = True, fix_k3: bool = False) -> Outcome:
+    """Run the steps on a calibration set; a failing step never stops the others that do not need it."""
+    say = progress or (lambda s: None)
+    detect = _Detections(cset)
+    results: list[StepResult] = []
+    cal: dict = {"format": FORMAT, "version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                 "board": cset.board.to_dict(), "cameras": {}}
+    intr: dict = {}
+    for role in ("scene", "probe"):
+        if f"{role}_intrinsics" in steps:
+            step, res = _intrinsics_step(cset, role, thresholds, cal, say, detect, use_shared, fix_k3)
+            results.append(step)
+            if res is not None:
+                intr[role] = res
+    if "ball" in steps:
+        results.append(_ball_step(cset, intr.get("probe"), thresholds, cal, say))
+    if "probe_to_scene" in steps:
+        results.append(_extrinsics_step(cset, intr, thresholds, cal, say, detect))
+    if "response" in steps:
+        results.append(_response_step(cset, cal, say))
+
+    cal["steps"] = {s.name: s.status for s in results}
+    cal["complete"] = all(s.status in ("pass", "skipped") for s in results)
+    report = {"format": "lightrig-calibration-report", "version": 1, "source": str(cset.root),
+              "thresholds": thresholds.__dict__, "steps": {s.name: s.to_dict() for s in results}}
+    report.update(_summary_metrics(results))
+    if cset.truth:
+        report["ground_truth"] = compare_with_truth(cal, cset.truth)
+        report.update({k: v for k, v in report["ground_truth"].items() if not isinstance(v, dict)})
+    return Outcome(cal, report, results)
+
+
+def _intrinsics_step(cset: CalibrationSet, role: str, th: Thresholds, cal: dict, say: Progress, detect: _Detections,
+                     use_shared: bool, fix_k3: bool) -> tuple[StepResult, intrinsics.IntrinsicsResult | None]:
+    """Step 1 or 2: one camera's intrinsics; also the result the later steps need (None if it failed)."""
+    name = f"{role}_intrinsics"
+    files = list(cset.views.get(name, []))
+    # the shared views are board views of this camera too: more views, better intrinsics
+    extra = [p[role] for p in cset.views.get("shared", []) if isinstance(p, dict) and role in p] if use_shared else []
+    files += [f for f in extra if f not in files]
+    say(f"step {STEPS.index(name) + 1}: {role} camera intrinsics from {len(files)} board views"
+        + (f" ({len(extra)} of them shared views)" if extra else ""))
+    try:
+        dets = [detect(f) for f in files]
+        for d in dets:
+            say(f"  {d.name}: {d.n} corners, {d.markers} markers")
+        fisheye = role == "probe" and cset.probe_type == "fisheye"
+        res = (intrinsics.calibrate_fisheye(dets, role) if fisheye
+               else intrinsics.calibrate_pinhole(dets, role, fix_k3=fix_k3))
+    except CalibrationError as exc:
+        say(f"  FAIL {exc}")
+        return StepResult(name, "error", str(exc), guidance=[str(exc)]), None
+    cal["cameras"][role] = {"intrinsics": res.to_dict()}
+    m = res.summary()
+    fstd = max(res.std_fx_px / res.K[0, 0], res.std_fy_px / res.K[1, 1])
+    m["focal_std_rel"] = fstd
+    guide = [f"{f}: {r}" for f, r in res.rejected]
+    fails = []
+    if res.rms_px > th.reprojection_px:
+        fails.append(f"reprojection {res.rms_px:.3f} px > {th.reprojection_px} px")
+        guide.append("refocus, avoid motion blur, and check the board is flat and its square size right")
+    if res.coverage < th.coverage:
+        fails.append(f"coverage {res.coverage:.0%} < {th.coverage:.0%}")
+        guide.append("capture views with the board near the image corners and edges:\n"
+                     + intrinsics.coverage_map_text(res.coverage_counts))
+    if not fstd <= th.focal_std_rel:
+        fails.append(f"focal uncertainty {fstd:.2%} > {th.focal_std_rel:.2%}")
+        guide.append("add views with the board tilted 20-45 degrees in different directions")
+    status = "fail" if fails else "pass"
+    msg = (f"{res.model}: fx {res.K[0, 0]:.2f} fy {res.K[1, 1]:.2f} cx {res.K[0, 2]:.2f} cy {res.K[1, 2]:.2f} px, "
+           f"reprojection {res.rms_px:.3f} px, coverage {res.coverage:.0%}, {len(res.used)} views"
+           + (f" ({len(res.rejected)} rejected)" if res.rejected else "") + ("; " + "; ".join(fails) if fails else ""))
+    say(f"  {status.upper()} {msg}")
+    return StepResult(name, status, msg, m, guide), res
+
+
+def _model_of(res) -> tuple[str, np.ndarray, np.ndarray]:
+    return res.model, res.K, res.dist
+
+
+def _summary_metrics(results: list[StepResult]) -> dict:
+    rp = [s.metrics["reprojection_px"] for s in results if s.name.endswith("_intrinsics") and s.metrics]
+    return {"reprojection_px": max(rp) if rp else None}
+
+
+def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
+    files = cset.views.get("ball", [])
+    if cset.probe_type == "fisheye":
+        if "probe" in cal["cameras"]:
+            intr = cal["cameras"]["probe"]["intrinsics"]
+            cal["probe"] = fisheye_probe(intr, image_circle_fov(cset, intr)).to_json()
+        return StepResult("ball", "skipped", "fisheye probe: no ball to locate")
+    say(f"step 3: mirror ball from {len(files)} views (marker id {cset.board.ball_marker.id})")
+    if probe_res is None:
+        return StepResult("ball", "error", "needs the probe camera's intrinsics (step 2 failed)",
+                          guidance=["fix step 2 first: the ball is traced through the probe camera's calibration"])
+    if not files:
+        return StepResult("ball", "error", "no ball views", guidance=[
+            "capture the mirror ball with its marker beside it, both in full view of the probe camera"])
+    found, errors = [], []
+    for f in files:
+        try:
+            r = ball.locate_ball(cset.image(f), cset.board, probe_res.K, probe_res.dist, probe_res.model, f)
+            found.append(r)
+            say(f"  {f}: centre ({r.center_px[0]:.2f}, {r.center_px[1]:.2f}) px, radius {r.radius_px:.2f} px, "
+                f"distance {r.distance:.2f} radii, edge RMS {r.edge_rms_px:.3f} px, marker predicted it "
+                f"{r.prediction_error_px:.2f} px away")
+        except CalibrationError as exc:
+            errors.append(str(exc))
+            say(f"  {exc}")
+    if not found:
+        return StepResult("ball", "error", errors[0] if errors else "ball not found", guidance=errors)
+    fitted, facts = ball.combine(found, probe_res.K, probe_res.dist, probe_res.model, cset.board.ball_marker.ball_radius_m)
+    cal["probe"] = {**fitted.to_json(), **facts}
+    # the camera that sees the ball, for readers of a one-camera calibration (rig.capture)
+    cal["intrinsics"] = cal["cameras"]["probe"]["intrinsics"]
+    edge = max(r.edge_rms_px for r in found)
+    spread = facts["center_spread_px"]
+    m = {"views_used": len(found), "edge_rms_px": edge, "center_spread_px": spread,
+         "marker_prediction_error_px": [r.prediction_error_px for r in found],
+         "marker_reprojection_px": [r.marker_reprojection_px for r in found], "center_px": list(fitted.center_px),
+         "radius_px": fitted.radius_px, "distance": fitted.distance}
+    guide = errors + [w for r in found for w in r.warnings]
+    fails = []
+    if edge > th.ball_edge_px:
+        fails.append(f"edge RMS {edge:.3f} px > {th.ball_edge_px} px")
+        guide.append("give the ball a plain backdrop that contrasts with its reflection, and focus on its rim")
+    if spread > th.ball_views_px:
+        fails.append(f"views disagree by {spread:.2f} px")
+        guide.append("the ball or the camera moved between views: fix both and capture again")
+    pe = max(r.prediction_error_px for r in found)
+    if pe > 0.25 * fitted.radius_px:
+        guide.append(f"the marker predicted the ball {pe:.1f} px away from its outline: re-measure ball_offset_m")
+    status = "fail" if fails else "pass"
+    msg = (f"centre ({fitted.center_px[0]:.2f}, {fitted.center_px[1]:.2f}) px, radius {fitted.radius_px:.2f} px, "
+           f"distance {fitted.distance:.2f} ball radii" + ("; " + "; ".join(fails) if fails else ""))
+    say(f"  {status.upper()} {msg}")
+    return StepResult("ball", status, msg, m, guide)
+
+
+def fisheye_probe(intr: dict, fov_deg: float | None = None) -> OpenCVFisheye:
+    """The fisheye probe from cv2.fisheye intrinsics: the ``opencv_fisheye`` model (Kannala-Brandt,
+    K and D = k1..k4), which the unwrap evaluates exactly, also past 180 deg. ``fov_deg``: the image
+    circle's (``image_circle_fov``); None takes the widest angle the sensor reaches."""
+    k = Intrinsics.from_json(intr)
+    lens = OpenCVFisheye(k.fx, k.fy, k.cx, k.cy, 0.0, tuple((list(k.distortion) + [0.0] * 4)[:4]), 360.0)
+    if fov_deg is None:
+        # the widest angle the sensor reaches: the farthest image corner from the centre, through r = f theta
+        # (a circular fisheye's image circle is smaller than the sensor: the caller may know better)
+        far = max(math.hypot(x - k.cx, y - k.cy) for x in (0, k.width - 1) for y in (0, k.height - 1))
+        fov_deg = min(360.0, 2.0 * math.degrees(far / lens.focal))
+    return replace(lens, fov_deg=float(fov_deg))
+
+
+def image_circle_fov(cset, intr: dict, dark: float = 4.0) -> float | None:
+    """A circular fisheye's field of view from its image circle: the farthest pixel from the centre
+    that is lit in any probe view, turned into an angle by r = f theta. None if the circle fills
+    the sensor (then the sensor's corners bound the view)."""
+    files = list(cset.views.get("probe_intrinsics", []))[:6]
+    if not files:
+        return None
+    lit = None
+    for f in files:
+        g = np.asarray(cset.image(f), float)
+        g = g.mean(axis=2) if g.ndim == 3 else g
+        lit = g > dark if lit is None else lit | (g > dark)
+    h, w = lit.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    r = np.hypot(xx - intr["cx"], yy - intr["cy"])
+    rmax = float(r[lit].max()) if lit.any() else 0.0
+    corner = float(r.max())
+    if rmax >= corner - 2.0:
+        return None
+    f = math.sqrt(intr["fx"] * intr["fy"])
+    return min(360.0, 2.0 * math.degrees(rmax / f))
+
+
+def _extrinsics_step(cset, intr: dict, th: Thresholds, cal: dict, say, detect) -> StepResult:
+    pairs = cset.views.get("shared", [])
+    say(f"step 4: probe-to-scene rotation from {len(pairs)} shared views")
+    missing = [r for r in ("scene", "probe") if r not in intr]
+    if missing:
+        return StepResult("probe_to_scene", "error", f"needs the {' and '.join(missing)} camera intrinsics",
+                          guidance=["fix the intrinsics steps first"])
+    try:
+        dets = []
+        for p in pairs:
+            if not isinstance(p, dict) or "scene" not in p or "probe" not in p:
+                raise CalibrationError("each shared view needs a 'scene' and a 'probe' image")
+            dets.append((p["scene"], detect(p["scene"]), detect(p["probe"])))
+        res = extrinsics.probe_to_scene(dets, _model_of(intr["scene"]), _model_of(intr["probe"]))
+    except CalibrationError as exc:
+        say(f"  FAIL {exc}")
+        return StepResult("probe_to_scene", "error", str(exc), guidance=[str(exc)])
+    cal["probe_to_scene"] = res.probe_to_scene.tolist()
+    cal["probe_position_in_scene_m"] = res.probe_position_m.tolist()
+    m = res.summary()
+    guide = [f"{f}: {r}" for f, r in res.rejected] + res.warnings
+    fails = []
+    sem = res.spread_deg / math.sqrt(max(1, len(res.used)))
+    m["rotation_uncertainty_deg"] = sem
+    if not sem <= th.rotation_uncertainty_deg:
+        fails.append(f"uncertainty {sem:.2f} deg > {th.rotation_uncertainty_deg} deg")
+        guide.append("capture more shared views, with the board large in both images")
+    status = "fail" if fails else "pass"
+    ang = math.degrees(math.acos(np.clip((np.trace(res.probe_to_scene) - 1) / 2, -1, 1)))
+    msg = (f"{len(res.used)} views, probe turned {ang:.2f} deg from the scene camera, spread "
+           f"{res.spread_deg:.3f} deg, uncertainty {sem:.3f} deg" + ("; " + "; ".join(fails) if fails else ""))
+    say(f"  {status.upper()} {msg}")
+    return StepResult("probe_to_scene", status, msg, m, guide)
+
+
+def _response_step(cset, cal: dict, say) -> StepResult:
+    frames = cset.views.get("response", [])
+    say(f"step 5: probe response curve from a bracket of {len(frames)} frames")
+    if not frames:
+        return StepResult("response", "skipped", "no bracket given",
+                          guidance=["capture 5-9 frames of a still scene, 1 stop apart, to calibrate the response"])
+    try:
+        from processing.hdr import debevec1997
+    except ImportError:
+        return StepResult("response", "skipped", "the HDR calibrator (processing.hdr.debevec1997) is not installed")
+    try:
+        images, exps, gains = [], [], []
+        for fr in frames:
+            e = fr.get("exposure_us") if isinstance(fr, dict) else None
+            if isinstance(e, bool) or not isinstance(e, int) or e <= 0:
+                raise CalibrationError(f"{fr}: each bracket frame needs an integer exposure_us > 0")
+            images.append(cset.image(fr["file"]))
+            exps.append(e * 1e-6)
+            gains.append(float(fr.get("gain", 1.0)))
+        resp = debevec1997.calibrate(images, exps, gains)
+    except LightrigError as exc:
+        say(f"  FAIL {exc}")
+        return StepResult("response", "error", str(exc), guidance=[str(exc)])
+    cal["cameras"].setdefault("probe", {})["response"] = resp
+    m = {"frames_used": resp.get("frames_used"), "residual_rms": resp.get("residual_rms")}
+    msg = f"{len(frames)} frames, residual {resp.get('residual_rms')}"
+    say(f"  PASS {msg}")
+    return StepResult("response", "pass", msg, m, list(resp.get("warnings", [])))

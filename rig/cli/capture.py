@@ -1,0 +1,54 @@
+"""``lightrig capture``: probe brackets and a scene frame from the configured rig, written as a take.
+
+The library side is ``rig.capture.capture.capture_take``; this module parses the arguments, shows
+progress on a terminal (a log or a pipe gets the summary only) and prints what was written.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from processing.errors import InputError
+from processing.formats.take import FRAME_FORMATS
+
+
+def cmd_capture(args) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn
+    from rich.progress import Progress as RichProgress
+
+    from rig.capture.capture import capture_take
+    from rig.capture.config import load_rig_config
+
+    if Path(args.out).exists():  # before any progress output: a refusal is one line
+        raise InputError(f"take {args.out} already exists; choose another --out (takes are never overwritten)")
+    load_rig_config(args.config)
+    console = Console(stderr=True)
+    if not console.is_terminal:  # a log or a pipe gets the summary only
+        res = capture_take(args.out, args.config, frame_format=args.frame_format)
+    else:
+        with RichProgress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=console,
+                          transient=True) as bar:
+            tasks: dict[str, int] = {}
+
+            def progress(stage: str, i: int, n: int) -> None:
+                if stage not in tasks:
+                    tasks[stage] = bar.add_task(stage, total=n)
+                bar.update(tasks[stage], completed=i, total=n)
+
+            res = capture_take(args.out, args.config, progress, frame_format=args.frame_format)
+    b = res.bracket
+    ex = b["exposures_us"]
+    print(f"wrote take {res.path}: {len(ex)} probe frames ({ex[0]}..{ex[-1]} us, {b['mode']} bracket), 1 scene frame; "
+          f"verification {', '.join(f'{k} {v}' for k, v in b['verification'].items())}")
+    for w in res.warnings:
+        print(f"warning: {w}")
+    return 0
+
+
+def add_parser(subparsers, sim_subparsers=None) -> None:
+    p = subparsers.add_parser("capture", help="capture probe brackets and a scene frame from the rig into a take")
+    p.add_argument("--config", help="rig TOML (default: the packaged simulated rig; see docs/rig-config.md)")
+    p.add_argument("--out", required=True, help="take directory to create (never overwritten)")
+    p.add_argument("--frame-format", choices=FRAME_FORMATS, default="png",
+                   help="png (compact, default) or tiff (uncompressed: fastest for the daemon to read)")
+    p.set_defaults(func=cmd_capture)
