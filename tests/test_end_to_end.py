@@ -99,8 +99,8 @@ def test_render_diffuse_only_products(tmp_path):
 
 
 def test_default_render_scene_uses_the_take_camera_and_profile_casters():
+    from processing.bake.baker import Products
     from processing.render import _scene_from_products, default_scene
-    from processing.render.products import Products
 
     pose = np.eye(4)
     pose[:3, 3] = [0.5, 2.0, 4.0]

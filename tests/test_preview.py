@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from processing.formats import preview
 
@@ -41,3 +42,15 @@ def test_the_compiled_tonemap_matches_the_numpy_one_everywhere(monkeypatch):
     for a, b in zip(fast, slow):
         assert a.dtype == np.uint8 and a.shape == b.shape
         np.testing.assert_array_equal(a, b)
+
+
+def test_the_shared_srgb_curve_round_trips_and_luminance_keeps_the_dtype():
+    from processing.sphere import colour
+
+    x = np.linspace(0.0, 1.0, 2001)
+    assert np.abs(colour.srgb_to_linear(colour.linear_to_srgb(x)) - x).max() < 1e-12
+    assert np.array_equal(colour.linear_to_srgb(x), np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055))
+    assert colour.linear_to_srgb(-1.0) == 0.0 and abs(colour.linear_to_srgb(2.0) - 1.0) < 1e-12  # clipped to [0, 1]
+    assert abs(colour.LUMA.sum() - 1.0) < 1e-15
+    img = np.ones((2, 3, 3), np.float32)
+    assert colour.luminance(img).dtype == np.float32 and colour.luminance(img.astype(np.int64)).dtype == np.float64

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from test_render_helpers import UNIT_EXPOSURE, camera_rays, dirs, ray_sphere, write_products
 
+from processing.bake.lights import Light
 from processing.errors import InputError
 from processing.render import Material, Scene, SceneObject, load_scene, look_at, render_composite
 from processing.render.ambient import median_cut, residual_sky
-from processing.render.products import Light
 
 R = 0.5
 W, H, FOV = 200, 150, 50.0
@@ -49,7 +49,7 @@ def test_residual_sky_takes_out_the_caster_lights_only():
     rad = np.full((h, 2 * h, 3), 0.5)
     rad[d @ sun > math.cos(math.radians(3))] += 500.0
     rad[d @ lamp > math.cos(math.radians(4))] += 20.0
-    out = residual_sky(rad, [Light(sun, np.full(3, 10.0), 3.0)])
+    out = residual_sky(rad, [Light(sun, np.full(3, 10.0), angular_radius_deg=3.0)])
     np.testing.assert_allclose(out[d @ sun > math.cos(math.radians(6))], 0.5)
     # the lamp (not a caster) stays in the sky: it still gets occluded as part of it
     assert np.array_equal(out[d @ lamp > math.cos(math.radians(4))], rad[d @ lamp > math.cos(math.radians(4))])

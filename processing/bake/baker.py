@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -14,6 +16,9 @@ from processing.bake import irradiance, lights, specular
 from processing.errors import InputError
 from processing.sphere import sh
 from processing.sphere.envmap import EnvMap
+
+if TYPE_CHECKING:  # the renderer's camera response: only its type is named here
+    from processing.render.imageio import Response
 
 
 @dataclass
@@ -52,22 +57,42 @@ class BakeOptions:
 
 @dataclass
 class Products:
-    env: EnvMap
-    irradiance: np.ndarray  # E/pi, equirect
-    specular: list[tuple[float, np.ndarray]]
-    sh_radiance: np.ndarray  # (9, 3)
-    sh_irradiance_over_pi: np.ndarray  # (9, 3)
-    extraction: lights.Extraction
-    dfg: np.ndarray | None  # None without specular levels
+    """The products of a bake: what ``bake`` makes in memory and what ``load_products`` reads back.
+
+    ``processing.formats.products`` writes a baked value to a products directory
+    (``write_products``) and reads one from it (``load_products``); the renderer works from either.
+    Conventions (docs/products.md): equirect maps H x 2H float32, scene-linear, +Y up.
+
+    Set both ways:
+        ``irradiance`` (E/pi), ``specular`` ((roughness, map) sorted by roughness), ``dfg``,
+        ``sh_irradiance_over_pi``, ``lights`` and ``meta``.
+    Set when baked (left at their defaults when loaded):
+        ``env``, ``sh_radiance``, ``extraction``, ``timings_s``, ``skipped``, ``preview_inputs``.
+        ``meta`` holds the bake's own keys, which the writer adds to maps.json.
+    Set when loaded (left at their defaults when baked):
+        ``root``, ``radiance_path``, ``exposure_scale`` and ``response`` (from maps.json's
+        ``scene_exposure``, where present). ``meta`` is the whole of maps.json. A products
+        directory without specular levels loads with the irradiance map as its roughness-1 level.
+    """
+
+    irradiance: np.ndarray | None = None  # E/pi, equirect RGB float32
+    specular: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (roughness, equirect), by roughness
+    dfg: np.ndarray | None = None  # (H, W, 2) scale, bias; x = NdotV, y = roughness; None: none baked / in maps.json
+    sh_irradiance_over_pi: np.ndarray | None = None  # (9, 3)
+    lights: list[lights.Light] = field(default_factory=list)  # what lights.json lists, brightest first
+    meta: dict = field(default_factory=dict)
+    # baked
+    env: EnvMap | None = None
+    sh_radiance: np.ndarray | None = None  # (9, 3)
+    extraction: lights.Extraction | None = None
     timings_s: dict = field(default_factory=dict)
     skipped: dict = field(default_factory=dict)
-    meta: dict = field(default_factory=dict)
     preview_inputs: dict = field(default_factory=dict)  # brackets, merged camera image
-    listed_lights: list | None = None  # what lights.json lists (the extraction's, or median cut's)
-
-    @property
-    def lights(self) -> list:
-        return self.extraction.lights if self.listed_lights is None else self.listed_lights
+    # loaded
+    root: Path | None = None
+    radiance_path: Path | None = None  # the radiance map (maps.json "radiance"), where present
+    exposure_scale: float | None = None  # display-linear value per unit scene radiance
+    response: Response | None = None  # camera response from scene_exposure
 
 
 def bake(env: EnvMap, options: BakeOptions | None = None, extraction: lights.Extraction | None = None) -> Products:
@@ -121,6 +146,7 @@ def bake(env: EnvMap, options: BakeOptions | None = None, extraction: lights.Ext
     meta = {"sh_window": {"kind": o.sh_window, "strength": strength, "band_factors": [float(v) for v in band_window]},
             "lights_method": o.lights_method, "specular_method": o.specular_method, "half_float": o.half_float,
             "exr_compression": o.exr_compression}
-    return Products(env, irr, spec, coeffs, irr_sh, ex, dfg, t, skipped, meta, listed_lights=listed)
+    return Products(irradiance=irr, specular=spec, dfg=dfg, sh_irradiance_over_pi=irr_sh, lights=listed, meta=meta,
+                    env=env, sh_radiance=coeffs, extraction=ex, timings_s=t, skipped=skipped)
 
 

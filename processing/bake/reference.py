@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from processing.sphere import equirect
-
-LUMA = np.array([0.2126, 0.7152, 0.0722])
+from processing.sphere.colour import LUMA
 
 
 def irradiance(env: np.ndarray, normals: np.ndarray, chunk: int = 64) -> np.ndarray:

@@ -23,8 +23,8 @@ import numpy as np
 
 from processing.bake.plan import ChangeTolerance
 from processing.sphere import sh
+from processing.sphere.colour import LUMA
 
-LUMA = np.array([0.2126, 0.7152, 0.0722])
 MAIN_SHARE = 0.1
 
 
@@ -89,7 +89,7 @@ def _match(src: list, dst: list) -> tuple[float, float, str]:
     lum = [float(e @ LUMA) for _, e in src]
     top = max(lum + [float(e @ LUMA) for _, e in dst] + [0.0])
     worst_a, worst_r, why = 0.0, 0.0, ""
-    for (d, e), l in zip(src, lum):
+    for (d, _), l in zip(src, lum):
         if top <= 0 or l < MAIN_SHARE * top:
             continue
         if not dst:

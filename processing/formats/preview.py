@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from processing.sphere import equirect
+from processing.sphere.colour import linear_to_srgb, luminance
 
 _SRGB_BINS = 4096
 _SRGB_LUT = None
@@ -16,8 +17,7 @@ def _srgb_lut() -> np.ndarray:
     global _SRGB_LUT
     if _SRGB_LUT is None:
         x = (np.arange(_SRGB_BINS) + 0.5) / _SRGB_BINS
-        srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-        _SRGB_LUT = np.clip(srgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        _SRGB_LUT = np.clip(linear_to_srgb(x) * 255.0 + 0.5, 0, 255).astype(np.uint8)
     return _SRGB_LUT
 
 
@@ -49,7 +49,7 @@ def tonemap(img: np.ndarray, key: float | None = None) -> np.ndarray:
     x = None  # max(img, 0) as float32: a new array, worked on in place by the numpy path
     if key is None:
         x = np.maximum(np.asarray(img, dtype=np.float32), np.float32(0.0))
-        lum = equirect.luminance(x)
+        lum = luminance(x)
         pos = lum[(lum > 0) & (lum < np.inf)]
         key = float(np.exp(np.mean(np.log(pos), dtype=np.float64))) if pos.size else 1.0
     scale = np.float32(0.18 / max(key, 1e-30))
@@ -130,7 +130,7 @@ def env_tile(radiance: np.ndarray, tile_w: int = 256) -> tuple[np.ndarray, float
     """The environment tile before its light marks: (tonemapped tile, exposure key, shrunk map's
     (h, w)). It needs only the radiance map, so the daemon builds it while the maps are baked."""
     env = _shrink(radiance, tile_w * 2, tile_w)
-    lum = equirect.luminance(np.asarray(env, np.float32)[::2, ::2])  # the key from a subsample: a median
+    lum = luminance(np.asarray(env, np.float32)[::2, ::2])  # the key from a subsample: a median
     key = float(np.median(lum[lum > 0])) if (lum > 0).any() else 1.0
     return _fit(tonemap(env, key), tile_w * 2, tile_w), key, env.shape[:2]
 

@@ -1,28 +1,37 @@
 """The products directory on disk (see docs/products.md): ``maps.json`` and the files it names.
 
-``ProductsWriter`` writes a ``processing.bake.baker.Products`` value into a temporary directory
-as its pieces become ready and publishes it whole by one rename; ``write_products`` is the
-one-shot form.
+Both edges of a ``processing.bake.baker.Products`` value are here. ``ProductsWriter`` writes a
+baked value into a temporary directory as its pieces become ready and publishes it whole by one
+rename; ``write_products`` is the one-shot form. ``load_products`` reads a directory back (for the
+renderer), validating it: anything wrong is a one-line InputError.
 """
 from __future__ import annotations
 
+import json
+import logging
+import math
 import os
 import shutil
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from processing.bake.baker import Products
+from processing.bake.lights import Light
 from processing.errors import InputError
 from processing.formats.atomic import publish_dir, temp_dir_beside
-from processing.formats.image_files import HALF_MAX, write_exr, write_jpeg
+from processing.formats.image_files import HALF_MAX, read_exr, write_exr, write_jpeg
 from processing.formats.jsonio import write_json
 from processing.sphere import sh
 
+if TYPE_CHECKING:
+    from processing.render.imageio import Response
+
+log = logging.getLogger(__name__)
+
 PRODUCTS_FORMAT = "lightrig-products"
-
-
 PRODUCTS_VERSION = 1
 
 
@@ -196,3 +205,146 @@ def write_products(p: Products, out: str | os.PathLike, overwrite: bool = False)
     new directory is complete.
     """
     return ProductsWriter(out, overwrite).finish(p)
+
+
+# ---------------------------------------------------------------- reading
+def _file(root: Path, maps: dict, key: str, required: bool = True) -> Path | None:
+    """The existing file that maps.json's ``key`` names (None if absent and not ``required``)."""
+    name = maps.get(key)
+    if name is None:
+        if required:
+            raise InputError(f"{root / 'maps.json'}: missing key {key!r}")
+        return None
+    if not isinstance(name, str) or not name:
+        raise InputError(f"{root / 'maps.json'}: {key!r} must be a file name")
+    p = root / name
+    if not p.is_file():
+        raise InputError(f"{root / 'maps.json'}: the {key} map {p} is missing")
+    return p
+
+
+def _equirect(path: Path) -> np.ndarray:
+    img = read_exr(path, require_finite=True)
+    h, w = img.shape[:2]
+    if h < 2 or w != 2 * h:
+        raise InputError(f"{path}: an equirect map must be H x 2H, got {h} x {w}")
+    if (img < 0).any():
+        log.warning("%s: clamping negative values to 0", path)
+        img = np.maximum(img, 0.0)
+    return img
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read {path}: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(obj, dict):
+        raise InputError(f"{path}: expected a JSON object")
+    return obj
+
+
+def _load_sh(path: Path) -> np.ndarray:
+    """sh.json's ``irradiance_over_pi``: (9, 3) in ``sh.ORDER``."""
+    doc = _read_json(path)
+    order = doc.get("order", sh.ORDER)
+    if list(order) != sh.ORDER:
+        raise InputError(f"{path}: unsupported SH order {order}")
+    try:
+        arr = np.asarray(doc.get("irradiance_over_pi"), dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = np.zeros(0)
+    if arr.shape != (9, 3) or not np.isfinite(arr).all():
+        raise InputError(f"{path}: 'irradiance_over_pi' must be 9 x [r, g, b]")
+    return arr
+
+
+def _load_lights(path: Path) -> list[Light]:
+    """lights.json's lights, brightest first (equal ones in reverse file order)."""
+    items = _read_json(path).get("lights")
+    if not isinstance(items, list):
+        raise InputError(f"{path}: 'lights' must be a list")
+    out = [Light.from_json(it, f"{path}: light {i}") for i, it in enumerate(items)]
+    lum = [L.luminance for L in out]
+    return [out[i] for i in np.argsort(lum, kind="stable")[::-1]]
+
+
+def _exposure(obj) -> tuple[float, Response]:
+    """maps.json's ``scene_exposure``: (display-linear value per unit scene radiance, camera response)."""
+    # imported here, not above: processing.render imports this module
+    from processing.render.imageio import Response
+
+    if not isinstance(obj, dict):
+        raise InputError("maps.json: scene_exposure must be an object")
+    try:
+        t = float(obj["exposure_us"]) * 1e-6
+        g = float(obj.get("gain", 1.0))
+        rpu = float(obj["radiance_per_unit"])
+    except KeyError as exc:
+        raise InputError(f"maps.json: scene_exposure is missing {exc.args[0]!r}") from None
+    except (TypeError, ValueError):
+        raise InputError("maps.json: scene_exposure has a non-numeric field") from None
+    if not (t > 0 and g > 0 and rpu > 0 and math.isfinite(t * g / rpu)):
+        raise InputError("maps.json: scene_exposure values must be positive")
+    return t * g / rpu, Response.from_json(obj.get("response"))
+
+
+def _load_specular(root: Path, mpath: Path, spec_list, irr: np.ndarray) -> list[tuple[float, np.ndarray]]:
+    """The specular levels, sorted by roughness."""
+    if not isinstance(spec_list, list):
+        raise InputError(f"{mpath}: 'specular' must be a list of levels")
+    levels = []
+    if not spec_list:
+        # A diffuse-only product set: the roughness-1 GGX level (D = 1/pi, a cosine lobe) is exactly
+        # E/pi, the irradiance map, so glossy materials fall back to it (blurred highlights).
+        log.info("%s: no specular levels; using the irradiance map as the roughness-1 level", mpath)
+        levels.append((1.0, irr))
+    for i, lv in enumerate(spec_list):
+        if not isinstance(lv, dict) or "file" not in lv or "roughness" not in lv:
+            raise InputError(f"{mpath}: specular level {i} needs 'roughness' and 'file'")
+        try:
+            r = float(lv["roughness"])
+        except (TypeError, ValueError):
+            raise InputError(f"{mpath}: specular level {i} roughness is not a number") from None
+        if not 0.0 <= r <= 1.0:
+            raise InputError(f"{mpath}: specular level {i} roughness {r} outside [0, 1]")
+        levels.append((r, _equirect(_file(root, {"file": lv["file"]}, "file"))))
+    levels.sort(key=lambda t: t[0])
+    if len({r for r, _ in levels}) != len(levels):
+        raise InputError(f"{mpath}: duplicate specular roughness values")
+    return levels
+
+
+def load_products(products_dir: str | os.PathLike) -> Products:
+    """Load and validate a products directory; raise InputError (one line) for anything wrong.
+
+    Returns a ``Products`` with the fields that are set when loaded (see its docstring): the maps,
+    the lights (brightest first), ``meta`` = maps.json, and the scene exposure where recorded.
+    """
+    root = Path(products_dir)
+    if not root.is_dir():
+        raise InputError(f"products directory not found: {root}")
+    mpath = root / "maps.json"
+    if not mpath.is_file():
+        raise InputError(f"missing maps.json in {root}")
+    maps = _read_json(mpath)
+    if maps.get("format") != PRODUCTS_FORMAT:
+        raise InputError(f"{mpath}: format is {maps.get('format')!r}, expected {PRODUCTS_FORMAT!r}")
+    if maps.get("version") != PRODUCTS_VERSION:
+        raise InputError(f"{mpath}: unsupported version {maps.get('version')!r}")
+    radiance = _file(root, maps, "radiance", required=False)
+    irr = _equirect(_file(root, maps, "irradiance"))
+    levels = _load_specular(root, mpath, maps.get("specular"), irr)
+    dpath = _file(root, maps, "dfg", required=False)
+    dfg = read_exr(dpath, require_finite=True)[..., :2].copy() if dpath is not None else None
+    spath = _file(root, maps, "sh", required=False)
+    sh_irr = _load_sh(spath) if spath is not None else None
+    lpath = _file(root, maps, "lights", required=False)
+    lights = _load_lights(lpath) if lpath is not None else []
+    exposure, response = (None, None)
+    if maps.get("scene_exposure") is not None:
+        exposure, response = _exposure(maps["scene_exposure"])
+    return Products(irradiance=irr, specular=levels, dfg=dfg, sh_irradiance_over_pi=sh_irr, lights=lights, meta=maps,
+                    root=root, radiance_path=radiance, exposure_scale=exposure, response=response)

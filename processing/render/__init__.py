@@ -14,11 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
+from processing.bake.baker import Products
 from processing.errors import InputError
+from processing.formats.products import load_products
 from processing.render.composite import differential, gray_world_exposure, load_background
 from processing.render.gpu import median_time, render_buffers
 from processing.render.imageio import Response, write_exr, write_png
-from processing.render.products import Products, load_products
 from processing.render.scene import Camera, Material, Scene, SceneObject, default_scene, load_scene, look_at
 
 log = logging.getLogger(__name__)

@@ -14,19 +14,19 @@ and the light from below (the real ground) reaching an object is not blocked by 
 """
 from __future__ import annotations
 
-import heapq
 import logging
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
 
 import numpy as np
 
-from processing.render.products import Light
+from processing.bake.lights import Light
+from processing.bake.median_cut import Cumulative, Region, split, split_greedy
 from processing.sphere import equirect
+from processing.sphere.colour import luminance
 
 log = logging.getLogger(__name__)
 
-LUM = np.array([0.2126, 0.7152, 0.0722])
 GRID_ROWS = 64          # sampling grid: 64 x 128 over the sphere (2.8 degree cells), top 32 rows used
 
 
@@ -52,39 +52,67 @@ def residual_sky(radiance: np.ndarray, casters: list[Light]) -> np.ndarray:
     return img
 
 
-@dataclass
-class _Region:
-    r0: int
-    r1: int
-    c0: int
-    c1: int
-
-
-def _split(e: np.ndarray, reg: _Region, sin_rows: np.ndarray) -> tuple[_Region, _Region] | None:
-    """Cut a region across its longer angular side at the energy median (None: one cell)."""
-    rows, cols = reg.r1 - reg.r0, reg.c1 - reg.c0
-    if rows * cols <= 1:
-        return None
-    # angular extents: height in polar angle, width in azimuth at the region's widest row
+def _widest_row_wider(sin_rows: np.ndarray) -> Callable[[Region], bool]:
+    """Angular extents of a region: height in polar angle, width in azimuth at its widest row."""
     d_theta = math.pi / (2 * len(sin_rows))
-    height = rows * d_theta
-    width = cols * (math.pi / len(sin_rows)) / 2 * float(sin_rows[reg.r0:reg.r1].max())
-    sub = e[reg.r0:reg.r1, reg.c0:reg.c1]
-    along_cols = (width >= height and cols > 1) or rows == 1
-    prof = sub.sum(axis=0) if along_cols else sub.sum(axis=1)
-    c = np.cumsum(prof)
-    k = int(np.searchsorted(c, c[-1] / 2.0)) + 1        # first index past the median
-    k = min(max(k, 1), len(prof) - 1)
-    if along_cols:
-        return _Region(reg.r0, reg.r1, reg.c0, reg.c0 + k), _Region(reg.r0, reg.r1, reg.c0 + k, reg.c1)
-    return _Region(reg.r0, reg.r0 + k, reg.c0, reg.c1), _Region(reg.r0 + k, reg.r1, reg.c0, reg.c1)
+
+    def wider(reg: Region) -> bool:
+        height = reg.rows * d_theta
+        width = reg.cols * (math.pi / len(sin_rows)) / 2 * float(sin_rows[reg.r0:reg.r1].max())
+        return width >= height
+
+    return wider
+
+
+def _direct_cumulative(e: np.ndarray) -> Cumulative:
+    """``Cumulative`` summed from the energy grid ``e`` itself (a coarse grid: no tables needed)."""
+    def cumulative(reg: Region, by_columns: bool) -> tuple[np.ndarray, float]:
+        sub = e[reg.r0:reg.r1, reg.c0:reg.c1]
+        c = np.cumsum(sub.sum(axis=0) if by_columns else sub.sum(axis=1))
+        return c[:-1], c[-1]
+
+    return cumulative
+
+
+def _region_light(reg: Region, e: np.ndarray, flux: np.ndarray, dirs: np.ndarray, cell: float,
+                  min_energy: float) -> Light | None:
+    """A disc light at the region's energy centroid carrying its flux, sized by its energy spread
+    (None for a region with no energy to speak of)."""
+    w = e[reg.r0:reg.r1, reg.c0:reg.c1]
+    s = float(w.sum())
+    if s <= min_energy:
+        return None
+    dd = dirs[reg.r0:reg.r1, reg.c0:reg.c1]
+    c = (dd * w[..., None]).sum(axis=(0, 1))
+    norm = float(np.linalg.norm(c))
+    if norm <= 0:
+        return None
+    c = c / norm
+    ang = np.arccos(np.clip(dd @ c, -1.0, 1.0))
+    # a uniform disc of radius r has mean angle 2r/3 from its centre (small-angle)
+    spread = max(1.5 * float((ang * w).sum() / s), cell)
+    fl = flux[reg.r0:reg.r1, reg.c0:reg.c1].sum(axis=(0, 1))
+    rr = min(spread, math.pi / 2)
+    return Light(c, fl, solid_angle=2 * math.pi * (1 - math.cos(rr)), angular_radius_deg=math.degrees(rr))
 
 
 def median_cut(sky: np.ndarray, n: int) -> list[Light]:
     """Split the upper hemisphere of the equirect ``sky`` into at most ``n`` regions of about equal
     energy (luminance x solid angle), always cutting the most energetic region; one light each.
 
-    Returns lights sorted by luminance (strongest first). Regions without energy give no light."""
+    Parameters
+    ----------
+    sky : numpy.ndarray
+        Equirect radiance (H, 2H, 3), scene-linear; resampled (area) to ``GRID_ROWS`` rows first.
+    n : int
+        Most regions (lights) wanted.
+
+    Returns
+    -------
+    list of Light
+        Sorted by luminance (strongest first): irradiance at normal incidence (RGB), angular radius
+        (degrees) and the solid angle (sr) of that disc. Regions without energy give no light.
+    """
     if n <= 0:
         return []
     h = sky.shape[0]
@@ -94,43 +122,17 @@ def median_cut(sky: np.ndarray, n: int) -> list[Light]:
     rad = np.maximum(g[:top].astype(np.float64), 0.0)
     sa = equirect.row_solid_angle(gh)[:top]
     flux = rad * sa[:, None, None]                       # (top, 2gh, 3)
-    e = flux @ LUM
+    e = luminance(flux)
     if not np.isfinite(e).all() or e.sum() <= 0:
         return []
     dirs = equirect.directions(gh)[:top]
     sin_rows = np.sin((np.arange(top) + 0.5) / gh * math.pi)
     total = float(e.sum())
-    heap = [(-total, 0, _Region(0, top, 0, 2 * gh))]
-    final, tick = [], 1
-    while heap and len(heap) + len(final) < n:
-        en, _, reg = heapq.heappop(heap)
-        parts = _split(e, reg, sin_rows) if -en > 0 else None
-        if parts is None:
-            final.append(reg)
-            continue
-        for p in parts:
-            heapq.heappush(heap, (-float(e[p.r0:p.r1, p.c0:p.c1].sum()), tick, p))
-            tick += 1
-    final += [reg for _, _, reg in heap]
+    wider, cumulative = _widest_row_wider(sin_rows), _direct_cumulative(e)
+    regions = split_greedy(Region(0, top, 0, 2 * gh), n, lambda reg: float(e[reg.r0:reg.r1, reg.c0:reg.c1].sum()),
+                           lambda reg: split(reg, wider, cumulative))
     cell = math.sqrt(float(sa.max()) / math.pi)          # radius of a disc the size of one cell
-    out = []
-    for reg in final:
-        w = e[reg.r0:reg.r1, reg.c0:reg.c1]
-        s = float(w.sum())
-        if s <= 1e-30 * total:
-            continue
-        dd = dirs[reg.r0:reg.r1, reg.c0:reg.c1]
-        c = (dd * w[..., None]).sum(axis=(0, 1))
-        norm = float(np.linalg.norm(c))
-        if norm <= 0:
-            continue
-        c = c / norm
-        ang = np.arccos(np.clip(dd @ c, -1.0, 1.0))
-        # a uniform disc of radius r has mean angle 2r/3 from its centre (small-angle)
-        spread = max(1.5 * float((ang * w).sum() / s), cell)
-        fl = flux[reg.r0:reg.r1, reg.c0:reg.c1].sum(axis=(0, 1))
-        rr = min(spread, math.pi / 2)
-        out.append(Light(c, fl, math.degrees(rr), 2 * math.pi * (1 - math.cos(rr))))
-    out.sort(key=lambda l: -float(l.irradiance @ LUM))
+    out = [lt for reg in regions if (lt := _region_light(reg, e, flux, dirs, cell, 1e-30 * total)) is not None]
+    out.sort(key=lambda l: -l.luminance)
     log.debug("median cut: %d sky regions from %d requested", len(out), n)
     return out

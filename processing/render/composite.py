@@ -9,9 +9,9 @@ import numpy as np
 from processing.errors import InputError
 from processing.render.gpu import Buffers
 from processing.render.imageio import Response, read_exr, read_ldr
+from processing.sphere.colour import luminance
 
 log = logging.getLogger(__name__)
-LUM = np.array([0.2126, 0.7152, 0.0722])
 
 
 def load_background(background, response: Response | None) -> tuple[np.ndarray, Response | None]:
@@ -59,8 +59,8 @@ def gray_world_exposure(bg: np.ndarray, b: Buffers, s: int, ground_albedo: float
     w = box_mean(b.ground_hit, s).astype(np.float64)
     if w.sum() < 1.0:
         return None
-    num = float((bg.astype(np.float64) @ LUM * w).sum())
-    den = float((box_mean(b.ground_without * b.ground_hit[..., None], s).astype(np.float64) @ LUM).sum())
+    num = float((luminance(bg.astype(np.float64)) * w).sum())
+    den = float(luminance(box_mean(b.ground_without * b.ground_hit[..., None], s).astype(np.float64)).sum())
     den *= ground_albedo
     if den <= 0 or num <= 0:
         return None

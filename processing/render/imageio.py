@@ -7,6 +7,7 @@ import numpy as np
 
 from processing.errors import InputError
 from processing.formats import image_files
+from processing.sphere.colour import linear_to_srgb, srgb_to_linear
 
 
 def read_exr(path: str | Path) -> np.ndarray:
@@ -19,17 +20,7 @@ write_exr = image_files.write_exr
 write_png = image_files.write_png
 
 
-# ---------------------------------------------------------------- transfer curves
-def srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    c = np.asarray(c, dtype=np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
-def linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
-
-
+# ---------------------------------------------------------------- camera responses
 class Response:
     """A camera response: 8-bit code <-> normalised linear value, per channel.
 

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -10,6 +9,7 @@ import numpy as np
 
 from processing.errors import InputError
 from processing.render import mesh as meshes
+from processing.schema import NUMBER, Schema, check_table, read_toml
 from processing.sphere.poses import look_at
 
 
@@ -168,28 +168,37 @@ def default_scene() -> Scene:
 
 
 # ---------------------------------------------------------------- TOML
-_TOP = {"camera", "objects", "shadows", "ambient", "ground"}
-_CAMERA = {"width", "height", "fov_y_deg", "fx", "fy", "cx", "cy", "eye", "target", "up", "camera_to_world"}
-_OBJECT = {"type", "radius", "size", "path", "position", "rotation_deg", "scale", "material"}
-_MATERIAL = {"albedo", "roughness", "metalness"}
-_SHADOWS = {"casters", "map_size"}
-_AMBIENT = {"samples", "map_size", "ground_map_size"}
-_GROUND = {"enabled", "albedo"}
+NUMBER_OR_LIST = (*NUMBER, list)  # one value for all components, or one per component
+SUBTABLE = object  # checked as a table of its own (``_table``), which names it in its messages
+_TOP = {"camera": SUBTABLE, "objects": list, "shadows": SUBTABLE, "ambient": SUBTABLE, "ground": SUBTABLE}
+_CAMERA = {"width": int, "height": int, "fov_y_deg": NUMBER, "fx": NUMBER, "fy": NUMBER, "cx": NUMBER, "cy": NUMBER,
+           "eye": list, "target": list, "up": list, "camera_to_world": list}
+_OBJECT = {"type": str, "radius": NUMBER, "size": list, "path": str, "position": list, "rotation_deg": list,
+           "scale": NUMBER_OR_LIST, "material": SUBTABLE}
+_MATERIAL = {"albedo": NUMBER_OR_LIST, "roughness": NUMBER, "metalness": NUMBER}
+_SHADOWS = {"casters": int, "map_size": int}
+_AMBIENT = {"samples": int, "map_size": int, "ground_map_size": int}
+_GROUND = {"enabled": bool, "albedo": NUMBER}
 
 
-def _check_keys(table, allowed: set, where: str, path: Path) -> dict:
-    if not isinstance(table, dict):
-        raise InputError(f"{path}: [{where}] must be a table")
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise InputError(f"{path}: unknown key {where + '.' if where else ''}{unknown[0]} "
-                         f"(allowed: {', '.join(sorted(allowed))})")
-    return table
+def _table(value, schema: Schema, where: str, source) -> dict:
+    """``value`` as the scene table ``where`` (``camera``, ``objects[0].material``; '' for the top
+    level): a table whose keys are all in ``schema``, each value of its type (``check_table``).
+
+    An unknown key is named by its dotted path in the scene (``unknown key ambient.rays``); the
+    shape and range of each value is ``Scene.validate``'s to check.
+    """
+    if isinstance(value, dict):
+        unknown = sorted(set(value) - set(schema))
+        if unknown:
+            raise InputError(f"{source}: unknown key {where + '.' if where else ''}{unknown[0]} "
+                             f"(allowed: {', '.join(sorted(schema))})")
+    return check_table(value, schema, f"[{where}]" if where else "the top level", source)
 
 
 def object_from_table(ot: dict, what: str, source, base_dir: Path) -> SceneObject:
     """One object from a TOML-shaped table (``type``, ``radius``, ``position``, ..., ``material``)."""
-    _check_keys(ot, _OBJECT, what, source)
+    _table(ot, _OBJECT, what, source)
     o = SceneObject(kind=ot.get("type", "sphere"))
     for k in ("radius", "position", "rotation_deg", "scale"):
         if k in ot:
@@ -199,7 +208,7 @@ def object_from_table(ot: dict, what: str, source, base_dir: Path) -> SceneObjec
     if "path" in ot:
         p = Path(ot["path"])
         o.path = str(p if p.is_absolute() else base_dir / p)
-    m = dict(_check_keys(ot.get("material", {}), _MATERIAL, f"{what}.material", source))
+    m = dict(_table(ot.get("material", {}), _MATERIAL, f"{what}.material", source))
     if "albedo" in m:
         a = m["albedo"]
         m["albedo"] = (float(a),) * 3 if isinstance(a, (int, float)) else tuple(a)
@@ -238,18 +247,16 @@ def parse_object_spec(spec: str) -> dict:
 def load_scene(path: str | Path) -> Scene:
     """Load a scene TOML file (format in docs/rendering.md); unknown keys are rejected by name."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"scene file not found: {path}")
     try:
-        doc = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError) as exc:
+        doc = read_toml(path, "scene file")
+    except OSError as exc:
         raise InputError(f"cannot read scene {path}: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{path}: invalid TOML ({str(exc).splitlines()[0]})") from None
-    _check_keys(doc, _TOP, "", path)
+    if not isinstance(doc.get("objects", []), list):
+        raise InputError(f"{path}: objects must be an array of tables ([[objects]])")
+    _table(doc, _TOP, "", path)
     scene = Scene(objects=[])
     try:
-        cam = _check_keys(doc.get("camera", {}), _CAMERA, "camera", path)
+        cam = _table(doc.get("camera", {}), _CAMERA, "camera", path)
         c = Camera()
         if "camera_to_world" in cam:
             if any(k in cam for k in ("eye", "target", "up")):
@@ -261,19 +268,17 @@ def load_scene(path: str | Path) -> Scene:
             if k in cam:
                 setattr(c, k, cam[k])
         scene.camera = c
-        objs = doc.get("objects", [{}] if "objects" not in doc else [])
-        if not isinstance(objs, list):
-            raise InputError(f"{path}: objects must be an array of tables ([[objects]])")
+        objs = doc.get("objects", [{}])
         for i, ot in enumerate(objs):
             scene.objects.append(object_from_table(ot, f"objects[{i}]", path, path.parent))
-        sh = _check_keys(doc.get("shadows", {}), _SHADOWS, "shadows", path)
+        sh = _table(doc.get("shadows", {}), _SHADOWS, "shadows", path)
         scene.shadow_casters = sh.get("casters", scene.shadow_casters)
         scene.shadow_map_size = sh.get("map_size", scene.shadow_map_size)
-        am = _check_keys(doc.get("ambient", {}), _AMBIENT, "ambient", path)
+        am = _table(doc.get("ambient", {}), _AMBIENT, "ambient", path)
         scene.ambient_samples = am.get("samples", scene.ambient_samples)
         scene.ambient_map_size = am.get("map_size", scene.ambient_map_size)
         scene.ambient_ground_size = am.get("ground_map_size", scene.ambient_ground_size)
-        gr = _check_keys(doc.get("ground", {}), _GROUND, "ground", path)
+        gr = _table(doc.get("ground", {}), _GROUND, "ground", path)
         scene.ground = bool(gr.get("enabled", True))
         scene.ground_albedo = gr.get("albedo", scene.ground_albedo)
         scene.validate()

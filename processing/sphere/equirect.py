@@ -14,6 +14,7 @@ from functools import lru_cache
 import numpy as np
 
 from processing.errors import InputError
+from processing.sphere.colour import luminance  # noqa: F401 (equirect.luminance: used by many callers)
 
 
 def check_shape(h: int, w: int) -> None:
@@ -98,11 +99,6 @@ def sample(img: np.ndarray, d: np.ndarray) -> np.ndarray:
     a = img[y0, x0w] * (1 - fx) + img[y0, x1w] * fx
     b = img[y1, x0w] * (1 - fx) + img[y1, x1w] * fx
     return a * (1 - fy) + b * fy
-
-
-def luminance(img: np.ndarray) -> np.ndarray:
-    """Rec. 709 luminance of an RGB array (..., 3)."""
-    return img @ np.array([0.2126, 0.7152, 0.0722], dtype=img.dtype if img.dtype.kind == "f" else np.float64)
 
 
 def rotate(img: np.ndarray, rotation: np.ndarray) -> np.ndarray:

@@ -1,0 +1,39 @@
+"""The documentation's examples run: docs/api.md's Python blocks, in order, as one script."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+
+
+def python_blocks(path: Path) -> list[str]:
+    return re.findall(r"^```python\n(.*?)^```", path.read_text(encoding="utf-8"), flags=re.S | re.M)
+
+
+def test_api_examples_run(tmp_path, monkeypatch, capsys):
+    blocks = python_blocks(DOCS / "api.md")
+    assert len(blocks) >= 5
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {"__name__": "docs_api"}
+    for i, code in enumerate(blocks):
+        try:
+            exec(compile(code, f"docs/api.md block {i + 1}", "exec"), namespace)
+        except Exception as exc:  # name the block that failed
+            pytest.fail(f"docs/api.md block {i + 1} failed: {type(exc).__name__}: {exc}")
+    out = capsys.readouterr().out
+    assert "MirrorBall(" in out and "needs 'K'" in out
+    assert (tmp_path / "composite.png").is_file() and (tmp_path / "sky-products" / "maps.json").is_file()
+
+
+def test_the_package_exports_resolve_and_import_lazily():
+    import subprocess
+    import sys
+
+    code = ("import sys, processing; assert 'processing.pipeline' not in sys.modules and 'numpy' not in sys.modules; "
+            "[getattr(processing, n) for n in processing.__all__]; print(len(processing.__all__))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout) >= 30
