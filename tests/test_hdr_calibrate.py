@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from processing.errors import InputError
-from processing.hdr import debevec1997, merge, response
+from processing.hdr import debevec1997, merge, nnls, response
 from sim.sensor import Response, SensorModel
 
 
@@ -120,7 +120,7 @@ def test_nnls_matches_brute_force_on_a_small_problem():
     rng = np.random.default_rng(0)
     a = rng.normal(size=(12, 4))
     b = rng.normal(size=12)
-    x = debevec1997.nnls_quadratic(a.T @ a, a.T @ b)
+    x = nnls.nnls_quadratic(a.T @ a, a.T @ b)
     best = None  # brute force over every active set
     for mask in range(16):
         idx = [i for i in range(4) if mask >> i & 1]

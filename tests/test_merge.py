@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from processing.errors import InputError
-from processing.hdr import _merge_kernel, merge, response
+from processing.hdr import _merge_kernel, exposure_screen, merge, response
 
 
 @pytest.fixture(autouse=True, params=["kernel", "opencv"])
@@ -360,6 +360,6 @@ def test_exposure_factors_agree_on_both_paths(monkeypatch, bits):
     out = {}
     for path in ("kernel", "opencv"):
         monkeypatch.setenv("LIGHTRIG_MERGE", path)
-        out[path] = merge.exposure_factors(frames, times, np.ones(4), inv, 1, hi)
+        out[path] = exposure_screen.exposure_factors(frames, times, np.ones(4), inv, 1, hi)
     np.testing.assert_allclose(out["kernel"], out["opencv"], rtol=1e-9, equal_nan=True)
     assert out["kernel"][2] > 2.0  # the outlier is seen

@@ -3,14 +3,16 @@
 Per sample (pixel and channel) the kernel reads the code of every frame once, looks up the frame's
 linear value over its gain and its exposure (both 0 where the code is unusable), keeps the two sums
 in registers and writes ``sum x / g / sum t``: one read of each frame and one write of the output,
-where the OpenCV path (``processing.hdr.merge``) makes about ten passes per frame. A sample with no
-usable code gets its bound in the same pass (see ``processing.hdr.merge``): the largest clipped value
-over its exposure, or half the first code of the longest exposure when it is black in every frame.
+where the OpenCV path (``processing.hdr.merge_opencv``) makes about ten passes per frame. A sample
+with no usable code gets its bound in the same pass (see ``processing.hdr.merge``): the largest
+clipped value over its exposure, or half the first code of the longest exposure when it is black in
+every frame.
 
-The tables are built by the caller, so the kernel is the same for 8- and 16-bit codes. Frames come
-as a tuple of C-contiguous (H, W, 3) arrays, one compiled version per frame count and depth, cached
-on disk by numba (the first call of a new count compiles for about half a second). The kernel holds
-no Python state and releases the GIL, so bands of rows run on threads.
+The tables are built by the caller (``processing.hdr.merge_compiled``), so the kernel is the same
+for 8- and 16-bit codes. Frames come as a tuple of C-contiguous (H, W, 3) arrays, one compiled
+version per frame count and depth, cached on disk by numba (the first call of a new count compiles
+for about half a second). The kernel holds no Python state and releases the GIL, so bands of rows
+run on threads.
 """
 from __future__ import annotations
 
@@ -81,14 +83,15 @@ def _merge_rows(frames, value, expo, bound, floor, spans, r0, r1, out, clipped, 
 merge_rows = njit(nogil=True, cache=True, error_model="numpy")(_merge_rows) if AVAILABLE else None
 
 
-def _exposure_ratios(frames, inv, g, t, lo, hi, judge_lo, step, ratios, n_sel, n_good):
-    """The samples of ``processing.hdr.merge.exposure_factors`` in one pass over a regular subsample.
+def _exposure_ratios(frames, inv, g, t, lo, hi, judge_lo, step, ratios, n_good):
+    """The samples of ``processing.hdr.exposure_screen.exposure_factors`` in one pass over a regular
+    subsample.
 
     For every subsampled pixel and channel: the maximum-likelihood radiance of all usable frames,
     then for each frame j usable there and well exposed (code >= judge_lo) the log of its own
-    radiance over that of the other frames. ratios[j, :n_good[j]] receives them; n_sel[j] counts
-    the samples where the other frames had any usable code, n_good[j] those where they gave a
-    positive radiance (the order and arithmetic of the numpy version, so the medians agree).
+    radiance over that of the other frames, where those have a usable code and give a positive
+    radiance. ratios[j, :n_good[j]] receives them (the order and arithmetic of the numpy version,
+    so the medians agree).
     """
     n = len(frames)
     h = frames[0].shape[0]
@@ -116,7 +119,6 @@ def _exposure_ratios(frames, inv, g, t, lo, hi, judge_lo, step, ratios, n_sel, n
                     rest = den - t[j]
                     if not rest > 0:
                         continue
-                    n_sel[j] += 1
                     others = (num - v) / rest
                     if others > 0:
                         ratios[j, n_good[j]] = np.log(v / t[j]) - np.log(others)

@@ -79,9 +79,9 @@ def check_consistency(exposure_factors: Sequence[float] | None, exposures_us: Se
     """Refuse a bracket whose frames disagree with their stated exposures in more than one frame.
 
     ``exposure_factors``: each frame's apparent exposure over its stated one, from the merge
-    (``processing.hdr.merge.exposure_factors``). One outlier is a camera that ignored one request:
-    the merge leaves it out and says so. Two or more mean the exposure times themselves are wrong
-    (reversed, duplicated, in the wrong unit), and any radiance computed from them would be
+    (``processing.hdr.exposure_screen.exposure_factors``). One outlier is a camera that ignored one
+    request: the merge leaves it out and says so. Two or more mean the exposure times themselves are
+    wrong (reversed, duplicated, in the wrong unit), and any radiance computed from them would be
     silently wrong.
     """
     factors = np.asarray(exposure_factors or [], dtype=np.float64)

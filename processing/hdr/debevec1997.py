@@ -28,7 +28,8 @@ solved per channel by least squares over sampled pixels, with a smoothness penal
   by ``seed``.
 - **Verified.** Each frame's median residual is its apparent exposure error; a frame off by more than
   ``exposure_tolerance`` (a camera that ignored the exposure request) is reported with its index and,
-  by default, left out and the curve solved again.
+  by default, left out and the curve solved again (``processing.hdr.exposure_screen``, the screen
+  the merge uses too).
 
 Normalisation: equal codes are neutral at the reference code (the middle of the usable range: all
 channels get the same value there), and one common scale puts the largest channel's value at the
@@ -47,7 +48,9 @@ import math
 import numpy as np
 
 from processing.errors import InputError
-from processing.hdr.merge import MISMATCH_ACTIONS, check_bracket
+from processing.hdr import exposure_screen
+from processing.hdr.bracket import Bracket, check_bracket
+from processing.hdr.nnls import nnls_quadratic
 
 log = logging.getLogger(__name__)
 
@@ -84,57 +87,46 @@ def calibrate(images: list[np.ndarray], exposures_s, gains=None, *, samples: int
         method, normalisation, white level, frames used, samples, noise model, residual RMS and
         warnings; ``processing.hdr.response.inverse_table`` reads it.
     """
-    if on_mismatch not in MISMATCH_ACTIONS:
-        raise InputError(f"on_mismatch must be one of {', '.join(MISMATCH_ACTIONS)}, got {on_mismatch!r}")
+    exposure_screen.check_action(on_mismatch)
     if not (math.isfinite(smoothness) and smoothness >= 0):
         raise InputError(f"smoothness must be a number >= 0, got {smoothness}")
     if not (isinstance(samples, int) and samples >= 20):
         raise InputError(f"samples must be an integer >= 20, got {samples}")
-    if not (math.isfinite(exposure_tolerance) and exposure_tolerance > 1):
-        raise InputError(f"exposure_tolerance must be a factor above 1, got {exposure_tolerance}")
+    exposure_screen.check_tolerance(exposure_tolerance)
     br = check_bracket(images, exposures_s, gains)
-    top = (1 << br.bits) - 1
-    k = 256 if br.bits == 8 else int(knots or 1024)
-    if br.bits == 8 and knots not in (None, 256):
-        raise InputError("8-bit frames are calibrated with 256 knots (one per code)")
-    if not 16 <= k <= 4096:
-        raise InputError(f"knots must be in [16, 4096], got {k}")
+    k = _knot_count(br.bits, knots)
     eff = br.exposures_s * br.gains
     if len(np.unique(eff)) < 2:
         raise InputError("calibration needs at least two different exposures")
     images = [np.ascontiguousarray(im) for im in images]
-    warnings = list(br.warnings)
-    keep = list(range(len(images)))
-    factors = [float("nan")] * len(images)
-    for _ in range(len(images) // 2 + 1):
+    fits: dict[str, dict] = {}
+
+    def measure(keep: list[int]) -> list[float]:  # solve on these frames; judge them by the residuals
         with _one_blas_thread():
-            fit = _fit(images, keep, eff, br, top, k, samples, smoothness, saturation_margin, seed)
-        fin = [f for f in fit["factors"] if math.isfinite(f) and f > 0]
-        if len(fin) >= 3:  # a factor shared by every frame is only the scale
-            mid = math.exp(float(np.median(np.log(fin))))
-            fit["factors"] = [f / mid for f in fit["factors"]]
-        for i, f in zip(keep, fit["factors"]):
-            factors[i] = f
-        dev = [abs(math.log(f)) if math.isfinite(f) and f > 0 else 0.0 for f in fit["factors"]]
-        j = int(np.argmax(dev))
-        if dev[j] <= math.log(exposure_tolerance):
-            break
-        i = keep[j]
-        stated = br.exposures_s[i] * 1e6
-        f = fit["factors"][j]
-        msg = (f"frame {i} (exposure {stated:.0f} us) is exposed like {stated * f:.0f} us (x{f:.2f} against the "
-               "other frames): the camera may have ignored the exposure request")
-        if on_mismatch == "error":
-            raise InputError(msg)
-        if on_mismatch == "warn" or len(keep) < 3 or len(images) - len(keep) + 1 > len(images) // 2:
-            warnings.append(msg + "; kept")
-            break
-        warnings.append(msg + "; left out of the calibration")
-        keep.pop(j)
-        if len(np.unique(eff[keep])) < 2:
-            raise InputError(msg + "; too few consistent frames remain")
+            fits["last"] = _fit(images, keep, eff, br, k, samples, smoothness, saturation_margin, seed)
+        return fits["last"]["factors"]
+
+    screened = exposure_screen.screen(measure, br.exposures_s, exposure_tolerance, on_mismatch,
+                                      stage="calibration", effective=eff)
+    warnings = br.warnings + screened.warnings
     for w in warnings:
         log.warning("%s", w)
+    return _manifest(fits["last"], br, screened, smoothness, seed, warnings)
+
+
+def _knot_count(bits: int, knots: int | None) -> int:
+    """Knots of the curve: 256 for 8-bit frames, ``knots`` (default 1024) for 16-bit."""
+    k = 256 if bits == 8 else int(knots or 1024)
+    if bits == 8 and knots not in (None, 256):
+        raise InputError("8-bit frames are calibrated with 256 knots (one per code)")
+    if not 16 <= k <= 4096:
+        raise InputError(f"knots must be in [16, 4096], got {k}")
+    return k
+
+
+def _manifest(fit: dict, br: Bracket, screened: exposure_screen.Screened, smoothness: float, seed: int,
+              warnings: list[str]) -> dict:
+    """The response manifest entry of the final fit (``processing.hdr.response`` reads it)."""
     return {
         "model": "table",
         "inverse": fit["table"].tolist(),
@@ -146,8 +138,9 @@ def calibrate(images: list[np.ndarray], exposures_s, gains=None, *, samples: int
         "usable_codes": list(fit["range"]),
         "exposures_us": [float(v) for v in br.exposures_s * 1e6],
         "gains": [float(v) for v in br.gains],
-        "frames_used": keep,
-        "exposure_factors": factors,
+        "frames_used": screened.keep,
+        # the residuals fix each frame's exposure only up to a common scale: the relative factors
+        "exposure_factors": screened.relative,
         "samples_per_channel": fit["samples"],
         "smoothness": float(smoothness),
         "seed": int(seed),
@@ -169,8 +162,11 @@ def _one_blas_thread():
     return threadpool_limits(1, user_api="blas")
 
 
-def _fit(images, keep, eff, br, top, k, samples, smoothness, margin, seed) -> dict:
+def _fit(images, keep, eff, br: Bracket, k, samples, smoothness, margin, seed) -> dict:
+    """Solve the curve on the frames ``keep``: its normalised table, each frame's apparent exposure
+    factor (from the residuals), the noise models, RMS residuals and what was done at white."""
     ims = [images[i] for i in keep]
+    top = (1 << br.bits) - 1
     ln_e = np.log(eff[keep])
     lo, hi = br.usable_range(margin)
     lo = max(lo, int(math.ceil(top / (k - 1))))  # below the first knot g is not modelled (knot 0 is black)
@@ -190,8 +186,7 @@ def _fit(images, keep, eff, br, top, k, samples, smoothness, margin, seed) -> di
         rms.append(r)
         counts.append(int(len(z)))
         resid.append(res)
-    well = (hi + 1) // 10  # frames are judged where well exposed (see merge.exposure_factors)
-    factors = _frame_factors([np.where(pk >= well, r, np.nan) for pk, r in zip(picks, resid)], len(ims))
+    factors = exposure_screen.residual_factors(picks, resid, lo, hi)
     # g at the knots, g(knot 1) = 0; the table is exp(g), knot 0 (code 0) maps to 0
     g = np.zeros((3, k))
     for c in range(3):
@@ -433,58 +428,3 @@ def _residuals(g, ok, w, ln_e):
     le = (wn * (g - ln_e[None, :])).sum(axis=1, keepdims=True)
     r = np.where(ok, g - le - ln_e[None, :], 0.0)
     return r, wn
-
-
-def _frame_factors(resid, nj) -> list[float]:
-    """Apparent / stated exposure of each frame: exp of its median residual over all channels."""
-    out = []
-    for j in range(nj):
-        v = np.concatenate([r[:, j] for r in resid])
-        v = v[np.isfinite(v)]
-        out.append(float(np.exp(np.median(v))) if len(v) >= 20 else float("nan"))
-    return out
-
-
-def nnls_quadratic(h: np.ndarray, f: np.ndarray, max_iter: int | None = None) -> np.ndarray:
-    """Minimise 0.5 x^T H x - f^T x subject to x >= 0 (H symmetric positive definite).
-
-    Lawson & Hanson's active-set method (Solving Least Squares Problems, 1974, ch. 23) on the normal
-    equations, warm-started from the unconstrained solution's positive set.
-    """
-    n = len(f)
-    h = np.asarray(h, np.float64)
-    f = np.asarray(f, np.float64)
-    tol = 1e-12 * max(float(np.abs(f).max()), 1e-300) * n
-    z = np.linalg.solve(h, f)
-    if (z > 0).all():
-        return z
-    x = np.zeros(n)
-    passive = z > 0
-    x = _inner(h, f, passive, x)
-    for _ in range(max_iter or 3 * n):
-        grad = f - h @ x
-        cand = ~passive & (grad > tol)
-        if not cand.any():
-            break
-        passive[int(np.argmax(np.where(cand, grad, -np.inf)))] = True
-        x = _inner(h, f, passive, x)
-    return np.maximum(x, 0.0)
-
-
-def _inner(h, f, passive, x):
-    """Lawson-Hanson inner loop: from feasible x, solve on the passive set, stepping back to x >= 0."""
-    for _ in range(len(f) + 1):
-        idx = np.flatnonzero(passive)
-        z = np.zeros_like(x)
-        if len(idx) == 0:
-            return z
-        z[idx] = np.linalg.solve(h[np.ix_(idx, idx)], f[idx])
-        if (z[idx] > 0).all():
-            return z
-        neg = passive & (z <= 0)
-        alpha = float(np.min(x[neg] / np.maximum(x[neg] - z[neg], 1e-300)))
-        x = x + alpha * (z - x)
-        passive &= x > 1e-15
-        passive &= ~(neg & (x <= 1e-15))
-        x[~passive] = 0.0
-    return x

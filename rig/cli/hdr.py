@@ -155,7 +155,7 @@ def cmd_merge(args) -> int:
 
 
 def add_parser(subparsers, sim_subparsers=None) -> None:
-    from processing.hdr.merge import MISMATCH_ACTIONS
+    from processing.hdr.exposure_screen import MISMATCH_ACTIONS
 
     p = subparsers.add_parser("hdr", help="calibrate a camera response and merge exposure brackets")
     ss = p.add_subparsers(dest="hdr_command", required=True, metavar="SUBCOMMAND")
