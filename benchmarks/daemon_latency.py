@@ -154,7 +154,9 @@ def main(argv=None) -> int:
                                       args.poll_s, args.idle_s)
             med = statistics.median(lat) * 1e3
             target = TARGETS_MS.get(name)
-            verdict = f", target {target:.0f} ms: {'met' if med <= target else f'missed by {med / target:.2f}x'}" if target else ""
+            verdict = ""
+            if target:
+                verdict = f", target {target:.0f} ms: {'met' if med <= target else f'missed by {med / target:.2f}x'}"
             print(f"daemon {name}: arrival -> published {med:.1f} ms (x{med / peer:.2f} of the peer){verdict}")
             print(f"    stages (ms): {_median_stages(stages)}")
     return 0

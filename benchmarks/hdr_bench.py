@@ -92,14 +92,14 @@ def log_rms(est, truth, mask):
 
 def load() -> str:
     try:
-        return "load average %.2f %.2f %.2f" % os.getloadavg()
+        return "load average {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
     except OSError:
         return "load average unknown"
 
 
 def speed(runs):
-    print("== 1. merge speed, 5 x 1920x1080 8-bit, response given (OpenCV threads: %d, CPUs: %d, %s)" % (
-        cv2.getNumThreads(), os.cpu_count(), load()))
+    print(f"== 1. merge speed, 5 x 1920x1080 8-bit, response given (OpenCV threads: {cv2.getNumThreads()}, "
+          f"CPUs: {os.cpu_count()}, {load()})")
     s = SensorModel(response=S_CURVE)
     us = [100, 400, 1600, 6400, 25600]
     frames = bracket(scene(1080, 1920, 0), s, us, 1)

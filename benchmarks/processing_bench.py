@@ -49,7 +49,8 @@ def bench_irradiance(quick: bool) -> list[dict]:
             bw = sh.auto_window(c)[0] if win == "auto" else None
             t, c2 = timed(lambda: sh.irradiance_over_pi(sh.project(env.radiance), bw), 3)
             rows.append(row("irradiance", f"SH9 window={win}", {"map": name, "h": img.shape[0]}, t,
-                            reference.rel_rms(sh.evaluate(c2, n), ref), METRIC, peer="SH9 (Ramamoorthi-Hanrahan)" if win == "none" else None))
+                            reference.rel_rms(sh.evaluate(c2, n), ref), METRIC,
+                            peer="SH9 (Ramamoorthi-Hanrahan)" if win == "none" else None))
         t, _ = timed(lambda: reference.irradiance(img, equirect.directions(32).reshape(-1, 3)), 1, 0)
         rows.append(row("irradiance", "brute force, 32x64 normals (the reference)", {"map": name, "h": img.shape[0]}, t,
                         None, None, peer="brute force"))
@@ -242,7 +243,8 @@ def bench_scaling(quick: bool) -> list[dict]:
                         parts_ms={k: round(v * 1e3, 2) for k, v in parts.items()}))
     px = np.array(widths, float) ** 2 / 2
     totals = {"diffuse+lights": [sum(x) for x in zip(parts_t["lights"], parts_t["irradiance"], parts_t["sh"])],
-              "specular (all default levels)": [sum(x) for x in zip(*(v for k, v in parts_t.items() if k.startswith("specular")))]}
+              "specular (all default levels)": [sum(x) for x in
+                                                zip(*(v for k, v in parts_t.items() if k.startswith("specular")))]}
     for name, ts in {**totals, **parts_t}.items():
         slope = float(np.polyfit(np.log(px), np.log(np.maximum(ts, 1e-9)), 1)[0])
         rows.append(row("scaling", f"{name}: fitted exponent of time vs pixels", {"widths": list(widths)}, 0.0, None, None,

@@ -129,7 +129,7 @@ class Camera(ABC):
         """backend, model, id, role, and the manifest entries this camera can supply:
         ``camera`` (for manifest cameras.<role>) and, for a probe, ``probe`` and ``probe_to_world``."""
 
-    def prepare_bracket(self, exposures_us) -> None:
+    def prepare_bracket(self, exposures_us) -> None:  # noqa: B027 (a hook: most backends need nothing)
         """Get ready for a bracket of these exposures (integer us); by default nothing to do.
 
         Backends whose longest exposure is capped by the frame interval lower their frame rate

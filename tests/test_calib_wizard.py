@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from rig import calibration as wiz
-from rig.calibration.interactive import interactive
 from rig.calibration.ball import locate_ball, marker_pose
 from rig.calibration.board import BallMarker, BoardSpec, CalibrationError
+from rig.calibration.interactive import interactive
 from rig.cli.main import main
 from sim.calibration_views import write_calibration_set
 

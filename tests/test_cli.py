@@ -62,7 +62,8 @@ def test_bake_bad_input(tmp_path, capsys, case):
 
 def test_process_rejects_unknown_take_version(tmp_path, capsys):
     probe = {"type": "mirror_ball", "center_px": [8.0, 8.0], "radius_px": 7.0, "distance": 12.0}
-    write_take(tmp_path / "t", {"probe": probe, "probe_to_world": np.eye(3).tolist()}, [(FrameRecord("probe", "p.png", 100, 1.0, 0, 0), np.zeros((16, 16, 3), np.uint8))])
+    frames = [(FrameRecord("probe", "p.png", 100, 1.0, 0, 0), np.zeros((16, 16, 3), np.uint8))]
+    write_take(tmp_path / "t", {"probe": probe, "probe_to_world": np.eye(3).tolist()}, frames)
     m = json.loads((tmp_path / "t" / "manifest.json").read_text())
     m["version"] = 7
     (tmp_path / "t" / "manifest.json").write_text(json.dumps(m))

@@ -58,8 +58,8 @@ def make_daemon(tmp_path, cfg_file, **kw) -> Daemon:
 
 
 def tree_digest(root: Path) -> dict:
-    return {str(p.relative_to(root)): (hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() and not p.is_symlink() else "link")
-            for p in sorted(root.rglob("*"))}
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() and not p.is_symlink()
+            else "link" for p in sorted(root.rglob("*"))}
 
 
 def assert_complete(out: Path) -> None:

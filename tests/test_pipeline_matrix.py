@@ -17,7 +17,6 @@ from processing.formats.image_files import read_exr
 from processing.formats.take import parse_manifest, read_take
 from processing.probe.geometry import EquidistantFisheye, OpenCVFisheye, probe_from_json
 from rig.cli.main import main
-from tests.test_daemon_takes import base_take
 
 MODELS = ("mirror_ball", "equidistant", "opencv_fisheye", "omnidir")
 FORMATS = ("png8", "png16", "tiff8", "tiff16")

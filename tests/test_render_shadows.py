@@ -173,7 +173,8 @@ def test_box_on_the_ground_default_settings_no_acne_no_peter_panning(tmp_path):
 
     # sunlit faces (top: n.l = 0.69, +z: n.l = 0.21) show exactly sky + sun: convex, nothing blocks them
     p = o + np.where(np.isfinite(t_box), t_box, 0)[..., None] * dr
-    inset = np.all((p > lo + 0.02) | (np.abs(p - lo) < 1e-6), axis=-1) & np.all((p < hi - 0.02) | (np.abs(p - hi) < 1e-6), axis=-1)
+    inset = (np.all((p > lo + 0.02) | (np.abs(p - lo) < 1e-6), axis=-1)
+             & np.all((p < hi - 0.02) | (np.abs(p - hi) < 1e-6), axis=-1))
     full = np.isfinite(t_box) & (res.object_mask > 0.999) & inset
     for axis, nrm in ((1, np.array([0, 1.0, 0])), (2, np.array([0, 0, 1.0]))):
         face = full & (np.abs(p[..., axis] - hi[axis]) < 1e-6)

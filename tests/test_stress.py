@@ -24,8 +24,8 @@ def _ball_table(geo: dict, intr, rot, out_h: int, supersample: int = 2):
 
 
 @st.composite
-def maps(draw, h=st.sampled_from([8, 16, 32])):
-    hh = draw(h)
+def maps(draw, h=None):
+    hh = draw(h if h is not None else st.sampled_from([8, 16, 32]))
     lo = draw(st.floats(-6, 3))
     span = draw(st.floats(0, 4))
     seed = draw(st.integers(0, 2**16))
@@ -47,7 +47,7 @@ def _flux(img):
 def test_bake_outputs_finite_non_negative_and_energy_conserving(img):
     p = bake(envmap.from_array(img), BakeOptions(roughness=(0.0, 0.25, 1.0)))
     assert np.isfinite(p.irradiance).all() and (p.irradiance >= 0).all()
-    for r, lvl in p.specular:
+    for _, lvl in p.specular:
         assert np.isfinite(lvl).all() and (lvl >= 0).all()
     assert np.isfinite(p.sh_radiance).all() and np.isfinite(p.sh_irradiance_over_pi).all()
     # energy: the mean of E/pi over the sphere equals the map's flux / (4 pi) (cosine lobe integrates to pi)

@@ -12,7 +12,8 @@ PROBE = {"type": "mirror_ball", "center_px": [16.0, 16.0], "radius_px": 14.0, "d
 
 def _frames(n=3):
     rng = np.random.default_rng(0)
-    return [(FrameRecord("probe", f"probe_{i:03d}.png", 100 * 10**i, 1.0, i, 1000 * i), rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)) for i in range(n)]
+    return [(FrameRecord("probe", f"probe_{i:03d}.png", 100 * 10**i, 1.0, i, 1000 * i),
+             rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)) for i in range(n)]
 
 
 def test_roundtrip(tmp_path):

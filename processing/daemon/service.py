@@ -280,8 +280,8 @@ class Daemon:
                                     "crashed); quarantined so it cannot stop the daemon again")
         dest = self.out / name
         if dest.exists() or dest.is_symlink():
-            return self._quarantine(name, item.path, "output_occupied",
-                                    f"take {name}: {dest} exists and is not a products directory; move it away or rename the take")
+            return self._quarantine(name, item.path, "output_occupied", f"take {name}: {dest} exists and is not a products "
+                                    "directory; move it away or rename the take")
 
         return self.handle_take(name, lambda: read_take(item.path, map_frames=self.config.map_frames), item.arrived,
                                 source_path=item.path)

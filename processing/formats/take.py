@@ -228,7 +228,8 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
             raise _fail(root, f"frame {i}: file {f['file']!r} is listed twice")
         seen.add(f["file"])
         if not (_is_int(f.get("exposure_us")) and 0 < f["exposure_us"] <= MAX_EXPOSURE_US):
-            raise _fail(root, f"frame {i}: 'exposure_us' must be a positive integer of microseconds, at most {MAX_EXPOSURE_US} (1 hour)")
+            raise _fail(root, f"frame {i}: 'exposure_us' must be a positive integer of microseconds, "
+                              f"at most {MAX_EXPOSURE_US} (1 hour)")
         if not (is_number(f.get("gain")) and f["gain"] > 0):
             raise _fail(root, f"frame {i}: 'gain' must be a positive number (multiplier)")
         for k in ("sequence", "timestamp_ns"):

@@ -32,7 +32,8 @@ class RemapTable:
         if hit is None:
             import cv2
 
-            inside = self.valid & (self.map_x >= -0.5) & (self.map_x <= width - 0.5) & (self.map_y >= -0.5) & (self.map_y <= height - 0.5)
+            inside = (self.valid & (self.map_x >= -0.5) & (self.map_x <= width - 0.5)
+                      & (self.map_y >= -0.5) & (self.map_y <= height - 0.5))
             mx = np.where(inside, np.clip(self.map_x, 0, width - 1), -8.0).astype(np.float32)
             my = np.where(inside, np.clip(self.map_y, 0, height - 1), -8.0).astype(np.float32)
             m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)

@@ -141,7 +141,9 @@ def fill_unobserved(rad: np.ndarray, valid: np.ndarray, small_sr: float = 0.1) -
         else:
             if glob is None:
                 sa = equirect.solid_angle(*valid.shape)
-                glob = (rad[valid] * sa[valid][:, None]).sum(0) / max(sa[valid].sum(), 1e-30) if valid.any() else np.zeros(rad.shape[2])
+                glob = np.zeros(rad.shape[2])
+                if valid.any():
+                    glob = (rad[valid] * sa[valid][:, None]).sum(0) / max(sa[valid].sum(), 1e-30)
             ring_mean = glob
         if small:
             out[ys, xs] = ring_mean

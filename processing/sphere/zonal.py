@@ -33,7 +33,8 @@ def _row_angles(h: int) -> np.ndarray:
 SPECTRUM_TOL = 1e-5
 
 
-def kernel_spectrum(key: tuple, h_out: int, h_src: int, w: int, k: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def kernel_spectrum(key: tuple, h_out: int, h_src: int, w: int,
+                    k: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Real spectra (M, h_out, h_src) float32 of k(cos) * dOmega, and the row sums (h_out,), cached.
 
     Stored frequency-major so that ``convolve`` is one batched matrix product without copies.
