@@ -74,4 +74,17 @@ def open_camera(name: str, **options):
     return cam
 
 
-__all__ = ["available_backends", "backend_class", "backend_options", "open_camera", "register_backend"]
+# The protocol's types, imported on first use (``drivers.Camera``, ``drivers.Capabilities``, ...).
+_TYPES = {"Camera": "drivers.base", "Capabilities": "drivers.base", "quantise_exposure": "drivers.base",
+          "check_exposure": "drivers.base", "discover": "drivers.discovery"}
+
+
+def __getattr__(name: str):
+    if name in _TYPES:
+        value = getattr(importlib.import_module(_TYPES[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'drivers' has no attribute {name!r}")
+
+
+__all__ = ["available_backends", "backend_class", "backend_options", "open_camera", "register_backend", *_TYPES]
