@@ -45,3 +45,23 @@ def test_the_package_exports_resolve_and_import_lazily(package):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert int(out.stdout) >= 4
+
+
+def test_the_readme_layout_names_every_module_of_the_tree():
+    root = DOCS.parent
+    text = (root / "README.md").read_text(encoding="utf-8")
+    layout = text[text.index("## Layout"):]
+    diagram = layout[layout.index("```"):layout.index("```", layout.index("```") + 3)]
+    words = set(re.findall(r"[a-z_0-9]+", diagram))
+    missing = []
+    for top in ("processing", "rig", "drivers", "sim"):
+        for path in sorted((root / top).rglob("*.py")):
+            rel = path.relative_to(root)
+            if any(part.startswith(("_", ".")) for part in rel.parts[1:]) or "shaders" in rel.parts:
+                continue  # private modules, __init__ and __main__
+            if path.stem not in words:
+                missing.append(str(rel))
+        for pkg in sorted(p for p in (root / top).iterdir() if (p / "__init__.py").is_file()):
+            if f"{pkg.name}/" not in diagram:
+                missing.append(f"{pkg.relative_to(root)}/")
+    assert not missing, f"README's layout diagram does not name: {', '.join(missing)}"
