@@ -298,8 +298,10 @@ def _coefficients(d: dict, model: str) -> tuple[float, float, float, float]:
     return tuple(float(v) for v in (list(dist) + [0.0] * 4)[:4])  # type: ignore[return-value]
 
 
+@dataclass(frozen=True)
 class _KFisheye(Fisheye):
-    """A fisheye with an OpenCV camera matrix K (fx, fy, cx, cy and a skew) and coefficients D."""
+    """A fisheye with an OpenCV camera matrix K (fx, fy, cx, cy and a skew) and coefficients D;
+    the models add their own fields after these."""
 
     fx: float
     fy: float
@@ -329,12 +331,6 @@ class OpenCVFisheye(_KFisheye):
     then x = theta_d cos phi, y = theta_d sin phi, u = fx (x + alpha y) + cx, v = fy y + cy.
     Evaluated from theta itself, so it also serves lenses past 180 deg, where cv2.fisheye cannot go."""
 
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    skew: float
-    D: tuple[float, float, float, float]
     fov_deg: float
 
     model: ClassVar[str] = "opencv_fisheye"
@@ -368,12 +364,6 @@ class Omnidir(_KFisheye):
     """The unified (Mei) model of ``cv2.omnidir``: the unit ray shifted by ``xi`` along the axis and
     projected, then radial-tangential distortion D = (k1, k2, p1, p2) and K with skew ``s``."""
 
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    skew: float
-    D: tuple[float, float, float, float]
     xi: float
     fov_deg: float
 
