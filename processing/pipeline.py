@@ -28,7 +28,7 @@ import numpy as np
 from processing.bake import plan as planner
 from processing.bake.baker import BakeOptions, Products
 from processing.bake.lights import Extraction
-from processing.errors import BracketError, InputError, TakeError
+from processing.errors import InputError, TakeError, take_error
 from processing.formats.take import Take
 from processing.hdr import checks
 from processing.hdr.merge import Merged, merge
@@ -109,7 +109,8 @@ def preview_brackets(frames: Sequence[np.ndarray], labels: Sequence[str]) -> lis
     out = []
     for label, img in zip(labels, frames):
         step = max(1, max(img.shape[:2]) // PREVIEW_FRAME_PX)
-        out.append((label, np.ascontiguousarray(img[::step, ::step])))
+        # always a copy: a mapped frame's file may be rewritten once its lease is released
+        out.append((label, np.array(img[::step, ::step], order="C", copy=True)))
     return out
 
 
@@ -135,7 +136,8 @@ def _inverse_response(capture: ProbeCapture, bits: int) -> tuple[np.ndarray, dic
 
 
 def check_capture(capture: ProbeCapture, frame_checks: FrameChecks | None = None) -> None:
-    """Refuse a bracket that is black or white over the probe's footprint (``BracketError``)."""
+    """Refuse a bracket that is black or white over the probe's footprint (``TakeError``, kind
+    ``all_black`` or ``all_white``)."""
     fc = frame_checks or FrameChecks()
     frames = list(capture.frames)
     if frames:
@@ -152,7 +154,7 @@ def unwrap_capture(capture: ProbeCapture, env_height: int | None = None, supersa
     """
     frames = list(capture.frames)
     if not frames:
-        raise TakeError(f"{capture.name}: no probe frames")
+        raise TakeError(f"{capture.name}: no probe frames", kind="missing_frame")
     img_h, img_w = frames[0].shape[:2]
     geo = capture.geometry
     h = env_height or geo.default_env_height()
@@ -160,7 +162,7 @@ def unwrap_capture(capture: ProbeCapture, env_height: int | None = None, supersa
     try:
         geo.check_frame(img_w, img_h)
     except InputError as exc:
-        raise TakeError(f"{capture.name}: {exc}") from None
+        raise take_error(capture.name, exc) from None
     ss = supersample or unwrap.auto_supersample(geo.pixels_per_sr, h)
     intr = capture.intrinsics
     if intr is not None and not (intr.width and intr.height):
@@ -170,7 +172,7 @@ def unwrap_capture(capture: ProbeCapture, env_height: int | None = None, supersa
     t_table = time.perf_counter() - t0
     t0 = time.perf_counter()
     if frames[0].dtype not in (np.uint8, np.uint16):
-        raise TakeError(f"{capture.name}: probe frames must be 8- or 16-bit images")
+        raise TakeError(f"{capture.name}: probe frames must be 8- or 16-bit images", kind="unreadable_image")
     inv, source, notes = _inverse_response(capture, 16 if frames[0].dtype == np.uint16 else 8)
     try:
         m = merge(frames, list(capture.exposures_s), list(capture.gains), inv, float(capture.radiance_per_unit),
@@ -178,7 +180,7 @@ def unwrap_capture(capture: ProbeCapture, env_height: int | None = None, supersa
     except TakeError:
         raise
     except InputError as exc:  # the bracket itself (or radiance_per_unit's range): say which capture
-        raise TakeError(f"{capture.name}: {exc}") from None
+        raise take_error(capture.name, exc) from None
     m.meta["response"] = source
     m.warnings[:0] = notes
     t_merge = time.perf_counter() - t0
@@ -253,12 +255,12 @@ def capture_from_take(take: Take) -> ProbeCapture:
     """The probe bracket of a take, as arrays (its frames decoded now, or mapped)."""
     recs = take.role("probe")
     if not recs:
-        raise TakeError(f"take {take.root}: no probe frames")
+        raise TakeError(f"take {take.root}: no probe frames", kind="missing_frame")
     for rec in take.frames:
         img = take.image(rec)
         if img.dtype.kind == "f" and not np.isfinite(img).all():
             n = int((~np.isfinite(img)).any(axis=-1).sum())
-            raise BracketError("non_finite", f"take {take.name}: frame {rec.file} has {n} NaN or Inf pixels")
+            raise TakeError(f"take {take.name}: frame {rec.file} has {n} NaN or Inf pixels", kind="non_finite")
     cam = take.camera("probe")
     try:
         intr = take.intrinsics("probe")

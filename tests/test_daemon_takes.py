@@ -179,16 +179,38 @@ def broken_take(src: Path, dst: Path, kind: str) -> Path:
     return dst
 
 
-def refusal(path: Path) -> str:
-    """The daemon's loader + bracket check + merge/unwrap on a take: the error text, or '' if accepted."""
+def refused(path: Path) -> LightrigError | None:
+    """The daemon's loader + bracket check + merge/unwrap on a take: the error, or None if accepted."""
     try:
         with read_take(path, map_frames=True) as take:
             capture = capture_from_take(take)
             check_capture(capture)
             unwrap_capture(capture, 32)
     except LightrigError as exc:
-        return str(exc)
-    return ""
+        return exc
+    return None
+
+
+def refusal(path: Path) -> str:
+    """The error text of ``refused``, or '' if accepted."""
+    exc = refused(path)
+    return "" if exc is None else str(exc)
+
+
+# The error kind each breaker must be refused with (processing.errors.KINDS), named where the
+# error is raised, whatever the take's name or path says.
+EXPECTED_KINDS = {
+    "truncated_png": "unreadable_image", "garbage_png": "unreadable_image", "empty_png": "unreadable_image",
+    "manifest_truncated": "manifest", "manifest_binary": "manifest", "manifest_list": "manifest",
+    "unknown_version": "version", "wrong_format": "version", "no_manifest": "manifest", "no_frames": "missing_frame",
+    "path_parent": "path_escape", "path_absolute": "path_escape", "path_symlink": "path_escape",
+    "missing_frame": "missing_frame", "nan_exr": "non_finite", "inf_exr": "non_finite", "all_black": "all_black",
+    "all_white": "all_white", "negative_exposure": "manifest", "zero_gain": "manifest", "duplicate_frame": "manifest",
+    "size_mismatch": "unreadable_image", "mixed_bit_depth": "unreadable_image", "distortion_count": "manifest",
+    "response_garbage": "manifest", "radiance_per_unit_zero": "manifest", "radiance_per_unit_text": "manifest",
+    "camera_not_object": "manifest", "same_exposures": "exposures", "ball_outside": "manifest",
+    "unknown_probe": "manifest", "bad_rotation": "manifest",
+}
 
 
 @pytest.fixture(scope="module")
@@ -207,6 +229,24 @@ def test_every_breaker_is_refused_for_its_reason(base, tmp_path, kind):
     assert msg, f"{kind} was accepted"
     assert BREAKERS[kind][1] in msg.lower(), msg
     assert "\n" not in msg
+
+
+@pytest.mark.parametrize("kind", sorted(BREAKERS))
+def test_every_breaker_has_its_kind_whatever_the_take_is_called(base, tmp_path, kind):
+    from processing.errors import KINDS
+
+    # names that once fooled a classifier reading messages: "version", "inf", "nan", "manifest"
+    exc = refused(broken_take(base, tmp_path / "conversion-01-infinity-nan-manifest" / kind, kind))
+    assert exc is not None and exc.kind == EXPECTED_KINDS[kind] and exc.kind in KINDS, (kind, exc)
+
+
+def test_every_kind_is_documented():
+    import re
+
+    from processing.errors import KINDS
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "daemon.md").read_text(encoding="utf-8")
+    assert set(KINDS) <= set(re.findall(r"^\| `([a-z_]+)` \|", doc, flags=re.M)), "docs/daemon.md's kinds table"
 
 
 def test_tiff_takes_are_mapped_and_broken_tiffs_refused(tmp_path_factory, tmp_path):

@@ -1,5 +1,5 @@
 """Quarantine: a bad take is copied to ``OUT/quarantine/<take>/`` with ``reason.txt`` (inputs are
-never moved or deleted), classified by kind for the daemon's error counts."""
+never moved or deleted), under the kind of the error that refused it (``processing.errors.KINDS``)."""
 from __future__ import annotations
 
 import errno
@@ -7,22 +7,6 @@ import shutil
 from pathlib import Path
 
 from processing.formats.atomic import atomic_dir
-
-
-def classify(message: str) -> str:
-    """An error kind for the counts, from a TakeError/InputError message."""
-    m = message.lower()
-    for kind, words in (
-        ("version", ("version",)),
-        ("path_escape", ("leaves the take",)),
-        ("missing_frame", ("is missing", "no probe frames", "no 'frames'")),
-        ("non_finite", ("nan", "inf")),
-        ("unreadable_image", ("unreadable", "not an image", "8- or 16-bit", "differ in size", "differ in bit depth")),
-        ("manifest", ("manifest", "frame ", "probe", "rotation", "format", "camera", "radiance_per_unit")),
-    ):
-        if any(w in m for w in words):
-            return kind
-    return "other"
 
 
 def copy_take(src: Path, dst: Path) -> list[str]:
@@ -52,4 +36,5 @@ def write_quarantine(dest: Path, source: Path | None, kind: str, reason: str, wh
         text = [reason, "", f"kind: {kind}", f"time: {when}", f"source: {source or 'live capture'}"]
         if problems:
             text += ["", "not copied:"] + [f"  {p}" for p in problems[:50]]
-        (tmp / "reason.txt").write_text("\n".join(text) + "\n", encoding="utf-8")
+        # a name or path of any bytes is written escaped, never refused
+        (tmp / "reason.txt").write_text("\n".join(text) + "\n", encoding="utf-8", errors="backslashreplace")

@@ -46,7 +46,7 @@ from processing.daemon.publish import (
     remove_stale_temporaries,
     unchanged_maps,
 )
-from processing.daemon.quarantine import classify, write_quarantine
+from processing.daemon.quarantine import write_quarantine
 from processing.daemon.status import DelayedCall, initial_status, now_iso
 from processing.errors import InputError, LightrigError
 from processing.formats.jsonio import write_json
@@ -319,12 +319,11 @@ class Daemon:
             try:
                 result = self._compute(name, load_tracked, stages)
             except LightrigError as exc:
-                kind = getattr(exc, "kind", None) or classify(str(exc))
-                return self._quarantine(name, source_path, kind, str(exc))
+                return self._quarantine(name, source_path, exc.kind, str(exc))
             except MemoryError:
                 return self._quarantine(name, source_path, "too_large", f"take {name}: too large to process in memory")
             except OSError as exc:
-                return self._quarantine(name, source_path, "unreadable_image", f"take {name}: cannot read input ({exc})")
+                return self._quarantine(name, source_path, "unreadable", f"take {name}: cannot read input ({exc})")
             except Exception as exc:  # a bug or a decoder failure must never take the daemon down
                 log.exception("internal error on take %s", name)
                 self.status["errors"]["internal"] += 1

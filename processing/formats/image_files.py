@@ -6,6 +6,8 @@ directory, renamed into place, so a reader never sees a half-written file.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +18,42 @@ from processing.formats.atomic import atomic_file
 HDR_SUFFIXES = (".hdr", ".exr", ".pic")
 
 
+def _utf8(path: str) -> bool:
+    try:
+        path.encode("utf-8")
+    except UnicodeEncodeError:  # bytes that are not UTF-8, kept as surrogates
+        return False
+    return "\x00" not in path
+
+
+@contextmanager
+def native_path(path: str | os.PathLike, for_writing: bool = False) -> Iterator[str]:
+    """A name for ``path`` that a C library taking UTF-8 file names can open, whatever bytes the real
+    name holds: the path itself when it is UTF-8, else the file (for reading) or its directory (for
+    writing a file whose own name is UTF-8) through ``/proc/self/fd``."""
+    s = os.fspath(path)
+    if _utf8(s):
+        yield s
+        return
+    p = Path(s)
+    if for_writing:
+        fd = os.open(os.fsencode(p.parent), os.O_RDONLY | os.O_DIRECTORY)
+        target = f"/proc/self/fd/{fd}/{p.name}"
+    else:
+        fd = os.open(os.fsencode(p), os.O_RDONLY)
+        target = f"/proc/self/fd/{fd}"
+    try:
+        yield target
+    finally:
+        os.close(fd)
+
+
+def _read_bytes(path: Path) -> np.ndarray:
+    """A file's bytes for ``cv2.imdecode`` (OpenCV's own file reading cannot take every name)."""
+    with open(path, "rb") as fh:
+        return np.frombuffer(fh.read(), dtype=np.uint8)
+
+
 def read_exr(path: str | os.PathLike, require_finite: bool = False) -> np.ndarray:
     """Read an EXR as float32 (H, W, 3): RGB, RGBA, R/G/B, two-channel RG (as R, G, 0) or Y (grey)."""
     import OpenEXR
@@ -24,7 +62,7 @@ def read_exr(path: str | os.PathLike, require_finite: bool = False) -> np.ndarra
     if not path.is_file():
         raise InputError(f"{path}: no such file")
     try:
-        with OpenEXR.File(str(path)) as f:
+        with native_path(path) as name, OpenEXR.File(name) as f:
             ch = f.channels()
 
             def px(name: str) -> np.ndarray:
@@ -72,7 +110,7 @@ def read_hdr_image(path: str | os.PathLike) -> np.ndarray:
         raise InputError(f"{p}: unsupported map format {p.suffix!r} (use .hdr or .exr)")
     import cv2
 
-    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    img = cv2.imdecode(_read_bytes(p), cv2.IMREAD_UNCHANGED)
     if img is None or img.ndim != 3:
         raise InputError(f"{p}: not a readable Radiance HDR image")
     return swap_red_blue(img.astype(np.float32, copy=False))
@@ -106,8 +144,9 @@ def write_exr(path: str | os.PathLike, img: np.ndarray, half: bool = False, comp
     arr = np.ascontiguousarray(to_half(img)[0] if half else np.asarray(img, dtype=np.float32))
     if arr.ndim != 3 or arr.shape[2] != 3:
         raise ValueError(f"write_exr expects H x W x 3, got {arr.shape}")
-    with atomic_file(p) as tmp, OpenEXR.File({"compression": comp, "type": OpenEXR.scanlineimage}, {"RGB": arr}) as f:
-        f.write(str(tmp))
+    header = {"compression": comp, "type": OpenEXR.scanlineimage}
+    with atomic_file(p) as tmp, native_path(tmp, for_writing=True) as name, OpenEXR.File(header, {"RGB": arr}) as f:
+        f.write(name)
     return p
 
 
@@ -166,7 +205,11 @@ def decode_image(path: str | os.PathLike) -> np.ndarray | None:
         img = read_uncompressed(path)  # uncompressed frames: read straight into numpy (RGB already)
         if img is not None:
             return img
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    try:
+        data = _read_bytes(Path(path))
+    except OSError:
+        return None
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None or img.size == 0:
         return None
     if img.ndim == 2:

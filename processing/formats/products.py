@@ -102,6 +102,7 @@ class ProductsWriter:
             raise InputError(f"{out} exists and is not a lightrig products directory; refusing to replace it")
         out.parent.mkdir(parents=True, exist_ok=True)
         self.out = out
+        self.overwrite = bool(overwrite and out.exists())  # only what was a products directory at the start
         self.tmp = temp_dir_beside(out)
         self._maps: dict[str, tuple[int, object]] = {}  # file name -> (id of the array, future)
         self._row = None
@@ -161,7 +162,7 @@ class ProductsWriter:
                 raise preview_error
             for name in list(self._maps):
                 self._wait(name)
-            publish_dir(tmp, self.out)
+            publish_dir(tmp, self.out, replace=self.overwrite)
         except BaseException:
             self.abort()
             raise

@@ -148,8 +148,8 @@ class Take:
         return self.manifest.get("cameras", {}).get(role, {})
 
 
-def _fail(root: Path, msg: str) -> TakeError:
-    return TakeError(f"take {root}: {msg}")
+def _fail(root: Path, msg: str, kind: str = "manifest") -> TakeError:
+    return TakeError(f"take {root}: {msg}", kind=kind)
 
 
 def _is_int(x: Any) -> bool:
@@ -159,12 +159,18 @@ def _is_int(x: Any) -> bool:
 def _safe_member(root: Path, name: Any) -> Path:
     if not isinstance(name, str) or not name:
         raise _fail(root, f"frame file name {name!r} is not a non-empty string")
+    try:
+        os.fsencode(name)
+    except UnicodeEncodeError:  # a lone surrogate no file name's bytes decode to
+        raise _fail(root, f"frame file name {name!r} is not a file name this system can hold") from None
+    if "\x00" in name or len(name) > 4096:
+        raise _fail(root, f"frame file name {name[:80]!r} is not a file name this system can hold")
     p = Path(name)
     if p.is_absolute() or ".." in p.parts or "\\" in name:
-        raise _fail(root, f"frame file {name!r} leaves the take directory")
+        raise _fail(root, f"frame file {name!r} leaves the take directory", "path_escape")
     full = (root / p).resolve()
     if root.resolve() not in full.parents:
-        raise _fail(root, f"frame file {name!r} leaves the take directory")
+        raise _fail(root, f"frame file {name!r} leaves the take directory", "path_escape")
     return full
 
 
@@ -184,10 +190,10 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
     if not isinstance(m, dict):
         raise _fail(root, "manifest is not a JSON object")
     if m.get("format") != FORMAT:
-        raise _fail(root, f"manifest format is {m.get('format')!r}, expected {FORMAT!r}")
+        raise _fail(root, f"manifest format is {m.get('format')!r}, expected {FORMAT!r}", "version")
     v = m.get("version")
     if v != VERSION:
-        raise _fail(root, f"unsupported take version {v!r} (this lightrig reads version {VERSION})")
+        raise _fail(root, f"unsupported take version {v!r} (this lightrig reads version {VERSION})", "version")
     try:
         probe_from_json(m.get("probe"))
     except InputError as exc:
@@ -214,7 +220,7 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
                 raise _fail(root, f"cameras.{role}.{exc}") from None
     frames = m.get("frames")
     if not isinstance(frames, list) or not frames:
-        raise _fail(root, "manifest has no 'frames' list")
+        raise _fail(root, "manifest has no 'frames' list", "missing_frame")
     out: list[FrameRecord] = []
     seen: set[str] = set()
     for i, f in enumerate(frames):
@@ -241,14 +247,14 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
                         {k: f[k] for k in f if k not in known})
         )
     if not any(r.role == "probe" for r in out):
-        raise _fail(root, "take has no probe frames")
+        raise _fail(root, "take has no probe frames", "missing_frame")
     return out
 
 
 def read_image(path: Path) -> np.ndarray:
     """Read a frame as RGB (uint8, uint16 or float32). Raises TakeError if missing or unreadable."""
     if not path.is_file():
-        raise TakeError(f"frame file {path} is missing")
+        raise TakeError(f"frame file {path} is missing", kind="missing_frame")
     if path.suffix.lower() == ".exr":
         # Float frames (linear cameras, tests); NaN/Inf are kept here for the checks to name.
         from processing.formats.image_files import read_exr
@@ -256,10 +262,10 @@ def read_image(path: Path) -> np.ndarray:
         try:
             return read_exr(path)
         except InputError as exc:
-            raise TakeError(f"frame file {path} is unreadable ({exc})") from None
+            raise TakeError(f"frame file {path} is unreadable ({exc})", kind="unreadable_image") from None
     img = decode_image(path)
     if img is None:
-        raise TakeError(f"frame file {path} is unreadable or not an image")
+        raise TakeError(f"frame file {path} is unreadable or not an image", kind="unreadable_image")
     return img
 
 
@@ -273,7 +279,7 @@ def read_take(path: str | os.PathLike, load_images: bool = True, map_frames: boo
     """
     root = Path(path)
     if not root.is_dir():
-        raise TakeError(f"take {root}: not a directory")
+        raise TakeError(f"take {root}: not a directory", kind="not_a_take")
     mpath = root / "manifest.json"
     if not mpath.is_file():
         raise _fail(root, "no manifest.json")
@@ -285,7 +291,7 @@ def read_take(path: str | os.PathLike, load_images: bool = True, map_frames: boo
     take = Take(root, m, frames)
     for rec in frames:
         if not (root / rec.file).is_file():
-            raise _fail(root, f"frame file {rec.file!r} is missing")
+            raise _fail(root, f"frame file {rec.file!r} is missing", "missing_frame")
     if load_images and frames:
         from processing.threads import pool
 

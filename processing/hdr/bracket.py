@@ -56,7 +56,7 @@ def check_bracket(images: list[np.ndarray], exposures_s, gains=None) -> Bracket:
         The exposures and gains as float64 arrays, the bit depth, the white level and the warnings.
     """
     if len(images) == 0:
-        raise InputError("no frames to merge")
+        raise InputError("no frames to merge", kind="missing_frame")
     t, g = _per_frame(images, exposures_s, gains)
     _check_frames(images)
     _check_positive(t, g)
@@ -105,16 +105,19 @@ def _check_frames(images) -> None:
     """Every frame H x W x 3, all of one size and one integer depth (8 or 16 bits)."""
     for i, im in enumerate(images):
         if not isinstance(im, np.ndarray) or im.ndim != 3 or im.shape[2] != 3 or im.size == 0:
-            raise InputError(f"frame {i}: expected an H x W x 3 RGB image, got shape {getattr(im, 'shape', None)}")
+            raise InputError(f"frame {i}: expected an H x W x 3 RGB image, got shape {getattr(im, 'shape', None)}",
+                             kind="unreadable_image")
     shapes = {im.shape for im in images}
     if len(shapes) != 1:
-        raise InputError(f"frames differ in size: {', '.join(f'{s[1]}x{s[0]}' for s in sorted(shapes))}")
+        raise InputError(f"frames differ in size: {', '.join(f'{s[1]}x{s[0]}' for s in sorted(shapes))}",
+                         kind="unreadable_image")
     dtypes = {im.dtype for im in images}
     if len(dtypes) != 1:
-        raise InputError(f"frames differ in bit depth: {', '.join(sorted(str(d) for d in dtypes))}")
+        raise InputError(f"frames differ in bit depth: {', '.join(sorted(str(d) for d in dtypes))}",
+                         kind="unreadable_image")
     dt = images[0].dtype
     if dt not in (np.uint8, np.uint16):
-        raise InputError(f"frames must be 8- or 16-bit integers, got {dt}")
+        raise InputError(f"frames must be 8- or 16-bit integers, got {dt}", kind="unreadable_image")
 
 
 def _white_level_16(images: list[np.ndarray], eff: np.ndarray) -> int:

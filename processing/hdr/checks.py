@@ -1,7 +1,7 @@
 """Checks that refuse brackets no merge can use, before and after merging.
 
 Both run for every entry point (``processing.pipeline``): a bracket that is black, white, or whose
-frames contradict their stated exposures gives a ``BracketError`` naming what is wrong, never
+frames contradict their stated exposures gives a ``TakeError`` (its ``kind`` the failure) naming what is wrong, never
 products computed from it.
 """
 from __future__ import annotations
@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from processing.errors import BracketError
+from processing.errors import TakeError
 
 DARK_LEVEL = 0.02  # of full scale: a channel at or below it is dark
 SATURATED_LEVEL = 0.98  # of full scale: a channel at or above it is saturated
@@ -28,7 +28,7 @@ def _channel_max(img: np.ndarray) -> np.ndarray:
 def check_black_white(frames: Sequence[np.ndarray], exposures_s: Sequence[float], gains: Sequence[float],
                       footprint: np.ndarray, labels: Sequence[str], name: str, dark_fraction: float = 0.99,
                       saturated_fraction: float = 0.98) -> None:
-    """Refuse an all-black or all-white bracket (raises ``BracketError``).
+    """Refuse an all-black or all-white bracket (raises ``TakeError``, kind ``all_black`` or ``all_white``).
 
     All-black: every frame is dark (at most 2% of full scale in every channel) over
     ``dark_fraction`` of the probe's ``footprint``. All-white: every frame is saturated (within 2%
@@ -68,9 +68,9 @@ def check_black_white(frames: Sequence[np.ndarray], exposures_s: Sequence[float]
         i = int(np.argmin(shares))
         frame = f"{labels[i]} x {float(gains[i]):g}"
         if kind == "all_black":
-            raise BracketError(kind, f"{name}: the bracket is black ({100 * min(shares):.1f}% of the probe dark "
+            raise TakeError(kind=kind, message=f"{name}: the bracket is black ({100 * min(shares):.1f}% of the probe dark "
                                      f"even in its brightest frame, {frame}): lens cap, or lights off?")
-        raise BracketError(kind, f"{name}: the bracket is white ({100 * min(shares):.1f}% of the probe saturated "
+        raise TakeError(kind=kind, message=f"{name}: the bracket is white ({100 * min(shares):.1f}% of the probe saturated "
                                  f"even in its darkest frame, {frame}): no radiance can be measured")
 
 
@@ -90,6 +90,6 @@ def check_consistency(exposure_factors: Sequence[float] | None, exposures_us: Se
     if bad.sum() >= 2:
         worst = [f"frame {i} ({exposures_us[i]:g} us looks like {exposures_us[i] * factors[i]:.0f} us)"
                  for i in np.nonzero(bad)[0][:3]]
-        raise BracketError("exposures", f"{name}: the probe frames' brightness contradicts their exposure times in "
+        raise TakeError(kind="exposures", message=f"{name}: the probe frames' brightness contradicts their exposure times in "
                                         f"{int(bad.sum())} frames ({'; '.join(worst)}): check the manifest's "
                                         "exposure_us values")

@@ -205,12 +205,12 @@ def screen(measure: Callable[[list[int]], Sequence[float]], exposures_s: np.ndar
                "the other frames): the camera may have ignored the exposure request"
                + (f", or {suspect}" if suspect else ""))
         if action == "error":
-            raise InputError(msg)
+            raise InputError(msg, kind="exposures")
         if action == "warn" or len(keep) < 3 or n - len(keep) + 1 > n // 2:
             warnings.append(msg + "; kept")
             break
         warnings.append(msg + f"; left out of the {stage}")
         keep.pop(k)
         if effective is not None and len(np.unique(effective[keep])) < 2:
-            raise InputError(msg + "; too few consistent frames remain")
+            raise InputError(msg + "; too few consistent frames remain", kind="exposures")
     return Screened(keep, factors, relative, warnings)

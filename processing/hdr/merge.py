@@ -126,9 +126,9 @@ def merge(
     if radiance_per_unit != 1.0 and not scaled:
         rad *= np.float32(radiance_per_unit)
         if not np.isfinite(rad).all():
-            raise InputError("merge produced non-finite radiance (radiance_per_unit out of range)")
+            raise InputError("merge produced non-finite radiance (radiance_per_unit out of range)", kind="implausible")
     elif br.bits != 8 and not scaled and not np.isfinite(rad).all():  # the kernel's tables are bounded up front
-        raise InputError("merge produced non-finite radiance (check exposures and response)")
+        raise InputError("merge produced non-finite radiance (check exposures and response)", kind="implausible")
     for msg in warnings:
         log.warning("%s", msg)
     meta = {"frames_used": keep, "exposure_factors": factors, "white_level": br.white,
@@ -194,10 +194,10 @@ def _refuse_unmeasured(spans, black, unmeasured: int, t, g) -> None:
         raise InputError("the footprint to merge is empty")
     if unmeasured == n_samples:
         if black[_inside_spans(spans, black.shape[1])].all() if n_samples < black.size * 3 else black.all():
-            raise InputError("every frame is black: the bracket is under-exposed (lengthen the exposures)")
+            raise InputError("every frame is black: the bracket is under-exposed (lengthen the exposures)", kind="all_black")
         shortest = float(np.min(t * g)) * 1e6
         raise InputError("no pixel has an unclipped sample: the bracket is over-exposed "
-                         f"(shortest exposure {shortest:.0f} us; shorten the exposures)")
+                         f"(shortest exposure {shortest:.0f} us; shorten the exposures)", kind="all_white")
 
 
 def _n_samples(spans: np.ndarray) -> int:

@@ -65,7 +65,7 @@ def merge_tables(t, g, inv, lo, hi):
     tmin = float(expo[expo > 0].min()) if (expo > 0).any() else 1.0
     worst = max(vmax * len(t) / tmin, float(np.abs(bound).max()), float(np.abs(floor).max()))
     if not (np.isfinite(worst) and worst < 1e37 and np.isfinite(value).all()):
-        raise InputError("exposures, gains and response give radiance out of the float32 range")
+        raise InputError("exposures, gains and response give radiance out of the float32 range", kind="implausible")
     return value, expo, bound, floor
 
 

@@ -74,7 +74,7 @@ def fill_unmeasured(rad, idx, images, t, g, inv, hi):
     floor = 0.5 * inv[cs, 1] / (t[i_long] * g[i_long])
     fill = np.where(clipped_any, bound, floor)
     if not (np.isfinite(fill).all() and (np.abs(fill) < 3e38).all()):
-        raise InputError("exposures and response give clipped-pixel bounds out of the float32 range")
+        raise InputError("exposures and response give clipped-pixel bounds out of the float32 range", kind="implausible")
     rad.reshape(-1)[idx] = fill.astype(np.float32)
     clipped = np.zeros(h * w, bool)
     black = np.zeros(h * w, bool)

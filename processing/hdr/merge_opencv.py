@@ -74,7 +74,7 @@ def _tables(t, g, inv, lo, hi):
     vmax = max(float(np.abs(v).max()) for vt in vts for v in vt)
     dmax = max(float(np.abs(d).max()) for d in dens)
     if not (np.isfinite(vmax) and np.isfinite(dmax) and vmax * max(dmax, 1.0) * len(t) < 1e37):
-        raise InputError("exposures, gains and response give radiance out of the float32 range")
+        raise InputError("exposures, gains and response give radiance out of the float32 range", kind="implausible")
     dmin = min(float(d[d > 0].min()) for d in dens) if len(dens) > 1 else 1.0
     return vts, dens, lo, hi, dmin
 
