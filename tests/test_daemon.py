@@ -144,8 +144,11 @@ def test_bad_take_quarantined_with_reason_input_kept(tmp_path, cfg_file, base, k
     assert BREAKERS[kind][1] in reason.lower()
     assert tree_digest(src) == before
     assert (q / "take").is_dir()
-    if kind == "path_symlink":
-        assert (q / "take" / "probe_000.png").is_symlink()  # copied as a link, never followed
+    inventory = {e["name"]: e for e in json.loads((q / "inventory.json").read_text())["entries"]}
+    if kind == "path_symlink":  # listed with its target, never followed nor recreated
+        assert inventory["probe_000.png"]["type"] == "symlink" and "target" in inventory["probe_000.png"]
+        assert not (q / "take" / "probe_000.png").exists() and not (q / "take" / "probe_000.png").is_symlink()
+    assert all(e.get("sha256") for e in inventory.values() if e["type"] == "file")
     st = json.loads((tmp_path / "out" / "status.json").read_text())
     assert st["counts"]["quarantined"] == 1 and sum(st["errors"]["quarantined"].values()) == 1
     assert "internal" not in st["errors"]["quarantined"]
@@ -368,7 +371,7 @@ def test_the_journal_keeps_only_unfinished_takes_in_memory(tmp_path):
         j.append({"event": "start", "take": f"t{i}", "attempt": 1})
         j.append({"event": "published", "take": f"t{i}", "outcome": "products", "run_id": "x"})
     j.append({"event": "start", "take": "poison", "attempt": 1})
-    j.close()
+    j._fh.close()  # killed: a process that dies records no clean exit
     # another process (a restart) reads it back: one take open, started by a process that is gone
     lines = path.read_text().splitlines()
     path.write_text("\n".join(lines[:-1] + [lines[-1].replace(f'"pid": {os.getpid()}', '"pid": 1')]) + "\n")
@@ -377,6 +380,12 @@ def test_the_journal_keeps_only_unfinished_takes_in_memory(tmp_path):
     assert k.starts("poison") == 1 and k.deaths("poison", os.getpid()) == 1
     assert k.starts("t3") == 0 and k.deaths("t3", os.getpid()) == 0
     assert sum(1 for e in dm.read_journal(path) if e["event"] == "published") == 500
+    # a process that stopped cleanly, or an attempt that ended deferred, is not a death
+    k.append({"event": "start", "take": "full", "attempt": 1})
+    k.append({"event": "deferred", "take": "full", "why": "No space left on device"})
+    k.close()
+    k2 = dm.Journal(path)
+    assert k2.deaths("full", os.getpid() + 1) == 0 and k2.deaths("poison", os.getpid()) == 1
 
 
 def test_a_take_still_in_hand_after_the_delay_is_named_in_the_status(tmp_path, cfg_file, base, monkeypatch):

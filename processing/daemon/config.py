@@ -18,8 +18,9 @@ from processing.errors import InputError
 _DAEMON_TYPES: dict[str, dict[str, type | tuple[type, ...]]] = {
     "daemon": {"poll_s": schema.NUMBER, "settle_s": schema.NUMBER, "max_attempts": int, "retry_initial_s": schema.NUMBER,
                "retry_max_s": schema.NUMBER, "heartbeat_s": schema.NUMBER, "dark_fraction": schema.NUMBER,
-               "saturated_fraction": schema.NUMBER, "map_frames": bool},
-    "http": {"enabled": bool, "port": int},
+               "saturated_fraction": schema.NUMBER, "map_frames": bool, "quarantine_copy_mb": int,
+               "incomplete_timeout_s": schema.NUMBER, "max_memory_mb": int},
+    "http": {"enabled": bool, "port": int, "max_connections": int, "timeout_s": schema.NUMBER},
 }
 
 
@@ -35,8 +36,14 @@ class DaemonConfig:
     probe's footprint that, dark in the longest exposure / saturated in the shortest, makes a
     bracket all-black / all-white. map_frames: uncompressed TIFF frames are mapped under a read
     lease instead of read (``processing.formats.tiff.map_uncompressed``); false reads them, for IN on a
-    network or removable filesystem. http: a JSON/preview endpoint on 127.0.0.1:port when enabled
-    (port 0 picks a free port; the one used is in the status).
+    network or removable filesystem. quarantine_copy_mb: how much of a bad take's regular files the
+    quarantine copies (the rest is listed). incomplete_timeout_s: how long a take that is still
+    arriving (files missing, truncated or changing) is retried before it is quarantined as
+    ``incomplete``. max_memory_mb: the memory a take may need (estimated before decoding; 0: half
+    the machine's, at most 8192); a take needing more is ``too_large``. http: a JSON/preview
+    endpoint on 127.0.0.1:port when enabled (port 0 picks a free port; the one used is in the
+    status), serving at most ``max_connections`` clients at once, each dropped after
+    ``timeout_s`` of silence.
     """
 
     poll_s: float = 0.25
@@ -48,8 +55,13 @@ class DaemonConfig:
     dark_fraction: float = 0.99
     saturated_fraction: float = 0.98
     map_frames: bool = True
+    quarantine_copy_mb: int = 256
+    incomplete_timeout_s: float = 600.0
+    max_memory_mb: int = 0
     http_enabled: bool = False
     http_port: int = 8765
+    http_max_connections: int = 16
+    http_timeout_s: float = 5.0
 
     @classmethod
     def from_dict(cls, doc: dict, source: str = "daemon config") -> DaemonConfig:
@@ -68,6 +80,12 @@ class DaemonConfig:
                 raise InputError(f"{source}: [daemon] {name} must be in (0, 1]")
         if not 0 <= cfg.http_port <= 65535:
             raise InputError(f"{source}: [http] port must be in 0..65535")
+        if not (0 <= cfg.quarantine_copy_mb <= 1 << 20 and cfg.max_memory_mb >= 0):
+            raise InputError(f"{source}: [daemon] quarantine_copy_mb and max_memory_mb must be >= 0 (megabytes)")
+        if not (math.isfinite(cfg.incomplete_timeout_s) and cfg.incomplete_timeout_s >= 0):
+            raise InputError(f"{source}: [daemon] incomplete_timeout_s must be a finite number >= 0")
+        if not (1 <= cfg.http_max_connections <= 1024 and 0 < cfg.http_timeout_s <= 3600):
+            raise InputError(f"{source}: [http] max_connections must be in 1..1024 and timeout_s in (0, 3600]")
         return cfg
 
 

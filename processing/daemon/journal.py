@@ -1,10 +1,14 @@
 """The daemon's journal: append-only JSON lines of every attempt and outcome, fsynced.
 
 It counts the attempts on a take (a take the daemon died on ``max_attempts`` times is a poison
-take) and orders the updates; whether a take is finished is read from OUT itself.
+take) and orders the updates; whether a take is finished is read from OUT itself. Only a death is
+a death: an attempt that ends deferred (disk full, a take still arriving) records ``deferred``, and
+a daemon that stops cleanly records ``exit``, so neither counts against the take. The file keeps a
+few kilobytes allocated beyond its end, so those records can still be written on a full disk.
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import time
@@ -13,6 +17,23 @@ from pathlib import Path
 from typing import Any
 
 BOOT = uuid.uuid4().hex[:12]  # tells this process from an earlier one that had the same pid
+RESERVE = 32 << 10  # bytes kept allocated past the journal's end (about a hundred events)
+_FALLOC_FL_KEEP_SIZE = 1
+_libc = None
+
+
+def _reserve(fd: int, end: int) -> None:
+    """Keep [end, end + RESERVE) allocated without changing the file's size (fallocate KEEP_SIZE);
+    silently nothing where the filesystem or the platform cannot (or the disk is already full)."""
+    global _libc
+    if _libc is None:
+        try:
+            _libc = ctypes.CDLL(None, use_errno=True)
+            _libc.fallocate.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_longlong, ctypes.c_longlong]
+        except (OSError, AttributeError):
+            _libc = False
+    if _libc:
+        _libc.fallocate(fd, _FALLOC_FL_KEEP_SIZE, end, RESERVE)
 
 
 def read_journal(path: Path):
@@ -40,6 +61,7 @@ class Journal:
     def __init__(self, path: Path):
         self.path = path
         self._open: dict[str, list[tuple]] = {}  # take -> [(pid, boot, event)] until its outcome
+        self._exited: set[tuple] = set()  # (pid, boot) of daemons that stopped cleanly
         self._last_published: str | None = None
         for ev in read_journal(path):
             self._note(ev)
@@ -47,7 +69,9 @@ class Journal:
 
     def _note(self, ev: dict) -> None:
         take, kind = ev["take"], ev.get("event")
-        if kind in ("published", "quarantined"):
+        if kind == "exit":
+            self._exited.add((ev.get("pid"), ev.get("boot")))
+        elif kind in ("published", "quarantined"):
             self._open.pop(take, None)
             if kind == "published" and ev.get("outcome") == "products":
                 self._last_published = take
@@ -63,7 +87,8 @@ class Journal:
         for p, boot, kind in self._open.get(take, ()):
             if p is not None:
                 last[p, boot] = kind
-        return sum(1 for (p, b), ev in last.items() if ev == "start" and (p, b) != (pid, BOOT))
+        return sum(1 for (p, b), ev in last.items()
+                   if ev == "start" and (p, b) != (pid, BOOT) and (p, b) not in self._exited)
 
     def last_published(self) -> str | None:
         return self._last_published
@@ -76,9 +101,15 @@ class Journal:
         self._fh.write(line)
         self._fh.flush()
         os.fsync(self._fh.fileno())
+        _reserve(self._fh.fileno(), self._fh.tell())
         self._note(event)
 
     def close(self) -> None:
+        """Record a clean exit (what this process left unfinished was not its death) and close."""
+        try:
+            self.append({"event": "exit", "take": ""})
+        except OSError:
+            pass
         if self._fh is not None:
             self._fh.close()
             self._fh = None

@@ -1,40 +1,173 @@
-"""Quarantine: a bad take is copied to ``OUT/quarantine/<take>/`` with ``reason.txt`` (inputs are
-never moved or deleted), under the kind of the error that refused it (``processing.errors.KINDS``)."""
+"""Quarantine: a bad take is kept in ``OUT/quarantine/<take>/`` with why it was refused.
+
+Inputs are never moved or deleted: the quarantine holds a copy, made so that no take can turn it
+against its host:
+
+- ``reason.txt``: the reason, its kind (``processing.errors.KINDS``), the time and the source;
+  names of any bytes are written escaped;
+- ``inventory.json``: a bounded list of what the take held (relative names, types, sizes, modes,
+  SHA-256 of the files copied, symlink targets as text), walked without recursion and without
+  following any symlink, the take's own path included;
+- ``take/``: copies of its regular files only, up to a size budget, each written fresh with mode
+  0644 (no setuid, setgid or world-writable bit survives). Symlinks, devices, FIFOs and sockets
+  are listed, never opened; files over the budget are listed, not copied.
+"""
 from __future__ import annotations
 
 import errno
-import shutil
+import hashlib
+import os
+import stat
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from processing.formats.atomic import atomic_dir
+from processing.formats.jsonio import write_json
+
+MAX_ENTRIES = 5000  # entries listed in the inventory; the rest are counted
+MAX_DEPTH = 32  # directory levels walked below the take
+DEFAULT_BUDGET = 256 << 20  # bytes of regular files copied per take
+_CHUNK = 1 << 20
+_DISK_FULL = {errno.ENOSPC, errno.EDQUOT}
+_TYPES = ((stat.S_ISDIR, "dir"), (stat.S_ISREG, "file"), (stat.S_ISLNK, "symlink"), (stat.S_ISFIFO, "fifo"),
+          (stat.S_ISCHR, "char_device"), (stat.S_ISBLK, "block_device"), (stat.S_ISSOCK, "socket"))
 
 
-def copy_take(src: Path, dst: Path) -> list[str]:
-    """Copy a take without following symlinks; return what could not be copied (never raises for it)."""
+def _type(mode: int) -> str:
+    return next((name for test, name in _TYPES if test(mode)), "other")
+
+
+@dataclass
+class Inventory:
+    """What a take held, and what of it was copied."""
+
+    entries: list[dict] = field(default_factory=list)
+    not_listed: int = 0  # entries past MAX_ENTRIES or below MAX_DEPTH
+    copied_bytes: int = 0
+
+    def add(self, entry: dict) -> bool:
+        if len(self.entries) >= MAX_ENTRIES:
+            self.not_listed += 1
+            return False
+        self.entries.append(entry)
+        return True
+
+
+def _copy_file(src: bytes, dst: Path, size: int) -> str:
+    """Copy a regular file (opened without following a link, read at most ``size`` bytes) to a new
+    0644 file; its SHA-256."""
+    digest = hashlib.sha256()
+    fd = os.open(src, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
     try:
-        shutil.copytree(src, dst, symlinks=True)
-        return []
-    except shutil.Error as exc:
-        out = []
-        for item in exc.args[0] if exc.args and isinstance(exc.args[0], list) else []:
-            errs = [e for e in (item if isinstance(item, tuple) else ())]
-            if errs and isinstance(errs[-1], str) and _disk_full_text(errs[-1]):
-                raise OSError(errno.ENOSPC, errs[-1]) from None
-            out.append(" ".join(str(e) for e in errs))
-        return out
+        if not stat.S_ISREG(os.fstat(fd).st_mode):  # replaced since it was listed
+            raise OSError(errno.EINVAL, "not a regular file")
+        with open(dst, "xb") as out:
+            os.fchmod(out.fileno(), 0o644)
+            left = size
+            while left > 0:
+                chunk = os.read(fd, min(_CHUNK, left))
+                if not chunk:
+                    break
+                digest.update(chunk)
+                out.write(chunk)
+                left -= len(chunk)
+    finally:
+        os.close(fd)
+    return digest.hexdigest()
 
 
-def _disk_full_text(msg: str) -> bool:
-    return "No space left" in msg or "Disk quota" in msg
+def copy_take(src: Path, dst: Path, budget: int = DEFAULT_BUDGET) -> Inventory:
+    """List ``src`` and copy its regular files into ``dst`` as the module docstring says.
+
+    ``src`` itself is not followed if it is a symlink. Read errors are listed, never raised; a full
+    disk is raised (OSError ENOSPC), so the daemon defers the take.
+    """
+    inv = Inventory()
+    root = os.fsencode(src)
+    try:
+        st = os.lstat(root)
+    except OSError as exc:
+        inv.add({"name": ".", "error": exc.strerror or str(exc)})
+        return inv
+    if not stat.S_ISDIR(st.st_mode):
+        entry = {"name": ".", "type": _type(st.st_mode), "size": st.st_size}
+        if stat.S_ISLNK(st.st_mode):
+            entry["target"] = os.fsdecode(os.readlink(root))
+        inv.add(entry)
+        return inv
+    os.makedirs(dst, mode=0o755)
+    stack: list[tuple[bytes, int]] = [(b"", 0)]  # relative directory, depth
+    while stack:
+        rel, depth = stack.pop()
+        try:
+            with os.scandir(os.path.join(root, rel) if rel else root) as it:
+                children = sorted(it, key=lambda e: e.name)
+        except OSError as exc:
+            inv.add({"name": os.fsdecode(rel) or ".", "type": "dir", "error": exc.strerror or str(exc)})
+            continue
+        for child in children:
+            if len(inv.entries) >= MAX_ENTRIES:  # the walk itself is bounded too
+                inv.not_listed += 1
+                continue
+            name = os.path.join(rel, child.name) if rel else child.name
+            _visit(root, name, depth, Path(dst), inv, stack, budget)
+        if len(inv.entries) >= MAX_ENTRIES:
+            inv.not_listed += len(stack)  # directories left unwalked (counted, not entered)
+            break
+    return inv
 
 
-def write_quarantine(dest: Path, source: Path | None, kind: str, reason: str, when: str) -> None:
-    """``dest`` (``OUT/quarantine/<take>``) made whole by one rename: a copy of the take (when it
-    came from a directory) and ``reason.txt`` with the reason, its kind, the time and the source."""
-    with atomic_dir(dest) as tmp:
-        problems = copy_take(source, tmp / "take") if source is not None and source.is_dir() else []
+def _visit(root: bytes, name: bytes, depth: int, dst: Path, inv: Inventory, stack: list, budget: int) -> None:
+    """One entry of the walk: listed, and copied, descended into or left alone by its type."""
+    full = os.path.join(root, name)
+    try:
+        st = os.lstat(full)
+    except OSError as exc:
+        inv.add({"name": os.fsdecode(name), "error": exc.strerror or str(exc)})
+        return
+    kind = _type(st.st_mode)
+    entry = {"name": os.fsdecode(name), "type": kind, "size": st.st_size, "mode": f"{stat.S_IMODE(st.st_mode):04o}"}
+    if kind == "symlink":
+        entry["target"] = os.fsdecode(os.readlink(full))
+    if not inv.add(entry):
+        return
+    if kind == "dir":
+        if depth + 1 >= MAX_DEPTH:
+            entry["note"] = f"not walked: deeper than {MAX_DEPTH} levels"
+            return
+        os.mkdir(dst / os.fsdecode(name), 0o755)
+        stack.append((name, depth + 1))
+    elif kind == "file":
+        if inv.copied_bytes + st.st_size > budget:
+            entry["note"] = "not copied: over the quarantine's size budget"
+            return
+        try:
+            entry["sha256"] = _copy_file(full, dst / os.fsdecode(name), st.st_size)
+            inv.copied_bytes += st.st_size
+        except OSError as exc:
+            if exc.errno in _DISK_FULL:
+                raise
+            entry["error"] = exc.strerror or str(exc)
+
+
+def write_quarantine(dest: Path, source: Path | None, kind: str, reason: str, when: str,
+                     budget: int = DEFAULT_BUDGET, snapshot: str | None = None, replace: bool = False) -> None:
+    """``dest`` (``OUT/quarantine/<take>``) made whole by one rename: ``reason.txt``,
+    ``inventory.json`` and ``take/`` (when the take came from IN, not from a live capture).
+    ``snapshot``: the take's snapshot digest (``processing.daemon.inbox``), recorded so that a take
+    that changes afterwards is offered again; ``replace``: an earlier quarantine of the daemon's
+    is replaced (once this one is complete)."""
+    with atomic_dir(dest, replace=replace) as tmp:
         text = [reason, "", f"kind: {kind}", f"time: {when}", f"source: {source or 'live capture'}"]
-        if problems:
-            text += ["", "not copied:"] + [f"  {p}" for p in problems[:50]]
+        if source is not None:
+            inv = copy_take(source, tmp / "take", budget)
+            write_json(tmp / "inventory.json", {"snapshot": snapshot, "entries": inv.entries, "not_listed": inv.not_listed,
+                                                "copied_bytes": inv.copied_bytes, "budget_bytes": budget})
+            skipped = [e for e in inv.entries if "note" in e or "error" in e or e.get("type") not in ("file", "dir")]
+            if skipped or inv.not_listed:
+                text += ["", "not copied (see inventory.json):"]
+                text += [f"  {e['name']}: {e.get('error') or e.get('note') or e.get('type')}" for e in skipped[:50]]
+                if inv.not_listed:
+                    text.append(f"  and {inv.not_listed} entries not listed")
         # a name or path of any bytes is written escaped, never refused
         (tmp / "reason.txt").write_text("\n".join(text) + "\n", encoding="utf-8", errors="backslashreplace")

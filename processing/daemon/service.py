@@ -37,7 +37,7 @@ from processing.bake import plan
 from processing.daemon import change
 from processing.daemon.config import DaemonConfig, load_config  # noqa: F401 (load_config: the daemon's API)
 from processing.daemon.http import start_http
-from processing.daemon.inbox import Inbox, Pending
+from processing.daemon.inbox import Inbox, Pending, snapshot
 from processing.daemon.journal import Journal, read_journal  # noqa: F401 (read_journal: the daemon's API)
 from processing.daemon.publish import (
     DISK_FULL,
@@ -57,6 +57,8 @@ from processing.pipeline import FrameChecks, Hooks, Unwrapped, process_take
 log = logging.getLogger(__name__)
 
 STATE_DIR = ".lightrig-daemon"
+# Errors an unfinished copy would also give: such a take is retried while it is still changing.
+ARRIVING_KINDS = frozenset({"missing_frame", "unreadable_image", "manifest", "path_escape"})
 STATUS_IN_HAND_S = 0.25  # a take still in hand after this long is named in status.json
 QUARANTINE = "quarantine"
 RESERVED = frozenset({QUARANTINE, "latest", "latest.json", "status.json", STATE_DIR})
@@ -163,22 +165,35 @@ class Daemon:
             self._watcher = DirWatcher(self.watch)
             self.status["watch_mode"] = self._watcher.kind  # inotify: woken by arrivals; poll: scans only
         if self.config.http_enabled:
-            self.http_server = start_http(self, self.config.http_port)
+            self.http_server = start_http(self, self.config.http_port, self.config.http_max_connections,
+                                          self.config.http_timeout_s)
             host, port = self.http_server.server_address[:2]
             self.status["http"] = {"url": f"http://{host}:{port}/", "port": port}
         self._set_state("idle")
 
     def _repair_latest(self) -> None:
         # A kill between publishing and repointing leaves `latest` one take behind: finish the job.
+        # `latest` is trusted only as what the daemon writes: one name of a products directory in
+        # OUT. Anything else there (an absolute link, a path out of OUT) is never served or followed.
         last = self.journal.last_published()
         link = self.out / "latest"
         current = os.readlink(link) if link.is_symlink() else None
-        if last and (self.out / last / "maps.json").is_file() and current != last:
+        if current is not None and not self._is_products_name(current):
+            log.warning("OUT/latest pointed at %r, not at products of this daemon: ignored", current)
+            current = None
+        if last and self._is_products_name(last) and current != last:
             self._point_latest(last)
         elif current:
             self.status["latest"] = current
         if self.status["latest"]:
             self.reference = change.Signature.from_products_dir(self.out / self.status["latest"])
+
+    def _is_products_name(self, name: str) -> bool:
+        """``name`` is one entry of OUT holding products (a real directory, not a link out)."""
+        if not name or "/" in name or name in (".", "..") or name in RESERVED:
+            return False
+        d = self.out / name
+        return d.is_dir() and not d.is_symlink() and (d / "maps.json").is_file()
 
     def close(self) -> None:
         if self.journal is not None and self.status["state"] != "stopped":
@@ -230,8 +245,8 @@ class Daemon:
                     if self.status["state"] not in ("idle",) and not self._blocked():
                         self._set_state("idle")
                     self._heartbeat()
-                    if until_idle:
-                        break
+                    if until_idle and not (self.inbox is not None and self.inbox.waiting()):
+                        break  # (takes still arriving are waited for)
                     # woken at once by an arrival (inotify), else the next scan in poll_s
                     (self._watcher.wait if self._watcher else self.stop_event.wait)(self.config.poll_s)
                     continue
@@ -256,13 +271,24 @@ class Daemon:
         if self.inbox is None:
             return []
         try:
-            return self.inbox.scan(self._finished_on_disk, self.config.settle_s)
+            return self.inbox.scan(self._outcome_on_disk, self.config.settle_s)
         except OSError as exc:
             self._error("input", None, f"cannot list --watch {self.watch}: {exc}")
             return []
 
     def _finished_on_disk(self, name: str) -> bool:
         return (self.out / name / "maps.json").is_file() or (self.out / QUARANTINE / name / "reason.txt").is_file()
+
+    def _outcome_on_disk(self, name: str, path: Path) -> bool:
+        """OUT holds an outcome for the take now at ``path``: products or a quarantine recorded from
+        the same snapshot (or from a lightrig that recorded none)."""
+        for record, keys in ((self.out / name / "maps.json", ("daemon", "snapshot")),
+                             (self.out / QUARANTINE / name / "inventory.json", ("snapshot",))):
+            if not record.is_file():
+                continue
+            recorded = _recorded(record, keys)
+            return recorded is None or recorded == snapshot(path).digest
+        return self._finished_on_disk(name)
 
     # ----------------------------------------------------------------- one take
     def handle_path(self, item: Pending) -> Outcome:
@@ -278,16 +304,23 @@ class Daemon:
             return self._quarantine(name, item.path, "crashed_daemon",
                                     f"take {name}: the daemon stopped {deaths} times while processing it (killed or "
                                     "crashed); quarantined so it cannot stop the daemon again")
+        if item.path.is_symlink():
+            target = os.fsdecode(os.readlink(item.path))
+            return self._quarantine(name, item.path, "not_a_take", f"take {name}: a symlink (to {target}); lightrig never "
+                                    "follows links in IN: copy or rename the take itself into IN")
         dest = self.out / name
+        if (dest / "maps.json").is_file() and not dest.is_symlink():
+            return self._quarantine(name, item.path, "output_occupied", f"take {name}: {dest} holds the products of an "
+                                    "earlier take of this name, and the take now in IN differs; rename the take")
         if dest.exists() or dest.is_symlink():
             return self._quarantine(name, item.path, "output_occupied", f"take {name}: {dest} exists and is not a products "
                                     "directory; move it away or rename the take")
-
+        digest = snapshot(item.path).digest  # what the outcome is recorded against
         return self.handle_take(name, lambda: read_take(item.path, map_frames=self.config.map_frames), item.arrived,
-                                source_path=item.path)
+                                source_path=item.path, digest=digest)
 
     def handle_take(self, name: str, load: Callable[[], Take] | Take, arrived: float | None = None,
-                    source_path: Path | None = None) -> Outcome:
+                    source_path: Path | None = None, digest: str | None = None) -> Outcome:
         """Process one take into ``OUT/<name>/`` (or quarantine it); never raises for a bad take.
 
         ``load`` is a Take or a callable that reads it (so reading errors are the take's fault).
@@ -319,7 +352,11 @@ class Daemon:
             try:
                 result = self._compute(name, load_tracked, stages)
             except LightrigError as exc:
-                return self._quarantine(name, source_path, exc.kind, str(exc))
+                if exc.kind in ARRIVING_KINDS and source_path is not None:
+                    waiting = self._arriving(name, source_path, arrived, exc)
+                    if waiting is not None:
+                        return waiting
+                return self._quarantine(name, source_path, exc.kind, str(exc), digest)
             except MemoryError:
                 return self._quarantine(name, source_path, "too_large", f"take {name}: too large to process in memory")
             except OSError as exc:
@@ -329,6 +366,7 @@ class Daemon:
                 self.status["errors"]["internal"] += 1
                 return self._quarantine(name, source_path, "internal", f"take {name}: internal error {type(exc).__name__}: {exc}")
             run_id = uuid.uuid4().hex
+            result["digest"] = digest
             try:
                 outcome = self._publish(name, result, stages, run_id, attempt)
             except OSError as exc:
@@ -346,7 +384,7 @@ class Daemon:
         total = time.time() - t_start
         stages["total"] = total
         if self.inbox is not None:
-            self.inbox.done(name)
+            self.inbox.done(name, digest)
         self._backoff = 0.0
         self.status["counts"][outcome.outcome] += 1
         self.status["last_update"] = {
@@ -408,6 +446,8 @@ class Daemon:
                 writer.abort()
             raise _occupied(dest)  # someone wrote there while we worked: wait for them, never replace it
         daemon_meta = {"take": name, "run_id": run_id, "attempt": attempt, "pid": os.getpid(), "processed_at": now_iso()}
+        if result.get("digest"):
+            daemon_meta["snapshot"] = result["digest"]  # the take as processed: a changed take is seen
         t0 = time.perf_counter()
         if "products" in result:
             p = result["products"]
@@ -442,18 +482,25 @@ class Daemon:
         self.status["latest"] = name
 
     # ----------------------------------------------------------------- failures
-    def _quarantine(self, name: str, source: Path | None, kind: str, reason: str) -> Outcome:
-        """Copy the take to OUT/quarantine/<name>/ with reason.txt (inputs are never moved or deleted)."""
+    def _quarantine(self, name: str, source: Path | None, kind: str, reason: str, digest: str | None = None) -> Outcome:
+        """Copy the take to OUT/quarantine/<name>/ with reason.txt (inputs are never moved or deleted).
+
+        An earlier quarantine of the same name (the daemon's own: it has reason.txt) is replaced,
+        once the new one is complete; anything else there is left alone."""
         dest = self.out / QUARANTINE / name
         log.warning("quarantined %s: %s", name, reason)
+        if digest is None and source is not None:
+            digest = snapshot(source).digest
         try:
-            if not dest.exists():
-                write_quarantine(dest, source, kind, reason, now_iso())
+            ours = (dest / "reason.txt").is_file() and not dest.is_symlink()
+            if ours or not (dest.exists() or dest.is_symlink()):
+                write_quarantine(dest, source, kind, reason, now_iso(), self.config.quarantine_copy_mb << 20, digest,
+                                 replace=ours)
             self.journal.append({"event": "quarantined", "take": name, "kind": kind, "reason": reason})
         except OSError as exc:
             return self._defer(name, exc)
         if self.inbox is not None:
-            self.inbox.done(name)
+            self.inbox.done(name, digest)
         q = self.status["errors"]["quarantined"]
         q[kind] = q.get(kind, 0) + 1
         self.status["counts"]["quarantined"] += 1
@@ -464,8 +511,30 @@ class Daemon:
         self._set_state("processing", force_write=True)
         return Outcome(name, "quarantined", reason)
 
+    def _arriving(self, name: str, path: Path, arrived: float, exc: LightrigError) -> Outcome | None:
+        """A take that failed as an unfinished copy would, while it is still changing: retried in
+        ``settle_s`` (None: it has settled, or waited past ``incomplete_timeout_s``, and is judged)."""
+        now = time.time()
+        if now - snapshot(path).newest >= self.config.settle_s:
+            return None  # unchanged for settle_s: the take is what it is
+        if now - arrived >= self.config.incomplete_timeout_s:
+            return self._quarantine(name, path, "incomplete", f"take {name}: still changing "
+                                    f"{now - arrived:.0f} s after it appeared ({exc})")
+        try:
+            self.journal.append({"event": "deferred", "take": name, "why": "arriving"})
+        except OSError:
+            pass
+        if self.inbox is not None:
+            self.inbox.later(name, max(self.config.settle_s / 2, 0.05))
+        log.info("%s: still arriving (%s); retried once it has settled", name, exc)
+        return Outcome(name, "deferred", f"still arriving: {exc}")
+
     def _defer(self, name: str, exc: OSError) -> Outcome:
         """OUT cannot be written: keep the take pending, report, retry with exponential backoff."""
+        try:  # this attempt ends here: not a death of the daemon (best effort on a full disk)
+            self.journal.append({"event": "deferred", "take": name, "why": exc.strerror or str(exc)})
+        except OSError:
+            pass
         disk_full = exc.errno in DISK_FULL
         self._backoff = min(self.config.retry_max_s, max(self.config.retry_initial_s, 2 * self._backoff))
         self._blocked_until = time.monotonic() + self._backoff
@@ -513,6 +582,19 @@ class Daemon:
                 write_json(self.out / "status.json", snap)
             except OSError as exc:
                 log.warning("could not write %s/status.json: %s", self.out, exc)
+
+
+def _recorded(path: Path, keys: tuple[str, ...]) -> str | None:
+    """The snapshot digest an outcome file recorded (None: none recorded, or unreadable)."""
+    try:
+        if path.stat().st_size > 1 << 24:
+            return None
+        value = json.loads(path.read_text(encoding="utf-8"))
+        for key in keys:
+            value = value.get(key) if isinstance(value, dict) else None
+        return value if isinstance(value, str) else None
+    except (OSError, ValueError):
+        return None
 
 
 def _occupied(dest: Path) -> OSError:
