@@ -29,6 +29,7 @@ from processing.bake import plan as planner
 from processing.bake.baker import BakeOptions, Products
 from processing.bake.lights import Extraction
 from processing.errors import InputError, TakeError, take_error
+from processing.formats import limits
 from processing.formats.take import Take
 from processing.hdr import checks
 from processing.hdr.merge import Merged, merge
@@ -45,10 +46,11 @@ PREVIEW_FRAME_PX = 256  # the brackets are kept for the preview at about this si
 class FrameChecks:
     """Thresholds of the bracket checks (``processing.hdr.checks.check_black_white``): the share of
     the probe's footprint that, dark in the longest exposure (saturated in the shortest), makes
-    the bracket all-black (all-white)."""
+    the bracket all-black (all-white); and the memory budget the map's size is checked against."""
 
     dark_fraction: float = 0.99
     saturated_fraction: float = 0.98
+    max_memory_mb: int = 0  # what a take may need (processing.formats.limits; 0: half the machine's)
 
 
 @dataclass
@@ -212,19 +214,38 @@ def process(capture: ProbeCapture, profile: planner.SceneProfile | None = None, 
     stages: dict[str, float] = {} if timings is None else timings
     t0 = time.perf_counter()
     check_capture(capture, frame_checks)
+    env_height = profile.env_height or capture.geometry.default_env_height()
+    limits.check_map_memory(env_height, limits.memory_budget((frame_checks or FrameChecks()).max_memory_mb),
+                            capture.name)
     stages["validate"] = time.perf_counter() - t0
-    u = unwrap_capture(capture, profile.env_height)
+    u = unwrap_capture(capture, env_height)
     stages.update(u.timings_s)
     hooks.unwrapped(u)
     products = bake_env(u.env, profile, options=options, hooks=hooks, timings=stages)
     if products is None:
         return None
+    check_products(products, capture.name)
     if u.merged.meta:
         products.meta["merge"] = u.merged.meta
     if u.merged.warnings:
         products.meta["warnings"] = list(u.merged.warnings)
     products.preview_inputs = u.preview
     return products
+
+
+def check_products(products: Products, name: str) -> None:
+    """Refuse products no renderer can use (``TakeError``, kind ``bad_products``): a map with a
+    NaN or Inf, or a radiance or irradiance map that is zero everywhere (a bracket whose exposures,
+    gains or response made every value underflow). Nothing of them is then published."""
+    maps = [("radiance", products.env.radiance if products.env is not None else None),
+            ("irradiance", products.irradiance)] + [(f"specular r={r:g}", m) for r, m in products.specular]
+    for what, m in maps:
+        if m is not None and not np.isfinite(m).all():
+            raise TakeError(f"{name}: the {what} map came out non-finite; nothing was published", kind="bad_products")
+    for what, m in maps[:2]:
+        if m is not None and not float(np.max(m)) > 0:
+            raise TakeError(f"{name}: the {what} map came out zero everywhere (check the exposures, gains, response "
+                            "and radiance_per_unit); nothing was published", kind="bad_products")
 
 
 def bake_env(env: EnvMap, profile: planner.SceneProfile | None = None, *, options: BakeOptions | None = None,

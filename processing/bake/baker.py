@@ -43,6 +43,8 @@ class BakeOptions:
             raise InputError(f"roughness values must lie in [0, 1], got {list(r)}")
         if len(set(r)) != len(r):
             raise InputError("roughness values must be distinct")
+        if len(r) > 16:
+            raise InputError(f"at most 16 roughness levels, got {len(r)} (each is a prefiltered map)")
         self.roughness = tuple(sorted(r))
         if self.irradiance_height < 4:
             raise InputError("irradiance height must be at least 4")

@@ -45,6 +45,8 @@ _TYPES: dict[str, dict[str, type | tuple[type, ...]]] = {
 
 SCENE_SECTIONS = tuple(_TYPES)
 
+MAX_LEVELS = 16  # specular levels a profile may ask for (each costs a prefiltered map)
+
 # Rows of the grid on which processing.bake.irradiance integrates the residual (its work_h default).
 _WORK_H = 32
 
@@ -95,12 +97,14 @@ class SceneProfile:
         rough = m["roughness"]
         if not all(isinstance(r, (int, float)) and not isinstance(r, bool) and 0.0 <= r <= 1.0 for r in rough):
             raise InputError(f"{source}: [materials] roughness must be numbers in [0, 1], got {rough!r}")
+        if len(rough) > MAX_LEVELS:
+            raise InputError(f"{source}: [materials] at most {MAX_LEVELS} roughness levels, got {len(rough)}")
         if len(set(rough)) != len(rough):
             raise InputError(f"{source}: [materials] roughness values must be distinct")
         if not 0 <= s["casters"] <= 16:
             raise InputError(f"{source}: [shadows] casters must be in 0..16, got {s['casters']}")
-        if o["env_height"] != 0 and not 16 <= o["env_height"] <= 4096:
-            raise InputError(f"{source}: [output] env_height must be 0 (from the probe) or 16..4096")
+        if o["env_height"] != 0 and not 16 <= o["env_height"] <= 2048:
+            raise InputError(f"{source}: [output] env_height must be 0 (from the probe) or 16..2048")
         if not 4 <= o["irradiance_height"] <= 1024:
             raise InputError(f"{source}: [output] irradiance_height must be in 4..1024")
         if not 16 <= o["specular_max_height"] <= 2048:

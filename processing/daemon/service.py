@@ -316,7 +316,8 @@ class Daemon:
             return self._quarantine(name, item.path, "output_occupied", f"take {name}: {dest} exists and is not a products "
                                     "directory; move it away or rename the take")
         digest = snapshot(item.path).digest  # what the outcome is recorded against
-        return self.handle_take(name, lambda: read_take(item.path, map_frames=self.config.map_frames), item.arrived,
+        return self.handle_take(name, lambda: read_take(item.path, map_frames=self.config.map_frames,
+                                                             max_memory_mb=self.config.max_memory_mb), item.arrived,
                                 source_path=item.path, digest=digest)
 
     def handle_take(self, name: str, load: Callable[[], Take] | Take, arrived: float | None = None,
@@ -407,7 +408,7 @@ class Daemon:
         if self.reference is not None and not (self.out / self.reference.take / "maps.json").is_file():
             self.reference = None  # the reference products were removed: compute in full
         hooks = _DaemonHooks(self, name, take, stages)
-        checks = FrameChecks(self.config.dark_fraction, self.config.saturated_fraction)
+        checks = FrameChecks(self.config.dark_fraction, self.config.saturated_fraction, self.config.max_memory_mb)
         try:
             products = process_take(take, self.profile, hooks=hooks, frame_checks=checks, timings=stages)
         except BaseException:

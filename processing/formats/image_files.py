@@ -5,6 +5,7 @@ directory, renamed into place, so a reader never sees a half-written file.
 """
 from __future__ import annotations
 
+import errno
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -146,8 +147,27 @@ def write_exr(path: str | os.PathLike, img: np.ndarray, half: bool = False, comp
         raise ValueError(f"write_exr expects H x W x 3, got {arr.shape}")
     header = {"compression": comp, "type": OpenEXR.scanlineimage}
     with atomic_file(p) as tmp, native_path(tmp, for_writing=True) as name, OpenEXR.File(header, {"RGB": arr}) as f:
-        f.write(name)
+        try:
+            f.write(name)
+        except OSError:
+            raise
+        except Exception as exc:  # OpenEXR reports a full disk (and other I/O failures) as RuntimeError
+            raise write_error(p, exc) from None
     return p
+
+
+def write_error(path: Path, exc: BaseException) -> OSError:
+    """An I/O failure a library reported as some other exception, as the OSError it is: ENOSPC
+    when the disk (or quota) is full, so the daemon defers rather than blaming the take."""
+    text = str(exc)
+    full = "No space left" in text or "Disk quota" in text
+    if not full:
+        try:
+            full = os.statvfs(path.parent).f_bavail == 0
+        except OSError:
+            pass
+    code = errno.ENOSPC if full else errno.EIO
+    return OSError(code, f"{os.strerror(code)} (writing {path.name}: {text.splitlines()[0] if text else type(exc).__name__})")
 
 
 def write_encoded(path: str | os.PathLike, rgb: np.ndarray, ext: str, params: list[int]) -> Path:

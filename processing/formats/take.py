@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from processing.errors import InputError, TakeError
+from processing.formats import limits
 from processing.formats.atomic import atomic_dir
 from processing.formats.image_files import decode_image, write_encoded
 from processing.probe.geometry import ProbeGeometry, probe_from_json
@@ -148,6 +149,10 @@ class Take:
         return self.manifest.get("cameras", {}).get(role, {})
 
 
+def _take_kind(exc: InputError) -> str:
+    return exc.kind if exc.kind != "input" else "manifest"
+
+
 def _fail(root: Path, msg: str, kind: str = "manifest") -> TakeError:
     return TakeError(f"take {root}: {msg}", kind=kind)
 
@@ -197,7 +202,7 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
     try:
         probe_from_json(m.get("probe"))
     except InputError as exc:
-        raise _fail(root, str(exc)) from None
+        raise _fail(root, str(exc), _take_kind(exc)) from None
     # Required: assuming the identity would silently turn the world upside down (OpenCV's camera
     # y axis points down, the world's up).
     if "probe_to_world" not in m:
@@ -210,6 +215,8 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
         if not isinstance(cam, dict):
             raise _fail(root, f"cameras.{role} must be an object")
         rpu = cam.get("radiance_per_unit")
+        if is_number(rpu) and rpu > 0 and not 1e-30 <= rpu <= 1e30:
+            raise _fail(root, f"cameras.{role}.radiance_per_unit = {rpu:g} is out of range (1e-30..1e30)", "implausible")
         if rpu is not None and not (is_number(rpu) and rpu > 0):
             raise _fail(root, f"cameras.{role}.radiance_per_unit must be a positive number (radiance of a normalised "
                               f"value of 1 at 1 s, gain 1), got {rpu!r}")
@@ -217,10 +224,12 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
             try:
                 Intrinsics.from_json(cam["intrinsics"])
             except InputError as exc:
-                raise _fail(root, f"cameras.{role}.{exc}") from None
+                raise _fail(root, f"cameras.{role}.{exc}", _take_kind(exc)) from None
     frames = m.get("frames")
     if not isinstance(frames, list) or not frames:
         raise _fail(root, "manifest has no 'frames' list", "missing_frame")
+    if len(frames) > limits.MAX_FRAMES:
+        raise _fail(root, f"manifest lists {len(frames)} frames, over the {limits.MAX_FRAMES} a take may have", "too_large")
     out: list[FrameRecord] = []
     seen: set[str] = set()
     for i, f in enumerate(frames):
@@ -238,6 +247,8 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
                               f"at most {MAX_EXPOSURE_US} (1 hour)")
         if not (is_number(f.get("gain")) and f["gain"] > 0):
             raise _fail(root, f"frame {i}: 'gain' must be a positive number (multiplier)")
+        if not 1e-6 <= f["gain"] <= 1e6:
+            raise _fail(root, f"frame {i}: 'gain' = {f['gain']:g} is no camera's gain (1e-6..1e6)", "implausible")
         for k in ("sequence", "timestamp_ns"):
             if not _is_int(f.get(k)):
                 raise _fail(root, f"frame {i}: '{k}' must be an integer")
@@ -269,8 +280,14 @@ def read_image(path: Path) -> np.ndarray:
     return img
 
 
-def read_take(path: str | os.PathLike, load_images: bool = True, map_frames: bool = False) -> Take:
+def read_take(path: str | os.PathLike, load_images: bool = True, map_frames: bool = False,
+              max_memory_mb: int = 0) -> Take:
     """Read and validate a take directory. With ``load_images`` every frame is decoded now.
+
+    Before anything is decoded, the manifest's size, the frame count, each frame file's size and
+    declared pixels, and the memory the take will need are checked against
+    ``processing.formats.limits`` (``max_memory_mb``: the budget; 0, half the machine's memory):
+    a take over any of them is refused as ``too_large``.
 
     ``map_frames``: uncompressed TIFF frames are mapped from their files instead of copied (no read
     at all: the merge reads the page cache), each under a read lease that keeps other programs from
@@ -280,19 +297,14 @@ def read_take(path: str | os.PathLike, load_images: bool = True, map_frames: boo
     root = Path(path)
     if not root.is_dir():
         raise TakeError(f"take {root}: not a directory", kind="not_a_take")
-    mpath = root / "manifest.json"
-    if not mpath.is_file():
-        raise _fail(root, "no manifest.json")
-    try:
-        m = json.loads(mpath.read_text(encoding="utf-8-sig"))  # a byte-order mark (some editors write one) is not an error
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise _fail(root, f"manifest.json is not valid JSON ({exc})") from None
+    m = _read_manifest(root)
     frames = parse_manifest(root, m)
     take = Take(root, m, frames)
     for rec in frames:
         if not (root / rec.file).is_file():
             raise _fail(root, f"frame file {rec.file!r} is missing", "missing_frame")
     if load_images and frames:
+        _check_limits(root, frames, max_memory_mb)
         from processing.threads import pool
 
         try:
@@ -317,6 +329,41 @@ def read_take(path: str | os.PathLike, load_images: bool = True, map_frames: boo
             raise
         take.images = {rec.file: take.images[rec.file] for rec in frames}  # the manifest's order
     return take
+
+
+def _read_manifest(root: Path) -> Any:
+    """The manifest's JSON, read only if it is a regular file of the take of a sane size."""
+    mpath = root / "manifest.json"
+    if mpath.is_symlink():
+        raise _fail(root, "manifest.json is a symlink; lightrig reads only the take's own files", "path_escape")
+    if not mpath.is_file():
+        raise _fail(root, "no manifest.json")
+    size = mpath.stat().st_size
+    if size > limits.MAX_MANIFEST_BYTES:
+        raise _fail(root, f"manifest.json is {size / 2**20:.0f} MB, over the {limits.MAX_MANIFEST_BYTES >> 20} MB a "
+                          "manifest may be", "too_large")
+    try:
+        return json.loads(mpath.read_text(encoding="utf-8-sig"))  # a byte-order mark (some editors write one) is fine
+    except (OSError, UnicodeDecodeError, ValueError) as exc:  # ValueError: bad JSON, or an integer of 4300+ digits
+        raise _fail(root, f"manifest.json is not valid JSON ({str(exc)[:200]})") from None
+    except RecursionError:
+        raise _fail(root, "manifest.json is not valid JSON (nested too deeply)") from None
+
+
+def _check_limits(root: Path, frames: list[FrameRecord], max_memory_mb: int) -> None:
+    """Every frame file's size and declared pixels, and the take's memory, before any decoding."""
+    decoded = []
+    probe_pixels = 0
+    for rec in frames:
+        try:
+            n = limits.check_frame_file(root / rec.file, f"take {root}: frame {rec.file}")
+        except OSError as exc:
+            raise _fail(root, f"frame file {rec.file!r} cannot be read ({exc.strerror or exc})", "unreadable_image") \
+                from None
+        decoded.append(n)
+        if rec.role == "probe":
+            probe_pixels = max(probe_pixels, n // 3)
+    limits.check_take_memory(decoded, probe_pixels, limits.memory_budget(max_memory_mb), f"take {root}")
 
 
 FRAME_FORMATS = ("png", "tiff")

@@ -137,6 +137,24 @@ def map_uncompressed(path: str | os.PathLike) -> MappedFrame | None:
     return MappedFrame(pixels, fd)
 
 
+def declared_size(path: str | os.PathLike) -> tuple[int, int, int] | None:
+    """(width, height, bytes per sample) the first image of any TIFF declares, read from its header
+    only (for the limits checked before decoding); None if the header cannot be read."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+            if len(head) < 8 or head[:4] not in (b"II*\x00", b"MM\x00*"):
+                return None
+            bo = "<" if head[:2] == b"II" else ">"
+            tags = _read_ifd(fh, bo, struct.unpack(bo + "I", head[4:8])[0])
+    except (OSError, struct.error, ValueError):
+        return None
+    if not tags or not tags.get(_WIDTH) or not tags.get(_LENGTH):
+        return None
+    bits = max(tags.get(_BITS, [8]) or [8])
+    return tags[_WIDTH][0], tags[_LENGTH][0], max(1, -(-bits // 8))
+
+
 def _parse(fh) -> tuple[dict, tuple] | None:
     """(tags, layout) of the first image of a TIFF this reader takes, else None."""
     head = fh.read(8)
@@ -194,6 +212,8 @@ def _read_ifd(fh, bo: str, offset: int) -> dict | None:
         if typ not in _INT_FMT:
             continue  # rationals, ASCII ...: nothing this reader needs
         size = _TYPE_SIZE[typ] * count
+        if size > 1 << 20:
+            return None  # a megabyte of one tag's values: not a frame this reader takes
         field = entries[12 * k + 8: 12 * k + 12]
         if size > 4:
             (off,) = struct.unpack(bo + "I", field)

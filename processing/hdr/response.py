@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from processing.errors import InputError
+from processing.sphere.colour import srgb_to_linear
 
 MODELS = ("table", "linear", "gamma", "srgb")
 
@@ -40,9 +41,11 @@ def inverse_table(spec: dict | None, bits: int = 8) -> np.ndarray:
         g = spec.get("gamma")
         if isinstance(g, bool) or not isinstance(g, (int, float)) or not g > 0 or not np.isfinite(g):
             raise InputError("response model 'gamma' needs a positive 'gamma'")
+        if not 0.01 <= g <= 100:  # real curves lie near 1-3; beyond these everything is 0 or 1
+            raise InputError(f"response model 'gamma': {g} is not a camera's gamma (0.01..100)", kind="implausible")
         t = x ** float(g)
     elif model == "srgb":
-        t = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+        t = srgb_to_linear(x)
     elif model == "table":
         inv = _table_array(spec.get("inverse"))
         if inv.shape[1] != n:
@@ -64,6 +67,10 @@ def _table_array(values) -> np.ndarray:
         raise InputError(f"response table must be 3 x N values (N >= 2), got shape {inv.shape}")
     if not np.isfinite(inv).all() or (np.diff(inv, axis=1) < 0).any() or inv[:, -1].min() <= 0 or inv.min() < 0:
         raise InputError("response table must be finite, non-negative, non-decreasing and positive at the top code")
+    top = float(inv[:, -1].max())
+    if not 1e-30 <= top <= 1e30:  # the absolute scale belongs in radiance_per_unit
+        raise InputError(f"response table's top value {top:.3g} is out of range (1e-30..1e30): normalise it and "
+                         "give the scale as radiance_per_unit", kind="implausible")
     return inv
 
 

@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from processing.errors import InputError
-from processing.probe.intrinsics import Intrinsics, is_number
+from processing.probe.intrinsics import FOCAL_RANGE_PX, MAX_PIXELS_COORD, Intrinsics, implausible, is_number
 from processing.probe.remap import RemapTable, cached
 from processing.sphere import equirect
 
@@ -102,6 +102,8 @@ def _pair(d: dict, key: str, what: str) -> tuple[float, float]:
     c = d.get(key)
     if not (isinstance(c, list) and len(c) == 2 and all(is_number(v) for v in c)):
         raise InputError(f"{what} '{key}' must be [u, v] in pixels")
+    if max(abs(c[0]), abs(c[1])) > MAX_PIXELS_COORD:
+        raise implausible(f"{what} '{key}' lies beyond {MAX_PIXELS_COORD:g} px")
     return float(c[0]), float(c[1])
 
 
@@ -109,6 +111,8 @@ def _positive(d: dict, key: str, message: str) -> float:
     v = d.get(key)
     if not (is_number(v) and v > 0):
         raise InputError(message)
+    if not FOCAL_RANGE_PX[0] <= v <= MAX_PIXELS_COORD:
+        raise implausible(f"probe '{key}' = {v:g} px is not a probe's ({FOCAL_RANGE_PX[0]:g}..{MAX_PIXELS_COORD:g})")
     return float(v)
 
 
@@ -137,6 +141,8 @@ class MirrorBall(ProbeGeometry):
         dist = d.get("distance")
         if dist is not None and not (is_number(dist) and dist > 1.0):
             raise InputError("probe 'distance' (camera to ball centre, in ball radii) must be > 1, or null for orthographic")
+        if dist is not None and dist > 1e9:
+            raise implausible("probe 'distance' beyond 1e9 ball radii: give null (orthographic) for a ball that far")
         ellipse = d.get("ellipse")
         if ellipse is not None and not isinstance(ellipse, dict):
             raise InputError("probe 'ellipse' must be an object")
@@ -285,6 +291,10 @@ def _k_matrix(d: dict, model: str, skew_key: str) -> tuple[float, float, float, 
         raise InputError(f"fisheye model {model} needs 'K' with fx, fy, cx, cy")
     if not (k["fx"] > 0 and k["fy"] > 0):
         raise InputError(f"fisheye model {model}: K's focal lengths fx, fy must be positive")
+    lo, hi = FOCAL_RANGE_PX
+    if not (lo <= k["fx"] <= hi and lo <= k["fy"] <= hi) or max(abs(k["cx"]), abs(k["cy"])) > MAX_PIXELS_COORD:
+        raise implausible(f"fisheye model {model}: K's fx, fy must lie in {lo:g}..{hi:g} px, cx, cy within "
+                          f"{MAX_PIXELS_COORD:g} px")
     skew = k.get(skew_key, 0.0)
     if not is_number(skew):
         raise InputError(f"fisheye model {model}: K's '{skew_key}' must be a number")
@@ -295,6 +305,8 @@ def _coefficients(d: dict, model: str) -> tuple[float, float, float, float]:
     dist = d.get("D", [])
     if not (isinstance(dist, list) and len(dist) <= 4 and all(is_number(v) for v in dist)):
         raise InputError(f"fisheye model {model}: 'D' must be a list of up to 4 numbers")
+    if any(abs(v) > 1e3 for v in dist):
+        raise implausible(f"fisheye model {model}: 'D' coefficients beyond 1e3")
     return tuple(float(v) for v in (list(dist) + [0.0] * 4)[:4])  # type: ignore[return-value]
 
 
@@ -378,6 +390,8 @@ class Omnidir(_KFisheye):
         xi = d.get("xi")
         if not (is_number(xi) and xi >= 0):
             raise InputError("fisheye model omnidir needs a non-negative 'xi'")
+        if xi > 1e3:
+            raise implausible("fisheye model omnidir: 'xi' beyond 1e3")
         return cls(*k, coeffs, float(xi), fov)
 
     def to_json(self) -> dict:

@@ -18,9 +18,19 @@ DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)  # the coefficient counts OpenCV's pin
 CAMERA_MODELS = ("pinhole", "fisheye")
 
 
+# Beyond these, values are finite but no camera has them; the maths would overflow or underflow.
+MAX_PIXELS_COORD = 1e7  # a principal point, a centre, a radius, in pixels
+FOCAL_RANGE_PX = (1e-3, 1e7)
+
+
 def is_number(x: Any) -> bool:
     """A finite int or float (not a bool): what every numeric manifest field must be."""
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def implausible(message: str) -> InputError:
+    """The error for a finite value no camera or probe has (kind ``implausible``)."""
+    return InputError(message, kind="implausible")
 
 
 @dataclass(frozen=True)
@@ -49,12 +59,17 @@ class Intrinsics:
             raise InputError("intrinsics needs numbers fx, fy, cx, cy")
         if not (d["fx"] > 0 and d["fy"] > 0):
             raise InputError("intrinsics: focal lengths fx, fy must be positive")
+        lo, hi = FOCAL_RANGE_PX
+        if not (lo <= d["fx"] <= hi and lo <= d["fy"] <= hi) or max(abs(d["cx"]), abs(d["cy"])) > MAX_PIXELS_COORD:
+            raise implausible(f"intrinsics: fx, fy must lie in {lo:g}..{hi:g} px and cx, cy within {MAX_PIXELS_COORD:g} px")
         model = d.get("model", "pinhole")
         if model not in CAMERA_MODELS:
             raise InputError(f"intrinsics: unknown model {model!r} (known: {', '.join(CAMERA_MODELS)})")
         dist = d.get("distortion", []) or []
         if not (isinstance(dist, list) and all(is_number(v) for v in dist)):
             raise InputError("intrinsics.distortion must be a list of numbers")
+        if any(abs(v) > 1e6 for v in dist):
+            raise implausible("intrinsics.distortion: coefficients beyond 1e6")
         if model == "fisheye" and len(dist) not in (0, 4):
             raise InputError(f"intrinsics.distortion has {len(dist)} coefficients; the fisheye model takes k1 k2 k3 k4")
         if model == "pinhole" and len(dist) not in DISTORTION_LENGTHS:

@@ -8,6 +8,10 @@ import numpy as np
 from processing.errors import InputError
 from processing.sphere import equirect
 
+# Radiance above this cannot be integrated over the sphere in float32 (4 pi sr x 1e30 is far below
+# float32's 3.4e38 even with the GGX lobe's peak); the sun is about 1e9 W/sr/m^2.
+MAX_RADIANCE = 1e30
+
 
 @dataclass
 class EnvMap:
@@ -64,6 +68,10 @@ def from_array(img: np.ndarray, source: str = "map") -> EnvMap:
     if bad.any():
         n = int(bad.any(axis=2).sum())
         raise InputError(f"{source}: {n} pixels are NaN or Inf; fix the map (lightrig will not guess radiance)")
+    peak = float(a.max())
+    if peak > MAX_RADIANCE:
+        raise InputError(f"{source}: radiance up to {peak:.3g}, beyond the {MAX_RADIANCE:g} lightrig integrates in "
+                         "float32 without overflow; rescale the map", kind="implausible")
     repairs = []
     neg = a < 0
     if neg.any():
