@@ -132,7 +132,9 @@ def _inverse_response(capture: ProbeCapture, bits: int) -> tuple[np.ndarray, dic
             source = {"source": "srgb assumed", "reason": f"the bracket could not be calibrated: {exc}"}
     try:
         inv = inverse_table(spec, bits)
-    except (InputError, TypeError, ValueError) as exc:
+    except InputError as exc:
+        raise take_error(f"{capture.name}: the probe camera's response", exc) from None
+    except (TypeError, ValueError) as exc:
         raise TakeError(f"{capture.name}: the probe camera's response: {exc}") from None
     return inv, source, [f"response calibration: {w}" for w in source.get("warnings", [])]
 

@@ -173,7 +173,10 @@ def _safe_member(root: Path, name: Any) -> Path:
     p = Path(name)
     if p.is_absolute() or ".." in p.parts or "\\" in name:
         raise _fail(root, f"frame file {name!r} leaves the take directory", "path_escape")
-    full = (root / p).resolve()
+    try:
+        full = (root / p).resolve()
+    except (OSError, RuntimeError):  # a symlink loop (RuntimeError before Python 3.13)
+        raise _fail(root, f"frame file {name!r} is a symlink loop", "path_escape") from None
     if root.resolve() not in full.parents:
         raise _fail(root, f"frame file {name!r} leaves the take directory", "path_escape")
     return full
