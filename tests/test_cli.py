@@ -90,3 +90,47 @@ def test_bake_median_cut_and_phong_options(tmp_path, capsys):
     assert maps["specular_method"] == "phong" and maps["sh_window"]["kind"] == "hanning"
     rc, _, err = _run(capsys, "bake", src, "--out", str(tmp_path / "q"), "--median-cut", "12")
     assert rc != 0 and "power of two" in err
+
+
+def test_output_sizes_and_values_that_would_overflow_are_refused_before_work(tmp_path, capsys):
+    huge = np.full((8, 16, 3), 3e38, np.float32)  # finite, but its integrals are not in float32
+    image_files.write_exr(tmp_path / "huge.exr", huge)
+    rc = main(["bake", str(tmp_path / "huge.exr"), "--out", str(tmp_path / "o1")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "beyond" in err and err.count("\n") == 1 and not (tmp_path / "o1").exists()
+    small = np.full((8, 16, 3), 0.5, np.float32)
+    image_files.write_exr(tmp_path / "m.exr", small)
+    levels = ",".join(f"{i / 40:.3f}" for i in range(40))
+    rc = main(["bake", str(tmp_path / "m.exr"), "--out", str(tmp_path / "o2"), "--roughness", levels])
+    err = capsys.readouterr().err
+    assert rc == 2 and "at most 16" in err and not (tmp_path / "o2").exists()
+    cfg = tmp_path / "p.toml"
+    cfg.write_text("[output]\nenv_height = 4096\n")
+    rc = main(["bake", str(tmp_path / "m.exr"), "--out", str(tmp_path / "o3"), "--config", str(cfg)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "env_height" in err and not (tmp_path / "o3").exists()
+
+
+def test_process_and_hdr_merge_take_names_of_any_bytes(tmp_path, capsys):
+    import os
+    import shutil
+
+    from tests.test_daemon_takes import base_take
+
+    take = base_take(tmp_path / "src")
+    odd = tmp_path / os.fsdecode(b"take\xff\xfe")
+    shutil.copytree(take, odd, ignore=shutil.ignore_patterns("truth"))
+    out = tmp_path / os.fsdecode(b"out\xfd")
+    assert main(["process", str(odd), "--out", str(out)]) == 0, capsys.readouterr().err
+    assert (out / "maps.json").is_file()
+    frames = sorted(p for p in odd.iterdir() if p.name.startswith("probe_"))
+    m = json.loads((odd / "manifest.json").read_text())
+    us = ",".join(str(f["exposure_us"]) for f in m["frames"] if f["role"] == "probe")
+    renamed = []
+    for i, f in enumerate(frames):
+        r = odd / os.fsdecode(b"f\xff%d.png" % i)
+        f.rename(r)
+        renamed.append(str(r))
+    merged = tmp_path / os.fsdecode(b"merged\xfe.exr")
+    assert main(["hdr", "merge", *renamed, "--exposure-us", us, "--out", str(merged)]) == 0, capsys.readouterr().err
+    assert image_files.read_exr(merged).shape[:2] == (64, 64)
