@@ -108,11 +108,19 @@ class Hooks:
 
 def preview_brackets(frames: Sequence[np.ndarray], labels: Sequence[str]) -> list[tuple[str, np.ndarray]]:
     """Labelled small copies of the brackets for the preview: every s-th pixel, about PREVIEW_FRAME_PX wide."""
+    import cv2
+
     out = []
     for label, img in zip(labels, frames):
         step = max(1, max(img.shape[:2]) // PREVIEW_FRAME_PX)
-        # always a copy: a mapped frame's file may be rewritten once its lease is released
-        out.append((label, np.array(img[::step, ::step], order="C", copy=True)))
+        # Always a copy: a mapped frame's file may be rewritten once its lease is released. Every
+        # step-th pixel, by OpenCV's nearest-pixel resize of the whole steps (exactly img[::step,
+        # ::step] there, several times faster than numpy's strided copy of 8-bit RGB).
+        h, w = img.shape[0] // step, img.shape[1] // step
+        core = img[: h * step, : w * step]
+        thumb = np.array(core, order="C", copy=True) if step == 1 else \
+            cv2.resize(core, (w, h), interpolation=cv2.INTER_NEAREST)
+        out.append((label, thumb))
     return out
 
 

@@ -340,8 +340,30 @@ def test_an_absolute_latest_link_is_never_served(tmp_path, good):
         os.symlink(str(rig.outside), rig.out / "latest")
         return _valid(rig, "a")
 
-    rig = run_attack(tmp_path, good, "OUT/latest -> outside at start-up (HTTP on)", build, "products", profile=profile)
+    served: dict[str, int] = {}
+
+    def during(rig):
+        import urllib.error
+        import urllib.request
+
+        t0 = time.monotonic()
+        while "port" not in served and time.monotonic() - t0 < 20:
+            try:
+                served["port"] = json.loads((rig.out / "status.json").read_text())["http"]["port"]
+            except (OSError, ValueError, KeyError, TypeError):
+                time.sleep(0.05)
+        for path in ("/latest/shadow", "/latest/../outside/shadow", "/latest/maps.json"):
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{served['port']}{path}", timeout=5) as r:
+                    served[path] = r.status
+                    assert rig.secret not in r.read()
+            except urllib.error.HTTPError as exc:
+                served[path] = exc.code
+
+    rig = run_attack(tmp_path, good, "OUT/latest -> outside at start-up (HTTP on)", build, "products", profile=profile,
+                     during=during)
     assert os.readlink(rig.out / "latest") in ("a", "zz-good")
+    assert served["/latest/shadow"] == 404 and served["/latest/../outside/shadow"] == 404
 
 
 def test_idle_connections_do_not_stop_processing(tmp_path, good):
@@ -522,6 +544,12 @@ def test_the_preview_never_keeps_a_mapped_frame(good_tiff, tmp_path):
         frames = capture_from_take(take).frames
         thumbs = preview_brackets(frames, ["x"] * len(frames))
         assert not any(np.shares_memory(t, f) for (_, t), f in zip(thumbs, frames))
+    rng = np.random.default_rng(1)  # and the thumbnails are every step-th pixel, exactly
+    for shape in ((1024, 1024, 3), (1001, 999, 3), (480, 480, 3), (1080, 1920, 3)):
+        img = rng.integers(0, 65535, shape, dtype=np.uint16)
+        ((_, thumb),) = preview_brackets([img], ["x"])
+        s = max(1, max(shape[:2]) // 256)
+        assert np.array_equal(thumb, img[::s, ::s][: shape[0] // s, : shape[1] // s])
     ROWS.append(("mapped TIFF frames under 512 px, truncated after release", "previews are copies", "in-process"))
 
 
