@@ -24,26 +24,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.test_daemon import FAST
 from tests.test_daemon_takes import base_take, copy_take
 
 REPO = Path(__file__).resolve().parents[1]
 MEMORY_MB = 1536
-PROFILE = f"""
-[materials]
-roughness = [0.0, 0.5]
-[output]
-env_height = 32
-specular_max_height = 32
-irradiance_height = 16
-[daemon]
-poll_s = 0.02
-settle_s = 0.3
-retry_initial_s = 0.05
-retry_max_s = 0.2
-incomplete_timeout_s = 20.0
-quarantine_copy_mb = 16
-max_memory_mb = {MEMORY_MB}
-"""
+# the daemon tests' fast profile, with the limits these attacks run against
+PROFILE = FAST + f"incomplete_timeout_s = 20.0\nquarantine_copy_mb = 16\nmax_memory_mb = {MEMORY_MB}\n"
 ROWS: list[tuple[str, str, str]] = []
 
 

@@ -12,6 +12,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from processing.daemon.change import Comparison
+from processing.daemon.inbox import snapshot
 from processing.daemon.status import now_iso
 from processing.formats.atomic import atomic_dir
 from processing.formats.jsonio import write_json
@@ -77,3 +78,40 @@ def remove_stale_temporaries(dirs: Iterable[Path]) -> None:
                 else:
                     os.unlink(entry.path)
                 log.info("removed the unpublished temporary %s left by an earlier run", entry.path)
+
+
+STATE_DIR = ".lightrig-daemon"  # OUT's entries the daemon owns: no take may be called so
+QUARANTINE = "quarantine"
+RESERVED = frozenset({QUARANTINE, "latest", "latest.json", "status.json", STATE_DIR})
+
+
+def is_products_name(out: Path, name: str) -> bool:
+    """``name`` is one entry of OUT holding products (a real directory, not a link out)."""
+    if not name or "/" in name or name in (".", "..") or name in RESERVED:
+        return False
+    d = out / name
+    return d.is_dir() and not d.is_symlink() and (d / "maps.json").is_file()
+
+
+def recorded_snapshot(path: Path, keys: tuple[str, ...]) -> str | None:
+    """The snapshot digest an outcome file recorded under ``keys`` (None: none, or unreadable)."""
+    try:
+        if path.stat().st_size > 1 << 24:
+            return None
+        value = json.loads(path.read_text(encoding="utf-8"))
+        for key in keys:
+            value = value.get(key) if isinstance(value, dict) else None
+        return value if isinstance(value, str) else None
+    except (OSError, ValueError):
+        return None
+
+
+def outcome_on_disk(out: Path, name: str, path: Path) -> bool:
+    """OUT holds an outcome for the take now at ``path``: products or a quarantine recorded from the
+    same snapshot (or from a lightrig that recorded none)."""
+    for record, keys in ((out / name / "maps.json", ("daemon", "snapshot")),
+                         (out / QUARANTINE / name / "inventory.json", ("snapshot",))):
+        if record.is_file():
+            recorded = recorded_snapshot(record, keys)
+            return recorded is None or recorded == snapshot(path).digest
+    return (out / QUARANTINE / name / "reason.txt").is_file()

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import errno
 import fcntl
-import json
 import logging
 import os
 import threading
@@ -36,32 +35,34 @@ from typing import Any
 from processing.bake import plan
 from processing.daemon import change
 from processing.daemon.config import DaemonConfig, load_config  # noqa: F401 (load_config: the daemon's API)
+from processing.daemon.hooks import DaemonHooks
 from processing.daemon.http import start_http
 from processing.daemon.inbox import Inbox, Pending, snapshot
 from processing.daemon.journal import Journal, read_journal  # noqa: F401 (read_journal: the daemon's API)
 from processing.daemon.publish import (
     DISK_FULL,
+    QUARANTINE,
+    RESERVED,
+    STATE_DIR,
+    is_products_name,
+    outcome_on_disk,
     point_latest,
     publish_unchanged,
     remove_stale_temporaries,
     unchanged_maps,
 )
 from processing.daemon.quarantine import write_quarantine
-from processing.daemon.status import DelayedCall, initial_status, now_iso
+from processing.daemon.status import DelayedCall, StatusFile, initial_status, now_iso
 from processing.errors import InputError, LightrigError
-from processing.formats.jsonio import write_json
-from processing.formats.products import ProductsWriter, write_products
+from processing.formats.products import write_products
 from processing.formats.take import Take, read_take
-from processing.pipeline import FrameChecks, Hooks, Unwrapped, process_take
+from processing.pipeline import FrameChecks, process_take
 
 log = logging.getLogger(__name__)
 
-STATE_DIR = ".lightrig-daemon"
 # Errors an unfinished copy would also give: such a take is retried while it is still changing.
 ARRIVING_KINDS = frozenset({"missing_frame", "unreadable_image", "manifest", "path_escape"})
 STATUS_IN_HAND_S = 0.25  # a take still in hand after this long is named in status.json
-QUARANTINE = "quarantine"
-RESERVED = frozenset({QUARANTINE, "latest", "latest.json", "status.json", STATE_DIR})
 
 
 @dataclass
@@ -72,33 +73,6 @@ class Outcome:
     outcome: str
     detail: str = ""
     stages_s: dict = field(default_factory=dict)
-
-
-class _DaemonHooks(Hooks):
-    """What the daemon does between the pipeline's stages (``processing.pipeline.Hooks``)."""
-
-    def __init__(self, daemon: Daemon, name: str, take: Take, stages: dict):
-        self.daemon, self.name, self.take, self.stages = daemon, name, take, stages
-        self.unwrapped_result: Unwrapped | None = None
-        self.comparison: change.Comparison | None = None
-        self.writer: ProductsWriter | None = None
-
-    def unwrapped(self, u: Unwrapped) -> None:
-        self.unwrapped_result = u
-        self.take.release()  # mapped frames: their files may be rewritten again (the preview has copies)
-
-    def lights(self, env, extraction) -> bool:
-        d = self.daemon
-        if d.profile.change.enabled and d.reference is not None:
-            # Lights and SH first: if the lighting has not changed, nothing else is computed.
-            t0 = time.perf_counter()
-            sig = change.Signature.from_lights(plan.sh_irradiance(env), extraction.lights, self.name)
-            self.comparison = change.compare(d.reference, sig, d.profile.change)
-            self.stages["change"] = time.perf_counter() - t0
-            if not self.comparison.changed:
-                return False
-        self.writer = d._early_writer(self.name, self.unwrapped_result)
-        return True
 
 
 class Daemon:
@@ -127,19 +101,17 @@ class Daemon:
                 raise InputError(f"--out {self.out} and --watch {self.watch} must not contain one another")
         self.stop_event = threading.Event()
         self._watcher = None
-        self._lock = threading.Lock()
-        self._status_write_lock = threading.Lock()
         self._lock_fh = None
         self.journal: Journal | None = None
         self.reference: change.Signature | None = None
         self.inbox = Inbox(self.watch) if self.watch is not None else None
         self._blocked_until = 0.0
         self._backoff = 0.0
-        self._last_status_write = 0.0
         self._status_later = DelayedCall(self.write_status)
         self.http_server = None
-        self.extra_status: dict[str, Any] = {}
         self.status: dict[str, Any] = initial_status(self.watch, self.out, self.profile)
+        self.board = StatusFile(self.out / "status.json", self.status)
+        self.extra_status = self.board.extra  # what a caller adds to the status (live mode: the camera)
 
     # ----------------------------------------------------------------- start-up and shutdown
     def start(self) -> None:
@@ -178,22 +150,15 @@ class Daemon:
         last = self.journal.last_published()
         link = self.out / "latest"
         current = os.readlink(link) if link.is_symlink() else None
-        if current is not None and not self._is_products_name(current):
+        if current is not None and not is_products_name(self.out, current):
             log.warning("OUT/latest pointed at %r, not at products of this daemon: ignored", current)
             current = None
-        if last and self._is_products_name(last) and current != last:
+        if last and is_products_name(self.out, last) and current != last:
             self._point_latest(last)
         elif current:
             self.status["latest"] = current
         if self.status["latest"]:
             self.reference = change.Signature.from_products_dir(self.out / self.status["latest"])
-
-    def _is_products_name(self, name: str) -> bool:
-        """``name`` is one entry of OUT holding products (a real directory, not a link out)."""
-        if not name or "/" in name or name in (".", "..") or name in RESERVED:
-            return False
-        d = self.out / name
-        return d.is_dir() and not d.is_symlink() and (d / "maps.json").is_file()
 
     def close(self) -> None:
         if self.journal is not None and self.status["state"] != "stopped":
@@ -271,24 +236,10 @@ class Daemon:
         if self.inbox is None:
             return []
         try:
-            return self.inbox.scan(self._outcome_on_disk, self.config.settle_s)
+            return self.inbox.scan(lambda name, path: outcome_on_disk(self.out, name, path), self.config.settle_s)
         except OSError as exc:
             self._error("input", None, f"cannot list --watch {self.watch}: {exc}")
             return []
-
-    def _finished_on_disk(self, name: str) -> bool:
-        return (self.out / name / "maps.json").is_file() or (self.out / QUARANTINE / name / "reason.txt").is_file()
-
-    def _outcome_on_disk(self, name: str, path: Path) -> bool:
-        """OUT holds an outcome for the take now at ``path``: products or a quarantine recorded from
-        the same snapshot (or from a lightrig that recorded none)."""
-        for record, keys in ((self.out / name / "maps.json", ("daemon", "snapshot")),
-                             (self.out / QUARANTINE / name / "inventory.json", ("snapshot",))):
-            if not record.is_file():
-                continue
-            recorded = _recorded(record, keys)
-            return recorded is None or recorded == snapshot(path).digest
-        return self._finished_on_disk(name)
 
     # ----------------------------------------------------------------- one take
     def handle_path(self, item: Pending) -> Outcome:
@@ -407,7 +358,7 @@ class Daemon:
         stages["read"] = time.perf_counter() - t0
         if self.reference is not None and not (self.out / self.reference.take / "maps.json").is_file():
             self.reference = None  # the reference products were removed: compute in full
-        hooks = _DaemonHooks(self, name, take, stages)
+        hooks = DaemonHooks(self, name, take, stages)
         checks = FrameChecks(self.config.dark_fraction, self.config.saturated_fraction, self.config.max_memory_mb)
         try:
             products = process_take(take, self.profile, hooks=hooks, frame_checks=checks, timings=stages)
@@ -422,22 +373,6 @@ class Daemon:
             "changed": True,
             "reason": "no earlier products to compare with" if self.profile.change.enabled else "change detection disabled"}
         return {"take": take, "comparison": cmp, "products": products, "writer": hooks.writer}
-
-    def _early_writer(self, name: str, u: Unwrapped) -> ProductsWriter | None:
-        """Start the products directory now: the radiance map is final and the preview's first row
-        needs only the brackets' thumbnails, so both are written while the other maps are baked.
-        None when OUT cannot take it yet (the publish step then reports why, and defers)."""
-        dest = self.out / name
-        if dest.exists() or dest.is_symlink():
-            return None
-        try:
-            writer = ProductsWriter(dest)
-        except (OSError, LightrigError):
-            return None
-        o = self.plan.options
-        writer.write_map("radiance.exr", u.env.radiance, half=o.half_float, compression=o.exr_compression)
-        writer.start_preview(u.preview, u.env.radiance)
-        return writer
 
     def _publish(self, name: str, result: dict, stages: dict, run_id: str, attempt: int) -> Outcome:
         dest = self.out / name
@@ -553,49 +488,16 @@ class Daemon:
 
     # ----------------------------------------------------------------- status
     def _set_state(self, state: str, force_write: bool = False) -> None:
-        changed = self.status["state"] != state
-        self.status["state"] = state
-        if changed or force_write:
-            self.write_status()
+        self.board.set_state(state, force_write)
 
     def _heartbeat(self) -> None:
-        if time.monotonic() - self._last_status_write >= self.config.heartbeat_s:
-            self.write_status()
+        self.board.heartbeat(self.config.heartbeat_s)
 
     def snapshot(self) -> dict:
-        with self._lock:
-            s = json.loads(json.dumps({**self.status, **self.extra_status}, default=str))
-        return s
+        return self.board.snapshot()
 
     def write_status(self) -> None:
-        """Write status.json atomically; a full disk is reported in the status itself when it clears.
-
-        Called from the daemon's thread and from the delayed in-hand report's: the lock keeps two
-        writes from racing for the same file."""
-        with self._status_write_lock:
-            self.status["updated"] = now_iso()
-            self._last_status_write = time.monotonic()
-            try:
-                snap = self.snapshot()
-            except RuntimeError:  # a counter added while another thread copied: the next write has it
-                return
-            try:
-                write_json(self.out / "status.json", snap)
-            except OSError as exc:
-                log.warning("could not write %s/status.json: %s", self.out, exc)
-
-
-def _recorded(path: Path, keys: tuple[str, ...]) -> str | None:
-    """The snapshot digest an outcome file recorded (None: none recorded, or unreadable)."""
-    try:
-        if path.stat().st_size > 1 << 24:
-            return None
-        value = json.loads(path.read_text(encoding="utf-8"))
-        for key in keys:
-            value = value.get(key) if isinstance(value, dict) else None
-        return value if isinstance(value, str) else None
-    except (OSError, ValueError):
-        return None
+        self.board.write()
 
 
 def _occupied(dest: Path) -> OSError:

@@ -2,6 +2,7 @@
 "take in hand" report."""
 from __future__ import annotations
 
+import json
 import logging
 import os
 import threading
@@ -9,6 +10,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from processing.formats.jsonio import write_json
 
 log = logging.getLogger(__name__)
 
@@ -77,3 +80,44 @@ def initial_status(watch: Path | None, out: Path, profile) -> dict[str, Any]:
         "last_update": None, "last_error": None, "last_quarantined": None, "http": None,
         "profile": {"roughness": list(profile.roughness), "shadows": profile.shadows, "casters": profile.casters},
     }
+
+
+class StatusFile:
+    """``status.json``: the daemon's ``status`` dict (and ``extra``, what callers add), written
+    atomically. Written from the daemon's thread and from the delayed in-hand report's: a lock keeps
+    two writes from racing for the file, another keeps a copy from racing a change."""
+
+    def __init__(self, path: Path, status: dict[str, Any]):
+        self.path, self.status = path, status
+        self.extra: dict[str, Any] = {}
+        self._copy_lock = threading.Lock()
+        self._write_lock = threading.Lock()
+        self._last_write = 0.0
+
+    def snapshot(self) -> dict:
+        with self._copy_lock:
+            return json.loads(json.dumps({**self.status, **self.extra}, default=str))
+
+    def write(self) -> None:
+        """Write it now; a write that fails (a full disk) is logged, and the next one says what happened."""
+        with self._write_lock:
+            self.status["updated"] = now_iso()
+            self._last_write = time.monotonic()
+            try:
+                snap = self.snapshot()
+            except RuntimeError:  # a counter added while another thread copied: the next write has it
+                return
+            try:
+                write_json(self.path, snap)
+            except OSError as exc:
+                log.warning("could not write %s: %s", self.path, exc)
+
+    def set_state(self, state: str, force_write: bool = False) -> None:
+        changed = self.status["state"] != state
+        self.status["state"] = state
+        if changed or force_write:
+            self.write()
+
+    def heartbeat(self, every_s: float) -> None:
+        if time.monotonic() - self._last_write >= every_s:
+            self.write()
