@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
@@ -49,20 +50,20 @@ def _disc(h: int, w: int, cu: float, cv: float, r: float) -> np.ndarray:
     return mask
 
 
-class ProbeGeometry:
-    """What every probe model answers. Subclasses are frozen dataclasses."""
+class ProbeGeometry(ABC):
+    """What every probe model answers. The models are frozen dataclasses."""
 
     type: ClassVar[str]
     model: ClassVar[str]
 
+    @abstractmethod
     def to_json(self) -> dict:
         """The manifest's ``probe`` record (``probe_from_json`` reads it back to an equal object)."""
-        raise NotImplementedError  # every concrete model defines it
 
     @property
+    @abstractmethod
     def pixels_per_radian(self) -> float:
         """Image pixels per radian of view direction near the optical axis (the probe's resolution)."""
-        raise NotImplementedError
 
     @property
     def pixels_per_sr(self) -> float:
@@ -80,22 +81,23 @@ class ProbeGeometry:
         mask = self._footprint(int(height), int(width))
         return mask if mask.any() else np.ones((height, width), dtype=bool)
 
+    @abstractmethod
     def _footprint(self, height: int, width: int) -> np.ndarray:
-        raise NotImplementedError
+        """The footprint as the model computes it (possibly empty)."""
 
-    def check_frame(self, width: int, height: int) -> None:
+    def check_frame(self, width: int, height: int) -> None:  # noqa: B027 (a fisheye fits any frame)
         """Raise InputError if the probe cannot be unwrapped from a ``width`` x ``height`` frame."""
 
+    @abstractmethod
     def cropped(self, x0: float, y0: float) -> ProbeGeometry:
         """The same probe seen in a crop of the frame whose top-left pixel is (x0, y0)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def remap_table(self, probe_to_world: np.ndarray, out_h: int, supersample: int = 2,
                     intrinsics: Intrinsics | None = None) -> RemapTable:
         """The unwrap's table from world directions (an ``out_h``-row equirect map, ``supersample``^2
         samples per pixel) to probe-image pixels; cached. ``intrinsics``: the probe camera's, where
         the model needs them (the mirror ball)."""
-        raise NotImplementedError
 
 
 def _pair(d: dict, key: str, what: str) -> tuple[float, float]:
@@ -202,8 +204,10 @@ class Fisheye(ProbeGeometry):
         u, v, ok = self._project(d, theta, cphi, sphi)
         return u, v, ok & (theta <= math.radians(self.fov_deg) / 2.0)
 
+    @abstractmethod
     def _project(self, d, theta, cphi, sphi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        raise NotImplementedError
+        """The model's pixel coordinates of unit directions ``d`` (theta from the axis, phi about it)
+        and which of them it can image."""
 
     def _max_theta(self) -> float:
         """The widest angle from the axis the model can image (at most fov / 2)."""
