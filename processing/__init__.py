@@ -15,9 +15,14 @@ The most used names are exported here, imported on first use so ``import process
 """
 from __future__ import annotations
 
+import os
 from typing import TYPE_CHECKING
 
 from processing._lazy import attach
+
+# OpenCV reads its decoders' pixel limit once, when it loads: make it lightrig's frame limit
+# (processing.formats.limits.MAX_FRAME_PIXELS), so no decode can be asked for more.
+os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", "100000000")
 
 _EXPORTS = {
     # the pipeline

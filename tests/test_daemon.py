@@ -202,8 +202,8 @@ def test_restart_cleans_temporaries_and_poison_takes_are_quarantined(tmp_path, c
     out = tmp_path / "out"
     copy_take(base, tmp_path / "in" / "poison")
     (out / dm.STATE_DIR).mkdir(parents=True)
-    (out / ".poison.tmp-abc").mkdir()  # what a SIGKILL during a write leaves
-    (out / ".poison.tmp-abc" / "radiance.exr").write_bytes(b"half")
+    (out / ".poison.tmp-k3j9x0qa").mkdir()  # what a SIGKILL during a write leaves
+    (out / ".poison.tmp-k3j9x0qa" / "radiance.exr").write_bytes(b"half")
     # Three earlier processes started this take and died without an outcome.
     with open(out / dm.STATE_DIR / "journal.jsonl", "w") as fh:
         for pid in (101, 102, 103):
@@ -212,7 +212,7 @@ def test_restart_cleans_temporaries_and_poison_takes_are_quarantined(tmp_path, c
     d = make_daemon(tmp_path, cfg_file)
     with d:
         d.run(until_idle=True)
-    assert not (out / ".poison.tmp-abc").exists()
+    assert not (out / ".poison.tmp-k3j9x0qa").exists()
     assert "stopped 3 times" in (out / "quarantine" / "poison" / "reason.txt").read_text()
 
 

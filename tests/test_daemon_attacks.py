@@ -600,6 +600,110 @@ def test_a_full_disk_defers_through_clean_stops_and_publishes_once_space_returns
         subprocess.run(["umount", "-l", str(out)], capture_output=True)
 
 
+def test_a_manifest_that_is_a_fifo_is_refused_not_waited_on(tmp_path, good):
+    def build(rig):
+        d = rig.inbox / "bad"
+        shutil.copytree(rig.good, d, ignore=shutil.ignore_patterns("truth"))
+        (d / "manifest.json").unlink()
+        os.mkfifo(d / "manifest.json")  # as if swapped in between a check and an open
+        _settle(d)
+        return "bad"
+
+    run_attack(tmp_path, good, "manifest.json is a FIFO", build, "quarantined: manifest")
+
+
+def test_names_near_path_max_in_a_bad_take_do_not_wedge_the_queue(tmp_path, good):
+    def build(rig):
+        d = _broken(rig)
+        deep = d
+        for i in range(15):  # 15 x 251 bytes: the take's own paths fit PATH_MAX, its copy's would not
+            deep = deep / (chr(ord("a") + i) * 250)
+            deep.mkdir()
+        (deep / "f").write_bytes(b"x")
+        _settle(d)
+        return "bad"
+
+    run_attack(tmp_path, good, "directory names near PATH_MAX", build, "quarantined: manifest")
+
+
+def test_a_png_named_tif_declaring_20000_squared_is_too_large(tmp_path, good):
+    def build(rig):
+        return _edit(rig, lambda m, d: _rename_to_tif(m, d))
+
+    def _rename_to_tif(m, d):
+        _huge_png(m, d)
+        f = m["frames"][0]
+        os.rename(d / f["file"], d / "probe_000.tif")  # the name says TIFF, the bytes say PNG
+        f["file"] = "probe_000.tif"
+
+    run_attack(tmp_path, good, "a PNG declaring 30000 x 30000, named .tif", build, "quarantined: too_large")
+
+
+def test_tiff_headers_that_would_cost_time_or_hide_their_size_are_not_read():
+    import struct
+
+    from processing.formats import tiff
+
+    def tif(entries: list[tuple[int, int, int, int]]) -> bytes:
+        body = struct.pack("<H", len(entries)) + b"".join(struct.pack("<HHII", *e) for e in entries) + b"\0" * 4
+        return b"II*\x00" + struct.pack("<I", 8) + body
+
+    def declared(data: bytes):
+        path = Path(f"/tmp/lightrig-tiff-{uuid.uuid4().hex}.tif")
+        path.write_bytes(data)
+        try:
+            fd = os.open(path, os.O_RDONLY)
+            try:
+                return tiff.declared_size(fd)
+            finally:
+                os.close(fd)
+        finally:
+            path.unlink()
+
+    assert declared(tif([(256, 3, 1, 64), (257, 3, 1, 64)])) == (64, 64, 3)
+    assert declared(tif([(256, 3, 1, 64), (257, 3, 1, 64), (256, 3, 1, 20000)])) is None  # a size given twice
+    assert declared(tif([(256, 8, 1, 64), (257, 3, 1, 64)])) is None  # width as a signed short
+    many = [(256, 3, 1, 64), (257, 3, 1, 64)] + [(300 + i, 4, 250_000, 8) for i in range(2000)]
+    assert declared(tif(many)) is None  # 2000 entries of a megabyte each: refused, not read
+
+
+def test_a_bug_outside_a_take_is_counted_and_the_daemon_goes_on(tmp_path, good, monkeypatch):
+    from processing.daemon.service import Daemon, load_config
+
+    inbox, out = tmp_path / "in", tmp_path / "out"
+    inbox.mkdir()
+    copy_take(good, inbox / "a")
+    copy_take(good, inbox / "b")
+    cfg = tmp_path / "p.toml"
+    cfg.write_text(PROFILE)
+    with Daemon(inbox, out, *load_config(cfg)) as d:
+        real = d.handle_path
+
+        def flaky(item):
+            if item.name == "a":
+                raise FileNotFoundError(2, "gone while it was looked at")
+            return real(item)
+
+        monkeypatch.setattr(d, "handle_path", flaky)
+        d.run(max_takes=2)
+        assert d.status["errors"]["internal"] == 1 and (out / "b" / "maps.json").is_file()
+
+
+def test_a_side_file_written_into_a_done_take_does_not_have_it_redone(tmp_path, good):
+    def during(rig):
+        rig.wait(lambda: rig.outcome("a") == "products", 30)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 3.0:  # a program keeps writing beside the frames
+            (rig.inbox / "a" / "notes.txt").write_text(f"{time.monotonic()}")
+            time.sleep(0.1)
+        time.sleep(1.0)
+
+    rig = run_attack(tmp_path, good, "a side file rewritten in a published take for 3 s", lambda r: _valid(r, "a"),
+                     {"products"}, during=during)
+    events = [json.loads(line) for line in (rig.out / ".lightrig-daemon" / "journal.jsonl").read_text().splitlines()]
+    assert sum(1 for e in events if e.get("take") == "a" and e.get("event") == "quarantined") <= 1
+
+
 def test_zz_print_the_table():
     width = max((len(r[0]) for r in ROWS), default=10)
     print("\n| attack | outcome | notes |\n|---|---|---|")

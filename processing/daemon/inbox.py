@@ -67,12 +67,17 @@ def snapshot(path: Path) -> Snapshot:
         return Snapshot(hashlib.sha256(f"{st.st_mode}:{st.st_size}:{st.st_mtime_ns}".encode()).hexdigest(), newest)
     while stack and seen < SNAPSHOT_ENTRIES:
         rel, depth = stack.pop()
+        entries = []
         try:
             with os.scandir(os.path.join(root, rel) if rel else root) as it:
-                entries = sorted(it, key=lambda e: e.name)
+                for e in it:  # at most what the snapshot looks at, however large the directory
+                    entries.append(e)
+                    if len(entries) >= SNAPSHOT_ENTRIES - seen:
+                        break
         except OSError:
             continue
-        for e in entries[:SNAPSHOT_ENTRIES - seen]:
+        entries.sort(key=lambda e: e.name)
+        for e in entries:
             seen += 1
             try:
                 st = e.stat(follow_symlinks=False)
@@ -118,8 +123,10 @@ class Inbox:
         digest, checked = self._done[name]
         if now - checked < recheck_s:
             return True
-        current = snapshot(self.watch / name).digest
-        if current == digest:
+        current = snapshot(self.watch / name)
+        if current.digest == digest or now - current.newest < recheck_s:
+            # unchanged, or still changing: judged again once it has settled (a side file being
+            # written into a done take must not have it redone on every change)
             self._done[name] = (digest, now)
             return True
         del self._done[name]  # it changed since its outcome: a completed copy, or a new take of that name
@@ -154,11 +161,14 @@ class Inbox:
             except OSError:
                 continue
             path = Path(entry.path)
-            if outcome_on_disk(name, path):
-                self.done(name)
-                continue
-            if not link and not (path / "manifest.json").exists() and now - snapshot(path).newest < settle_s:
-                continue  # maybe still being written in place; handed over once it has settled
+            try:
+                if outcome_on_disk(name, path):
+                    self.done(name)
+                    continue
+                if not link and not (path / "manifest.json").exists() and now - snapshot(path).newest < settle_s:
+                    continue  # maybe still being written in place; handed over once it has settled
+            except OSError:
+                pass  # unreadable (permissions): handed over, to be quarantined with the reason
             arrived = self._seen.setdefault(name, now)
             found.append((st.st_ctime, name, Pending(name, path, arrived)))
         found.sort(key=lambda t: (t[0], t[1]))

@@ -111,5 +111,8 @@ class Journal:
         except OSError:
             pass
         if self._fh is not None:
-            self._fh.close()
-            self._fh = None
+            fh, self._fh = self._fh, None
+            try:
+                fh.close()
+            except OSError:  # a flush the full disk refused: what was written is on disk already
+                pass

@@ -7,6 +7,7 @@ import errno
 import json
 import logging
 import os
+import re
 import shutil
 from collections.abc import Iterable
 from pathlib import Path
@@ -20,6 +21,9 @@ from processing.formats.take import Take
 from processing.pipeline import scene_exposure, take_source
 
 log = logging.getLogger(__name__)
+# What processing.formats.atomic names its temporaries: ".<name>.tmp-" (or ".<hash>.tmp-") and
+# mkstemp's 8 random characters, with the file's suffix.
+_OWN_TEMPORARY = re.compile(r"\..+\.(tmp|old)-[A-Za-z0-9_]{8}(\.[A-Za-z0-9]{1,8})?", re.S)
 
 DISK_FULL = {errno.ENOSPC, errno.EDQUOT}
 
@@ -72,7 +76,7 @@ def remove_stale_temporaries(dirs: Iterable[Path]) -> None:
     killed; never a user's file."""
     for parent in dirs:
         for entry in os.scandir(parent):
-            if entry.name.startswith(".") and ".tmp-" in entry.name:
+            if _OWN_TEMPORARY.fullmatch(entry.name):
                 if entry.is_dir(follow_symlinks=False):
                     shutil.rmtree(entry.path, ignore_errors=True)
                 else:
@@ -109,9 +113,16 @@ def recorded_snapshot(path: Path, keys: tuple[str, ...]) -> str | None:
 def outcome_on_disk(out: Path, name: str, path: Path) -> bool:
     """OUT holds an outcome for the take now at ``path``: products or a quarantine recorded from the
     same snapshot (or from a lightrig that recorded none)."""
+    current = None
+    found = False
     for record, keys in ((out / name / "maps.json", ("daemon", "snapshot")),
                          (out / QUARANTINE / name / "inventory.json", ("snapshot",))):
         if record.is_file():
+            found = True
             recorded = recorded_snapshot(record, keys)
-            return recorded is None or recorded == snapshot(path).digest
-    return (out / QUARANTINE / name / "reason.txt").is_file()
+            if recorded is None:
+                return True  # an outcome from a lightrig that recorded no snapshot
+            current = current or snapshot(path).digest
+            if recorded == current:
+                return True  # either record may be the one made from the take as it is
+    return not found and (out / QUARANTINE / name / "reason.txt").is_file()

@@ -53,24 +53,43 @@ class Inventory:
         return True
 
 
-def _copy_file(src: bytes, dst: Path, size: int) -> str:
-    """Copy a regular file (opened without following a link, read at most ``size`` bytes) to a new
+_DIR = os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
+
+
+def _open_dir(base: int, rel: bytes) -> int:
+    """The directory ``rel`` below the directory ``base``, opened one component at a time without
+    following a symlink (a directory swapped for one since it was listed is not entered)."""
+    fd = os.open(b".", _DIR, dir_fd=base)
+    for part in rel.split(b"/") if rel else ():
+        try:
+            nxt = os.open(part, _DIR, dir_fd=fd)
+        finally:
+            os.close(fd)
+        fd = nxt
+    return fd
+
+
+def _copy_file(src_dir: int, name: bytes, dst_dir: int, size: int) -> str:
+    """Copy a regular file (opened without following a link, at most ``size`` bytes read) to a new
     0644 file; its SHA-256."""
     digest = hashlib.sha256()
-    fd = os.open(src, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    fd = os.open(name, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0), dir_fd=src_dir)
     try:
         if not stat.S_ISREG(os.fstat(fd).st_mode):  # replaced since it was listed
             raise OSError(errno.EINVAL, "not a regular file")
-        with open(dst, "xb") as out:
-            os.fchmod(out.fileno(), 0o644)
+        out = os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o644, dir_fd=dst_dir)
+        try:
+            os.fchmod(out, 0o644)
             left = size
             while left > 0:
                 chunk = os.read(fd, min(_CHUNK, left))
                 if not chunk:
                     break
                 digest.update(chunk)
-                out.write(chunk)
+                os.write(out, chunk)
                 left -= len(chunk)
+        finally:
+            os.close(out)
     finally:
         os.close(fd)
     return digest.hexdigest()
@@ -79,75 +98,105 @@ def _copy_file(src: bytes, dst: Path, size: int) -> str:
 def copy_take(src: Path, dst: Path, budget: int = DEFAULT_BUDGET) -> Inventory:
     """List ``src`` and copy its regular files into ``dst`` as the module docstring says.
 
-    ``src`` itself is not followed if it is a symlink. Read errors are listed, never raised; a full
-    disk is raised (OSError ENOSPC), so the daemon defers the take.
+    Every directory is opened from the take's own, one component at a time without following a
+    link, and the copies are made relative to the destination's descriptors, so neither a symlink
+    swapped in meanwhile nor a path longer than PATH_MAX can lead the walk astray. Errors are
+    listed, never raised, but for a full disk (OSError ENOSPC), so the daemon defers the take.
     """
     inv = Inventory()
-    root = os.fsencode(src)
     try:
-        st = os.lstat(root)
+        root = os.open(os.fsencode(src), _DIR)
     except OSError as exc:
-        inv.add({"name": ".", "error": exc.strerror or str(exc)})
-        return inv
-    if not stat.S_ISDIR(st.st_mode):
-        entry = {"name": ".", "type": _type(st.st_mode), "size": st.st_size}
-        if stat.S_ISLNK(st.st_mode):
-            entry["target"] = os.fsdecode(os.readlink(root))
+        try:
+            st = os.lstat(src)
+            entry = {"name": ".", "type": _type(st.st_mode), "size": st.st_size}
+            if stat.S_ISLNK(st.st_mode):
+                entry["target"] = os.fsdecode(os.readlink(src))
+        except OSError:
+            entry = {"name": ".", "error": exc.strerror or str(exc)}
         inv.add(entry)
         return inv
-    os.makedirs(dst, mode=0o755)
+    try:
+        os.makedirs(dst, mode=0o755)
+        out = os.open(dst, _DIR)
+        try:
+            _walk(root, out, inv, budget)
+        finally:
+            os.close(out)
+    finally:
+        os.close(root)
+    return inv
+
+
+def _walk(root: int, out: int, inv: Inventory, budget: int) -> None:
     stack: list[tuple[bytes, int]] = [(b"", 0)]  # relative directory, depth
     while stack:
         rel, depth = stack.pop()
         try:
-            with os.scandir(os.path.join(root, rel) if rel else root) as it:
-                children = sorted(it, key=lambda e: e.name)
+            src_dir = _open_dir(root, rel)
         except OSError as exc:
             inv.add({"name": os.fsdecode(rel) or ".", "type": "dir", "error": exc.strerror or str(exc)})
             continue
-        for child in children:
-            if len(inv.entries) >= MAX_ENTRIES:  # the walk itself is bounded too
-                inv.not_listed += 1
-                continue
-            name = os.path.join(rel, child.name) if rel else child.name
-            _visit(root, name, depth, Path(dst), inv, stack, budget)
-        if len(inv.entries) >= MAX_ENTRIES:
-            inv.not_listed += len(stack)  # directories left unwalked (counted, not entered)
-            break
-    return inv
-
-
-def _visit(root: bytes, name: bytes, depth: int, dst: Path, inv: Inventory, stack: list, budget: int) -> None:
-    """One entry of the walk: listed, and copied, descended into or left alone by its type."""
-    full = os.path.join(root, name)
-    try:
-        st = os.lstat(full)
-    except OSError as exc:
-        inv.add({"name": os.fsdecode(name), "error": exc.strerror or str(exc)})
-        return
-    kind = _type(st.st_mode)
-    entry = {"name": os.fsdecode(name), "type": kind, "size": st.st_size, "mode": f"{stat.S_IMODE(st.st_mode):04o}"}
-    if kind == "symlink":
-        entry["target"] = os.fsdecode(os.readlink(full))
-    if not inv.add(entry):
-        return
-    if kind == "dir":
-        if depth + 1 >= MAX_DEPTH:
-            entry["note"] = f"not walked: deeper than {MAX_DEPTH} levels"
-            return
-        os.mkdir(dst / os.fsdecode(name), 0o755)
-        stack.append((name, depth + 1))
-    elif kind == "file":
-        if inv.copied_bytes + st.st_size > budget:
-            entry["note"] = "not copied: over the quarantine's size budget"
-            return
         try:
-            entry["sha256"] = _copy_file(full, dst / os.fsdecode(name), st.st_size)
-            inv.copied_bytes += st.st_size
+            dst_dir = _open_dir(out, rel)
+        except OSError as exc:
+            os.close(src_dir)
+            if exc.errno in _DISK_FULL:
+                raise
+            inv.add({"name": os.fsdecode(rel), "type": "dir", "error": exc.strerror or str(exc)})
+            continue
+        try:
+            with os.scandir(src_dir) as it:
+                names = [os.fsencode(e.name) for e in it]
+            for name in sorted(names):
+                if len(inv.entries) >= MAX_ENTRIES:  # the walk itself is bounded too
+                    inv.not_listed += 1
+                    continue
+                _visit(src_dir, dst_dir, rel, name, depth, inv, stack, budget)
         except OSError as exc:
             if exc.errno in _DISK_FULL:
                 raise
-            entry["error"] = exc.strerror or str(exc)
+            inv.add({"name": os.fsdecode(rel) or ".", "type": "dir", "error": exc.strerror or str(exc)})
+        finally:
+            os.close(src_dir)
+            os.close(dst_dir)
+        if len(inv.entries) >= MAX_ENTRIES:
+            inv.not_listed += len(stack)  # directories left unwalked (counted, not entered)
+            break
+
+
+def _visit(src_dir: int, dst_dir: int, rel: bytes, name: bytes, depth: int, inv: Inventory, stack: list,
+           budget: int) -> None:
+    """One entry of the walk: listed, and copied, descended into or left alone by its type."""
+    path = os.path.join(rel, name) if rel else name
+    try:
+        st = os.stat(name, dir_fd=src_dir, follow_symlinks=False)
+    except OSError as exc:
+        inv.add({"name": os.fsdecode(path), "error": exc.strerror or str(exc)})
+        return
+    kind = _type(st.st_mode)
+    entry = {"name": os.fsdecode(path), "type": kind, "size": st.st_size, "mode": f"{stat.S_IMODE(st.st_mode):04o}"}
+    if not inv.add(entry):
+        return
+    try:
+        if kind == "symlink":
+            entry["target"] = os.fsdecode(os.readlink(name, dir_fd=src_dir))
+        elif kind == "dir":
+            if depth + 1 >= MAX_DEPTH:
+                entry["note"] = f"not walked: deeper than {MAX_DEPTH} levels"
+                return
+            os.mkdir(name, 0o755, dir_fd=dst_dir)
+            stack.append((path, depth + 1))
+        elif kind == "file":
+            if inv.copied_bytes + st.st_size > budget:
+                entry["note"] = "not copied: over the quarantine's size budget"
+                return
+            entry["sha256"] = _copy_file(src_dir, name, dst_dir, st.st_size)
+            inv.copied_bytes += st.st_size
+    except OSError as exc:
+        if exc.errno in _DISK_FULL:
+            raise
+        entry["error"] = exc.strerror or str(exc)  # listed, never blocking the takes behind
 
 
 def write_quarantine(dest: Path, source: Path | None, kind: str, reason: str, when: str,

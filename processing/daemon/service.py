@@ -220,7 +220,7 @@ class Daemon:
                         break
                     self.status["queue_length"] = len(queue) - i - 1
                     self.status["queue"] = [p.name for p in queue[i + 1 : i + 21]]
-                    self.handle_path(item)
+                    self._handle_safely(item)
                     handled += 1
                     if max_takes is not None and handled >= max_takes:
                         return 0
@@ -242,6 +242,18 @@ class Daemon:
             return []
 
     # ----------------------------------------------------------------- one take
+    def _handle_safely(self, item: Pending) -> None:
+        """``handle_path``, and a bug or a race outside a take's handling (an entry gone from IN
+        while it was looked at) is logged and counted, never the end of the daemon."""
+        try:
+            self.handle_path(item)
+        except Exception as exc:
+            log.exception("internal error around take %s", item.name)
+            self.status["errors"]["internal"] += 1
+            self._error("internal", item.name, f"take {item.name}: internal error {type(exc).__name__}: {exc}")
+            if self.inbox is not None:
+                self.inbox.later(item.name, max(self.config.retry_max_s, 1.0))
+
     def handle_path(self, item: Pending) -> Outcome:
         """Process (or quarantine) one take directory from IN."""
         name = item.name
@@ -256,7 +268,10 @@ class Daemon:
                                     f"take {name}: the daemon stopped {deaths} times while processing it (killed or "
                                     "crashed); quarantined so it cannot stop the daemon again")
         if item.path.is_symlink():
-            target = os.fsdecode(os.readlink(item.path))
+            try:
+                target = os.fsdecode(os.readlink(item.path))
+            except OSError:  # gone again (or replaced) since it was seen
+                target = "?"
             return self._quarantine(name, item.path, "not_a_take", f"take {name}: a symlink (to {target}); lightrig never "
                                     "follows links in IN: copy or rename the take itself into IN")
         dest = self.out / name
@@ -268,7 +283,8 @@ class Daemon:
                                     "directory; move it away or rename the take")
         digest = snapshot(item.path).digest  # what the outcome is recorded against
         return self.handle_take(name, lambda: read_take(item.path, map_frames=self.config.map_frames,
-                                                             max_memory_mb=self.config.max_memory_mb), item.arrived,
+                                                             max_memory_mb=self.config.max_memory_mb,
+                                                             follow_root=False), item.arrived,
                                 source_path=item.path, digest=digest)
 
     def handle_take(self, name: str, load: Callable[[], Take] | Take, arrived: float | None = None,

@@ -89,7 +89,12 @@ def publish_dir(tmp: Path, out: Path, replace: bool = False) -> Path:
     if replace and os.path.lexists(out):
         old = Path(tempfile.mkdtemp(prefix=temp_prefix(out.name).replace(".tmp-", ".old-"), dir=out.parent))
         os.rename(out, old / "replaced")
-        rename_noreplace(tmp, out)
+        try:
+            rename_noreplace(tmp, out)
+        except BaseException:
+            os.rename(old / "replaced", out)  # put the old one back: nothing is lost
+            os.rmdir(old)
+            raise
         shutil.rmtree(old, ignore_errors=True)
     else:
         rename_noreplace(tmp, out)

@@ -217,19 +217,25 @@ def swap_red_blue(img: np.ndarray) -> np.ndarray:
 
 def decode_image(path: str | os.PathLike) -> np.ndarray | None:
     """Decode any image OpenCV reads as RGB (grey expanded, alpha dropped); None if it cannot."""
-    import cv2
-
-    if str(path).lower().endswith((".tif", ".tiff")):
-        from processing.formats.tiff import read_uncompressed
-
-        img = read_uncompressed(path)  # uncompressed frames: read straight into numpy (RGB already)
-        if img is not None:
-            return img
     try:
         data = _read_bytes(Path(path))
     except OSError:
         return None
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    return decode_bytes(data.tobytes() if data.size else b"")
+
+
+def decode_bytes(data: bytes) -> np.ndarray | None:
+    """An encoded image's RGB pixels (uint8/uint16; grey expanded, alpha dropped); None if OpenCV
+    cannot decode it. Uncompressed TIFF is read straight into numpy (about 5x faster than libtiff)."""
+    import cv2
+
+    if data[:4] in (b"II*\x00", b"MM\x00*"):
+        from processing.formats.tiff import read_uncompressed
+
+        img = read_uncompressed(data)
+        if img is not None:
+            return img
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if img is None or img.size == 0:
         return None
     if img.ndim == 2:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 import stat
 import struct
-from pathlib import Path
 
 from processing.errors import TakeError
 
@@ -40,83 +39,90 @@ def memory_budget(max_memory_mb: int = 0) -> int:
     return min(total // 2, MAX_MEMORY_MB << 20)
 
 
+EXR_MAGIC = b"\x76\x2f\x31\x01"
+TIFF_MAGICS = (b"II*\x00", b"MM\x00*")
+
+
 def _png_size(head: bytes) -> tuple[int, int, int] | None:
-    if head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+    if len(head) < 26 or head[12:16] != b"IHDR":
         return None
-    w, h, depth = struct.unpack(">IIB", head[16:25])
-    return w, h, 2 if depth == 16 else 1
+    w, h, depth, colour = struct.unpack(">IIBB", head[16:26])
+    channels = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}.get(colour, 4)
+    return w, h, max(3, channels) * (2 if depth == 16 else 1)
 
 
-def _jpeg_size(fh) -> tuple[int, int, int] | None:
-    fh.seek(2)
+def _jpeg_size(fd: int) -> tuple[int, int, int] | None:
+    pos = 2
     for _ in range(4096):  # markers before the frame header
-        b = fh.read(4)
+        b = os.pread(fd, 4, pos)
         if len(b) < 4 or b[0] != 0xFF:
             return None
         marker, length = b[1], struct.unpack(">H", b[2:4])[0]
         if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            sof = fh.read(5)
+            sof = os.pread(fd, 5, pos + 4)
             if len(sof) < 5:
                 return None
             h, w = struct.unpack(">HH", sof[1:5])
-            return w, h, 1
-        fh.seek(length - 2, os.SEEK_CUR)
+            return w, h, 3
+        pos += 2 + length
     return None
 
 
-def _tiff_size(path: Path) -> tuple[int, int, int] | None:
-    from processing.formats.tiff import declared_size
-
-    return declared_size(path)
-
-
-def _exr_size(path: Path) -> tuple[int, int, int] | None:
+def _exr_size(fd: int) -> tuple[int, int, int] | None:
     import OpenEXR
 
-    from processing.formats.image_files import native_path
-
     try:
-        with native_path(path) as name, OpenEXR.File(name, header_only=True) as f:
-            (x0, y0), (x1, y1) = f.header()["dataWindow"]
-        return int(x1) - int(x0) + 1, int(y1) - int(y0) + 1, 4
-    except Exception:  # not a readable EXR header: the reader names that
+        with OpenEXR.File(f"/proc/self/fd/{fd}", header_only=True) as f:
+            parts = len(f.parts)
+            header = f.header()
+            (x0, y0), (x1, y1) = header["dataWindow"]
+            channels = len(header.get("channels", [])) or 3
+        # every channel of every part is decoded as float32, then the RGB image is made of them
+        return int(x1) - int(x0) + 1, int(y1) - int(y0) + 1, 4 * (channels * parts + 3)
+    except Exception:  # not a readable EXR header
         return None
 
 
-def declared_size(path: Path) -> tuple[int, int, int] | None:
-    """(width, height, bytes per sample) a frame file declares in its header, read without
-    decoding; None when its format is not one of PNG, JPEG, TIFF, EXR or the header is not read."""
-    suffix = path.suffix.lower()
-    if suffix in (".tif", ".tiff"):
-        return _tiff_size(path)
-    if suffix == ".exr":
-        return _exr_size(path)
-    with open(path, "rb") as fh:
-        head = fh.read(32)
+def declared_size(fd: int) -> tuple[int, int, int] | None:
+    """(width, height, bytes per pixel when decoded) that an open PNG, JPEG, TIFF or EXR file
+    declares in its header, read without decoding; None for any other format, or a header that
+    cannot be read. The format is told by its magic bytes, never by the file's name."""
+    head = os.pread(fd, 32, 0)
+    try:
         if head[:8] == b"\x89PNG\r\n\x1a\n":
             return _png_size(head)
         if head[:2] == b"\xff\xd8":
-            return _jpeg_size(fh)
+            return _jpeg_size(fd)
+        if head[:4] in TIFF_MAGICS:
+            from processing.formats.tiff import declared_size as tiff_size
+
+            return tiff_size(fd)
+        if head[:4] == EXR_MAGIC:
+            return _exr_size(fd)
+    except (OSError, struct.error):
+        return None
     return None
 
 
-def check_frame_file(path: Path, name: str) -> int:
-    """Refuse a frame file that is not a regular file, is larger than ``MAX_FRAME_BYTES`` or
-    declares more than ``MAX_FRAME_PIXELS``; the bytes it will take decoded (RGB)."""
-    st = os.stat(path)
+def check_frame(fd: int, name: str) -> tuple[int, int]:
+    """Refuse an open frame file that is larger than ``MAX_FRAME_BYTES``, is not a PNG, JPEG, TIFF
+    or EXR file whose header can be read, or declares more than ``MAX_FRAME_PIXELS``; the bytes it
+    will take decoded, and its pixels."""
+    st = os.fstat(fd)
     if not stat.S_ISREG(st.st_mode):
         raise TakeError(f"{name}: not a regular file", kind="unreadable_image")
     if st.st_size > MAX_FRAME_BYTES:
         raise TakeError(f"{name}: {st.st_size / 2**20:.0f} MB, over the {MAX_FRAME_BYTES >> 20} MB a frame file may be",
                         kind="too_large")
-    size = declared_size(path)
+    size = declared_size(fd)
     if size is None:
-        return 3 * st.st_size  # undeclared (an unknown format): bounded by the file size
-    w, h, bps = size
+        raise TakeError(f"{name} is unreadable: not a PNG, JPEG, TIFF or EXR file whose header gives its size",
+                        kind="unreadable_image")
+    w, h, bpp = size
     if w * h > MAX_FRAME_PIXELS:
         raise TakeError(f"{name}: declares {w} x {h} pixels, over the {MAX_FRAME_PIXELS / 1e6:.0f} MP a frame may have",
                         kind="too_large")
-    return w * h * 3 * bps
+    return w * h * bpp, w * h
 
 
 def check_take_memory(frame_bytes: list[int], probe_pixels: int, budget: int, name: str) -> None:

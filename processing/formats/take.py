@@ -19,7 +19,8 @@ import numpy as np
 from processing.errors import InputError, TakeError
 from processing.formats import limits
 from processing.formats.atomic import atomic_dir
-from processing.formats.image_files import decode_image, write_encoded
+from processing.formats.image_files import decode_bytes, read_exr, write_encoded
+from processing.formats.members import open_member, read_fd
 from processing.probe.geometry import ProbeGeometry, probe_from_json
 from processing.probe.intrinsics import Intrinsics, is_number
 
@@ -121,7 +122,7 @@ class Take:
 
     def image(self, rec: FrameRecord) -> np.ndarray:
         if rec.file not in self.images:
-            self.images[rec.file] = read_image(self.root / rec.file)
+            self.images[rec.file] = read_image(self.root, rec.file)
         return self.images[rec.file]
 
     @property
@@ -265,107 +266,122 @@ def parse_manifest(root: Path, m: Any) -> list[FrameRecord]:
     return out
 
 
-def read_image(path: Path) -> np.ndarray:
-    """Read a frame as RGB (uint8, uint16 or float32). Raises TakeError if missing or unreadable."""
-    if not path.is_file():
-        raise TakeError(f"frame file {path} is missing", kind="missing_frame")
-    if path.suffix.lower() == ".exr":
-        # Float frames (linear cameras, tests); NaN/Inf are kept here for the checks to name.
-        from processing.formats.image_files import read_exr
+def read_image(root: Path, rel: str) -> np.ndarray:
+    """Read frame ``rel`` of the take at ``root`` as RGB (uint8, uint16 or float32), opened as
+    ``processing.formats.members`` opens take files. Raises TakeError if missing or unreadable."""
+    fd = open_member(root, rel, f"take {root}: frame file")
+    try:
+        return _decode_frame(fd, root, rel)
+    finally:
+        os.close(fd)
 
+
+def _decode_frame(fd: int, root: Path, rel: str) -> np.ndarray:
+    if os.pread(fd, 4, 0) == limits.EXR_MAGIC:
+        # Float frames (linear cameras, tests); NaN/Inf are kept here for the checks to name.
         try:
-            return read_exr(path)
+            return read_exr(f"/proc/self/fd/{fd}")
         except InputError as exc:
-            raise TakeError(f"frame file {path} is unreadable ({exc})", kind="unreadable_image") from None
-    img = decode_image(path)
+            msg = str(exc).split(": ", 1)[-1]
+            raise TakeError(f"frame file {root / rel} is unreadable ({msg})", kind="unreadable_image") from None
+    img = decode_bytes(read_fd(fd, limits.MAX_FRAME_BYTES, f"take {root}: frame {rel}"))
     if img is None:
-        raise TakeError(f"frame file {path} is unreadable or not an image", kind="unreadable_image")
+        raise TakeError(f"frame file {root / rel} is unreadable or not an image", kind="unreadable_image")
     return img
 
 
 def read_take(path: str | os.PathLike, load_images: bool = True, map_frames: bool = False,
-              max_memory_mb: int = 0) -> Take:
+              max_memory_mb: int = 0, follow_root: bool = True) -> Take:
     """Read and validate a take directory. With ``load_images`` every frame is decoded now.
 
-    Before anything is decoded, the manifest's size, the frame count, each frame file's size and
-    declared pixels, and the memory the take will need are checked against
-    ``processing.formats.limits`` (``max_memory_mb``: the budget; 0, half the machine's memory):
-    a take over any of them is refused as ``too_large``.
+    Every file is opened once, as it is (``processing.formats.members``: no symlink followed, no
+    FIFO waited on), and the checks are made on what was opened. Before anything is decoded, the
+    manifest's size, the frame count, each frame file's size and declared pixels, and the memory
+    the take will need are checked against ``processing.formats.limits`` (``max_memory_mb``: the
+    budget; 0, half the machine's memory): a take over any of them is refused as ``too_large``.
 
     ``map_frames``: uncompressed TIFF frames are mapped from their files instead of copied (no read
     at all: the merge reads the page cache), each under a read lease that keeps other programs from
-    rewriting the file until ``Take.release`` (``processing.formats.tiff.map_uncompressed``); frames that
-    cannot be mapped are read as usual. For a caller that releases the take when done (the daemon).
+    rewriting the file until ``Take.release`` (``processing.formats.tiff.map_uncompressed``); frames
+    that cannot be mapped are read as usual. For a caller that releases the take when done (the
+    daemon). ``follow_root``: False refuses a take whose directory is itself a symlink.
     """
     root = Path(path)
-    if not root.is_dir():
+    if not root.is_dir() or (not follow_root and root.is_symlink()):
         raise TakeError(f"take {root}: not a directory", kind="not_a_take")
     m = _read_manifest(root)
     frames = parse_manifest(root, m)
     take = Take(root, m, frames)
-    for rec in frames:
-        if not (root / rec.file).is_file():
-            raise _fail(root, f"frame file {rec.file!r} is missing", "missing_frame")
-    if load_images and frames:
-        _check_limits(root, frames, max_memory_mb)
-        from processing.threads import pool
-
-        try:
-            todo = frames
-            if map_frames:
-                from processing.formats.tiff import map_uncompressed
-
-                todo = []
-                for rec in frames:
-                    hit = map_uncompressed(root / rec.file) if rec.file.lower().endswith((".tif", ".tiff")) else None
-                    if hit is None:
-                        todo.append(rec)
-                    else:
-                        take.mapped.append(hit)
-                        take.images[rec.file] = hit.pixels
-            # Decoding dominates reading a take; OpenCV releases the GIL, so decode frames in parallel.
-            decode = pool("decode", max(2, min(8, os.cpu_count() or 2)))
-            for rec, img in zip(todo, decode.map(lambda r: read_image(root / r.file), todo)):
-                take.images[rec.file] = img
-        except BaseException:
-            take.release()
-            raise
-        take.images = {rec.file: take.images[rec.file] for rec in frames}  # the manifest's order
+    fds: dict[str, int] = {}
+    try:
+        for rec in frames:
+            fds[rec.file] = open_member(root, rec.file, f"take {root}: frame file")
+        if load_images:
+            _check_limits(root, frames, fds, max_memory_mb)
+            _load(take, fds, map_frames)
+    except BaseException:
+        take.release()
+        raise
+    finally:
+        for fd in fds.values():
+            os.close(fd)
     return take
+
+
+def _load(take: Take, fds: dict[str, int], map_frames: bool) -> None:
+    """Every frame's pixels into ``take.images``, mapped where asked and possible, else decoded."""
+    from processing.threads import pool
+
+    todo = take.frames
+    if map_frames:
+        from processing.formats.tiff import map_uncompressed
+
+        todo = []
+        for rec in take.frames:
+            is_tiff = os.pread(fds[rec.file], 4, 0) in limits.TIFF_MAGICS
+            hit = map_uncompressed(None, fd=fds[rec.file]) if is_tiff else None
+            if hit is None:
+                todo.append(rec)
+            else:
+                take.mapped.append(hit)
+                take.images[rec.file] = hit.pixels
+    # Decoding dominates reading a take; OpenCV releases the GIL, so decode frames in parallel.
+    decode = pool("decode", max(2, min(8, os.cpu_count() or 2)))
+    for rec, img in zip(todo, decode.map(lambda r: _decode_frame(fds[r.file], take.root, r.file), todo)):
+        take.images[rec.file] = img
+    take.images = {rec.file: take.images[rec.file] for rec in take.frames}  # the manifest's order
 
 
 def _read_manifest(root: Path) -> Any:
     """The manifest's JSON, read only if it is a regular file of the take of a sane size."""
-    mpath = root / "manifest.json"
-    if mpath.is_symlink():
+    if (root / "manifest.json").is_symlink():
         raise _fail(root, "manifest.json is a symlink; lightrig reads only the take's own files", "path_escape")
-    if not mpath.is_file():
-        raise _fail(root, "no manifest.json")
-    size = mpath.stat().st_size
-    if size > limits.MAX_MANIFEST_BYTES:
-        raise _fail(root, f"manifest.json is {size / 2**20:.0f} MB, over the {limits.MAX_MANIFEST_BYTES >> 20} MB a "
-                          "manifest may be", "too_large")
     try:
-        return json.loads(mpath.read_text(encoding="utf-8-sig"))  # a byte-order mark (some editors write one) is fine
-    except (OSError, UnicodeDecodeError, ValueError) as exc:  # ValueError: bad JSON, or an integer of 4300+ digits
+        fd = open_member(root, "manifest.json", f"take {root}", kind="manifest")
+    except TakeError as exc:
+        if exc.kind == "missing_frame":
+            raise _fail(root, "no manifest.json") from None
+        raise
+    try:
+        text = read_fd(fd, limits.MAX_MANIFEST_BYTES, f"take {root}: manifest.json")
+    finally:
+        os.close(fd)
+    try:
+        return json.loads(text.decode("utf-8-sig"))  # a byte-order mark (some editors write one) is fine
+    except (UnicodeDecodeError, ValueError) as exc:  # ValueError: bad JSON, or an integer of 4300+ digits
         raise _fail(root, f"manifest.json is not valid JSON ({str(exc)[:200]})") from None
     except RecursionError:
         raise _fail(root, "manifest.json is not valid JSON (nested too deeply)") from None
 
 
-def _check_limits(root: Path, frames: list[FrameRecord], max_memory_mb: int) -> None:
+def _check_limits(root: Path, frames: list[FrameRecord], fds: dict[str, int], max_memory_mb: int) -> None:
     """Every frame file's size and declared pixels, and the take's memory, before any decoding."""
-    decoded = []
-    probe_pixels = 0
+    decoded, probe_pixels = [], 0
     for rec in frames:
-        try:
-            n = limits.check_frame_file(root / rec.file, f"take {root}: frame {rec.file}")
-        except OSError as exc:
-            raise _fail(root, f"frame file {rec.file!r} cannot be read ({exc.strerror or exc})", "unreadable_image") \
-                from None
+        n, pixels = limits.check_frame(fds[rec.file], f"take {root}: frame {rec.file}")
         decoded.append(n)
         if rec.role == "probe":
-            probe_pixels = max(probe_pixels, n // 3)
+            probe_pixels = max(probe_pixels, pixels)
     limits.check_take_memory(decoded, probe_pixels, limits.memory_budget(max_memory_mb), f"take {root}")
 
 

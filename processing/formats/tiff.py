@@ -13,6 +13,7 @@ Reference: Adobe, "TIFF Revision 6.0" (1992), sections 2 (structure) and 3-6 (ba
 """
 from __future__ import annotations
 
+import io
 import mmap
 import os
 import signal
@@ -30,15 +31,20 @@ _WIDTH, _LENGTH, _BITS, _COMPRESSION, _PHOTOMETRIC = 256, 257, 258, 259, 262
 _STRIP_OFFSETS, _ORIENTATION, _SAMPLES, _ROWS_PER_STRIP, _STRIP_COUNTS = 273, 274, 277, 278, 279
 _PLANAR, _PREDICTOR, _EXTRA_SAMPLES, _SAMPLE_FORMAT = 284, 317, 338, 339
 _TILE_WIDTH = 322
+_TAGS_USED = {_WIDTH, _LENGTH, _BITS, _COMPRESSION, _PHOTOMETRIC, _STRIP_OFFSETS, _ORIENTATION, _SAMPLES,
+              _ROWS_PER_STRIP, _STRIP_COUNTS, _PLANAR, _PREDICTOR, _EXTRA_SAMPLES, _SAMPLE_FORMAT, _TILE_WIDTH}
+_MAX_ENTRIES = 1024  # entries in one IFD
+_MAX_TAG_BYTES = 1 << 20  # values of all the tags read, together
 # field types: BYTE, ASCII, SHORT, LONG, RATIONAL and their sizes
 _TYPE_SIZE = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 6: 1, 7: 1, 8: 2, 9: 4, 10: 8, 11: 4, 12: 8}
 _INT_FMT = {1: "B", 3: "H", 4: "I"}
 
 
-def read_uncompressed(path: str | os.PathLike) -> np.ndarray | None:
-    """The first image of an uncompressed baseline TIFF as (H, W, 3) uint8/uint16 RGB, or None."""
+def read_uncompressed(src: str | os.PathLike | bytes) -> np.ndarray | None:
+    """The first image of an uncompressed baseline TIFF (a file, or its bytes) as (H, W, 3)
+    uint8/uint16 RGB, or None."""
     try:
-        with open(path, "rb") as fh:
+        with (io.BytesIO(src) if isinstance(src, bytes) else open(src, "rb")) as fh:
             parsed = _parse(fh)
             if parsed is None:
                 return None
@@ -49,14 +55,14 @@ def read_uncompressed(path: str | os.PathLike) -> np.ndarray | None:
                 return None  # padded or odd strips: libtiff knows what to make of them
             if _one_run(tags):
                 fh.seek(offsets[0])
-                data = np.fromfile(fh, dtype=np.uint8, count=h * row_bytes)
+                data = np.frombuffer(fh.read(h * row_bytes), dtype=np.uint8)
             else:
                 parts = []
                 for off, n in zip(offsets, counts):
                     fh.seek(off)
-                    parts.append(np.fromfile(fh, dtype=np.uint8, count=n))
+                    parts.append(np.frombuffer(fh.read(n), dtype=np.uint8))
                 data = np.concatenate(parts)[: h * row_bytes]
-    except (OSError, struct.error, ValueError):
+    except (OSError, struct.error, ValueError, MemoryError, OverflowError):
         return None
     if data.size != h * row_bytes:
         return None  # truncated
@@ -102,15 +108,15 @@ class MappedFrame:
             pass
 
 
-def map_uncompressed(path: str | os.PathLike) -> MappedFrame | None:
+def map_uncompressed(path: str | os.PathLike | None, fd: int | None = None) -> MappedFrame | None:
     """An uncompressed 3-sample TIFF in native byte order with its pixels in one run, mapped (see
     ``MappedFrame``); None for anything else, or where no lease can be had (another program has the
     file open for writing, the file is not ours, the filesystem has no leases, not Linux): the
-    caller reads it instead."""
+    caller reads it instead. ``fd``: the file already open (the mapping takes a duplicate of it)."""
     if fcntl is None or not (hasattr(fcntl, "F_SETLEASE") and hasattr(fcntl, "F_SETSIG")):
         return None
     try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        fd = os.dup(fd) if fd is not None else os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
     except OSError:
         return None
     try:
@@ -137,11 +143,13 @@ def map_uncompressed(path: str | os.PathLike) -> MappedFrame | None:
     return MappedFrame(pixels, fd)
 
 
-def declared_size(path: str | os.PathLike) -> tuple[int, int, int] | None:
-    """(width, height, bytes per sample) the first image of any TIFF declares, read from its header
-    only (for the limits checked before decoding); None if the header cannot be read."""
+def declared_size(src: str | os.PathLike | int) -> tuple[int, int, int] | None:
+    """(width, height, bytes per pixel) the first image of any TIFF (a path or an open descriptor)
+    declares, read from its header only (for the limits checked before decoding); None if the
+    header cannot be read, or declares a size twice."""
     try:
-        with open(path, "rb") as fh:
+        with (os.fdopen(os.dup(src), "rb") if isinstance(src, int) else open(src, "rb")) as fh:
+            fh.seek(0)
             head = fh.read(8)
             if len(head) < 8 or head[:4] not in (b"II*\x00", b"MM\x00*"):
                 return None
@@ -152,11 +160,13 @@ def declared_size(path: str | os.PathLike) -> tuple[int, int, int] | None:
     if not tags or not tags.get(_WIDTH) or not tags.get(_LENGTH):
         return None
     bits = max(tags.get(_BITS, [8]) or [8])
-    return tags[_WIDTH][0], tags[_LENGTH][0], max(1, -(-bits // 8))
+    samples = max(3, (tags.get(_SAMPLES) or [1])[0])
+    return tags[_WIDTH][0], tags[_LENGTH][0], samples * max(1, -(-bits // 8))
 
 
 def _parse(fh) -> tuple[dict, tuple] | None:
     """(tags, layout) of the first image of a TIFF this reader takes, else None."""
+    fh.seek(0)  # a duplicated descriptor shares its offset with whoever read it before
     head = fh.read(8)
     if len(head) < 8 or head[:4] not in (b"II*\x00", b"MM\x00*"):
         return None
@@ -203,17 +213,23 @@ def _read_ifd(fh, bo: str, offset: int) -> dict | None:
     if len(raw) < 2:
         return None
     (n,) = struct.unpack(bo + "H", raw)
+    if n > _MAX_ENTRIES:
+        return None  # a frame's first IFD has a few dozen entries
     entries = fh.read(12 * n)
     if len(entries) < 12 * n:
         return None
     tags: dict[int, list[int]] = {}
+    budget = _MAX_TAG_BYTES
     for k in range(n):
         tag, typ, count = struct.unpack(bo + "HHI", entries[12 * k: 12 * k + 8])
-        if typ not in _INT_FMT:
-            continue  # rationals, ASCII ...: nothing this reader needs
+        if tag in tags or (tag in (_WIDTH, _LENGTH) and typ not in _INT_FMT):
+            return None  # a size declared twice, or as a type libtiff reads and this reader does not
+        if typ not in _INT_FMT or tag not in _TAGS_USED:
+            continue  # rationals, ASCII, tags nothing here needs
         size = _TYPE_SIZE[typ] * count
-        if size > 1 << 20:
-            return None  # a megabyte of one tag's values: not a frame this reader takes
+        budget -= size
+        if budget < 0:
+            return None  # a megabyte of tag values: not a frame this reader takes
         field = entries[12 * k + 8: 12 * k + 12]
         if size > 4:
             (off,) = struct.unpack(bo + "I", field)
