@@ -40,13 +40,13 @@ def _products(tmp: Path) -> Path:
 
 
 def _scene(casters: int, ambient: int):
-    from processing.render import Material, Scene, SceneObject, look_at
+    from processing.render import Camera, Material, Scene, SceneObject, look_at
 
     sc = Scene(objects=[SceneObject("sphere", radius=0.5, position=(0, 0.5, 0)),
                         SceneObject("box", size=(0.6, 0.6, 0.6), position=(1.0, 0.3, -0.3), rotation_deg=(0, 30, 0),
                                     material=Material((0.9, 0.3, 0.2), 0.6, 0.0))],
                shadow_casters=casters, ambient_samples=ambient)
-    sc.camera.camera_to_world = look_at((0, 1.6, 3.2), (0, 0.3, 0))
+    sc.camera = Camera(camera_to_world=look_at((0, 1.6, 3.2), (0, 0.3, 0)))
     return sc
 
 

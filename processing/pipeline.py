@@ -237,8 +237,9 @@ def process(capture: ProbeCapture, profile: planner.SceneProfile | None = None, 
     check_products(products, capture.name)
     if u.merged.meta:
         products.meta["merge"] = u.merged.meta
-    if u.merged.warnings:
-        products.meta["warnings"] = list(u.merged.warnings)
+    warnings = list(u.merged.warnings) + unwrap.unobserved_warnings(u.filled_sr)  # too much filled in: say so
+    if warnings:
+        products.meta["warnings"] = warnings
     products.preview_inputs = u.preview
     return products
 
@@ -275,7 +276,7 @@ def bake_env(env: EnvMap, profile: planner.SceneProfile | None = None, *, option
         stages["lights"] = time.perf_counter() - t0
     if not hooks.lights(env, ex):
         return None
-    products = planner.bake_planned(env, p, decision, ex)
+    products = planner.bake_planned(env, p, decision, ex, timings=stages)
     stages.update(products.timings_s)
     products.timings_s = dict(stages)
     return products

@@ -2,19 +2,25 @@
 
 Stage modules live in benchmarks/ (importable as rig.benchmarks); ``run_bench`` runs the chosen
 stages and reports them. The command line is ``lightrig bench`` (``rig.cli.bench``).
+
+Output follows the streams: results go to stdout (a rich table on a terminal, one tab-separated
+line per row otherwise, never wrapped), progress and notes to stderr (``run_bench``: a line per
+finished stage; the command line reports stages through ``rig.cli.progress``). The Pareto plot is
+``rig.benchmarks.pareto_plot``.
 """
 from __future__ import annotations
 
 import importlib
 import logging
-import math
+import os
 import platform
+import re
+import sys
+import time
 from pathlib import Path
-
-import numpy as np
+from typing import TextIO
 
 from processing.errors import InputError
-from processing.formats.image_files import write_png
 from processing.formats.jsonio import write_json
 
 log = logging.getLogger(__name__)
@@ -32,111 +38,181 @@ STAGE_MODULES = {
     "scaling": ("rig.benchmarks.processing_bench", "bench_scaling"),
 }
 
+COLUMNS = ("stage", "method", "params", "time", "error", "metric")
 
-def run_stages(stages: list[str], quick: bool, progress=None) -> tuple[list[dict], dict]:
+
+def run_stages(stages: list[str], quick: bool, on_start=None, on_done=None) -> tuple[list[dict], dict]:
+    """Run the stages' benchmarks in order.
+
+    Parameters
+    ----------
+    stages : list of str
+        Names from ``STAGE_MODULES``.
+    quick : bool
+        Small sizes and few repeats.
+    on_start : callable, optional
+        ``on_start(stage, index, count)``, called before each stage.
+    on_done : callable, optional
+        ``on_done(stage, rows, seconds, skipped)``, called after each stage with its row count, its
+        wall time and why it was skipped (None when it ran).
+
+    Returns
+    -------
+    rows : list of dict
+        Every stage's rows, each with its ``stage``.
+    skipped : dict
+        Stage name to why it was skipped (its benchmark module could not be imported).
+    """
     rows: list[dict] = []
     skipped: dict[str, str] = {}
     for i, st in enumerate(stages):
-        if progress:
-            progress(st, i, len(stages))
+        if on_start:
+            on_start(st, i, len(stages))
+        t0 = time.perf_counter()
         mod_name, fn_name = STAGE_MODULES[st]
         try:
             fn = getattr(importlib.import_module(mod_name), fn_name)
         except (ImportError, AttributeError) as exc:
             skipped[st] = f"benchmark module unavailable ({exc})"
-            continue
-        for r in fn(quick):
+            stage_rows = []
+        else:
+            stage_rows = list(fn(quick))
+        for r in stage_rows:
             r.setdefault("stage", st)
-            rows.append(r)
+        rows += stage_rows
+        if on_done:
+            on_done(st, len(stage_rows), time.perf_counter() - t0, skipped.get(st))
     return rows, skipped
+
+
+def _isatty(stream) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):  # no isatty, or a closed file
+        return False
+
+
+def stage_detail(rows: int, skipped: str | None = None) -> str:
+    """What a finished stage gave: ``15 rows``, or why it was skipped."""
+    return f"skipped: {skipped}" if skipped else f"{rows} row{'' if rows == 1 else 's'}"
+
+
+def stage_line(stage: str, rows: int, seconds: float, skipped: str | None = None) -> str:
+    """The line reporting a finished stage, as rig.cli.progress writes one: ``  lights 0.73 s (15 rows)``."""
+    return f"  {stage} {seconds:.2f} s ({stage_detail(rows, skipped)})"
 
 
 def _fmt_s(s: float) -> str:
     return f"{s * 1e3:.2f} ms" if s < 1 else f"{s:.2f} s"
 
 
+def _cells(r: dict) -> list[str]:
+    """A row's cells under ``COLUMNS``, as text."""
+    p = ", ".join(f"{k}={v}" for k, v in r.get("params", {}).items())
+    err = "" if r.get("error") is None else f"{r['error']:.4g}"
+    if "exponent" in r:
+        err = f"exponent {r['exponent']:.2f}"
+    method = r["method"] + (f" [{r['peer']}]" if r.get("peer") else "")
+    return [r["stage"], method, p, _fmt_s(r["seconds"]) if r["seconds"] else "", err, r.get("error_metric") or ""]
+
+
 def print_table(rows: list[dict], console) -> None:
+    """The rows as a rich table (for a terminal: it wraps cells to the console's width)."""
     from rich.table import Table
 
     t = Table(title="lightrig bench: median run time and error (peer rows in italics)")
-    for c in ("stage", "method", "params", "time", "error", "metric"):
+    for c in COLUMNS:
         t.add_column(c, overflow="fold")
     for r in rows:
-        p = ", ".join(f"{k}={v}" for k, v in r.get("params", {}).items())
-        err = "" if r.get("error") is None else f"{r['error']:.4g}"
-        if "exponent" in r:
-            err = f"exponent {r['exponent']:.2f}"
-        style = "italic dim" if r.get("peer") else None
-        t.add_row(r["stage"], r["method"] + (f" [{r['peer']}]" if r.get("peer") else ""), p,
-                  _fmt_s(r["seconds"]) if r["seconds"] else "", err, r.get("error_metric") or "", style=style)
+        t.add_row(*_cells(r), style="italic dim" if r.get("peer") else None)
     console.print(t)
 
 
-def pareto_plot(rows: list[dict], path: Path) -> None:
-    """Time against error per stage (log-log), lightrig's methods in green, peers in orange.
+def print_plain(rows: list[dict], out: TextIO) -> None:
+    """The rows as tab-separated lines under a header: one line per row, never wrapped (for pipes and files)."""
+    for cells in [list(COLUMNS)] + [_cells(r) for r in rows]:
+        # Tabs and line breaks inside a cell would split it or its line.
+        print("\t".join(re.sub(r"[^\S ]+", " ", c) for c in cells), file=out)
 
-    Each panel pools every scene and parameter of its stage; the table and JSON keep them apart.
+
+def print_rows(rows: list[dict], out: TextIO) -> None:
+    """The table on a terminal, plain lines otherwise."""
+    if _isatty(out):
+        from rich.console import Console
+
+        print_table(rows, Console(file=out))
+    else:
+        print_plain(rows, out)
+
+
+def pareto_plot(rows: list[dict], path: Path):
+    """Write the Pareto plot of the rows as PNG and return its panels (``rig.benchmarks.pareto_plot``)."""
+    from rig.benchmarks.pareto_plot import pareto_plot as plot  # OpenCV loads only when a plot is asked for
+
+    return plot(rows, path)
+
+
+def report_bench(rows: list[dict], skipped: dict, quick: bool, json_path: str | None = None,
+                 plot_path: str | None = None, out: TextIO | None = None, err: TextIO | None = None) -> None:
+    """Print the rows on ``out``; write the JSON and the plot where asked, each noted on ``err``.
+
+    Parameters
+    ----------
+    rows, skipped : list of dict, dict
+        What ``run_stages`` returned.
+    quick : bool
+        Whether the run was quick (recorded in the JSON's meta).
+    json_path, plot_path : str, optional
+        Where to write the rows as JSON, and the Pareto plot as PNG.
+    out, err : text stream, optional
+        Results (default stdout) and notes (default stderr).
     """
-    import cv2
-
-    stages = [s for s in dict.fromkeys(r["stage"] for r in rows)
-              if any(r["stage"] == s and r.get("error") and r["seconds"] > 0 for r in rows)]
-    if not stages:
-        raise InputError("no rows with both time and error to plot")
-    cols = min(3, len(stages))
-    nrow = math.ceil(len(stages) / cols)
-    W, H, m = 480, 360, 60
-    img = np.full((nrow * H, cols * W, 3), 255, np.uint8)
-    for k, st in enumerate(stages):
-        pts = [r for r in rows if r["stage"] == st and r.get("error") and r["seconds"] > 0]
-        x0, y0 = (k % cols) * W, (k // cols) * H
-        lx = np.log10([r["seconds"] for r in pts])
-        ly = np.log10([max(r["error"], 1e-9) for r in pts])
-        xa, xb = math.floor(lx.min()), math.ceil(lx.max() + 1e-9)
-        ya, yb = math.floor(ly.min()), math.ceil(ly.max() + 1e-9)
-        xb, yb = max(xb, xa + 1), max(yb, ya + 1)
-
-        def px(x, y):
-            return (int(x0 + m + (x - xa) / (xb - xa) * (W - 1.5 * m)), int(y0 + H - m - (y - ya) / (yb - ya) * (H - 1.7 * m)))
-
-        cv2.rectangle(img, px(xa, ya), px(xb, yb), (0, 0, 0), 1)
-        for e in range(xa, xb + 1):
-            p = px(e, ya)
-            cv2.putText(img, f"1e{e}s", (p[0] - 14, p[1] + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-        for e in range(ya, yb + 1):
-            p = px(xa, e)
-            cv2.putText(img, f"1e{e}", (p[0] - 40, p[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.putText(img, f"{st}: time (x) vs error (y)", (x0 + m, y0 + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
-                    cv2.LINE_AA)
-        for r, a, b in zip(pts, lx, ly):
-            colour = (230, 120, 20) if r.get("peer") else (40, 160, 40)  # RGB
-            cv2.circle(img, px(a, b), 4, colour, -1, cv2.LINE_AA)
-        cv2.putText(img, "green: lightrig   orange: peers and baselines", (x0 + m, y0 + 40),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.38, (90, 90, 90), 1, cv2.LINE_AA)
-    write_png(path, img)
+    out, err = out or sys.stdout, err or sys.stderr
+    print_rows(rows, out)
+    if json_path:
+        meta = {"quick": quick, "machine": platform.machine(), "python": platform.python_version(),
+                "cpus": os.cpu_count(), "skipped": skipped}
+        write_json(json_path, {"meta": meta, "rows": rows})
+        print(f"wrote {json_path} ({len(rows)} rows)", file=err)
+    if plot_path:
+        pareto_plot(rows, Path(plot_path))
+        print(f"wrote {plot_path}", file=err)
 
 
 def run_bench(quick: bool = False, stages: list[str] | None = None, json_path: str | None = None,
-              plot_path: str | None = None, console=None) -> int:
-    from rich.console import Console
+              plot_path: str | None = None, out: TextIO | None = None, err: TextIO | None = None) -> int:
+    """Run the stages and report them: rows on ``out``; a line per finished stage and notes on ``err``.
 
-    console = console or Console()
+    Parameters
+    ----------
+    quick : bool
+        Small sizes and few repeats (a smoke test).
+    stages : list of str, optional
+        Names from ``STAGE_MODULES`` (default: all of them, in that order).
+    json_path, plot_path : str, optional
+        Where to write the rows as JSON, and the Pareto plot as PNG.
+    out, err : text stream, optional
+        Results (default stdout) and progress and notes (default stderr).
+
+    Returns
+    -------
+    int
+        The exit code, 0.
+
+    Raises
+    ------
+    InputError
+        A stage name not in ``STAGE_MODULES``.
+    """
+    err = err or sys.stderr
     stages = stages or list(STAGE_MODULES)
     unknown = [s for s in stages if s not in STAGE_MODULES]
     if unknown:
         raise InputError(f"unknown bench stage(s) {', '.join(unknown)} (known: {', '.join(STAGE_MODULES)})")
-    with console.status("benchmarking...") as status:
-        rows, skipped = run_stages(stages, quick, lambda st, i, n: status.update(f"benchmarking {st} ({i + 1}/{n})..."))
-    print_table(rows, console)
-    for st, why in skipped.items():
-        console.print(f"skipped {st}: {why}")
-    if json_path:
-        meta = {"quick": quick, "machine": platform.machine(), "python": platform.python_version(),
-                "cpus": __import__("os").cpu_count(), "skipped": skipped}
-        write_json(json_path, {"meta": meta, "rows": rows})
-        console.print(f"wrote {json_path} ({len(rows)} rows)")
-    if plot_path:
-        pareto_plot(rows, Path(plot_path))
-        console.print(f"wrote {plot_path}")
-    return 0
 
+    def done(*stage):
+        print(stage_line(*stage), file=err, flush=True)  # flushed: a pipe would hold it until the end
+
+    rows, skipped = run_stages(stages, quick, on_done=done)
+    report_bench(rows, skipped, quick, json_path, plot_path, out, err)
+    return 0

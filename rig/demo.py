@@ -80,14 +80,15 @@ def run_demo(out: str | Path, seed: int = 1, world: str | Path | None = None, ov
             raise InputError(f"{out} exists and is not a lightrig demo directory; refusing to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_dir(out, replace=overwrite) as tmp:
-        summary = _run_cycle(tmp, seed, world, console)
+        summary = _run_cycle(tmp, seed, world, console, out)
         write_json(tmp / "summary.json", summary)
     _print_summary(summary, out, console)
     return 0
 
 
-def _run_cycle(tmp: Path, seed: int, world: str | Path | None, console) -> dict:
-    """Capture, process, render and compare into ``tmp``; returns the summary record."""
+def _run_cycle(tmp: Path, seed: int, world: str | Path | None, console, final: Path) -> dict:
+    """Capture, process, render and compare into ``tmp`` (renamed to ``final`` when all is done);
+    returns the summary record."""
     from processing.bake.plan import file_profile
     from processing.formats.products import write_products
     from processing.formats.take import read_take
@@ -106,6 +107,8 @@ def _run_cycle(tmp: Path, seed: int, world: str | Path | None, console) -> dict:
         t0 = time.perf_counter()
         take = read_take(take_dir)
         products = process_take(take, file_profile())
+        # the take is recorded under its final name: the temporary directory is gone after the rename
+        products.meta["source"] = {**products.meta.get("source", {}), "take": str(final / "take")}
         write_products(products, tmp / "products")
         timings["process"] = time.perf_counter() - t0
         status.update("rendering the composite...")

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -39,6 +40,13 @@ if TYPE_CHECKING:
     from rig.calibration.board import BoardSpec
 
 log = logging.getLogger(__name__)
+
+# progress(stage, done, total): called with done = 0 when a stage starts and after each view
+Progress = Callable[[str, int, int], None]
+
+
+def _no_progress(stage: str, done: int, total: int) -> None:
+    pass
 
 
 # ----------------------------------------------------------------------------------- targets
@@ -225,6 +233,7 @@ class _SetWriter:
     spec: BoardSpec
     rng: np.random.Generator
     sensor: SensorModel
+    progress: Progress = _no_progress
     views: dict = field(init=False)
     truth: dict = field(init=False)
 
@@ -247,6 +256,8 @@ class _SetWriter:
         """Step 1 or 2: ``n`` board views of one camera."""
         (self.tmp / f"{role}_intrinsics").mkdir()
         rec = []
+        stage = f"{role} camera board views"
+        self.progress(stage, 0, n)
         for k, (R, t) in enumerate(intrinsics_poses(cam, self.spec, self.rng, n)):
             rad = render_radiance(cam, [board_plane(self.spec, R, t, self.rng.uniform(2.0, 4.0))],
                                   supersample=self.sc.supersample)
@@ -255,6 +266,7 @@ class _SetWriter:
             self._write(name, codes)
             self.views[f"{role}_intrinsics"].append(name)
             rec.append({"file": name, "board_to_camera_R": R.tolist(), "board_to_camera_t": t.tolist(), "exposure_us": e})
+            self.progress(stage, k + 1, n)
         self.truth["views"][f"{role}_intrinsics"] = rec
 
     def shared_views(self) -> None:
@@ -262,6 +274,7 @@ class _SetWriter:
         sc = self.sc
         (self.tmp / "shared").mkdir()
         rec = []
+        self.progress("shared board views (both cameras)", 0, sc.n_shared)
         for k, (R, t) in enumerate(shared_poses(sc, self.spec, self.rng, sc.n_shared)):
             illum = self.rng.uniform(2.0, 4.0)
             Rp, tp = sc.probe_to_scene.T @ R, sc.probe_to_scene.T @ (t - sc.probe_position_m)
@@ -274,6 +287,7 @@ class _SetWriter:
                 pair[role] = name
             self.views["shared"].append(pair)
             rec.append({**pair, "board_to_scene_R": R.tolist(), "board_to_scene_t": t.tolist()})
+            self.progress("shared board views (both cameras)", k + 1, sc.n_shared)
         self.truth["views"]["shared"] = rec
 
     def ball_views(self, world: World) -> np.ndarray:
@@ -285,6 +299,7 @@ class _SetWriter:
         center_px = cam.project(sc.ball.center)
         dist = float(np.linalg.norm(sc.ball.center))
         rec, static = [], None
+        self.progress("mirror ball views", 0, sc.n_ball)
         for k in range(sc.n_ball):
             env_rot = rotation([0, 1, 0], self.rng.uniform(0, 360)) @ np.diag([1.0, -1.0, -1.0])
             rad = render_radiance(cam, [mplane], sc.ball, world, env_rot, supersample=sc.supersample)
@@ -295,6 +310,7 @@ class _SetWriter:
             rec.append({"file": name, "exposure_us": e})
             if static is None:
                 static = rad
+            self.progress("mirror ball views", k + 1, sc.n_ball)
         self.truth["views"]["ball"] = rec
         f = math.sqrt(cam.fx * cam.fy)
         self.truth["ball"] = {"center_m": sc.ball.center.tolist(), "radius_m": sc.ball.radius,
@@ -309,33 +325,44 @@ class _SetWriter:
         (self.tmp / "response").mkdir()
         base = auto_exposure_us(self.sensor, static, 0.25)
         half = sc.n_response // 2
+        self.progress("response bracket", 0, sc.n_response)
         for k in range(sc.n_response):
             e = max(10, int(round(base * 2.0 ** (k - half))))
             codes = self.sensor.expose(static, e, 1.0, self.rng)
             name = f"response/{k:03d}.png"
             self._write(name, codes)
             self.views["response"].append({"file": name, "exposure_us": e, "gain": 1.0})
+            self.progress("response bracket", k + 1, sc.n_response)
         self.truth["response"] = {"model": "table", "inverse": self.sensor.inverse_table().tolist()}
 
 
+def check_new_set(out: str | Path) -> Path:
+    """Refuse an output that is not a new directory in an existing one, before any rendering:
+    a calibration set is never written over anything (a user's data may be there)."""
+    out = Path(out)
+    if out.exists() or out.is_symlink():
+        raise InputError(f"{out} already exists (calibration sets are never overwritten: choose another --out)")
+    if not out.parent.is_dir():
+        raise InputError(f"{out.parent}: no such directory (the parent of --out {out})")
+    return out
+
+
 def write_calibration_set(out: str | Path, spec=None, seed: int = 1, probe: str = "mirror_ball",
-                          scale: float = 1.0, counts: dict | None = None, world: World | None = None) -> Path:
+                          scale: float = 1.0, counts: dict | None = None, world: World | None = None,
+                          progress: Progress | None = None) -> Path:
     """Render a complete calibration set with ground truth into a new directory ``out``.
 
     ``spec``: the board (default: the packaged one, or a coarser one for a fisheye); ``scale``
     shrinks the images; ``counts`` overrides ``CalibrationScene``'s view counts; ``world``: what the
-    ball reflects (default: the packaged world). An existing ``out`` is refused.
+    ball reflects (default: the packaged world); ``progress(stage, done, total)`` hears of each
+    view rendered. An existing ``out`` is refused (``check_new_set``).
     """
     from processing.formats import jsonio
     from processing.formats.atomic import atomic_dir
 
     if probe not in ("mirror_ball", "fisheye"):
         raise InputError(f"unknown probe type {probe!r} (mirror_ball or fisheye)")
-    out = Path(out)
-    if out.exists():
-        raise InputError(f"{out} already exists (calibration sets are never overwritten)")
-    if not out.parent.is_dir():
-        raise InputError(f"{out.parent}: no such directory")
+    out = check_new_set(out)
     spec = spec if spec is not None else _default_board(probe)
     rng = np.random.default_rng(seed)
     sc = default_scene(rng, probe, scale, counts)
@@ -344,7 +371,7 @@ def write_calibration_set(out: str | Path, spec=None, seed: int = 1, probe: str 
 
         world = World.from_toml(Path(str(resources.files("rig.defaults") / "world.toml")))
     with atomic_dir(out) as tmp:
-        w = _SetWriter(tmp, sc, spec, rng, default_sensor())
+        w = _SetWriter(tmp, sc, spec, rng, default_sensor(), progress or _no_progress)
         w.board_views("scene", sc.scene_cam, sc.n_scene)
         w.board_views("probe", sc.probe_cam, sc.n_probe)
         w.shared_views()
@@ -352,7 +379,9 @@ def write_calibration_set(out: str | Path, spec=None, seed: int = 1, probe: str 
         if sc.ball is not None:
             static = w.ball_views(world)
         else:
+            w.progress("probe camera static scene", 0, 1)
             static = render_radiance(sc.probe_cam, [], None, world, np.diag([1.0, -1.0, -1.0]), supersample=sc.supersample)
+            w.progress("probe camera static scene", 1, 1)
         w.response_views(static)
         manifest = {"format": "lightrig-calibration-set", "version": 1, "source": {"backend": "sim", "seed": seed},
                     "board": spec.to_dict(), "probe_type": sc.probe_type, "views": w.views, "truth": "truth.json"}

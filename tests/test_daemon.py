@@ -239,7 +239,8 @@ def test_second_daemon_on_same_out_refused(tmp_path, cfg_file):
 def test_reserved_and_occupied_names_quarantined(tmp_path, cfg_file, base):
     copy_take(base, tmp_path / "in" / "latest")
     copy_take(base, tmp_path / "in" / "mine")
-    (tmp_path / "out" / "mine").mkdir(parents=True)  # someone else's folder
+    (tmp_path / "out" / ".lightrig-daemon").mkdir(parents=True)  # an earlier daemon's OUT ...
+    (tmp_path / "out" / "mine").mkdir(parents=True)  # ... where someone else made a folder
     (tmp_path / "out" / "mine" / "keep.txt").write_text("x")
     d = make_daemon(tmp_path, cfg_file)
     with d:

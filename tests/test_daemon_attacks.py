@@ -323,7 +323,7 @@ def test_an_absolute_latest_link_is_never_served(tmp_path, good):
     profile = PROFILE + "[http]\nenabled = true\nport = 0\n"
 
     def build(rig):
-        rig.out.mkdir()
+        (rig.out / ".lightrig-daemon").mkdir(parents=True)  # an earlier daemon's OUT, its link tampered with
         os.symlink(str(rig.outside), rig.out / "latest")
         return _valid(rig, "a")
 

@@ -1,5 +1,6 @@
 """The whole cycle on the simulated rig, judged against the simulator's ground truth."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,6 +26,9 @@ def test_demo_recovers_the_sun(tmp_path, capsys):
     for k in ("radiance", "irradiance", "sh", "lights", "preview"):
         assert (out / "products" / maps[k]).is_file()
     assert len(maps["specular"]) == 5 and "scene_exposure" in maps
+    # the take it names is the demo's own, not the temporary folder it was made in
+    assert (Path(maps["source"]["take"]) / "manifest.json").is_file()
+    assert Path(maps["source"]["take"]).resolve() == (out / "take").resolve()
     assert (out / "composite.png").is_file() and (out / "composite.exr").is_file()
     # a second demo into the same place is refused unless asked for
     assert main(["demo", "--out", str(out)]) != 0
@@ -100,7 +104,7 @@ def test_render_diffuse_only_products(tmp_path):
 
 def test_default_render_scene_uses_the_take_camera_and_profile_casters():
     from processing.bake.baker import Products
-    from processing.render import _scene_from_products, default_scene
+    from processing.render.scene import default_scene, with_products_defaults
 
     pose = np.eye(4)
     pose[:3, 3] = [0.5, 2.0, 4.0]
@@ -108,7 +112,6 @@ def test_default_render_scene_uses_the_take_camera_and_profile_casters():
                              "camera_to_world": pose.tolist()}, "plan": {"shadow_casters": 3}}
     p = Products(root=None, irradiance=None, specular=[], dfg=None, sh_irradiance_over_pi=None, lights=[],
                  exposure_scale=None, response=None, meta=meta)
-    scene = default_scene()
-    _scene_from_products(scene, p)
+    scene = with_products_defaults(default_scene(), p.meta)
     assert scene.camera.intrinsics(160, 90) == (300.0, 310.0, 80.0, 45.0)
     assert np.allclose(scene.camera.camera_to_world, pose) and scene.shadow_casters == 3

@@ -69,7 +69,7 @@ def test_reproducible_and_independent_of_frame_order():
     assert a["inverse"] == b["inverse"]
     rev = debevec1997.calibrate(frames[::-1], t[::-1])
     np.testing.assert_allclose(np.array(rev["inverse"]), np.array(a["inverse"]), rtol=1e-6, atol=1e-12)
-    assert any("increasing order" in w for w in rev["warnings"])
+    assert not any("order" in w for w in rev["warnings"])  # longest-first is a normal bracket, not a warning
 
 
 def test_monotonic_even_from_noisy_data_without_smoothing():

@@ -72,19 +72,15 @@ def test_merge_without_response_calibrates_from_the_images(bracket, tmp_path):
     (["--exposure-us", "50,200,800"], "4 images but 3 exposures"),
     (["--exposure-us", "50,200,0,3200"], "positive"),
     (["--exposure-us", "50,200,-8,3200"], "positive"),
+    (["--exposure-us", "-50,200,800,3200"], "positive"),  # a leading minus is a value, not an option
     (["--exposure-us", "50,2x0,800,3200"], "integer microseconds"),
 ])
 def test_bad_exposure_lists_are_one_line_errors(bracket, tmp_path, capsys, args, message):
     _, _, paths = bracket
-    rc = main(["hdr", "merge", *paths, *args, "--out", str(tmp_path / "x.exr")]) if "2x0" not in args[1] else None
-    if rc is None:  # argparse rejects the list itself
-        with pytest.raises(SystemExit) as exc:
-            main(["hdr", "merge", *paths, *args, "--out", str(tmp_path / "x.exr")])
-        assert exc.value.code == 2
-    else:
-        assert rc != 0
+    rc = main(["hdr", "merge", *paths, *args, "--out", str(tmp_path / "x.exr")])
+    assert rc == 2  # a usage error (argparse's, for a list that is not numbers) or an input error
     err = capsys.readouterr().err
-    assert message in err and "Traceback" not in err
+    assert message in err and "Traceback" not in err and err.count("\n") == 1
     assert not (tmp_path / "x.exr").exists()
 
 
@@ -100,7 +96,7 @@ def test_existing_outputs_are_kept_and_mismatched_sizes_refused(bracket, tmp_pat
     image_files.write_png(small, np.zeros((10, 10, 3), np.uint8))
     assert main(["hdr", "merge", *paths[:3], str(small), "--exposure-us", lst, "--out", str(tmp_path / "y.exr")]) != 0
     err = capsys.readouterr().err
-    assert "already exists" in err and "input images" in err and "differ in size" in err
+    assert "already exists" in err and "one of the inputs" in err and "differ in size" in err
 
 
 def test_a_16_bit_bracket_merges(tmp_path):

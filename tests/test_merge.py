@@ -187,7 +187,7 @@ def test_unsorted_and_duplicate_exposures_merge_with_warnings():
     frames = [s.expose(L, t, 1.0, rng) for t in us]
     inv = s.inverse_table()
     m = merge.merge(frames, np.array(us) * 1e-6, inverse=inv)
-    assert any("increasing order" in w for w in m.warnings)
+    assert not any("order" in w for w in m.warnings)  # any order is normal
     assert any("same exposure" in w for w in m.warnings)
     order = np.argsort(us, kind="stable")
     m2 = merge.merge([frames[i] for i in order], np.array(us)[order] * 1e-6, inverse=inv)

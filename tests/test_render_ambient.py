@@ -9,7 +9,7 @@ from test_render_helpers import UNIT_EXPOSURE, camera_rays, dirs, ray_sphere, wr
 
 from processing.bake.lights import Light
 from processing.errors import InputError
-from processing.render import Material, Scene, SceneObject, load_scene, look_at, render_composite
+from processing.render import Camera, Material, Scene, SceneObject, load_scene, look_at, render_composite
 from processing.render.ambient import median_cut, residual_sky
 
 R = 0.5
@@ -77,7 +77,7 @@ def uniform_sky(tmp_path_factory):
 
 def _render(root, objects, **kw):
     sc = Scene(objects=objects, **kw)
-    sc.camera.camera_to_world, sc.camera.fov_y_deg = C2W, FOV
+    sc.camera = Camera(camera_to_world=C2W, fov_y_deg=FOV)
     return render_composite(root, np.full((H, W, 3), 0.4, np.float32), sc)
 
 
@@ -154,7 +154,7 @@ def test_sky_occlusion_on_objects(diffuse_sky):
     # default 16 regions: a wall hiding 30-45 % of the sky comes out a few percent too dark; 64 converge
     for samples, tol_mean, tol_max in ((16, 0.05, 0.12), (64, 0.015, 0.05)):
         sc = Scene(objects=[wall, cube], ground=False, ambient_samples=samples)
-        sc.camera.camera_to_world, sc.camera.fov_y_deg = c2w, 40.0
+        sc.camera = Camera(camera_to_world=c2w, fov_y_deg=40.0)
         top = render_composite(diffuse_sky, np.full((h, w, 3), 0.4, np.float32), sc)
         assert (top.object_mask[face] > 0.999).all()
         got = top.object_radiance[face][:, 1]

@@ -15,7 +15,7 @@ from test_render_helpers import (
     write_products,
 )
 
-from processing.render import Material, Scene, SceneObject, look_at, render_composite, save_result
+from processing.render import Camera, Material, Scene, SceneObject, look_at, render_composite, save_result
 
 W, H = 160, 120
 
@@ -78,7 +78,7 @@ def test_mirror_sphere_reflects_environment_in_the_right_orientation(tmp_path):
                           scene_exposure=UNIT_EXPOSURE)
     c2w = look_at((0, 0.5, 3), (0, 0.5, 0))
     sc = Scene(objects=[SceneObject("sphere", radius=0.5, position=(0, 0.5, 0), material=Material((1, 1, 1), 0.0, 1.0))])
-    sc.camera.camera_to_world, sc.camera.fov_y_deg = c2w, 30.0
+    sc.camera = Camera(camera_to_world=c2w, fov_y_deg=30.0)
     res = render_composite(root, np.full((H, W, 3), 0.2, np.float32), sc)
     o, rd = camera_rays(c2w, W, H, 30.0)
     t = ray_sphere(o, rd, (0, 0.5, 0), 0.5)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from test_render_helpers import UNIT_EXPOSURE, camera_rays, dirs, ray_sphere, save_exr, write_products
 
-from processing.render import Material, Scene, SceneObject, look_at, render_composite
+from processing.render import Camera, Material, Scene, SceneObject, look_at, render_composite
 
 W, H, FOV = 128, 96, 30.0
 C2W = look_at((0, 0.5, 3), (0, 0.5, 0))
@@ -84,7 +84,7 @@ def _scene(roughness: float, occluder: bool) -> Scene:
         # a roof along the sun direction, above the frame: the whole sphere is in its umbra
         objs.append(SceneObject("plane", size=(3.0, 3.0), position=tuple(CENTRE + SUN * 2.5)))
     sc = Scene(objects=objs, ground=False, shadow_casters=1, ambient_samples=0)
-    sc.camera.camera_to_world, sc.camera.fov_y_deg = C2W, FOV
+    sc.camera = Camera(camera_to_world=C2W, fov_y_deg=FOV)
     return sc
 
 

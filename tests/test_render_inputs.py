@@ -8,7 +8,7 @@ import pytest
 from test_render_helpers import UNIT_EXPOSURE, constant_products
 
 from processing.errors import InputError
-from processing.render import Scene, SceneObject, load_products, load_scene, look_at, render_composite
+from processing.render import Camera, Scene, SceneObject, load_products, load_scene, look_at, render_composite
 from processing.render.mesh import load_obj
 
 BG = np.full((60, 80, 3), 0.3, np.float32)
@@ -75,8 +75,7 @@ def test_other_bad_inputs(tmp_path):
     with pytest.raises(InputError) as e:
         render_composite(root, BG, use_sh=True)
     _one_line(e, "sh")
-    sc = Scene()
-    sc.camera.width, sc.camera.height = 100, 50
+    sc = Scene(camera=Camera(width=100, height=50))
     with pytest.raises(InputError) as e:
         render_composite(root, BG, sc)
     _one_line(e, "100 x 50")

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from test_render_helpers import UNIT_EXPOSURE, camera_rays, dirs, ray_sphere, save_exr, sh_basis, write_products
 
-from processing.render import Material, Scene, SceneObject, look_at, render_composite
+from processing.render import Camera, Material, Scene, SceneObject, look_at, render_composite
 
 W, H, FOV = 160, 120, 30.0
 C2W = look_at((0, 0.5, 3), (0, 0.5, 0))
@@ -17,7 +17,7 @@ SH = np.array([[0.60, 0.55, 0.50], [0.25, 0.20, 0.10], [0.10, -0.05, 0.05], [0.1
 
 def _scene(material: Material) -> Scene:
     sc = Scene(objects=[SceneObject("sphere", radius=0.5, position=CENTRE, material=material)])
-    sc.camera.camera_to_world, sc.camera.fov_y_deg = C2W, FOV
+    sc.camera = Camera(camera_to_world=C2W, fov_y_deg=FOV)
     return sc
 
 

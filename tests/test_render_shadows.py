@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from test_render_helpers import UNIT_EXPOSURE, camera_rays, ray_sphere, sun_products
 
-from processing.render import Material, Scene, SceneObject, look_at, render_composite
+from processing.render import Camera, Material, Scene, SceneObject, look_at, render_composite
 
 W, H, FOV = 160, 120, 50.0
 C2W = look_at((0, 2.0, 3.0), (0, 0.2, 0))
@@ -21,7 +21,7 @@ def _scene(casters=1) -> Scene:
     sc = Scene(objects=[SceneObject("sphere", radius=RADIUS, position=tuple(CENTRE),
                                     material=Material((1, 1, 1), 1.0, 0.0))], shadow_casters=casters,
                ambient_samples=0)
-    sc.camera.camera_to_world, sc.camera.fov_y_deg = C2W, FOV
+    sc.camera = Camera(camera_to_world=C2W, fov_y_deg=FOV)
     return sc
 
 
@@ -165,7 +165,7 @@ def test_box_on_the_ground_default_settings_no_acne_no_peter_panning(tmp_path):
     c2w = look_at((1.6, 1.3, 1.9), (0.5, 0.2, 0.0))
     w, hh, fov = 240, 180, 45.0
     sc = Scene(objects=[SceneObject("box", size=(1, 1, 1), position=(0, 0.5, 0), material=Material((1, 1, 1), 1.0, 0.0))])
-    sc.camera.camera_to_world, sc.camera.fov_y_deg = c2w, fov
+    sc.camera = Camera(camera_to_world=c2w, fov_y_deg=fov)
     res = render_composite(root, np.full((hh, w, 3), 0.4, np.float32), sc)
     o, dr = camera_rays(c2w, w, hh, fov)
     lo, hi = np.array([-0.5, 0, -0.5]), np.array([0.5, 1, 0.5])

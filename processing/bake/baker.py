@@ -97,14 +97,17 @@ class Products:
     response: Response | None = None  # camera response from scene_exposure
 
 
-def bake(env: EnvMap, options: BakeOptions | None = None, extraction: lights.Extraction | None = None) -> Products:
+def bake(env: EnvMap, options: BakeOptions | None = None, extraction: lights.Extraction | None = None,
+         timings: dict[str, float] | None = None) -> Products:
     """Lights, SH9, irradiance (E/pi) and the GGX specular levels of an environment map.
 
     ``extraction``: the map's light extraction when the caller has made it already (as
     ``options`` asks for it: ``lights.extract`` or ``lights.no_lights``); otherwise it is made here.
+    ``timings``: filled with each stage's seconds as it completes (progress reports use it; the
+    products' ``timings_s`` hold the same).
     """
     o = options or BakeOptions()
-    t: dict[str, float] = {}
+    t: dict[str, float] = {} if timings is None else timings
     t0 = time.perf_counter()
     skipped = {}
     if not o.extract_lights:
@@ -149,6 +152,6 @@ def bake(env: EnvMap, options: BakeOptions | None = None, extraction: lights.Ext
             "lights_method": o.lights_method, "specular_method": o.specular_method, "half_float": o.half_float,
             "exr_compression": o.exr_compression}
     return Products(irradiance=irr, specular=spec, dfg=dfg, sh_irradiance_over_pi=irr_sh, lights=listed, meta=meta,
-                    env=env, sh_radiance=coeffs, extraction=ex, timings_s=t, skipped=skipped)
+                    env=env, sh_radiance=coeffs, extraction=ex, timings_s=dict(t), skipped=skipped)
 
 

@@ -251,12 +251,14 @@ def sh_irradiance(env: EnvMap) -> np.ndarray:
     return sh.irradiance_over_pi(sh.project(env.radiance))
 
 
-def bake_planned(env: EnvMap, p: Plan, decision: LightsDecision, extraction: lights.Extraction | None = None) -> Products:
+def bake_planned(env: EnvMap, p: Plan, decision: LightsDecision, extraction: lights.Extraction | None = None,
+                 timings: dict[str, float] | None = None) -> Products:
     """``processing.bake.baker.bake`` with the planned options; skipped stages recorded in ``skipped``.
 
-    ``extraction``: ``extraction(env, p, decision)`` when the caller has it already."""
+    ``extraction``: ``extraction(env, p, decision)`` when the caller has it already. ``timings``:
+    as ``bake``'s."""
     o = p.options if decision.extract else replace(p.options, extract_lights=False, skip_reason=decision.reason)
-    products = bake(env, o, extraction)
+    products = bake(env, o, extraction, timings=timings)
     products.skipped.update(p.skipped)
     if not decision.extract:
         mean = float((equirect.luminance(env.radiance.astype(np.float64)) * env.solid_angle()).sum()) / (4 * np.pi)

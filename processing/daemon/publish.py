@@ -89,6 +89,32 @@ QUARANTINE = "quarantine"
 RESERVED = frozenset({QUARANTINE, "latest", "latest.json", "status.json", STATE_DIR})
 
 
+def check_out_dir(out: Path) -> None:
+    """Refuse an OUT the daemon must not write into (``InputError``): one that is not a folder, or a
+    folder with other things in it that no lightrig daemon made (no ``STATE_DIR``), such as a take,
+    a products directory or someone's home. OUT may be absent, empty, or an earlier daemon's."""
+    from processing.errors import InputError
+
+    if out.is_symlink() and not out.exists():
+        raise InputError(f"--out {out}: a broken symbolic link")
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise InputError(f"--out {out}: not a folder (give a new or empty folder, or an earlier daemon's)")
+    if (out / STATE_DIR).is_dir():
+        return
+    try:
+        with os.scandir(out) as it:
+            first = next(it, None)
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot be read ({exc.strerror or exc})") from None
+    if first is not None:
+        what = ("a take" if (out / "manifest.json").exists() else
+                "a products directory" if (out / "maps.json").exists() else "not empty")
+        raise InputError(f"--out {out} is {what} and not a lightrig daemon's output (it has no {STATE_DIR}/): "
+                         "give a new or empty folder, or an earlier daemon's --out")
+
+
 def is_products_name(out: Path, name: str) -> bool:
     """``name`` is one entry of OUT holding products (a real directory, not a link out)."""
     if not name or "/" in name or name in (".", "..") or name in RESERVED:

@@ -44,6 +44,7 @@ from processing.daemon.publish import (
     QUARANTINE,
     RESERVED,
     STATE_DIR,
+    check_out_dir,
     is_products_name,
     outcome_on_disk,
     point_latest,
@@ -116,6 +117,7 @@ class Daemon:
     # ----------------------------------------------------------------- start-up and shutdown
     def start(self) -> None:
         """Take the lock on OUT, recover from an earlier kill, start the HTTP endpoint if configured."""
+        check_out_dir(self.out)
         try:
             self.out.mkdir(parents=True, exist_ok=True)
             state = self.out / STATE_DIR
@@ -414,6 +416,8 @@ class Daemon:
             self._point_latest(name)
             self.reference = change.Signature.from_products_dir(dest)
             stages["publish"] = time.perf_counter() - t0
+            for note in p.meta.get("warnings", []):  # the stages return their warnings; the log shows them once
+                log.warning("%s: %s", name, note)
             return Outcome(name, "products", f"{len(p.specular)} specular levels, {len(p.extraction.lights)} lights")
         cmp: change.Comparison = result["comparison"]
         self._publish_unchanged(dest, result["take"], cmp, daemon_meta, stages)

@@ -83,8 +83,26 @@ def _exr_size(fd: int) -> tuple[int, int, int] | None:
         return None
 
 
+def _radiance_size(fd: int) -> tuple[int, int, int] | None:
+    """A Radiance .hdr's resolution line ("-Y H +X W" after the header's blank line): decoded as
+    float32 RGB, 12 bytes a pixel."""
+    head = os.pread(fd, 1 << 16, 0)
+    end = head.find(b"\n\n")
+    if end < 0:
+        return None
+    line = head[end + 2:end + 2 + 64].split(b"\n", 1)[0].split()
+    if len(line) != 4 or line[0][1:] not in (b"Y", b"X") or line[2][1:] not in (b"X", b"Y"):
+        return None
+    try:
+        a, b = int(line[1]), int(line[3])
+    except ValueError:
+        return None
+    h, w = (a, b) if line[0][1:] == b"Y" else (b, a)  # "-Y H +X W" (rows first), or transposed
+    return w, h, 12
+
+
 def declared_size(fd: int) -> tuple[int, int, int] | None:
-    """(width, height, bytes per pixel when decoded) that an open PNG, JPEG, TIFF or EXR file
+    """(width, height, bytes per pixel when decoded) that an open PNG, JPEG, TIFF, EXR or Radiance file
     declares in its header, read without decoding; None for any other format, or a header that
     cannot be read. The format is told by its magic bytes, never by the file's name."""
     head = os.pread(fd, 32, 0)
@@ -99,6 +117,8 @@ def declared_size(fd: int) -> tuple[int, int, int] | None:
             return tiff_size(fd)
         if head[:4] == EXR_MAGIC:
             return _exr_size(fd)
+        if head[:2] == b"#?":  # "#?RADIANCE", "#?RGBE"
+            return _radiance_size(fd)
     except (OSError, struct.error):
         return None
     return None

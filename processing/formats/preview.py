@@ -1,6 +1,8 @@
-"""The operator's contact sheet: brackets, merged HDR, environment with lights marked, irradiance,
-specular levels. One PNG to glance at on set."""
+"""The operator's contact sheet: brackets, merged HDR, environment with lights marked and the
+filled (unobserved) region hatched, irradiance, specular levels. One image to glance at on set."""
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -9,6 +11,13 @@ from processing.sphere.colour import linear_to_srgb, luminance
 
 _SRGB_BINS = 4096
 _SRGB_LUT = None
+
+# The environment tile's filled (unobserved) region: hatched so a guess is not read as a measurement.
+FILLED_HATCH_RGB = (255, 0, 255)
+HATCH_PERIOD_PX = 8
+HATCH_WIDTH_PX = 2  # with the period: a line crosses every 4 x 4 block (one pixel of a 4x enlarged map)
+ENV_CAPTION = "environment (lights circled; red = clipped)"
+ENV_CAPTION_FILLED = "environment (lights circled; red = clipped; hatched = filled (unobserved))"
 
 
 def _srgb_lut() -> np.ndarray:
@@ -85,16 +94,21 @@ def _shrink(img: np.ndarray, w: int, h: int) -> np.ndarray:
     return cv2.resize(a, (nw, nh), interpolation=cv2.INTER_AREA)
 
 
+def _fit_box(iw: int, ih: int, w: int, h: int) -> tuple[int, int, int, int]:
+    """Where ``_fit`` puts an iw x ih image in a w x h tile: (x0, y0, width, height)."""
+    s = min(w / iw, h / ih)
+    nw, nh = max(1, int(iw * s)), max(1, int(ih * s))
+    return (w - nw) // 2, (h - nh) // 2, nw, nh
+
+
 def _fit(img: np.ndarray, w: int, h: int) -> np.ndarray:
     import cv2
 
     ih, iw = img.shape[:2]
-    s = min(w / iw, h / ih)
-    nw, nh = max(1, int(iw * s)), max(1, int(ih * s))
-    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_NEAREST
+    x0, y0, nw, nh = _fit_box(iw, ih, w, h)
+    interp = cv2.INTER_AREA if min(w / iw, h / ih) < 1 else cv2.INTER_NEAREST
     small = cv2.resize(img, (nw, nh), interpolation=interp)
     tile = np.full((h, w, 3), 24, np.uint8)
-    y0, x0 = (h - nh) // 2, (w - nw) // 2
     tile[y0 : y0 + nh, x0 : x0 + nw] = small
     return tile
 
@@ -135,6 +149,89 @@ def env_tile(radiance: np.ndarray, tile_w: int = 256) -> tuple[np.ndarray, float
     return _fit(tonemap(env, key), tile_w * 2, tile_w), key, env.shape[:2]
 
 
+def filled_region(valid: np.ndarray, tile_hw: tuple[int, int], env_hw: tuple[int, int]) -> np.ndarray:
+    """The map's filled (unobserved) pixels on its ``env_tile``.
+
+    A tile pixel counts when most of what it shows was filled in: an area average where the tile
+    is smaller than the map (of nearest samples at twice the tile's size past 4x, as ``_shrink``
+    makes the radiance thumbnail), the nearest map pixel where it is larger (as ``_fit`` draws it).
+
+    Parameters
+    ----------
+    valid : (H, W) bool array
+        The map's observed mask at full size (``EnvMap.valid``): False where it was filled.
+    tile_hw : (int, int)
+        The tile's height and width.
+    env_hw : (int, int)
+        The shrunk map's (h, w), as ``env_tile`` returns it: where on the tile the map lies.
+
+    Returns
+    -------
+    (tile h, tile w) bool array
+        True on the tile pixels that show the filled region.
+    """
+    import cv2
+
+    th, tw = tile_hw
+    x0, y0, nw, nh = _fit_box(env_hw[1], env_hw[0], tw, th)
+    seen = np.ascontiguousarray(valid, dtype=bool).view(np.uint8)  # 0 / 1, no copy of a bool mask
+    if 4 * nw < seen.shape[1]:  # as ``_shrink`` does the radiance: nearest samples at twice the size first
+        seen = cv2.resize(seen, (2 * nw, 2 * nh), interpolation=cv2.INTER_NEAREST)
+    interp = cv2.INTER_AREA if nw < seen.shape[1] or nh < seen.shape[0] else cv2.INTER_NEAREST
+    region = np.zeros((th, tw), bool)
+    # The area average of the 0 / 1 marks rounds to 0 where less than half the pixel was observed.
+    region[y0 : y0 + nh, x0 : x0 + nw] = cv2.resize(seen, (nw, nh), interpolation=interp) == 0
+    return region
+
+
+def mark_filled(tile: np.ndarray, valid: np.ndarray | None, env_hw: tuple[int, int]) -> bool:
+    """Hatch the filled (unobserved) part of the map on its tile, in place.
+
+    The region is dimmed to half and crossed by diagonal lines in ``FILLED_HATCH_RGB`` (every
+    ``HATCH_PERIOD_PX`` pixels, ``HATCH_WIDTH_PX`` wide): the fill's radiance there is invented,
+    and the operator must not read it as the room.
+
+    Parameters
+    ----------
+    tile : (h, w, 3) uint8 array
+        The environment tile of ``env_tile``; drawn on.
+    valid : (H, W) bool array or None
+        The map's observed mask at full size (``EnvMap.valid``); None: all observed.
+    env_hw : (int, int)
+        The shrunk map's (h, w), as ``env_tile`` returns it.
+
+    Returns
+    -------
+    bool
+        Whether any pixel was marked (the caption then names the hatch).
+    """
+    if valid is None or bool(np.all(valid)):
+        return False
+    region = filled_region(valid, tile.shape[:2], env_hw)
+    if not region.any():
+        return False
+    import cv2
+
+    # OpenCV's masked copies: a few times faster than numpy's boolean indexing of an RGB tile.
+    cv2.copyTo(tile >> 1, region.view(np.uint8), tile)
+    lines, ink = _hatch(region.shape)
+    cv2.copyTo(ink, (region & lines).view(np.uint8), tile)
+    return True
+
+
+@functools.lru_cache(maxsize=4)
+def _hatch(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The hatch over a tile, cached (the tile's size is fixed): its diagonal lines, (h, w) bool,
+    and a tile of their colour, (h, w, 3) uint8."""
+    y, x = np.ogrid[: shape[0], : shape[1]]
+    lines = (y + x) % HATCH_PERIOD_PX < HATCH_WIDTH_PX
+    ink = np.empty((*shape, 3), np.uint8)
+    ink[:] = FILLED_HATCH_RGB
+    for a in (lines, ink):
+        a.flags.writeable = False
+    return lines, ink
+
+
 def contact_sheet(p, tile_w: int = 256, first_row: list[np.ndarray] | None = None,
                   env: tuple | None = None) -> np.ndarray:
     """Compose the preview (uint8 RGB) for a Products value (``first_row``: ``bracket_row``, and
@@ -146,6 +243,7 @@ def contact_sheet(p, tile_w: int = 256, first_row: list[np.ndarray] | None = Non
     if row:
         rows.append(row)
     big, key, (env_h, env_w) = env_tile(p.env.radiance, tile_w) if env is None else env
+    filled = mark_filled(big, getattr(p.env, "valid", None), (env_h, env_w))  # under the light marks
     scale = big.shape[1] / env_w
     for i, L in enumerate(p.lights[:8]):
         u, v = equirect.dir_to_uv(np.asarray(L.direction))
@@ -154,7 +252,8 @@ def contact_sheet(p, tile_w: int = 256, first_row: list[np.ndarray] | None = Non
         colour = (255, 64, 64) if L.clipped else (64, 255, 64)
         cv2.circle(big, (cx, cy), r, colour, 1, cv2.LINE_AA)
         cv2.putText(big, str(i), (cx + r + 2, cy), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
-    rows.append([_label(big, "environment (lights circled; red = clipped)"),
+    caption = ENV_CAPTION_FILLED if filled else ENV_CAPTION
+    rows.append([_label(big, caption),
                  _label(_fit(tonemap(_shrink(p.irradiance, tile_w * 2, tile_w), key), tile_w * 2, tile_w), "irradiance E/pi")])
     th = tile_w // 2
     spec_row = [_label(_fit(tonemap(_shrink(img, tile_w, th), key), tile_w, th), f"specular r={r:.2f}") for r, img in p.specular]

@@ -3,8 +3,8 @@
 A bracket is a list of frames of one still scene, each (H, W, 3) uint8 or uint16 RGB codes, with an
 exposure time per frame in seconds and an analogue gain per frame as a multiplier (default 1); what
 a frame records is proportional to exposure x gain. ``check_bracket`` refuses what no merge or
-calibration can use (``InputError``) and records what is odd but usable (warnings): unsorted or
-duplicate exposures, and 16-bit frames that saturate below 65535.
+calibration can use (``InputError``) and records what is odd but usable (warnings): duplicate
+exposures, and 16-bit frames that saturate below 65535.
 """
 from __future__ import annotations
 
@@ -62,9 +62,8 @@ def check_bracket(images: list[np.ndarray], exposures_s, gains=None) -> Bracket:
     _check_positive(t, g)
     warnings: list[str] = []
     eff = t * g
-    if (np.diff(t) < 0).any():
-        warnings.append("exposure times are not in increasing order; each frame keeps the time given at "
-                        "its position (the merge does not depend on the order)")
+    _check_not_copies(images, t, g)
+    # Frames may come in any order (Memorial's bracket is longest first): each keeps its own time.
     order = np.argsort(eff, kind="stable")
     e = eff[order]
     dup = np.flatnonzero(np.abs(np.diff(e)) <= 1e-9 * e[1:])
@@ -77,6 +76,23 @@ def check_bracket(images: list[np.ndarray], exposures_s, gains=None) -> Bracket:
         warnings.append(f"the 16-bit frames saturate at code {white}, not 65535 (a sensor of fewer bits, "
                         "scaled?): that code is taken as the white level")
     return Bracket(t, g, bits, white, warnings)
+
+
+def _check_not_copies(images: list[np.ndarray], t: np.ndarray, g: np.ndarray) -> None:
+    """Refuse two frames with identical pixels given different exposures: a camera's frames always
+    differ by noise, so this is one file given twice (``a.png a.png``), never a bracket. Frames of a
+    single value (all black, all white) are left to the black/white checks."""
+    # a regular subsample first: unequal frames are told apart at a tiny fraction of the work
+    sub = [im[::13, ::11] for im in images]
+    varied = [bool(s.size) and s.min() != s.max() for s in sub]
+    for i in range(len(images)):
+        for j in range(i + 1, len(images)):
+            if not (varied[i] and t[i] * g[i] != t[j] * g[j] and sub[i].shape == sub[j].shape):
+                continue
+            if np.array_equal(sub[i], sub[j]) and np.array_equal(images[i], images[j]):
+                raise InputError(f"frames {i} and {j} are the same image (identical pixels) but are given different "
+                                 f"exposures ({t[i] * 1e6:g} us x {g[i]:g} and {t[j] * 1e6:g} us x {g[j]:g}): "
+                                 "the same file twice?", kind="exposures")
 
 
 def _per_frame(images, exposures_s, gains) -> tuple[np.ndarray, np.ndarray]:

@@ -75,14 +75,15 @@ def check_black_white(frames: Sequence[np.ndarray], exposures_s: Sequence[float]
 
 
 def check_consistency(exposure_factors: Sequence[float] | None, exposures_us: Sequence[float], name: str,
-                      tolerance: float = 1.5) -> None:
+                      tolerance: float = 1.5, where: str = "the manifest's exposure_us values",
+                      frames: str = "the probe frames") -> None:
     """Refuse a bracket whose frames disagree with their stated exposures in more than one frame.
 
     ``exposure_factors``: each frame's apparent exposure over its stated one, from the merge
     (``processing.hdr.exposure_screen.exposure_factors``). One outlier is a camera that ignored one
     request: the merge leaves it out and says so. Two or more mean the exposure times themselves are
     wrong (reversed, duplicated, in the wrong unit), and any radiance computed from them would be
-    silently wrong.
+    silently wrong. ``where``: what the message asks the user to check; ``frames``: what it calls them.
     """
     factors = np.asarray(exposure_factors or [], dtype=np.float64)
     ok = np.isfinite(factors)
@@ -90,6 +91,5 @@ def check_consistency(exposure_factors: Sequence[float] | None, exposures_us: Se
     if bad.sum() >= 2:
         worst = [f"frame {i} ({exposures_us[i]:g} us looks like {exposures_us[i] * factors[i]:.0f} us)"
                  for i in np.nonzero(bad)[0][:3]]
-        raise TakeError(kind="exposures", message=f"{name}: the probe frames' brightness contradicts their exposure times in "
-                                        f"{int(bad.sum())} frames ({'; '.join(worst)}): check the manifest's "
-                                        "exposure_us values")
+        raise TakeError(kind="exposures", message=f"{name}: {frames}' brightness contradicts their exposure times in "
+                                        f"{int(bad.sum())} frames ({'; '.join(worst)}): check {where}")

@@ -109,8 +109,8 @@ def calibrate(images: list[np.ndarray], exposures_s, gains=None, *, samples: int
     screened = exposure_screen.screen(measure, br.exposures_s, exposure_tolerance, on_mismatch,
                                       stage="calibration", effective=eff)
     warnings = br.warnings + screened.warnings
-    for w in warnings:
-        log.warning("%s", w)
+    for w in warnings:  # returned in the record; the caller reports them once
+        log.debug("calibration: %s", w)
     return _manifest(fits["last"], br, screened, smoothness, seed, warnings)
 
 

@@ -129,8 +129,8 @@ def merge(
             raise InputError("merge produced non-finite radiance (radiance_per_unit out of range)", kind="implausible")
     elif br.bits != 8 and not scaled and not np.isfinite(rad).all():  # the kernel's tables are bounded up front
         raise InputError("merge produced non-finite radiance (check exposures and response)", kind="implausible")
-    for msg in warnings:
-        log.warning("%s", msg)
+    for msg in warnings:  # returned to the caller, who reports them once (the CLI, the daemon's log)
+        log.debug("merge: %s", msg)
     meta = {"frames_used": keep, "exposure_factors": factors, "white_level": br.white,
             "usable_codes": [lo, hi], "clipped_pixels": np.count_nonzero(clipped), "black_pixels": np.count_nonzero(black)}
     return Merged(rad, clipped, black, warnings, meta)

@@ -3,7 +3,8 @@
 The table (``processing.probe.geometry``: one per probe model, cached) says which probe-image
 pixel every output sample reads; ``apply`` resamples the image through it (an area average over
 the supersamples), ``apply_mask`` carries a pixel mask along, and ``fill_unobserved`` gives the
-directions the probe cannot see (the ball's blind cone, the back of a fisheye) a plausible value.
+directions the probe cannot see (the ball's blind cone, the back of a fisheye) a plausible value;
+``unobserved_warnings`` says when that filled share is too large to trust the lighting.
 """
 from __future__ import annotations
 
@@ -90,6 +91,38 @@ def auto_supersample(pixels_per_sr: float, out_h: int, max_ss: int = 4) -> int:
     out_px_sr = (np.pi / out_h) ** 2  # an equator pixel of the equirect map
     ratio = pixels_per_sr * out_px_sr
     return int(np.clip(np.round(np.sqrt(max(ratio, 1.0))), 1, max_ss))
+
+
+# Above this share of the sphere (of 4 pi sr) filled in, the products warn (``unobserved_warnings``).
+# A mirror ball's blind cone is well under 1 % and a 240-degree fisheye's back 25 %; a
+# 180-degree fisheye leaves half the sphere to the fill, and its lighting from there is a guess.
+UNOBSERVED_WARNING_FRACTION = 0.25
+
+
+def unobserved_warnings(filled_sr: float, threshold: float = UNOBSERVED_WARNING_FRACTION) -> list[str]:
+    """The products' warning when too much of the sphere was filled in rather than observed.
+
+    Parameters
+    ----------
+    filled_sr : float
+        The solid angle the fill invented (``fill_unobserved``'s second value), in sr.
+    threshold : float
+        The share of the sphere (0 to 1) above which it warns.
+
+    Returns
+    -------
+    list of str
+        One warning (the share in percent and steradians, what it means, what to do), or none.
+    """
+    if not 0.0 <= threshold <= 1.0:
+        raise ValueError(f"the unobserved-share threshold is a fraction of the sphere in [0, 1], not {threshold}")
+    share = float(filled_sr) / (4 * np.pi)
+    if not share > threshold:
+        return []
+    return [f"the probe did not see {100 * share:.0f}% of the sphere ({filled_sr:.2f} sr, over the "
+            f"{100 * threshold:.0f}% warning threshold): its radiance there is invented by the fill, so "
+            "lighting from those directions is a guess (hatched in preview.jpg); point the probe at the "
+            "light that matters, use a wider lens, or use a mirror ball"]
 
 
 _FILL_PLANS: OrderedDict[bytes, list] = OrderedDict()

@@ -20,7 +20,16 @@ from processing.formats.products import load_products
 from processing.render.composite import differential, gray_world_exposure, load_background
 from processing.render.gpu import median_time, render_buffers
 from processing.render.imageio import Response, write_exr, write_png
-from processing.render.scene import Camera, Material, Scene, SceneObject, default_scene, load_scene, look_at
+from processing.render.scene import (
+    Camera,
+    Material,
+    Scene,
+    SceneObject,
+    default_scene,
+    load_scene,
+    look_at,
+    with_products_defaults,
+)
 
 log = logging.getLogger(__name__)
 
@@ -39,33 +48,21 @@ class RenderResult:
     ground_ratio: np.ndarray | None = None      # float32 (H, W, 3) ground_with / ground_without
 
 
-def _scene_from_products(scene: Scene, products: Products) -> None:
-    """The default scene, seen by the take's scene camera (intrinsics and pose) when the products
-    record it, and with as many shadow casters as the scene profile asked for."""
-    cam = products.meta.get("scene_camera") or {}
-    intr, pose = cam.get("intrinsics"), cam.get("camera_to_world")
-    if isinstance(intr, dict) and pose is not None and all(k in intr for k in ("fx", "fy", "cx", "cy")):
-        scene.camera = Camera(camera_to_world=np.asarray(pose, dtype=np.float64), width=intr.get("width"),
-                              height=intr.get("height"), fov_y_deg=None, fx=float(intr["fx"]), fy=float(intr["fy"]),
-                              cx=float(intr["cx"]), cy=float(intr["cy"]))
-    casters = (products.meta.get("plan") or {}).get("shadow_casters")
-    if isinstance(casters, int) and casters >= 0:
-        scene.shadow_casters = casters
-
-
 def render_composite(products_dir, background, scene: Scene | str | Path | None = None, *, supersample: int = 2,
                      use_sh: bool = False, timing_frames: int = 1) -> RenderResult:
     """Render ``scene`` (default: a 1 m sphere on the ground) lit by the products and composite it
-    over ``background`` (path to PNG/EXR or an array) by differential rendering."""
+    over ``background`` (path to PNG/EXR or an array) by differential rendering. What the scene
+    leaves open (no ``camera``, no shadow casters) comes from the products: the take's scene
+    camera and the scene profile's casters (``processing.render.scene.with_products_defaults``)."""
     products = products_dir if isinstance(products_dir, Products) else load_products(products_dir)
     if scene is None:
         scene = default_scene()
-        _scene_from_products(scene, products)
     elif isinstance(scene, (str, Path)):
         scene = load_scene(scene)
     elif not isinstance(scene, Scene):
         raise InputError(f"scene must be a Scene or a TOML path, got {type(scene).__name__}")
     scene.validate()
+    scene = with_products_defaults(scene, products.meta)
     bg, resp = load_background(background, products.response)
     h, w = bg.shape[:2]
     cam = scene.camera

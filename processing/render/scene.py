@@ -134,9 +134,11 @@ class SceneObject:
 
 @dataclass
 class Scene:
-    camera: Camera = field(default_factory=Camera)
+    # None: the take's scene camera as the products record it (else Camera(), the (0, 1, 3) view),
+    # so an object placed in a take's world is seen from where its frame was filmed.
+    camera: Camera | None = None
     objects: list = field(default_factory=lambda: [SceneObject()])
-    shadow_casters: int = 1             # K strongest lights casting shadows
+    shadow_casters: int | None = None   # K strongest lights casting shadows; None: the scene profile's (else 1)
     shadow_map_size: int = 1024         # per light
     ambient_samples: int = 16           # sky regions casting soft occlusion (0 = none); see ambient.py
     ambient_map_size: int = 128         # shadow-map tile per sky region (soft: small tiles suffice)
@@ -145,10 +147,12 @@ class Scene:
     ground_albedo: float = 0.18         # assumed, only for the gray-world exposure estimate
 
     def validate(self) -> None:
-        self.camera.validate()
+        if self.camera is not None:
+            self.camera.validate()
         for i, o in enumerate(self.objects):
-            o.validate(f"object {i}")
-        if not isinstance(self.shadow_casters, int) or not 0 <= self.shadow_casters <= 16:
+            o.validate(f"object {i + 1}")  # counted from 1, as --object and [[objects]] are written
+        if self.shadow_casters is not None and (not isinstance(self.shadow_casters, int)
+                                                or not 0 <= self.shadow_casters <= 16):
             raise InputError("shadows: casters must be an integer in [0, 16]")
         if not isinstance(self.shadow_map_size, int) or not 64 <= self.shadow_map_size <= 4096:
             raise InputError("shadows: map_size must be an integer in [64, 4096]")
@@ -163,8 +167,31 @@ class Scene:
 
 
 def default_scene() -> Scene:
-    """A 1 m sphere resting on the ground at the origin, camera at (0, 1, 3) looking at the origin."""
+    """A 1 m sphere resting on the ground at the origin, seen by the take's scene camera (or, when
+    the products record none, from (0, 1, 3) looking at the origin)."""
     return Scene()
+
+
+def with_products_defaults(scene: Scene, meta: dict) -> Scene:
+    """``scene`` with what it leaves open (``camera``, ``shadow_casters`` None) taken from the
+    products' ``maps.json`` (``meta``): the take's scene camera (intrinsics and pose) and the scene
+    profile's shadow casters; without them the (0, 1, 3) view and one caster. A copy; ``scene`` is
+    unchanged."""
+    from dataclasses import replace
+
+    camera, casters = scene.camera, scene.shadow_casters
+    if camera is None:
+        camera = Camera()
+        cam = meta.get("scene_camera") or {}
+        intr, pose = cam.get("intrinsics"), cam.get("camera_to_world")
+        if isinstance(intr, dict) and pose is not None and all(k in intr for k in ("fx", "fy", "cx", "cy")):
+            camera = Camera(camera_to_world=np.asarray(pose, dtype=np.float64), width=intr.get("width"),
+                            height=intr.get("height"), fov_y_deg=None, fx=float(intr["fx"]), fy=float(intr["fy"]),
+                            cx=float(intr["cx"]), cy=float(intr["cy"]))
+    if casters is None:
+        planned = (meta.get("plan") or {}).get("shadow_casters")
+        casters = planned if isinstance(planned, int) and not isinstance(planned, bool) and 0 <= planned <= 16 else 1
+    return replace(scene, camera=camera, shadow_casters=casters)
 
 
 # ---------------------------------------------------------------- TOML
@@ -244,6 +271,20 @@ def parse_object_spec(spec: str) -> dict:
     return table
 
 
+def _camera(cam: dict, path: Path) -> Camera:
+    c = Camera()
+    if "camera_to_world" in cam:
+        if any(k in cam for k in ("eye", "target", "up")):
+            raise InputError(f"{path}: camera: give camera_to_world or eye/target/up, not both")
+        c.camera_to_world = np.asarray(cam["camera_to_world"], dtype=np.float64)
+    else:
+        c.camera_to_world = look_at(cam.get("eye", (0, 1, 3)), cam.get("target", (0, 0, 0)), cam.get("up", (0, 1, 0)))
+    for k in ("width", "height", "fov_y_deg", "fx", "fy", "cx", "cy"):
+        if k in cam:
+            setattr(c, k, cam[k])
+    return c
+
+
 def load_scene(path: str | Path) -> Scene:
     """Load a scene TOML file (format in docs/rendering.md); unknown keys are rejected by name."""
     path = Path(path)
@@ -256,21 +297,11 @@ def load_scene(path: str | Path) -> Scene:
     _table(doc, _TOP, "", path)
     scene = Scene(objects=[])
     try:
-        cam = _table(doc.get("camera", {}), _CAMERA, "camera", path)
-        c = Camera()
-        if "camera_to_world" in cam:
-            if any(k in cam for k in ("eye", "target", "up")):
-                raise InputError(f"{path}: camera: give camera_to_world or eye/target/up, not both")
-            c.camera_to_world = np.asarray(cam["camera_to_world"], dtype=np.float64)
-        else:
-            c.camera_to_world = look_at(cam.get("eye", (0, 1, 3)), cam.get("target", (0, 0, 0)), cam.get("up", (0, 1, 0)))
-        for k in ("width", "height", "fov_y_deg", "fx", "fy", "cx", "cy"):
-            if k in cam:
-                setattr(c, k, cam[k])
-        scene.camera = c
+        if "camera" in doc:  # without [camera], the take's scene camera (``with_products_defaults``)
+            scene.camera = _camera(_table(doc["camera"], _CAMERA, "camera", path), path)
         objs = doc.get("objects", [{}])
         for i, ot in enumerate(objs):
-            scene.objects.append(object_from_table(ot, f"objects[{i}]", path, path.parent))
+            scene.objects.append(object_from_table(ot, f"object {i + 1}", path, path.parent))
         sh = _table(doc.get("shadows", {}), _SHADOWS, "shadows", path)
         scene.shadow_casters = sh.get("casters", scene.shadow_casters)
         scene.shadow_map_size = sh.get("map_size", scene.shadow_map_size)

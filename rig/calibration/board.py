@@ -194,45 +194,132 @@ class BoardSpec:
 
 
 # ------------------------------------------------------------------------------------ printing
+DPI_RANGE = (50.0, 2400.0)       # below, markers blur; above, the image outgrows memory for no printer's gain
+MARGIN_MM_RANGE = (0.0, 200.0)
+MAX_PIXELS = 600e6  # an A0 sheet at 600 dpi; past this the image would only exhaust memory
+_FONT = 0  # cv2.FONT_HERSHEY_SIMPLEX (cv2 is imported only where it is used)
+
+
+def check_print_options(dpi: float, margin_mm: float) -> None:
+    """One-line errors for a print resolution or margin outside the documented ranges."""
+    if not (math.isfinite(dpi) and DPI_RANGE[0] <= dpi <= DPI_RANGE[1]):
+        raise InputError(f"dpi must be in [{DPI_RANGE[0]:g}, {DPI_RANGE[1]:g}], got {dpi:g}")
+    if not (math.isfinite(margin_mm) and MARGIN_MM_RANGE[0] <= margin_mm <= MARGIN_MM_RANGE[1]):
+        raise InputError(f"margin must be in [{MARGIN_MM_RANGE[0]:g}, {MARGIN_MM_RANGE[1]:g}] mm, got {margin_mm:g}")
+
+
+def _check_pixels(w: int, h: int, dpi: float) -> None:
+    if w * h > MAX_PIXELS:
+        raise InputError(f"the print would be {w} x {h} px at {dpi:g} dpi (over {MAX_PIXELS / 1e6:.0f} Mpx): "
+                         "lower --dpi or the board size")
+
+
+def board_caption(spec: BoardSpec) -> str:
+    return (f"ChArUco {spec.squares_x}x{spec.squares_y} {spec.dictionary}: square "
+            f"{spec.square_length_m * 1e3:.1f} mm, marker {spec.marker_length_m * 1e3:.1f} mm "
+            f"- measure a square after printing")
+
+
+@dataclass(frozen=True)
+class Caption:
+    """Text laid out in a box: each line's text and baseline origin (x, y) in pixels, the font scale
+    and stroke thickness for ``cv2.putText``, and each line's extent (x0, y0, x1, y1) as OpenCV
+    measures it."""
+
+    lines: tuple[str, ...]
+    origins: tuple[tuple[int, int], ...]
+    scale: float
+    thickness: int
+    boxes: tuple[tuple[int, int, int, int], ...]
+
+
+def _wrap(text: str, n_lines: int) -> list[str]:
+    """``text`` broken at spaces into at most ``n_lines`` lines of about equal length."""
+    import textwrap
+
+    width = max(1, math.ceil(len(text) / n_lines))
+    while True:
+        lines = textwrap.wrap(text, width) or [text]
+        if len(lines) <= n_lines:
+            return lines
+        width += 1
+
+
+def _line_sizes(lines: list[str], scale: float, thickness: int) -> list[tuple[int, int, int]]:
+    import cv2
+
+    return [(w, h, b) for (w, h), b in (cv2.getTextSize(t, _FONT, scale, thickness) for t in lines)]
+
+
+def caption_layout(text: str, box: tuple[int, int, int, int], max_lines: int = 4) -> Caption | None:
+    """The largest caption of ``text`` inside ``box`` (x, y, width, height, pixels), wrapped into up
+    to ``max_lines`` lines, measured with OpenCV's own text metrics; None if no legible size fits."""
+    x, y, bw, bh = box
+    best = None
+    for n in range(1, max_lines + 1):
+        lines = _wrap(text, n)
+        sizes = _line_sizes(lines, 1.0, 1)
+        pitch = 1.6 * max(h for _, h, _ in sizes)  # baseline to baseline, at scale 1
+        height = pitch * (len(lines) - 1) + max(h + b for _, h, b in sizes)
+        scale = min(bw / max(w for w, _, _ in sizes), bh / height)
+        if best is None or scale > best[1]:
+            best = (lines, scale, pitch)
+    lines, scale, pitch = best
+    # thicker strokes widen the text: shrink until OpenCV's measure fits the box
+    while scale >= 0.2:
+        t = max(1, int(round(scale)))
+        sizes = _line_sizes(lines, scale, t)
+        step = int(math.ceil(pitch * scale))
+        top = sizes[0][1]
+        height = step * (len(lines) - 1) + top + sizes[-1][2]
+        if max(w for w, _, _ in sizes) <= bw and height <= bh:
+            y0 = y + (bh - height) // 2 + top
+            origins = tuple((x, y0 + i * step) for i in range(len(lines)))
+            boxes = tuple((ox, oy - h, ox + w, oy + b) for (ox, oy), (w, h, b) in zip(origins, sizes))
+            return Caption(tuple(lines), origins, scale, t, boxes)
+        scale *= 0.95
+    return None
+
+
 def board_image(spec: BoardSpec, dpi: float, margin_mm: float = 10.0, label: bool = True) -> np.ndarray:
     """uint8 grey image of the board at ``dpi`` with a white margin (and a size label in it).
 
     The board occupies exactly round(size x dpi / 25.4 mm) pixels; the label states the square size
-    the print must measure.
+    the print must measure, inside the bottom margin under the board (``caption_box``).
     """
     import cv2
 
-    if not (math.isfinite(dpi) and 50 <= dpi <= 2400):
-        raise InputError(f"dpi must be in [50, 2400], got {dpi}")
-    if not (math.isfinite(margin_mm) and 0 <= margin_mm <= 200):
-        raise InputError(f"margin must be in [0, 200] mm, got {margin_mm}")
+    check_print_options(dpi, margin_mm)
     ppm = dpi / METRES_PER_INCH
     bw, bh = (int(round(s * ppm)) for s in spec.size_m)
     m = int(round(margin_mm * 1e-3 * ppm))
+    _check_pixels(bw + 2 * m, bh + 2 * m, dpi)
     board = spec.cv_board().generateImage((bw, bh), marginSize=0, borderBits=1)
     img = np.full((bh + 2 * m, bw + 2 * m), 255, np.uint8)
     img[m:m + bh, m:m + bw] = board[:bh, :bw]
-    if label and m >= 12:
-        text = (f"ChArUco {spec.squares_x}x{spec.squares_y} {spec.dictionary}: square "
-                f"{spec.square_length_m * 1e3:.1f} mm, marker {spec.marker_length_m * 1e3:.1f} mm "
-                f"- measure a square after printing")
-        scale = 1.0
-        (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-        scale = min(0.6 * m / max(th, 1), 0.95 * img.shape[1] / max(tw, 1))
-        (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-        y = m + bh + (m + th) // 2
-        cv2.putText(img, text, (m, min(y, img.shape[0] - 2)), cv2.FONT_HERSHEY_SIMPLEX, scale, 0,
-                    max(1, int(round(scale))), cv2.LINE_AA)
+    cap = caption_layout(board_caption(spec), caption_box(bw, bh, m)) if label and m >= 12 else None
+    if cap is not None:
+        for line, org in zip(cap.lines, cap.origins):
+            cv2.putText(img, line, org, _FONT, cap.scale, 0, cap.thickness, cv2.LINE_AA)
     return img
+
+
+def caption_box(board_w: int, board_h: int, margin: int) -> tuple[int, int, int, int]:
+    """Where the label goes (x, y, width, height): under the board, as wide as it, in the middle
+    70% of the bottom margin (anti-aliased strokes reach a pixel or two past OpenCV's measure)."""
+    pad = max(2, int(round(0.15 * margin)))
+    return margin + 2, margin + board_h + pad, board_w - 4, margin - 2 * pad
 
 
 def marker_image(spec: BoardSpec, dpi: float, margin_mm: float = 10.0) -> np.ndarray:
     """uint8 image of the ball marker at true size with a white margin (the quiet zone it needs)."""
     import cv2
 
+    check_print_options(dpi, margin_mm)
     ppm = dpi / METRES_PER_INCH
     side = int(round(spec.ball_marker.length_m * ppm))
     m = int(round(margin_mm * 1e-3 * ppm))
+    _check_pixels(side + 2 * m, side + 2 * m, dpi)
     mk = cv2.aruco.generateImageMarker(spec.aruco_dictionary(), spec.ball_marker.id, side, borderBits=1)
     img = np.full((side + 2 * m, side + 2 * m), 255, np.uint8)
     img[m:m + side, m:m + side] = mk
@@ -286,6 +373,50 @@ def pdf_single_image(gray: np.ndarray, width_pt: float, height_pt: float, page_p
     return bytes(out)
 
 
+def check_board_output(out: str | Path, overwrite: bool = False) -> Path:
+    """Refuse a board output that may not be written, before any work: a name not ending in .png
+    or .pdf, a missing directory, anything but a file in the way, a file unless ``overwrite``."""
+    p = Path(out)
+    if p.suffix.lower() not in (".png", ".pdf"):
+        raise InputError(f"{p}: choose a .png or .pdf output")
+    if not p.parent.is_dir():
+        raise InputError(f"{p.parent}: no such directory (the parent of --out {p})")
+    if p.is_symlink() or (p.exists() and not p.is_file()):
+        raise InputError(f"{p} exists and is not a file: choose another --out (it is never replaced)")
+    if p.exists() and not overwrite:
+        raise InputError(f"{p} already exists (choose another name, or pass --overwrite)")
+    return p
+
+
+def print_size_px(spec: BoardSpec, dpi: float, margin_mm: float, what: str = "board") -> tuple[int, int]:
+    """Width and height in pixels of ``board_image`` (or ``marker_image``) at ``dpi``, margins included."""
+    ppm = dpi / METRES_PER_INCH
+    m = int(round(margin_mm * 1e-3 * ppm))
+    if what == "marker":
+        side = int(round(spec.ball_marker.length_m * ppm))
+        return side + 2 * m, side + 2 * m
+    bw, bh = (int(round(v * ppm)) for v in spec.size_m)
+    return bw + 2 * m, bh + 2 * m
+
+
+def pdf_page(size_pt: tuple[float, float], paper: str, what: str = "board") -> tuple[float, float]:
+    """The PDF page (points) for an image of ``size_pt``: the image itself ('fit'), or the paper
+    either way up; a paper too small is refused rather than the board scaled (a scaled board is a
+    wrong board)."""
+    wpt, hpt = size_pt
+    if paper == "fit":
+        return wpt, hpt
+    if paper not in PAPER_MM:
+        raise InputError(f"unknown paper {paper!r} (fit, {', '.join(PAPER_MM)})")
+    a, b = (v / 25.4 * 72.0 for v in PAPER_MM[paper])
+    if wpt <= a and hpt <= b:
+        return a, b
+    if wpt <= b and hpt <= a:
+        return b, a
+    raise InputError(f"the {what} ({wpt / 72 * 25.4:.0f} x {hpt / 72 * 25.4:.0f} mm with margins) does "
+                     f"not fit {paper}: use --paper fit, a larger paper or smaller squares")
+
+
 def write_board(spec: BoardSpec, out: str | Path, dpi: float = 300.0, paper: str = "fit",
                 margin_mm: float = 10.0, what: str = "board", overwrite: bool = False) -> Path:
     """Write the board (or the ball marker, ``what="marker"``) at true size to ``out`` (.png or .pdf).
@@ -297,34 +428,15 @@ def write_board(spec: BoardSpec, out: str | Path, dpi: float = 300.0, paper: str
 
     from processing.formats.atomic import temp_path_beside
 
-    p = Path(out)
-    suffix = p.suffix.lower()
-    if suffix not in (".png", ".pdf"):
-        raise InputError(f"{p}: choose a .png or .pdf output")
-    if p.exists() and not overwrite:
-        raise InputError(f"{p} already exists (choose another name, or pass --overwrite)")
-    if not p.parent.is_dir():
-        raise InputError(f"{p.parent}: no such directory")
+    p = check_board_output(out, overwrite)
+    check_print_options(dpi, margin_mm)
+    # the size and the page are known before any rendering: a refusal costs nothing
+    w, h = print_size_px(spec, dpi, margin_mm, what)
+    _check_pixels(w, h, dpi)
+    size_pt = (w * 72.0 / dpi, h * 72.0 / dpi)
+    page = pdf_page(size_pt, paper, what) if p.suffix.lower() == ".pdf" else None
     img = marker_image(spec, dpi, margin_mm) if what == "marker" else board_image(spec, dpi, margin_mm)
-    if suffix == ".png":
-        data = png_with_dpi(img, dpi)
-    else:
-        pt_per_px = 72.0 / dpi
-        wpt, hpt = img.shape[1] * pt_per_px, img.shape[0] * pt_per_px
-        if paper == "fit":
-            page = (wpt, hpt)
-        else:
-            if paper not in PAPER_MM:
-                raise InputError(f"unknown paper {paper!r} (fit, {', '.join(PAPER_MM)})")
-            a, b = (v / 25.4 * 72.0 for v in PAPER_MM[paper])
-            if wpt <= a and hpt <= b:
-                page = (a, b)
-            elif wpt <= b and hpt <= a:
-                page = (b, a)
-            else:
-                raise InputError(f"the {what} ({wpt / 72 * 25.4:.0f} x {hpt / 72 * 25.4:.0f} mm with margins) does "
-                                 f"not fit {paper}: use --paper fit, a larger paper or smaller squares")
-        data = pdf_single_image(img, wpt, hpt, page)
+    data = png_with_dpi(img, dpi) if page is None else pdf_single_image(img, *size_pt, page)
     tmp = temp_path_beside(p)
     try:
         tmp.write_bytes(data)

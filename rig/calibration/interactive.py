@@ -16,13 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from processing.errors import InputError
 from processing.formats import image_files, jsonio
 from processing.formats.atomic import temp_dir_beside
 from rig.calibration import ball, intrinsics
 from rig.calibration.board import BoardSpec, CalibrationError
 from rig.calibration.calibration_set import SET_FORMAT, STEPS, load_set
-from rig.calibration.records import write_outcome
+from rig.calibration.records import check_output, write_outcome
 from rig.calibration.steps import Outcome, Progress, Thresholds, run_calibration
 
 INSTRUCTIONS = {
@@ -204,11 +203,7 @@ def interactive(out: str | Path, spec: BoardSpec, cameras: dict, probe_type: str
     """The guided wizard: captures each step's views from ``cameras`` ({"scene": cam, "probe": cam},
     opened), with live feedback, then runs the calibration and writes ``out`` (with the captured
     views kept in ``out/views/``). Typing q abandons it and writes nothing."""
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise InputError(f"{out} already exists (choose another --out, or pass --overwrite)")
-    if not out.parent.is_dir():
-        raise InputError(f"{out.parent}: no such directory")
+    out = check_output(out, overwrite)
     # not atomic_dir: on failure the views are kept, not removed (``keep_views``)
     session = _Session(temp_dir_beside(out.with_name(out.name + "-views")), spec, cameras, probe_type, say)
     try:
@@ -216,7 +211,12 @@ def interactive(out: str | Path, spec: BoardSpec, cameras: dict, probe_type: str
             if step == "ball" and probe_type == "fisheye":
                 continue
             say(f"\n== step {STEPS.index(step) + 1}: {step.replace('_', ' ')} ==\n{INSTRUCTIONS[step]}")
-            session.run_step(step, input_fn)
+            try:
+                session.run_step(step, input_fn)
+            except EOFError:  # Ctrl-D, or standard input closed: an abandon, not a crash
+                raise CalibrationError("standard input closed: calibration abandoned, no calibration written "
+                                       "(the wizard prompts at a terminal; to calibrate from saved views: "
+                                       "lightrig calibrate --non-interactive DIR --out CAL)") from None
         jsonio.write_json(session.vdir / "calibration_set.json",
                           {"format": SET_FORMAT, "version": 1, "source": {"backend": "wizard"}, "board": spec.to_dict(),
                            "probe_type": probe_type, "views": session.views})

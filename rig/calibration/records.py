@@ -1,6 +1,7 @@
 """The calibration's records: ``calibration.json`` and ``report.json``, read back and applied to takes.
 
-``write_outcome`` publishes a calibration's output directory whole (or not at all);
+``write_outcome`` publishes a calibration's output directory whole (or not at all), under the
+rule of ``check_output`` (which the command line also applies before any work);
 ``load_calibration`` reads ``calibration.json`` back, checking its format; ``apply_to_manifest``
 fills a take manifest with its records; ``compare_with_truth`` measures a calibration against a
 simulated set's ground truth. See docs/calibration.md.
@@ -27,18 +28,37 @@ FORMAT = "lightrig-calibration"
 
 
 # ------------------------------------------------------------------------------------- output
+def check_output(out: str | Path, overwrite: bool = False) -> Path:
+    """Refuse an output directory that may not be written, before any work and again when writing.
+
+    A new directory is fine; an existing one only with ``overwrite``, and only if it is an earlier
+    calibration output (it holds ``calibration.json``) without captured views: nothing else a user
+    made is ever replaced.
+    """
+    out = Path(out)
+    if not out.parent.is_dir():
+        raise InputError(f"{out.parent}: no such directory (the parent of --out {out})")
+    if not (out.exists() or out.is_symlink()):
+        return out
+    if out.is_symlink() or not out.is_dir():
+        raise InputError(f"{out} exists and is not a directory: choose another --out (it is never replaced)")
+    if not overwrite:
+        raise InputError(f"{out} already exists (choose another --out, or pass --overwrite)")
+    if (out / "views").is_dir():
+        raise InputError(f"{out} holds captured views: it is never replaced (choose another --out)")
+    if not (out / "calibration.json").is_file():
+        raise InputError(f"{out} is not a calibration output (no calibration.json): it is never replaced, "
+                         "--overwrite or not (choose another --out)")
+    return out
+
+
 def write_outcome(outcome: Outcome, out: str | Path, overwrite: bool = False, views_from: Path | None = None) -> Path:
-    """Write ``calibration.json`` and ``report.json`` into a new directory ``out`` (atomically).
+    """Write ``calibration.json`` and ``report.json`` into a new directory ``out`` (atomically),
+    under ``check_output``'s rule.
 
     views_from: a captured set to keep alongside (``out/views/``), for the interactive wizard.
     """
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise InputError(f"{out} already exists (choose another --out, or pass --overwrite)")
-    if out.exists() and (out / "views").is_dir() and views_from is None:
-        raise InputError(f"{out} holds captured views: it is never replaced (choose another --out)")
-    if not out.parent.is_dir():
-        raise InputError(f"{out.parent}: no such directory")
+    out = check_output(out, overwrite)
     with atomic_dir(out, replace=overwrite) as tmp:
         jsonio.write_json(tmp / "calibration.json", outcome.calibration)
         jsonio.write_json(tmp / "report.json", outcome.report)

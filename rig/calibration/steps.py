@@ -59,9 +59,11 @@ class StepResult:
     message: str = ""
     metrics: dict = field(default_factory=dict)
     guidance: list[str] = field(default_factory=list)
+    seconds: float | None = None  # how long the step took (set by run_calibration)
 
     def to_dict(self) -> dict:
-        return {"status": self.status, "message": self.message, "metrics": self.metrics, "guidance": self.guidance}
+        return {"status": self.status, "message": self.message, "metrics": self.metrics, "guidance": self.guidance,
+                "seconds": self.seconds}
 
 
 @dataclass
@@ -102,18 +104,25 @@ def run_calibration(cset: CalibrationSet, thresholds: Thresholds = Thresholds(),
     cal: dict = {"format": FORMAT, "version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                  "board": cset.board.to_dict(), "cameras": {}}
     intr: dict = {}
+
+    def timed(fn, *a):
+        t0 = time.perf_counter()
+        out = fn(*a)
+        step = out[0] if isinstance(out, tuple) else out
+        results.append(replace(step, seconds=time.perf_counter() - t0))
+        return out
+
     for role in ("scene", "probe"):
         if f"{role}_intrinsics" in steps:
-            step, res = _intrinsics_step(cset, role, thresholds, cal, say, detect, use_shared, fix_k3)
-            results.append(step)
+            _, res = timed(_intrinsics_step, cset, role, thresholds, cal, say, detect, use_shared, fix_k3)
             if res is not None:
                 intr[role] = res
     if "ball" in steps:
-        results.append(_ball_step(cset, intr.get("probe"), thresholds, cal, say))
+        timed(_ball_step, cset, intr.get("probe"), thresholds, cal, say)
     if "probe_to_scene" in steps:
-        results.append(_extrinsics_step(cset, intr, thresholds, cal, say, detect))
+        timed(_extrinsics_step, cset, intr, thresholds, cal, say, detect)
     if "response" in steps:
-        results.append(_response_step(cset, cal, say))
+        timed(_response_step, cset, cal, say)
 
     cal["steps"] = {s.name: s.status for s in results}
     cal["complete"] = all(s.status in ("pass", "skipped") for s in results)

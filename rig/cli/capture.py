@@ -1,7 +1,7 @@
 """``lightrig capture``: probe brackets and a scene frame from the configured rig, written as a take.
 
 The library side is ``rig.capture.capture.capture_take``; this module parses the arguments, shows
-progress on a terminal (a log or a pipe gets the summary only) and prints what was written.
+progress (a live display on a terminal, a line per stage in a log or pipe) and prints what was written.
 """
 from __future__ import annotations
 
@@ -9,33 +9,21 @@ from pathlib import Path
 
 from processing.errors import InputError
 from processing.formats.take import FRAME_FORMATS
+from rig.cli.progress import Progress
 
 
 def cmd_capture(args) -> int:
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn
-    from rich.progress import Progress as RichProgress
-
     from rig.capture.capture import capture_take
     from rig.capture.config import load_rig_config
 
-    if Path(args.out).exists():  # before any progress output: a refusal is one line
+    out = Path(args.out)
+    if out.exists() or out.is_symlink():  # before any progress output: a refusal is one line
         raise InputError(f"take {args.out} already exists; choose another --out (takes are never overwritten)")
+    if not out.parent.is_dir():
+        raise InputError(f"--out {args.out}: the directory {out.parent} does not exist")
     load_rig_config(args.config)
-    console = Console(stderr=True)
-    if not console.is_terminal:  # a log or a pipe gets the summary only
-        res = capture_take(args.out, args.config, frame_format=args.frame_format)
-    else:
-        with RichProgress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=console,
-                          transient=True) as bar:
-            tasks: dict[str, int] = {}
-
-            def progress(stage: str, i: int, n: int) -> None:
-                if stage not in tasks:
-                    tasks[stage] = bar.add_task(stage, total=n)
-                bar.update(tasks[stage], completed=i, total=n)
-
-            res = capture_take(args.out, args.config, progress, frame_format=args.frame_format)
+    with Progress(f"capturing {args.out}", args.verbose) as progress:
+        res = capture_take(args.out, args.config, progress.step, frame_format=args.frame_format)
     b = res.bracket
     ex = b["exposures_us"]
     print(f"wrote take {res.path}: {len(ex)} probe frames ({ex[0]}..{ex[-1]} us, {b['mode']} bracket), 1 scene frame; "

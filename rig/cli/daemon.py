@@ -14,6 +14,7 @@ from importlib import resources
 from pathlib import Path
 
 from processing.errors import InputError
+from rig.cli.options import float_in, int_in
 
 log = logging.getLogger(__name__)
 
@@ -83,13 +84,15 @@ def cmd_daemon(args) -> int:
 def add_parser(subparsers, sim_subparsers=None) -> None:
     p = subparsers.add_parser("daemon", help="watch for takes and keep products current (see docs/daemon.md)")
     p.add_argument("--watch", help="folder where takes arrive, each renamed into it in whole")
-    p.add_argument("--out", required=True, help="products folder: OUT/<take>/, OUT/latest, OUT/status.json")
+    p.add_argument("--out", required=True, help="products folder: OUT/<take>/, OUT/latest, OUT/status.json; new, "
+                                                "empty, or an earlier daemon's (never a take or another folder)")
     p.add_argument("--config", help="scene profile TOML (default: the packaged config/scene.toml)")
     p.add_argument("--once", action="store_true", help="process what is waiting, then exit")
     p.add_argument("--live", action="store_true", help="capture brackets from the rig's cameras instead of a folder")
     p.add_argument("--rig-config", help="rig TOML for --live (default: the packaged rig.toml)")
-    p.add_argument("--interval", type=float, default=2.0, help="--live: seconds between brackets (default 2)")
-    p.add_argument("--max-updates", type=int, help="--live: stop after this many brackets")
+    p.add_argument("--interval", type=float_in(0.0, 86400.0), default=2.0,
+                   help="--live: seconds between brackets, 0..86400 (default 2)")
+    p.add_argument("--max-updates", type=int_in(1), help="--live: stop after this many brackets (1 or more)")
     p.add_argument("--keep-captures", help="--live: also write every bracket as a take into this folder")
     p.set_defaults(func=cmd_daemon)
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 import time
 from pathlib import Path
@@ -20,6 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from processing.errors import InputError
+from rig.cli.options import float_in, input_file, int_in, output_file
+
+MAX_GAIN = 1e4  # an analogue gain multiplier (ISO 100 -> 1; sensors stop near 256)
 
 log = logging.getLogger(__name__)
 
@@ -47,21 +51,32 @@ def _gain_list(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"gains are comma-separated numbers, got {text!r}") from None
 
 
-def _load(args) -> tuple[list[np.ndarray], np.ndarray, np.ndarray | None, list[str]]:
-    from processing.formats.image_files import read_ldr_image
-
-    paths = [Path(p) for p in args.images]
+def _check_inputs(args) -> list[Path]:
+    """Images, exposures, gains and the response file, checked before any image is decoded."""
+    paths = [input_file(p, "image") for p in args.images]
     us = args.exposure_us
     if len(us) != len(paths):
         raise InputError(f"{len(paths)} images but {len(us)} exposures in --exposure-us")
     bad = [v for v in us if v <= 0]
     if bad:
         raise InputError(f"exposures must be positive integer microseconds, got {bad[0]}")
-    gains = None
     if args.gains is not None:
         if len(args.gains) != len(paths):
             raise InputError(f"{len(paths)} images but {len(args.gains)} gains in --gains")
-        gains = np.asarray(args.gains, dtype=np.float64)
+        bad = [v for v in args.gains if not (math.isfinite(v) and 0 < v <= MAX_GAIN)]
+        if bad:
+            raise InputError(f"gains must be multipliers in (0, {MAX_GAIN:g}], got {bad[0]:g}")
+    if getattr(args, "response", None):
+        input_file(args.response, "response")
+    return paths
+
+
+def _load(args) -> tuple[list[np.ndarray], np.ndarray, np.ndarray | None, list[str]]:
+    from processing.formats.image_files import read_ldr_image
+
+    paths = [Path(p) for p in args.images]
+    us = args.exposure_us
+    gains = None if args.gains is None else np.asarray(args.gains, dtype=np.float64)
     images = [read_ldr_image(p) for p in paths]
     warnings: list[str] = []
     if getattr(args, "align", False):
@@ -74,14 +89,31 @@ def _load(args) -> tuple[list[np.ndarray], np.ndarray, np.ndarray | None, list[s
 
 
 def _refuse_existing(paths: list[Path], inputs: list[str], overwrite: bool) -> None:
-    ins = {Path(p).resolve() for p in inputs}
     for p in paths:
-        if p.resolve() in ins:
-            raise InputError(f"{p} is one of the input images; choose another --out")
-        if p.exists() and not overwrite:
-            raise InputError(f"{p} already exists (choose another --out, or pass --overwrite)")
-        if not p.parent.is_dir():
-            raise InputError(f"{p.parent}: no such directory")
+        output_file(p, overwrite, inputs=tuple(inputs), make_parents=False)
+
+
+def _refuse_contradicting(factors, us: list[int], what: str) -> None:
+    """As ``lightrig process`` does for a take: two or more frames whose brightness contradicts their
+    exposure mean the exposure list itself is wrong (reversed, shifted, in the wrong unit)."""
+    from processing.hdr.checks import check_consistency
+
+    check_consistency(factors, us, what, where="--exposure-us (the same order as the images, in microseconds)",
+                      frames="the images")
+
+
+# The calibration's residual: scatter of the fit, natural-log units of exposure (0.1 is about 10%).
+GOOD_RESIDUAL, POOR_RESIDUAL = 0.3, 0.5
+
+
+def _residual_advice(rms: list[float]) -> str | None:
+    """What to do about a calibration whose residuals are past ``POOR_RESIDUAL`` (None when fine)."""
+    if max(rms) <= POOR_RESIDUAL:
+        return None
+    return (f"the residuals are high (above {POOR_RESIDUAL}): the frames disagree with each other more than noise "
+            "explains. Usual causes: motion between frames (shoot on a tripod, or pass --align), exposure times "
+            "that are not what the camera did (auto exposure left on, nominal shutter speeds of a film or "
+            "mechanical shutter), or frames more than 2 stops apart; check --exposure-us and re-shoot if needed")
 
 
 def _say_warnings(warnings: list[str]) -> None:
@@ -94,12 +126,14 @@ def cmd_calibrate(args) -> int:
     from processing.hdr import debevec1997, response
 
     out = Path(args.out)
+    _check_inputs(args)
     _refuse_existing([out], args.images, args.overwrite)
     t0 = time.perf_counter()
     images, t, g, notes = _load(args)
     extra = {} if args.samples is None else {"samples": args.samples}
     spec = debevec1997.calibrate(images, t, g, **extra, smoothness=args.smoothness,
                                  seed=args.seed, on_mismatch=args.on_mismatch)
+    _refuse_contradicting(spec.get("exposure_factors"), args.exposure_us, "hdr calibrate")
     spec["warnings"] = notes + spec["warnings"]
     spec["images"] = [Path(p).name for p in args.images]
     if args.camera:
@@ -109,7 +143,11 @@ def cmd_calibrate(args) -> int:
     _say_warnings(spec["warnings"])
     print(f"wrote {out}: {spec['bits']}-bit response from {len(spec['frames_used'])} of {len(images)} frames, "
           f"monotonic {response.is_monotonic(inv, strict=True)}, residual RMS "
-          f"{', '.join(f'{v:.3f}' for v in spec['residual_rms'])} (log), {time.perf_counter() - t0:.2f} s")
+          f"{', '.join(f'{v:.3f}' for v in spec['residual_rms'])} (natural log; a still, well-exposed bracket gives "
+          f"under {GOOD_RESIDUAL}), {time.perf_counter() - t0:.2f} s")
+    advice = _residual_advice(spec["residual_rms"])
+    if advice:
+        print(f"warning: {advice}", file=sys.stderr)
     return 0
 
 
@@ -119,9 +157,10 @@ def cmd_merge(args) -> int:
 
     out = Path(args.out)
     if out.suffix.lower() != ".exr":
-        raise InputError(f"{out}: the merged image is written as OpenEXR; use a .exr name")
+        raise InputError(f"--out {out}: the merged image is written as OpenEXR; use a .exr name")
     mask_path = out.with_name(out.stem + ".clipped.png")
     meta_path = out.with_name(out.stem + ".json")
+    _check_inputs(args)
     _refuse_existing([out, mask_path, meta_path], args.images, args.overwrite)
     t0 = time.perf_counter()
     images, t, g, notes = _load(args)
@@ -136,6 +175,7 @@ def cmd_merge(args) -> int:
                   "frames_used": spec["frames_used"]}
     inv = response.inverse_table(spec, bits)
     m = merge.merge(images, t, g, inv, args.radiance_per_unit, on_mismatch=args.on_mismatch)
+    _refuse_contradicting(m.meta.get("exposure_factors"), args.exposure_us, "hdr merge")
     warnings = notes + m.warnings
     mask = np.where(m.clipped, 255, np.where(m.black, 128, 0)).astype(np.uint8)
     meta = {"images": [Path(p).name for p in args.images], "exposures_us": args.exposure_us,
@@ -160,29 +200,31 @@ def add_parser(subparsers, sim_subparsers=None) -> None:
     p = subparsers.add_parser("hdr", help="calibrate a camera response and merge exposure brackets")
     ss = p.add_subparsers(dest="hdr_command", required=True, metavar="SUBCOMMAND")
 
-    def common(q):
+    def common(q, out_help):
         q.add_argument("images", nargs="+", help="8- or 16-bit frames of one bracket")
         q.add_argument("--exposure-us", required=True, type=_exposure_list, metavar="LIST",
                        help="comma-separated exposure of each image, integer microseconds")
-        q.add_argument("--gains", type=_gain_list, metavar="LIST", help="comma-separated gain multipliers (default 1)")
-        q.add_argument("--out", required=True)
+        q.add_argument("--gains", type=_gain_list, metavar="LIST",
+                       help=f"comma-separated analogue gain multipliers, each in (0, {MAX_GAIN:g}] (default 1)")
+        q.add_argument("--out", required=True, help=out_help)
         q.add_argument("--align", action="store_true", help="align a handheld bracket first (median threshold bitmaps)")
         q.add_argument("--on-mismatch", choices=MISMATCH_ACTIONS, default="exclude",
                        help="a frame whose brightness contradicts its exposure: leave out (default), warn, or fail")
         q.add_argument("--overwrite", action="store_true", help="replace existing outputs")
 
     q = ss.add_parser("calibrate", help="recover the response curve (JSON) from a bracket")
-    common(q)
+    common(q, "response JSON to write (read by hdr merge --response and by takes' manifests)")
     q.add_argument("--camera", help="camera name recorded in the JSON")
-    q.add_argument("--samples", type=int, default=None,
-                   help="pixels sampled per channel (default: the calibration's own, 2000)")
-    q.add_argument("--smoothness", type=float, default=1.0, help="curve smoothness weight (default 1)")
-    q.add_argument("--seed", type=int, default=0, help="pixel sampling order (default 0)")
+    q.add_argument("--samples", type=int_in(50, 100_000), default=None,
+                   help="pixels sampled per channel, 50..100000 (default: the calibration's own, 2000)")
+    q.add_argument("--smoothness", type=float_in(0.0, 1e6), default=1.0,
+                   help="curve smoothness weight, 0..1e6 (default 1)")
+    q.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0, help="pixel sampling order, 0..2^32-1 (default 0)")
     q.set_defaults(func=cmd_calibrate)
 
     q = ss.add_parser("merge", help="merge a bracket to scene-linear radiance (OpenEXR)")
-    common(q)
+    common(q, "merged radiance to write (.exr), with <stem>.clipped.png and <stem>.json beside it")
     q.add_argument("--response", help="response JSON (from `lightrig hdr calibrate`); default: calibrate from the images")
-    q.add_argument("--radiance-per-unit", type=float, default=1.0,
-                   help="absolute calibration: radiance of linear value 1 at 1 s, gain 1 (default 1)")
+    q.add_argument("--radiance-per-unit", type=float_in(0.0, 1e30, lo_open=True), default=1.0,
+                   help="absolute calibration: radiance of linear value 1 at 1 s, gain 1, in (0, 1e30] (default 1)")
     q.set_defaults(func=cmd_merge)

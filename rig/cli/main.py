@@ -7,11 +7,16 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
 from pathlib import Path
 
-from processing.errors import LightrigError
+from processing.errors import InputError, LightrigError
+from rig.cli.options import Parser, float_list, input_file, int_in, output_directory, output_file
+from rig.cli.progress import Progress
+
+MIN_ENV_HEIGHT, MAX_ENV_HEIGHT = 16, 2048  # as the scene profile's [output] env_height
 
 log = logging.getLogger("lightrig")
 
@@ -23,11 +28,7 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
-def _floats(text: str) -> tuple[float, ...]:
-    try:
-        return tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+MAX_MEDIAN_CUT = 4096
 
 
 def _scene_profile(args):
@@ -46,7 +47,7 @@ def _scene_profile(args):
         profile = file_profile()
     kw = {}
     if getattr(args, "roughness", None) is not None:
-        kw["roughness"] = tuple(args.roughness)
+        kw["roughness"] = tuple(sorted(args.roughness))
     if getattr(args, "env_height", None):
         kw["env_height"] = args.env_height
     return replace(profile, **kw)
@@ -59,7 +60,7 @@ def _bake_options(args):
     kw = {}
     for key in ("sh_window", "specular_method"):
         if getattr(args, key, None):
-            kw[key] = args[key] if isinstance(args, dict) else getattr(args, key)
+            kw[key] = getattr(args, key)
     if getattr(args, "half", False):
         kw["half_float"] = True
     if getattr(args, "median_cut", None):
@@ -70,22 +71,48 @@ def _bake_options(args):
 
 def _log2_lights(n: int) -> int:
     k = int(n).bit_length() - 1
-    if n < 1 or 1 << k != n:
-        raise LightrigError(f"--median-cut takes a power of two number of lights (1, 2, 4, ... 4096), got {n}")
+    if n < 1 or 1 << k != n or n > MAX_MEDIAN_CUT:
+        raise LightrigError(f"--median-cut takes a power of two number of lights (1, 2, 4, ... {MAX_MEDIAN_CUT}), got {n}")
     return k
 
 
+def _check_map_memory(env_height: int | None, what: str) -> None:
+    """Refuse, before any work, a map size this machine's memory cannot bake."""
+    if env_height:
+        from processing.formats import limits
+
+        limits.check_map_memory(env_height, limits.memory_budget(), what)
+
+
 def cmd_bake(args) -> int:
-    from processing.formats import image_files
+    from processing.formats import image_files, limits
     from processing.formats.products import write_products
     from processing.pipeline import bake_env
     from processing.sphere import envmap
 
+    env_path = input_file(args.env, "map")
+    output_directory(args.out, args.overwrite, marker="maps.json")
+    profile, options = _scene_profile(args), _bake_options(args)
+    # The map's own size, from its header, before it is decoded.
+    with open(env_path, "rb") as f:
+        size = limits.declared_size(f.fileno())
+    if size is not None:
+        w, h, _ = size
+        if w * h > limits.MAX_FRAME_PIXELS:
+            raise InputError(f"map {env_path}: declares {w} x {h} pixels, over the {limits.MAX_FRAME_PIXELS // 10**6} MP "
+                             "a map may have")
+        limits.check_map_memory(max(h, w // 2), limits.memory_budget(), f"map {env_path}")
     t0 = time.perf_counter()
-    env = envmap.from_array(image_files.read_hdr_image(args.env), str(args.env))
-    products = bake_env(env, _scene_profile(args), options=_bake_options(args))
-    products.meta["source"] = {"map": str(args.env)}
-    write_products(products, args.out, overwrite=args.overwrite)
+    with Progress(f"baking {env_path.name}", args.verbose) as progress:
+        stages = progress.timings()
+        t_read = time.perf_counter()
+        env = envmap.from_array(image_files.read_hdr_image(env_path), str(env_path))
+        stages["read"] = time.perf_counter() - t_read
+        products = bake_env(env, profile, options=options, timings=stages)
+        products.meta["source"] = {"map": str(args.env)}
+        t_write = time.perf_counter()
+        write_products(products, args.out, overwrite=args.overwrite)
+        stages["write"] = time.perf_counter() - t_write
     _report_products(products, args.out, time.perf_counter() - t0)
     return 0
 
@@ -95,11 +122,19 @@ def cmd_process(args) -> int:
     from processing.formats.take import read_take
     from processing.pipeline import process_take
 
-    t0 = time.perf_counter()
+    output_directory(args.out, args.overwrite, marker="maps.json")
     profile, options = _scene_profile(args), _bake_options(args)
-    with read_take(args.take) as take:
-        products = process_take(take, profile, options=options)
-    write_products(products, args.out, overwrite=args.overwrite)
+    _check_map_memory(profile.env_height, f"take {args.take}")
+    t0 = time.perf_counter()
+    with Progress(f"processing {args.take}", args.verbose) as progress:
+        stages = progress.timings()
+        t_read = time.perf_counter()
+        with read_take(args.take) as take:
+            stages["read"] = time.perf_counter() - t_read
+            products = process_take(take, profile, options=options, timings=stages)
+        t_write = time.perf_counter()
+        write_products(products, args.out, overwrite=args.overwrite)
+        stages["write"] = time.perf_counter() - t_write
     _report_products(products, args.out, time.perf_counter() - t0)
     return 0
 
@@ -118,35 +153,55 @@ def _report_products(products, out, seconds: float) -> None:
               f"irradiance {L.luminance:.4g}{' (clipped: lower bound)' if L.clipped else ''}")
 
 
+def _render_outputs(args) -> list[Path]:
+    """The files ``render`` will write, each checked before any work."""
+    out = output_file(args.out, args.overwrite, suffixes=(".png", ".exr"))
+    outs = [out]
+    if args.exr and out.suffix.lower() != ".exr":
+        outs.append(output_file(out.with_suffix(".exr"), args.overwrite, what="--exr"))
+    return outs
+
+
 def cmd_render(args) -> int:
+    from processing.formats.products import load_products
     from processing.render import render_composite, save_result
-    from processing.render.scene import load_scene
+    from processing.render.scene import default_scene, load_scene, object_from_table, parse_object_spec
 
-    scene = load_scene(args.scene) if args.scene else None
+    outs = _render_outputs(args)
+    background = input_file(args.background, "background")
+    if not Path(args.products).is_dir():
+        raise InputError(f"products {args.products}: " + ("no such directory" if not Path(args.products).exists()
+                                                          else "not a directory (give a products directory)"))
+    scene = load_scene(input_file(args.scene, "scene")) if args.scene else None
     if args.object:
-        from processing.render.scene import default_scene, object_from_table, parse_object_spec
-
         scene = scene or default_scene()
         scene.objects = [object_from_table(parse_object_spec(spec), f"--object {i + 1}", "command line", Path.cwd())
                          for i, spec in enumerate(args.object)]
-    res = render_composite(args.products, args.background, scene)
-    out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise LightrigError(f"{out} already exists (choose another --out, or pass --overwrite)")
-    save_result(res, out)
-    if args.exr:
-        save_result(res, out.with_suffix(".exr"))
+        scene.validate()
+    products = load_products(args.products)
+    res = render_composite(products, background, scene)
+    for out in outs:
+        save_result(res, out)
     h, w = res.composite_srgb.shape[:2]
-    print(f"wrote {out} ({w}x{h}), frame time {res.frame_time_s * 1e3:.1f} ms")
+    if scene is not None and scene.camera is not None:
+        cam = "the scene file's camera"
+    else:
+        cam = "the take's scene camera" if products.meta.get("scene_camera") else "the default camera at (0, 1, 3)"
+    print(f"wrote {', '.join(str(o) for o in outs)} ({w}x{h}), seen by {cam}, frame time {res.frame_time_s * 1e3:.1f} ms")
     return 0
 
 
 def cmd_sim_record(args) -> int:
     from rig.capture.record import record_sim_take
 
+    if Path(args.out).exists() or Path(args.out).is_symlink():
+        raise InputError(f"take {args.out} already exists; choose another --out (takes are never overwritten)")
+    if not Path(args.out).parent.is_dir():
+        raise InputError(f"--out {args.out}: the directory {Path(args.out).parent} does not exist")
     t0 = time.perf_counter()
-    path = record_sim_take(args.out, seed=args.seed, world=args.world, rig=args.rig, probe=args.probe,
-                           frame_format=args.frame_format)
+    with Progress("recording a simulated take", args.verbose) as progress:
+        path = record_sim_take(args.out, seed=args.seed, world=args.world, rig=args.rig, probe=args.probe,
+                               frame_format=args.frame_format, progress=progress.step)
     print(f"wrote take {path} in {time.perf_counter() - t0:.2f} s")
     return 0
 
@@ -158,60 +213,72 @@ def cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="lightrig", description="Light-probe capture and image-based lighting.")
-    ap.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    from processing.bake.plan import MAX_LEVELS
+
+    ap = Parser(prog="lightrig", description="Light-probe capture and image-based lighting.")
+    ap.add_argument("-v", "--verbose", action="count", default=0,
+                    help="more log output: -v lists each stage and its time, -vv adds debug messages")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def roughness_opts(p):
-        p.add_argument("--roughness", type=_floats, help="specular roughness levels, e.g. 0,0.25,0.5,0.75,1")
+        p.add_argument("--roughness", type=float_list(0.0, 1.0, MAX_LEVELS), metavar="LIST",
+                       help=f"specular roughness levels, comma-separated, each in [0, 1], at most {MAX_LEVELS}, "
+                            "e.g. 0,0.25,0.5,0.75,1; '' for diffuse only (default: the profile's)")
         p.add_argument("--sh-window", choices=["none", "hanning", "auto"],
                        help="SH9 band window for sh.json (default none, the most accurate; auto: the weakest "
                             "Hanning window under which SH9 irradiance is not negative)")
         p.add_argument("--specular-method", choices=["ggx", "phong"], help="prefilter lobe (default ggx split sum)")
-        p.add_argument("--median-cut", type=int, metavar="N",
-                       help="list N median-cut lights (Debevec 2005) in lights.json instead of the extracted lights")
+        p.add_argument("--median-cut", type=int_in(1, MAX_MEDIAN_CUT), metavar="N",
+                       help="list N median-cut lights (Debevec 2005) in lights.json instead of the extracted lights "
+                            f"(a power of two, 1..{MAX_MEDIAN_CUT})")
         p.add_argument("--half", action="store_true", help="write EXR maps as half floats (values past 65504 clamped, recorded)")
-        p.add_argument("--overwrite", action="store_true", help="replace an existing products directory")
+        p.add_argument("--overwrite", action="store_true",
+                       help="replace an existing products directory (only one lightrig wrote: it holds maps.json)")
         p.add_argument("--config", help="scene profile TOML, as the daemon's (materials, shadows, output sizes); "
                                         "--roughness overrides its roughness")
 
     p = sub.add_parser("demo", help="simulated capture, processing and render, compared with ground truth")
     p.add_argument("--out", default="demo-out", help="output directory (default demo-out)")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int_in(0, 2**32 - 1), default=1,
+                   help="the simulated sensor's noise and the world's random seed (0..2^32-1, default 1)")
     p.add_argument("--world", help="world TOML (default: the packaged world)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier demo's outputs")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("bake", help="bake products from an equirect .hdr or .exr map")
-    p.add_argument("env")
-    p.add_argument("--out", required=True)
+    p.add_argument("env", metavar="MAP", help="equirectangular environment map (.hdr or .exr, scene-linear, 2:1)")
+    p.add_argument("--out", required=True, help="products directory to create (maps.json and the maps)")
     roughness_opts(p)
     p.set_defaults(func=cmd_bake)
 
     p = sub.add_parser("process", help="bake products from a take directory")
-    p.add_argument("take")
-    p.add_argument("--out", required=True)
-    p.add_argument("--env-height", type=int, help="equirect height of the unwrapped map (default from the probe size)")
+    p.add_argument("take", metavar="TAKE", help="take directory (manifest.json and its frames)")
+    p.add_argument("--out", required=True, help="products directory to create (maps.json and the maps)")
+    p.add_argument("--env-height", type=int_in(MIN_ENV_HEIGHT, MAX_ENV_HEIGHT), metavar="ROWS",
+                   help=f"rows of the unwrapped equirect map ({MIN_ENV_HEIGHT}..{MAX_ENV_HEIGHT}; "
+                        "default from the probe's size)")
     roughness_opts(p)
     p.set_defaults(func=cmd_process)
 
     p = sub.add_parser("render", help="composite a virtual object lit by products over a scene frame")
-    p.add_argument("products")
+    p.add_argument("products", metavar="PRODUCTS", help="products directory (from process, bake or the daemon)")
     p.add_argument("--background", required=True, help="scene frame (8-bit sRGB PNG or linear EXR)")
-    p.add_argument("--out", required=True, help="composite PNG (or .exr)")
-    p.add_argument("--scene", help="scene TOML (objects, materials, camera); default: a sphere on the ground")
+    p.add_argument("--out", required=True, help="composite: .png (encoded as the camera's response) or .exr (linear)")
+    p.add_argument("--scene", help="scene TOML (objects, materials, camera); default: a sphere on the ground, "
+                                   "seen by the take's scene camera")
     p.add_argument("--object", action="append", metavar="SPEC",
                    help="an object, replacing the scene's: 'sphere radius=0.3 position=0.5,0.3,0 roughness=0.2 "
                         "metalness=1 albedo=0.9,0.6,0.2' or 'mesh.obj scale=0.5 position=0,0,0' (repeatable)")
-    p.add_argument("--exr", action="store_true", help="also write the linear composite as EXR")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--exr", action="store_true", help="also write the linear composite as EXR beside the PNG")
+    p.add_argument("--overwrite", action="store_true", help="replace existing output files")
     p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("sim", help="the simulated rig")
     ss = p.add_subparsers(dest="sim_command", required=True, metavar="SUBCOMMAND")
     q = ss.add_parser("record", help="record a take from the simulated rig")
-    q.add_argument("--out", required=True)
-    q.add_argument("--seed", type=int, default=1)
+    q.add_argument("--out", required=True, help="take directory to create (never overwritten)")
+    q.add_argument("--seed", type=int_in(0, 2**32 - 1), default=1,
+                   help="the simulated sensor's noise seed (0..2^32-1, default 1)")
     q.add_argument("--world", help="world TOML (default: the packaged world)")
     q.add_argument("--rig", help="simulated rig TOML (default: the packaged rig)")
     q.add_argument("--probe", choices=["mirror_ball", "fisheye"], help="override the rig's probe type")
@@ -226,6 +293,20 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _quiet_opencv(verbose: int) -> None:
+    """OpenCV's own log lines ("[ERROR:0@0.1] loadsave.cpp ...", "[ WARN ] ... V4L2") are not for
+    the operator: lightrig reports the one-line reason itself. -vv lets them through."""
+    if verbose >= 2:
+        return
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")  # read when cv2 is first imported
+    if "cv2" in sys.modules:
+        try:
+            cv2 = sys.modules["cv2"]
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+        except AttributeError:
+            pass
+
+
 def _terminate(signum, frame) -> None:
     # SIGTERM unwinds like Ctrl-C, so every temporary output is removed on the way out.
     raise KeyboardInterrupt
@@ -238,8 +319,13 @@ def main(argv: list[str] | None = None) -> int:
     for stream in (sys.stdout, sys.stderr):
         if hasattr(stream, "reconfigure"):
             stream.reconfigure(errors="backslashreplace")
-    args = build_parser().parse_args(argv)
-    level = logging.WARNING - 10 * min(args.verbose, 2)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # a usage error (one line, already printed) or --help: its status, returned
+        return exc.code if isinstance(exc.code, int) else 2
+    _quiet_opencv(args.verbose)
+    # -v is the stages' progress lines (rig.cli.progress); the library's INFO log needs -vv
+    level = logging.WARNING if args.verbose < 2 else logging.DEBUG
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     # The daemon installs its own handlers (first signal finishes the take in hand).
     if args.command != "daemon" and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:

@@ -116,6 +116,9 @@ def render_buffers(products: Products, scene: Scene, width: int, height: int, *,
     W, H = width * supersample, height * supersample
     if max(W, H) > ctx.info.get("GL_MAX_TEXTURE_SIZE", 16384):
         raise InputError(f"render size {W} x {H} exceeds the GL texture limit")
+    from processing.render.scene import with_products_defaults
+
+    scene = with_products_defaults(scene, products.meta)  # a camera or casters left open: the take's
     placed = _placed(scene)
     f = frame(scene.camera, width, height, supersample, [wp for *_, wp in placed])
     lights = products.lights[: scene.shadow_casters] if placed else []
