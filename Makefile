@@ -4,14 +4,22 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean-venv
+.PHONY: demo test lint bench clean-venv node-readers
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml tests/node/package-lock.json
 	@command -v $(PY) >/dev/null 2>&1 || { echo "error: $(PY) not found (Python 3.11+ is required; set PY=python3.x)"; exit 1; }
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[dev]'
+	@$(MAKE) --no-print-directory node-readers
 	@touch $(STAMP)
+
+# The independent readers the export tests use (npm's ktx-parse and the Khronos glTF-Validator),
+# installed under tests/node; Node.js itself from Debian where it is missing.
+node-readers:
+	@command -v npm >/dev/null 2>&1 || { command -v apt-get >/dev/null 2>&1 && (apt-get update -qq && apt-get install -y -qq nodejs npm >/dev/null); } || true
+	@command -v npm >/dev/null 2>&1 || { echo "error: npm not found and could not be installed (apt-get install nodejs npm)"; exit 1; }
+	npm ci --prefix tests/node --no-audit --no-fund --loglevel=error
 
 demo: $(STAMP)
 	$(BIN)/lightrig demo --out demo-out --overwrite

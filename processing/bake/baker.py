@@ -72,7 +72,7 @@ class Products:
         ``env``, ``sh_radiance``, ``extraction``, ``timings_s``, ``skipped``, ``preview_inputs``.
         ``meta`` holds the bake's own keys, which the writer adds to maps.json.
     Set when loaded (left at their defaults when baked):
-        ``root``, ``radiance_path``, ``exposure_scale`` and ``response`` (from maps.json's
+        ``root``, ``radiance_path``, ``residual_path``, ``exposure_scale`` and ``response`` (from maps.json's
         ``scene_exposure``, where present). ``meta`` is the whole of maps.json. A products
         directory without specular levels loads with the irradiance map as its roughness-1 level.
     """
@@ -93,6 +93,7 @@ class Products:
     # loaded
     root: Path | None = None
     radiance_path: Path | None = None  # the radiance map (maps.json "radiance"), where present
+    residual_path: Path | None = None  # the map without the extracted lights (maps.json "radiance_residual")
     exposure_scale: float | None = None  # display-linear value per unit scene radiance
     response: Response | None = None  # camera response from scene_exposure
 
@@ -131,9 +132,9 @@ def bake(env: EnvMap, options: BakeOptions | None = None, extraction: lights.Ext
     irr = irradiance.irradiance_map(ex, out_h=o.irradiance_height)
     t["irradiance"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    # Roughness 0 is the mirror: the radiance map itself (written as a link to radiance.exr).
-    spec = [(r, env.radiance if r <= 0 else specular.prefilter_level(ex, r, o.specular_max_height, method=o.specular_method))
-            for r in o.roughness]
+    # Each level on the grid its lobe needs, never taller than specular_max_height; roughness 0 is
+    # the mirror: the radiance map itself (written as a link to radiance.exr) when it fits.
+    spec = [(r, specular.capped_level(env, ex, r, o.specular_max_height, o.specular_method)) for r in o.roughness]
     if spec:
         t["specular"] = time.perf_counter() - t0
     else:

@@ -33,6 +33,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "output": {"env_height": 0, "irradiance_height": 64, "specular_max_height": 256, "exr_compression": "none"},
     "accuracy": {"diffuse_rel_rms": 0.01},
     "change": {"enabled": True, "sh_rel": 0.01, "light_angle_deg": 1.0, "light_rel": 0.05},
+    "export": {"formats": []},
 }
 
 _TYPES: dict[str, dict[str, type | tuple[type, ...]]] = {
@@ -41,6 +42,7 @@ _TYPES: dict[str, dict[str, type | tuple[type, ...]]] = {
     "output": {"env_height": int, "irradiance_height": int, "specular_max_height": int, "exr_compression": str},
     "accuracy": {"diffuse_rel_rms": schema.NUMBER},
     "change": {"enabled": bool, "sh_rel": schema.NUMBER, "light_angle_deg": schema.NUMBER, "light_rel": schema.NUMBER},
+    "export": {"formats": list},
 }
 
 SCENE_SECTIONS = tuple(_TYPES)
@@ -74,7 +76,8 @@ class SceneProfile:
     casters: whether shadows are wanted and from how many of the strongest lights. env_height:
     equirect height of the radiance map (None: from the probe size). irradiance_height,
     specular_max_height: output rows. diffuse_target: relative RMS irradiance error the diffuse
-    product must meet (the planner skips light extraction only within it).
+    product must meet (the planner skips light extraction only within it). export_formats: what
+    the daemon exports after publishing each take's products (docs/interop.md).
     """
 
     roughness: tuple[float, ...] = tuple(DEFAULTS["materials"]["roughness"])
@@ -86,6 +89,7 @@ class SceneProfile:
     exr_compression: str = "none"  # the daemon is latency-bound: ZIP costs about 70 ms per full update
     diffuse_target: float = 0.01
     change: ChangeTolerance = field(default_factory=ChangeTolerance)
+    export_formats: tuple[str, ...] = ()  # what the daemon exports with every update (processing.export)
 
     @classmethod
     def from_dict(cls, doc: dict, source: str = "scene profile") -> SceneProfile:
@@ -93,7 +97,7 @@ class SceneProfile:
         merged = {s: dict(v) for s, v in DEFAULTS.items()}
         for section, values in schema.check_sections(doc, _TYPES, source).items():
             merged[section].update(values)
-        m, s, o, a, c = (merged[k] for k in SCENE_SECTIONS)
+        m, s, o, a, c, e = (merged[k] for k in SCENE_SECTIONS)
         rough = m["roughness"]
         if not all(isinstance(r, (int, float)) and not isinstance(r, bool) and 0.0 <= r <= 1.0 for r in rough):
             raise InputError(f"{source}: [materials] roughness must be numbers in [0, 1], got {rough!r}")
@@ -118,6 +122,12 @@ class SceneProfile:
         for key in ("sh_rel", "light_angle_deg", "light_rel"):
             if not (math.isfinite(c[key]) and c[key] >= 0):
                 raise InputError(f"{source}: [change] {key} must be a finite number >= 0")
+        from processing.export import FORMATS
+
+        bad = [f for f in e["formats"] if f not in FORMATS]
+        if bad or len(set(e["formats"])) != len(e["formats"]):
+            raise InputError(f"{source}: [export] formats must be distinct names from {', '.join(FORMATS)}, "
+                             f"got {e['formats']!r}")
         return cls(
             roughness=() if m["diffuse_only"] else tuple(sorted(float(r) for r in rough)),
             shadows=bool(s["enabled"]) and s["casters"] > 0,
@@ -128,6 +138,7 @@ class SceneProfile:
             exr_compression=o["exr_compression"],
             diffuse_target=float(a["diffuse_rel_rms"]),
             change=ChangeTolerance(bool(c["enabled"]), float(c["sh_rel"]), float(c["light_angle_deg"]), float(c["light_rel"])),
+            export_formats=tuple(e["formats"]),
         )
 
 

@@ -35,6 +35,22 @@ def level_height(roughness: float, src_h: int, max_h: int = 256, method: str = "
     return int(min(h, src_h, max_h))
 
 
+def capped_level(env, ex: Extraction, roughness: float, max_h: int = 256, method: str = "ggx") -> np.ndarray:
+    """The prefiltered level of ``roughness`` on the grid its lobe needs, at most ``max_h`` rows.
+
+    A sharp level refines its highlights on a grid twice as fine as the one it is integrated on
+    (``prefilter_level``); that grid, too, stays within ``max_h``. The mirror level is the radiance
+    map itself (the same array) when the map fits, else its area-averaged reduction.
+    """
+    if roughness <= 0.0:
+        rad = env.radiance
+        return rad if rad.shape[0] <= max_h else equirect.resample_area(rad, max_h).astype(np.float32, copy=False)
+    level = prefilter_level(ex, roughness, max_h, method=method)
+    if level.shape[0] > max_h:  # the refined grid of a sharp level: refine within the cap instead
+        level = prefilter_level(ex, roughness, max(max_h // 2, 1), method=method)
+    return level
+
+
 def _filtered(img: np.ndarray, roughness: float, h: int, method: str = "ggx") -> np.ndarray:
     """Exact lobe integral of an equirect map on an h-row grid (normalised on that grid)."""
     kern = zonal.KERNELS[method](roughness)

@@ -86,7 +86,8 @@ def remove_stale_temporaries(dirs: Iterable[Path]) -> None:
 
 STATE_DIR = ".lightrig-daemon"  # OUT's entries the daemon owns: no take may be called so
 QUARANTINE = "quarantine"
-RESERVED = frozenset({QUARANTINE, "latest", "latest.json", "status.json", STATE_DIR})
+EXPORTS = "exports"  # OUT/exports/<take>/<format>/: the profile's [export] formats of each update
+RESERVED = frozenset({QUARANTINE, EXPORTS, "latest", "latest.json", "status.json", STATE_DIR})
 
 
 def check_out_dir(out: Path) -> None:

@@ -41,6 +41,7 @@ from processing.daemon.inbox import Inbox, Pending, snapshot
 from processing.daemon.journal import Journal, read_journal  # noqa: F401 (read_journal: the daemon's API)
 from processing.daemon.publish import (
     DISK_FULL,
+    EXPORTS,
     QUARANTINE,
     RESERVED,
     STATE_DIR,
@@ -367,6 +368,21 @@ class Daemon:
         self._set_state("processing", force_write=True)
         return outcome
 
+    def _export(self, name: str, dest: Path, stages: dict) -> None:
+        """The profile's [export] formats of newly published products, into OUT/exports/<take>/.
+        A failed export is logged and counted; the products stay published."""
+        if not self.profile.export_formats:
+            return
+        from processing.export.exporter import export_products
+
+        t0 = time.perf_counter()
+        try:
+            export_products(dest, self.out / EXPORTS / name, self.profile.export_formats, overwrite=True)
+        except (LightrigError, OSError) as exc:
+            self.status["errors"]["export"] += 1
+            log.error("%s: export failed: %s", name, exc)
+        stages["export"] = time.perf_counter() - t0
+
     def _compute(self, name: str, load, stages: dict) -> dict:
         """The pipeline on one take, with the daemon's hooks: the frames are released once unwrapped,
         the lighting is compared with the last products after the lights, and the products
@@ -418,6 +434,7 @@ class Daemon:
             stages["publish"] = time.perf_counter() - t0
             for note in p.meta.get("warnings", []):  # the stages return their warnings; the log shows them once
                 log.warning("%s: %s", name, note)
+            self._export(name, dest, stages)
             return Outcome(name, "products", f"{len(p.specular)} specular levels, {len(p.extraction.lights)} lights")
         cmp: change.Comparison = result["comparison"]
         self._publish_unchanged(dest, result["take"], cmp, daemon_meta, stages)

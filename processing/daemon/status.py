@@ -76,7 +76,7 @@ def initial_status(watch: Path | None, out: Path, profile) -> dict[str, Any]:
         "started": now_iso(), "updated": now_iso(), "watch": str(watch) if watch else None,
         "out": str(out), "queue_length": 0, "queue": [], "in_hand": None, "latest": None,
         "counts": {"products": 0, "unchanged": 0, "quarantined": 0},
-        "errors": {"quarantined": {}, "disk_full": 0, "output": 0, "internal": 0},
+        "errors": {"quarantined": {}, "disk_full": 0, "output": 0, "internal": 0, "export": 0},
         "last_update": None, "last_error": None, "last_quarantined": None, "http": None,
         "profile": {"roughness": list(profile.roughness), "shadows": profile.shadows, "casters": profile.casters},
     }

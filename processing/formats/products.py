@@ -39,6 +39,16 @@ def _level_name(r: float) -> str:
     return f"specular_r{int(round(r * 1000)):04d}.exr"
 
 
+RESIDUAL = "radiance_residual.exr"
+
+
+def has_residual(p: Products) -> bool:
+    """Whether the products carry a residual map: the environment without the extracted lights,
+    the map to pair with lights.json's lights (not with median-cut lights, which stand for the
+    whole map)."""
+    return p.extraction is not None and p.meta.get("lights_method", "threshold") != "median_cut"
+
+
 def products_manifest(p: Products) -> dict:
     ex = p.extraction
     return {
@@ -53,6 +63,7 @@ def products_manifest(p: Products) -> dict:
             "sh": "real orthonormal basis on world x, y, z; order Y00 Y1-1 Y10 Y11 Y2-2 Y2-1 Y20 Y21 Y22",
         },
         "radiance": "radiance.exr",
+        **({"radiance_residual": RESIDUAL} if has_residual(p) else {}),
         "irradiance": "irradiance.exr",
         "specular": [{"roughness": r, "file": _level_name(r), "height": int(img.shape[0])} for r, img in p.specular],
         **({"dfg": "dfg.exr"} if p.dfg is not None else {}),
@@ -137,7 +148,10 @@ class ProductsWriter:
             preview = _io_pool().submit(write_jpeg, tmp / "preview.jpg", sheet)
             half = bool(p.meta.get("half_float"))
             try:
-                for name, img in [("radiance.exr", p.env.radiance), ("irradiance.exr", p.irradiance)] + \
+                # Without lights the residual is the map itself: the same file twice, as the mirror level.
+                residual = [(RESIDUAL, p.extraction.residual if p.extraction.lights else p.env.radiance)] \
+                    if has_residual(p) else []
+                for name, img in [("radiance.exr", p.env.radiance), ("irradiance.exr", p.irradiance)] + residual + \
                         [(_level_name(r), img) for r, img in p.specular]:
                     if half:
                         over = int(np.count_nonzero(np.asarray(img) > HALF_MAX))
@@ -336,6 +350,7 @@ def load_products(products_dir: str | os.PathLike) -> Products:
     if maps.get("version") != PRODUCTS_VERSION:
         raise InputError(f"{mpath}: unsupported version {maps.get('version')!r}")
     radiance = _file(root, maps, "radiance", required=False)
+    residual = _file(root, maps, "radiance_residual", required=False)
     irr = _equirect(_file(root, maps, "irradiance"))
     levels = _load_specular(root, mpath, maps.get("specular"), irr)
     dpath = _file(root, maps, "dfg", required=False)
@@ -348,4 +363,5 @@ def load_products(products_dir: str | os.PathLike) -> Products:
     if maps.get("scene_exposure") is not None:
         exposure, response = _exposure(maps["scene_exposure"])
     return Products(irradiance=irr, specular=levels, dfg=dfg, sh_irradiance_over_pi=sh_irr, lights=lights, meta=maps,
-                    root=root, radiance_path=radiance, exposure_scale=exposure, response=response)
+                    root=root, radiance_path=radiance, residual_path=residual, exposure_scale=exposure,
+                    response=response)

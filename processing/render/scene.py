@@ -11,16 +11,7 @@ from processing.errors import InputError
 from processing.render import mesh as meshes
 from processing.schema import NUMBER, Schema, check_table, read_toml
 from processing.sphere.poses import look_at
-
-
-def euler_deg(rx: float, ry: float, rz: float) -> np.ndarray:
-    """Rotation R = Rz @ Ry @ Rx (about world X first, then Y, then Z), angles in degrees."""
-    x, y, z = (math.radians(a) for a in (rx, ry, rz))
-    cx, sx, cy, sy, cz, sz = math.cos(x), math.sin(x), math.cos(y), math.sin(y), math.cos(z), math.sin(z)
-    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return Rz @ Ry @ Rx
+from processing.sphere.rotate import euler_deg
 
 
 @dataclass

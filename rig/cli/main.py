@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from processing.errors import InputError, LightrigError
-from rig.cli.options import Parser, float_list, input_file, int_in, output_directory, output_file
+from rig.cli.options import Parser, float_in, float_list, input_file, int_in, output_directory, output_file
 from rig.cli.progress import Progress
 
 MIN_ENV_HEIGHT, MAX_ENV_HEIGHT = 16, 2048  # as the scene profile's [output] env_height
@@ -25,6 +25,7 @@ log = logging.getLogger("lightrig")
 # its sub-command(s) with ``set_defaults(func=...)``.
 COMMAND_MODULES: tuple[str, ...] = (
     "rig.cli.daemon", "rig.cli.capture", "rig.cli.devices", "rig.cli.bench", "rig.cli.hdr", "rig.cli.calibrate",
+    "rig.cli.export",
 )
 
 
@@ -76,6 +77,13 @@ def _log2_lights(n: int) -> int:
     return k
 
 
+def _three_angles(text: str) -> tuple[float, float, float]:
+    vals = float_list(-360.0, 360.0, 3, distinct=False)(text)
+    if len(vals) != 3:
+        raise argparse.ArgumentTypeError(f"expected three angles RX,RY,RZ in degrees, got {text!r}")
+    return vals
+
+
 def _check_map_memory(env_height: int | None, what: str) -> None:
     """Refuse, before any work, a map size this machine's memory cannot bake."""
     if env_height:
@@ -84,14 +92,29 @@ def _check_map_memory(env_height: int | None, what: str) -> None:
         limits.check_map_memory(env_height, limits.memory_budget(), what)
 
 
+def _map_rotation(yaw, rotate):
+    """The rotation ``bake`` applies to an external map: ``--rotate RX,RY,RZ`` (R = Rz Ry Rx),
+    then ``--yaw`` about +Y; None for neither."""
+    import numpy as np
+
+    from processing.sphere.rotate import euler_deg
+
+    if yaw is None and rotate is None:
+        return None
+    r = euler_deg(*rotate) if rotate is not None else np.eye(3)
+    return euler_deg(0.0, yaw or 0.0, 0.0) @ r
+
+
 def cmd_bake(args) -> int:
     from processing.formats import image_files, limits
     from processing.formats.products import write_products
     from processing.pipeline import bake_env
     from processing.sphere import envmap
+    from processing.sphere.rotate import rotate_map
 
     env_path = input_file(args.env, "map")
     output_directory(args.out, args.overwrite, marker="maps.json")
+    rotation = _map_rotation(args.yaw, args.rotate)
     profile, options = _scene_profile(args), _bake_options(args)
     # The map's own size, from its header, before it is decoded.
     with open(env_path, "rb") as f:
@@ -106,10 +129,18 @@ def cmd_bake(args) -> int:
     with Progress(f"baking {env_path.name}", args.verbose) as progress:
         stages = progress.timings()
         t_read = time.perf_counter()
-        env = envmap.from_array(image_files.read_hdr_image(env_path), str(env_path))
+        img = image_files.read_hdr_image(env_path)
         stages["read"] = time.perf_counter() - t_read
+        if rotation is not None:
+            t_rot = time.perf_counter()
+            img = rotate_map(img, rotation)
+            stages["rotate"] = time.perf_counter() - t_rot
+        env = envmap.from_array(img, str(env_path))
         products = bake_env(env, profile, options=options, timings=stages)
         products.meta["source"] = {"map": str(args.env)}
+        if rotation is not None:
+            products.meta["source"]["rotation"] = {"yaw_deg": args.yaw, "rotate_deg": args.rotate,
+                                                   "matrix": rotation.tolist()}
         t_write = time.perf_counter()
         write_products(products, args.out, overwrite=args.overwrite)
         stages["write"] = time.perf_counter() - t_write
@@ -247,6 +278,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bake", help="bake products from an equirect .hdr or .exr map")
     p.add_argument("env", metavar="MAP", help="equirectangular environment map (.hdr or .exr, scene-linear, 2:1)")
+    p.add_argument("--yaw", type=float_in(-360.0, 360.0), metavar="DEG",
+                   help="turn the map about +Y by DEG (-360..360; right-handed: 90 turns what faced -Z, the map's "
+                        "centre, to face -X), for maps whose forward is not lightrig's -Z")
+    p.add_argument("--rotate", type=_three_angles, metavar="RX,RY,RZ",
+                   help="rotate the map by R = Rz Ry Rx, angles in degrees (-360..360 each), before --yaw")
     p.add_argument("--out", required=True, help="products directory to create (maps.json and the maps)")
     roughness_opts(p)
     p.set_defaults(func=cmd_bake)

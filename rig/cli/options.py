@@ -72,9 +72,9 @@ def float_in(lo: float, hi: float | None = None, *, lo_open: bool = False):
     return parse
 
 
-def float_list(lo: float, hi: float, most: int):
+def float_list(lo: float, hi: float, most: int, distinct: bool = True):
     """An argparse type: comma-separated numbers, each in [lo, hi], at most ``most`` of them,
-    distinct; an empty text is the empty list."""
+    ``distinct`` (unless told otherwise); an empty text is the empty list."""
     def parse(text: str) -> tuple[float, ...]:
         vals = tuple(_number(v.strip(), float, "comma-separated numbers") for v in text.split(",") if v.strip())
         bad = [v for v in vals if not lo <= v <= hi]
@@ -82,7 +82,7 @@ def float_list(lo: float, hi: float, most: int):
             raise argparse.ArgumentTypeError(f"each value must be in [{lo:g}, {hi:g}], got {bad[0]:g}")
         if len(vals) > most:
             raise argparse.ArgumentTypeError(f"at most {most} values, got {len(vals)}")
-        if len(set(vals)) != len(vals):
+        if distinct and len(set(vals)) != len(vals):
             raise argparse.ArgumentTypeError("values must be distinct")
         return vals
 
