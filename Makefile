@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean-venv node-readers
+.PHONY: demo test lint bench clean-venv node-readers blender
 
 $(STAMP): pyproject.toml tests/node/package-lock.json
 	@command -v $(PY) >/dev/null 2>&1 || { echo "error: $(PY) not found (Python 3.11+ is required; set PY=python3.x)"; exit 1; }
@@ -12,7 +12,16 @@ $(STAMP): pyproject.toml tests/node/package-lock.json
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	@$(MAKE) --no-print-directory node-readers
+	@$(MAKE) --no-print-directory blender
 	@touch $(STAMP)
+
+# Blender as a Python module, for the test that renders the documented world setup in Cycles. Best
+# effort: bpy pins numpy<2 but runs with lightrig's numpy, so it goes in without its numpy pin; where
+# it cannot install, that test is skipped with the reason.
+BPY := bpy==5.0.1
+blender:
+	@$(BIN)/python -m pip install -q --no-deps '$(BPY)' cython zstandard requests certifi charset_normalizer idna urllib3 \
+		|| echo "note: $(BPY) did not install here; tests/test_blender_world.py will be skipped"
 
 # The independent readers the export tests use (npm's ktx-parse and the Khronos glTF-Validator),
 # installed under tests/node; Node.js itself from Debian where it is missing.

@@ -150,7 +150,7 @@ def test_bake_rotate_applies_rz_ry_rx(tmp_path):
 def test_a_profile_names_only_known_export_formats():
     from processing.bake.plan import SceneProfile
 
-    assert SceneProfile.from_dict({"export": {"formats": ["hdr"]}}).export_formats == ("hdr",)
+    assert SceneProfile.from_dict({"export": {"formats": ["hdr", "gltf"]}}).export_formats == ("hdr", "gltf")
     with pytest.raises(InputError, match=r"\[export\] formats"):
         SceneProfile.from_dict({"export": {"formats": ["hdr", "hdr"]}})
     with pytest.raises(InputError, match=r"\[export\] formats"):
@@ -173,3 +173,31 @@ def test_the_daemon_keeps_the_exports_current(tmp_path):
     assert (ex / "radiance.hdr").is_file() and (ex / "export.json").is_file()
     assert json.loads((ex / "export.json").read_text())["products"] == str(tmp_path / "out" / "a")
     assert d.status["errors"]["export"] == 0
+
+
+def test_median_cut_products_carry_no_residual(tmp_path):
+    from processing.bake.baker import BakeOptions
+
+    opts = BakeOptions(lights_method="median_cut", median_cut_iterations=3)
+    p = write_products(bake_env(envmap.from_array(sky_with_sun(32), "sky"), options=opts), tmp_path / "p")
+    assert "radiance_residual" not in json.loads((p / "maps.json").read_text())
+    assert not (p / "radiance_residual.exr").exists() and load_products(p).residual_path is None
+
+
+def test_export_all_writes_every_format_from_a_takes_products(tmp_path):
+    import subprocess
+    import sys
+
+    from processing.export import FORMATS
+    from rig.capture.record import record_sim_take
+
+    take = record_sim_take(tmp_path / "t", seed=3, probe_size=64, scene_size=(48, 32))
+    assert main(["process", str(take), "--out", str(tmp_path / "p")]) == 0
+    r = subprocess.run([sys.executable, "-m", "rig.cli", "export", str(tmp_path / "p"), "--format", "all",
+                        "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in (tmp_path / "x").iterdir()) == sorted(FORMATS)
+    for name in FORMATS:
+        marker = json.loads((tmp_path / "x" / name / "export.json").read_text())
+        assert marker["files"] and all((tmp_path / "x" / name / f).is_file() for f in marker["files"])
+    assert {ln.split()[0] for ln in r.stderr.splitlines() if ln.startswith("  ")} == set(FORMATS)  # a line per format

@@ -10,4 +10,8 @@ from __future__ import annotations
 FORMATS: dict[str, str] = {
     # name: module, under processing.export
     "hdr": "radiance_hdr",
+    "cube": "cube",
+    "ktx2": "ktx2",
+    "gltf": "gltf",
+    "usd": "usd",
 }

@@ -129,13 +129,12 @@ def cmd_bake(args) -> int:
     with Progress(f"baking {env_path.name}", args.verbose) as progress:
         stages = progress.timings()
         t_read = time.perf_counter()
-        img = image_files.read_hdr_image(env_path)
+        env = envmap.from_array(image_files.read_hdr_image(env_path), str(env_path))  # validated: finite, 2:1
         stages["read"] = time.perf_counter() - t_read
         if rotation is not None:
             t_rot = time.perf_counter()
-            img = rotate_map(img, rotation)
+            env = envmap.from_array(rotate_map(env.radiance, rotation), str(env_path))
             stages["rotate"] = time.perf_counter() - t_rot
-        env = envmap.from_array(img, str(env_path))
         products = bake_env(env, profile, options=options, timings=stages)
         products.meta["source"] = {"map": str(args.env)}
         if rotation is not None:
