@@ -50,7 +50,8 @@ from pathlib import Path
 import numpy as np
 
 from processing.errors import InputError
-from processing.formats.image_files import read_exr, write_exr
+from processing.formats.image_files import write_exr
+from processing.formats.products import read_equirect
 from processing.sphere import cubemap, equirect
 
 log = logging.getLogger(__name__)
@@ -130,14 +131,7 @@ def horizontal_cross(faces: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------ the products' maps
 def read_map(path: Path, what: str) -> np.ndarray:
     """An equirect map file of the products: finite, H x 2H, negatives clamped to 0."""
-    img = read_exr(path, require_finite=True)
-    h, w = img.shape[:2]
-    if h < 2 or w != 2 * h:
-        raise InputError(f"{path}: the {what} map must be H x 2H, got {h} x {w}")
-    if (img < 0).any():
-        log.warning("%s: clamping negative values to 0", path)
-        img = np.maximum(img, 0.0)
-    return img
+    return read_equirect(path, what)
 
 
 def radiance_map(products) -> np.ndarray:

@@ -69,6 +69,7 @@ from pathlib import Path
 import numpy as np
 
 from processing.errors import InputError
+from processing.export.camera import KEYS, scene_camera
 
 log = logging.getLogger(__name__)
 
@@ -279,26 +280,15 @@ def _light(light, index: int) -> dict:
 
 def _scene_camera(meta: dict):
     """(camera, node) dicts from maps.json's scene_camera, or None where there is none."""
-    cam = meta.get("scene_camera")
-    if not cam:
+    found = scene_camera(meta)
+    if found is None:
         return None
-    intr = cam.get("intrinsics") if isinstance(cam, dict) else None
-    keys = ("fx", "fy", "cx", "cy", "width", "height")
-    if not isinstance(intr, dict) or any(k not in intr for k in keys):
-        raise InputError(f"maps.json: scene_camera intrinsics need {', '.join(keys)}")
-    try:
-        fx, fy, cx, cy, w, h = (float(intr[k]) for k in keys)
-        m = np.asarray(cam.get("camera_to_world"), dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError("maps.json: scene_camera has a non-numeric value") from None
-    if not all(math.isfinite(v) for v in (fx, fy, cx, cy, w, h)) or min(fx, fy, w, h) <= 0:
-        raise InputError("maps.json: scene_camera intrinsics must be finite, fx, fy, width and height positive")
-    r = m[:3, :3] if m.shape == (4, 4) else None
-    if r is None or not np.isfinite(m).all() or not np.allclose(r.T @ r, np.eye(3), atol=1e-4) or np.linalg.det(r) < 0:
-        raise InputError("maps.json: scene_camera camera_to_world must be a 4 x 4 rigid transform (rotation and translation)")
+    vals, m = found
+    fx, fy, cx, cy, w, h = (vals[k] for k in KEYS)
+    r = m[:3, :3]
     u, _, vt = np.linalg.svd(r)
     r_gl = (u @ vt) @ np.diag([1.0, -1.0, -1.0])  # OpenCV (y down, z forward) -> glTF (y up, looking -z)
-    extras = {"opencv_intrinsics": {k: float(intr[k]) for k in keys}}
+    extras = {"opencv_intrinsics": dict(vals)}
     off = (cx - (w - 1) / 2.0, cy - (h - 1) / 2.0)
     if max(abs(off[0]), abs(off[1])) > 0.5:
         extras["principal_point_offset_px"] = list(off)

@@ -53,6 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from processing.errors import InputError
+from processing.export.camera import KEYS, scene_camera
 from processing.sphere.colour import luminance
 
 log = logging.getLogger(__name__)
@@ -143,26 +144,14 @@ def camera_apertures(fx: float, fy: float, cx: float, cy: float, width: int, hei
 
 
 def _scene_camera(meta: dict) -> tuple[dict, np.ndarray] | None:
-    """maps.json's ``scene_camera`` as (intrinsics, camera_to_world 4 x 4), or None with a warning."""
+    """maps.json's ``scene_camera`` as (intrinsics, camera_to_world 4 x 4), or None with a warning
+    where it is absent or lacks intrinsics (the stage then has no camera)."""
     cam = meta.get("scene_camera")
-    if not cam:
-        return None
     intr = cam.get("intrinsics") if isinstance(cam, dict) else None
-    keys = ("fx", "fy", "cx", "cy", "width", "height")
-    if not isinstance(intr, dict) or any(k not in intr for k in keys):
-        log.warning("maps.json scene_camera lacks one of %s: the USD stage has no camera", ", ".join(keys))
+    if cam and (not isinstance(intr, dict) or any(k not in intr for k in KEYS)):
+        log.warning("maps.json scene_camera lacks one of %s: the USD stage has no camera", ", ".join(KEYS))
         return None
-    try:
-        vals = {k: float(intr[k]) for k in keys}
-        m = np.asarray(cam.get("camera_to_world"), dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError("maps.json: scene_camera has a non-numeric value") from None
-    if not all(math.isfinite(v) for v in vals.values()) or min(vals["fx"], vals["fy"], vals["width"], vals["height"]) <= 0:
-        raise InputError("maps.json: scene_camera intrinsics must be finite, fx, fy, width and height positive")
-    r = m[:3, :3] if m.shape == (4, 4) else None
-    if r is None or not np.isfinite(m).all() or not np.allclose(r.T @ r, np.eye(3), atol=1e-4) or np.linalg.det(r) < 0:
-        raise InputError("maps.json: scene_camera camera_to_world must be a 4 x 4 rigid transform (rotation and translation)")
-    return vals, m
+    return scene_camera(meta)
 
 
 def _set_stage_metadata(stage, UsdGeom, world, dome_source: str, dome_is_residual: bool) -> None:

@@ -238,11 +238,12 @@ def _file(root: Path, maps: dict, key: str, required: bool = True) -> Path | Non
     return p
 
 
-def _equirect(path: Path) -> np.ndarray:
+def read_equirect(path: Path, what: str = "equirect") -> np.ndarray:
+    """A products map file: finite, H x 2H, negative values clamped to 0 (with a warning)."""
     img = read_exr(path, require_finite=True)
     h, w = img.shape[:2]
     if h < 2 or w != 2 * h:
-        raise InputError(f"{path}: an equirect map must be H x 2H, got {h} x {w}")
+        raise InputError(f"{path}: the {what} map must be H x 2H, got {h} x {w}")
     if (img < 0).any():
         log.warning("%s: clamping negative values to 0", path)
         img = np.maximum(img, 0.0)
@@ -325,7 +326,7 @@ def _load_specular(root: Path, mpath: Path, spec_list, irr: np.ndarray) -> list[
             raise InputError(f"{mpath}: specular level {i} roughness is not a number") from None
         if not 0.0 <= r <= 1.0:
             raise InputError(f"{mpath}: specular level {i} roughness {r} outside [0, 1]")
-        levels.append((r, _equirect(_file(root, {"file": lv["file"]}, "file"))))
+        levels.append((r, read_equirect(_file(root, {"file": lv["file"]}, "file"))))
     levels.sort(key=lambda t: t[0])
     if len({r for r, _ in levels}) != len(levels):
         raise InputError(f"{mpath}: duplicate specular roughness values")
@@ -351,7 +352,7 @@ def load_products(products_dir: str | os.PathLike) -> Products:
         raise InputError(f"{mpath}: unsupported version {maps.get('version')!r}")
     radiance = _file(root, maps, "radiance", required=False)
     residual = _file(root, maps, "radiance_residual", required=False)
-    irr = _equirect(_file(root, maps, "irradiance"))
+    irr = read_equirect(_file(root, maps, "irradiance"))
     levels = _load_specular(root, mpath, maps.get("specular"), irr)
     dpath = _file(root, maps, "dfg", required=False)
     dfg = read_exr(dpath, require_finite=True)[..., :2].copy() if dpath is not None else None
