@@ -173,6 +173,11 @@ def test_the_daemon_keeps_the_exports_current(tmp_path):
     assert (ex / "radiance.hdr").is_file() and (ex / "export.json").is_file()
     assert json.loads((ex / "export.json").read_text())["products"] == str(tmp_path / "out" / "a")
     assert d.status["errors"]["export"] == 0
+    # the daemon's products carry the residual too (written early, beside the radiance)
+    loaded = load_products(tmp_path / "out" / "a")
+    assert loaded.residual_path is not None and loaded.residual_path.is_file()
+    if loaded.lights:
+        assert image_files.read_exr(loaded.residual_path).max() < image_files.read_exr(loaded.radiance_path).max()
 
 
 def test_median_cut_products_carry_no_residual(tmp_path):

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 from processing.bake import plan
 from processing.daemon import change
 from processing.errors import LightrigError
-from processing.formats.products import ProductsWriter
+from processing.formats.products import RESIDUAL, ProductsWriter
 from processing.formats.take import Take
 from processing.pipeline import Hooks, Unwrapped
 
@@ -42,14 +42,15 @@ class DaemonHooks(Hooks):
             self.stages["change"] = time.perf_counter() - t0
             if not self.comparison.changed:
                 return False
-        self.writer = start_products(d.out / self.name, self.unwrapped_result, d.plan.options)
+        self.writer = start_products(d.out / self.name, self.unwrapped_result, d.plan.options, extraction)
         return True
 
 
-def start_products(dest: Path, u: Unwrapped, options) -> ProductsWriter | None:
-    """Start the products directory now: the radiance map is final and the preview's first row
-    needs only the brackets' thumbnails, so both are written while the other maps are baked.
-    None when OUT cannot take it yet (the publish step then reports why, and defers)."""
+def start_products(dest: Path, u: Unwrapped, options, extraction=None) -> ProductsWriter | None:
+    """Start the products directory now: the radiance map is final, the residual too once the
+    lights are known, and the preview's first row needs only the brackets' thumbnails, so all are
+    written while the other maps are baked. None when OUT cannot take it yet (the publish step
+    then reports why, and defers)."""
     if dest.exists() or dest.is_symlink():
         return None
     try:
@@ -57,5 +58,7 @@ def start_products(dest: Path, u: Unwrapped, options) -> ProductsWriter | None:
     except (OSError, LightrigError):
         return None
     writer.write_map("radiance.exr", u.env.radiance, half=options.half_float, compression=options.exr_compression)
+    if extraction is not None and extraction.lights and options.lights_method != "median_cut":
+        writer.write_map(RESIDUAL, extraction.residual, half=options.half_float, compression=options.exr_compression)
     writer.start_preview(u.preview, u.env.radiance)
     return writer
