@@ -3,7 +3,8 @@
     with drivers.open_camera("sim", role="probe") as cam: ...
 
 Registered: "sim" and "playback" (drivers.sim), "v4l2" (UVC through OpenCV, drivers.v4l2) and
-"depthai" (Luxonis OAK, drivers.depthai_camera). To add one:
+"depthai" (Luxonis OAK, drivers.depthai_camera) and "gphoto2" (tethered stills cameras through
+libgphoto2, drivers.gphoto2_camera). To add one:
 ``register_backend("name", "module:Class", pip="package")`` or a line in ``_BACKENDS`` below.
 Importing this package imports no backend; ``drivers.discovery`` lists attached devices.
 """
@@ -19,6 +20,7 @@ _BACKENDS: dict[str, tuple[str, str | None]] = {
     "playback": ("drivers.sim:PlaybackCamera", None),
     "v4l2": ("drivers.v4l2:V4L2Camera", "opencv-contrib-python-headless"),
     "depthai": ("drivers.depthai_camera:DepthAICamera", "depthai"),
+    "gphoto2": ("drivers.gphoto2_camera:GPhoto2Camera", "gphoto2"),
 }
 
 

@@ -1,4 +1,5 @@
-"""What cameras are attached: V4L2 video nodes, DepthAI devices and USB devices, each best effort.
+"""What cameras are attached: V4L2 video nodes, DepthAI devices, gphoto2 (tethered stills) cameras and
+USB devices, each best effort.
 
 Every lister returns what it could find plus one-line notes for what it could not (no libusb
 backend, no permission, no depthai); none of them raises for a missing facility, and none claims
@@ -50,6 +51,12 @@ class DepthAIDevice:
 
 
 @dataclass
+class GPhoto2Device:
+    model: str  # as libgphoto2 names it ("Canon EOS 5D Mark III")
+    port: str   # libgphoto2's port ("usb:001,004": bus, device number), what ``device`` may name
+
+
+@dataclass
 class UsbDevice:
     bus: int
     address: int
@@ -68,10 +75,12 @@ class Discovery:
     depthai: list[DepthAIDevice] = field(default_factory=list)
     usb: list[UsbDevice] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    gphoto2: list[GPhoto2Device] = field(default_factory=list)
 
     def to_json(self) -> dict:
         return {"v4l2": [asdict(v) for v in self.v4l2], "depthai": [asdict(d) for d in self.depthai],
-                "usb": [asdict(u) for u in self.usb], "notes": list(self.notes)}
+                "gphoto2": [asdict(g) for g in self.gphoto2], "usb": [asdict(u) for u in self.usb],
+                "notes": list(self.notes)}
 
 
 def _read(p: Path) -> str | None:
@@ -170,6 +179,24 @@ def list_depthai() -> tuple[list[DepthAIDevice], list[str]]:
     return out, ([] if out else ["no DepthAI devices found"])
 
 
+def list_gphoto2() -> tuple[list[GPhoto2Device], list[str]]:
+    """Tethered stills cameras from ``gp.Camera.autodetect()`` (model and port; imported only here).
+
+    Autodetection reads USB descriptors and claims nothing; a body's serial number needs it opened
+    (``lightrig`` opens it when ``device`` names a serial).
+    """
+    try:
+        import gphoto2 as gp
+    except ImportError:
+        return [], ["gphoto2 is not installed (pip install gphoto2): tethered stills cameras not listed"]
+    try:
+        found = gp.Camera.autodetect()
+    except gp.GPhoto2Error as exc:
+        return [], [f"gphoto2 camera search failed: {str(exc).splitlines()[0] if str(exc) else exc.code}"]
+    out = [GPhoto2Device(str(found.get_name(i)), str(found.get_value(i))) for i in range(found.count())]
+    return out, ([] if out else ["no gphoto2 cameras found (a body must be on, in PTP/tether mode, not mounted)"])
+
+
 def list_usb(usb_core=None) -> tuple[list[UsbDevice], list[str]]:
     """USB devices through pyusb: vendor/product, speed, port path, Luxonis and UVC flags.
 
@@ -206,10 +233,11 @@ def list_usb(usb_core=None) -> tuple[list[UsbDevice], list[str]]:
 
 
 def discover(dev_root="/dev", sys_root="/sys/class/video4linux", usb_core=None) -> Discovery:
-    """Everything the three listers find, with their notes."""
+    """Everything the four listers find, with their notes."""
     d = Discovery()
     d.v4l2, n1 = list_v4l2(dev_root, sys_root)
     d.depthai, n2 = list_depthai()
+    d.gphoto2, n4 = list_gphoto2()
     d.usb, n3 = list_usb(usb_core)
-    d.notes = n1 + n2 + n3
+    d.notes = n1 + n2 + n4 + n3
     return d

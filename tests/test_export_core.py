@@ -206,3 +206,26 @@ def test_export_all_writes_every_format_from_a_takes_products(tmp_path):
         marker = json.loads((tmp_path / "x" / name / "export.json").read_text())
         assert marker["files"] and all((tmp_path / "x" / name / f).is_file() for f in marker["files"])
     assert {ln.split()[0] for ln in r.stderr.splitlines() if ln.startswith("  ")} == set(FORMATS)  # a line per format
+
+
+def test_a_profile_can_ask_for_the_levels_as_a_mip_chain():
+    from dataclasses import replace
+
+    from processing.bake.plan import SceneProfile
+
+    env = envmap.from_array(sky_with_sun(128), "sky")
+    chain = bake_env(env, replace(SceneProfile.from_dict({"output": {"specular_mip_chain": True}}), specular_max_height=128))
+    assert [lvl.shape[0] for _, lvl in chain.specular] == [128, 64, 32, 16, 8]
+    free = bake_env(env, replace(SceneProfile(), specular_max_height=128))
+    for (r, a), (_, b) in zip(chain.specular, free.specular):
+        # area averaging keeps each level's integral over the sphere (its flux)
+        fa = float((a.astype(np.float64) * equirect.solid_angle(a.shape[0])[..., None]).sum())
+        fb = float((b.astype(np.float64) * equirect.solid_angle(b.shape[0])[..., None]).sum())
+        assert abs(fa - fb) <= 2e-3 * fb, r
+    # against brute-force GGX integrals of the map (an independent truth): the chain's price is the
+    # coarse grid of its last levels (measured: roughness 1 on 8 rows about 7%, against 0.2% on its
+    # own 64 rows); a bound that a chain built from unfiltered levels would fail by far
+    n = reference.fibonacci_sphere(60)
+    r, lvl = chain.specular[-1]
+    got = equirect.sample(lvl.astype(np.float64), n)
+    assert reference.rel_rms(got, reference.ggx_prefilter(env.radiance.astype(np.float64), n, r)) < 0.12

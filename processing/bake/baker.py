@@ -26,6 +26,7 @@ class BakeOptions:
     roughness: tuple[float, ...] = specular.DEFAULT_ROUGHNESS
     irradiance_height: int = 64
     specular_max_height: int = 256
+    specular_mip_chain: bool = False  # levels halving from specular_max_height (one texture's mips)
     sh_window: str = "none"  # none | hanning | auto (weakest window with no negative irradiance)
     light_threshold: float = 8.0
     max_lights: int = 16
@@ -134,7 +135,12 @@ def bake(env: EnvMap, options: BakeOptions | None = None, extraction: lights.Ext
     t0 = time.perf_counter()
     # Each level on the grid its lobe needs, never taller than specular_max_height; roughness 0 is
     # the mirror: the radiance map itself (written as a link to radiance.exr) when it fits.
-    spec = [(r, specular.capped_level(env, ex, r, o.specular_max_height, o.specular_method)) for r in o.roughness]
+    if o.specular_mip_chain:
+        heights = specular.chain_heights(len(o.roughness), o.specular_max_height)
+        spec = [(r, specular.chain_level(env, ex, r, h, o.specular_max_height, o.specular_method))
+                for r, h in zip(o.roughness, heights)]
+    else:
+        spec = [(r, specular.capped_level(env, ex, r, o.specular_max_height, o.specular_method)) for r in o.roughness]
     if spec:
         t["specular"] = time.perf_counter() - t0
     else:

@@ -30,7 +30,8 @@ log = logging.getLogger(__name__)
 DEFAULTS: dict[str, dict[str, Any]] = {
     "materials": {"diffuse_only": False, "roughness": [0.0, 0.25, 0.5, 0.75, 1.0]},
     "shadows": {"enabled": True, "casters": 1},
-    "output": {"env_height": 0, "irradiance_height": 64, "specular_max_height": 256, "exr_compression": "none"},
+    "output": {"env_height": 0, "irradiance_height": 64, "specular_max_height": 256, "specular_mip_chain": False,
+               "exr_compression": "none"},
     "accuracy": {"diffuse_rel_rms": 0.01},
     "change": {"enabled": True, "sh_rel": 0.01, "light_angle_deg": 1.0, "light_rel": 0.05},
     "export": {"formats": []},
@@ -39,7 +40,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 _TYPES: dict[str, dict[str, type | tuple[type, ...]]] = {
     "materials": {"diffuse_only": bool, "roughness": list},
     "shadows": {"enabled": bool, "casters": int},
-    "output": {"env_height": int, "irradiance_height": int, "specular_max_height": int, "exr_compression": str},
+    "output": {"env_height": int, "irradiance_height": int, "specular_max_height": int, "specular_mip_chain": bool,
+               "exr_compression": str},
     "accuracy": {"diffuse_rel_rms": schema.NUMBER},
     "change": {"enabled": bool, "sh_rel": schema.NUMBER, "light_angle_deg": schema.NUMBER, "light_rel": schema.NUMBER},
     "export": {"formats": list},
@@ -86,6 +88,7 @@ class SceneProfile:
     env_height: int | None = None
     irradiance_height: int = 64
     specular_max_height: int = 256
+    specular_mip_chain: bool = False  # the levels halve from specular_max_height (costs accuracy: docs/products.md)
     exr_compression: str = "none"  # the daemon is latency-bound: ZIP costs about 70 ms per full update
     diffuse_target: float = 0.01
     change: ChangeTolerance = field(default_factory=ChangeTolerance)
@@ -135,6 +138,7 @@ class SceneProfile:
             env_height=int(o["env_height"]) or None,
             irradiance_height=int(o["irradiance_height"]),
             specular_max_height=int(o["specular_max_height"]),
+            specular_mip_chain=bool(o["specular_mip_chain"]),
             exr_compression=o["exr_compression"],
             diffuse_target=float(a["diffuse_rel_rms"]),
             change=ChangeTolerance(bool(c["enabled"]), float(c["sh_rel"]), float(c["light_angle_deg"]), float(c["light_rel"])),
@@ -172,7 +176,8 @@ def plan_stages(profile: SceneProfile, base: BakeOptions | None = None) -> Plan:
     if not profile.shadows:
         skipped["shadows"] = "scene profile: no shadows wanted"
     opts = replace(base or BakeOptions(), roughness=profile.roughness, irradiance_height=profile.irradiance_height,
-                   specular_max_height=profile.specular_max_height, exr_compression=profile.exr_compression)
+                   specular_max_height=profile.specular_max_height, specular_mip_chain=profile.specular_mip_chain,
+                   exr_compression=profile.exr_compression)
     return Plan(opts, profile.shadows, skipped, profile.casters, profile.env_height)
 
 

@@ -35,6 +35,29 @@ def level_height(roughness: float, src_h: int, max_h: int = 256, method: str = "
     return int(min(h, src_h, max_h))
 
 
+MIN_CHAIN_HEIGHT = 4  # rows of a mip chain's smallest levels: a chain of many levels stops halving there
+
+
+def chain_heights(n_levels: int, max_h: int = 256) -> list[int]:
+    """Rows of ``n_levels`` levels as a mip chain: the largest power of two within ``max_h``, each
+    next level half the one before, never below ``MIN_CHAIN_HEIGHT``."""
+    top = MIN_CHAIN_HEIGHT
+    while top * 2 <= int(max_h):
+        top *= 2
+    return [max(top >> k, MIN_CHAIN_HEIGHT) for k in range(n_levels)]
+
+
+def chain_level(env, ex: Extraction, roughness: float, height: int, max_h: int = 256, method: str = "ggx") -> np.ndarray:
+    """The level of ``roughness`` at its place in a mip chain, ``height`` rows: prefiltered on the
+    grid its lobe needs (within ``max_h``), then area-averaged down (flux kept) or bilinearly up."""
+    level = capped_level(env, ex, roughness, max_h, method)
+    if level.shape[0] == height:
+        return level
+    if level.shape[0] > height:
+        return equirect.resample_area(level, height).astype(np.float32, copy=False)
+    return equirect.upsample(level, height)
+
+
 def capped_level(env, ex: Extraction, roughness: float, max_h: int = 256, method: str = "ggx") -> np.ndarray:
     """The prefiltered level of ``roughness`` on the grid its lobe needs, at most ``max_h`` rows.
 

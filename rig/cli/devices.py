@@ -1,4 +1,4 @@
-"""``lightrig devices``: the V4L2 nodes, DepthAI devices and USB devices this machine can see.
+"""``lightrig devices``: the V4L2 nodes, DepthAI devices, gphoto2 cameras and USB devices this machine can see.
 
 Always exits 0: a missing USB backend, missing permission or missing library is one line in the
 listing, not an error (discovery is how a user finds out what is wrong).
@@ -24,6 +24,9 @@ def render(d) -> list[str]:
     lines.append(f"DepthAI devices: {len(d.depthai)}")
     for x in d.depthai:
         lines.append(f"  {x.device_id}  name {x.name}  {x.state}  {x.protocol}  {x.platform}")
+    lines.append(f"gphoto2 cameras: {len(d.gphoto2)}")
+    for g in d.gphoto2:
+        lines.append(f"  {g.port}  {g.model}")
     lines.append(f"USB devices: {len(d.usb)}")
     for u in d.usb:
         tags = " ".join(t for t, on in (("Luxonis", u.is_luxonis), ("UVC", u.is_uvc)) if on)
@@ -45,6 +48,6 @@ def cmd_devices(args) -> int:
 
 
 def add_parser(subparsers, sim_subparsers=None) -> None:
-    p = subparsers.add_parser("devices", help="list V4L2, DepthAI and USB camera devices (USB port paths for roles)")
+    p = subparsers.add_parser("devices", help="list V4L2, DepthAI, gphoto2 and USB camera devices (USB port paths for roles)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_devices)
