@@ -243,8 +243,31 @@ def decode_bytes(data: bytes) -> np.ndarray | None:
     return swap_red_blue(img)
 
 
+JPEG_MAGIC = b"\xff\xd8\xff"
+# The JPEG policy (docs/hdr.md): `hdr merge`/`calibrate` refuse JPEG frames unless told
+# (--allow-jpeg); then they are decoded as 8-bit codes and the response is calibrated from the
+# bracket like a PNG's. Measured on the simulator's bracket at quality 95, against its PNG frames:
+# the colour balance moved by up to 1.7x, per-pixel log errors 0.06 at the 90th percentile.
+JPEG_REFUSAL = ("JPEG is lossy (8x8 blocks, subsampled colour) and a camera's JPEG has its tone curve and "
+                "sharpening baked in, so a response calibrated from it is wrong (the colour balance by up to 2x); "
+                "use the RAW, TIFF or PNG frames, or pass --allow-jpeg to merge them anyway")
+JPEG_WARNING = ("JPEG frames (allowed by --allow-jpeg): lossy, so expect the colour balance off by up to 2x and "
+                "per-pixel errors near 6%, against PNG/TIFF or RAW frames of the same shots")
+
+
+def is_jpeg(path: str | os.PathLike) -> bool:
+    """Whether a file is a JPEG, told by its magic bytes (SOI then a marker), never by its name."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(3) == JPEG_MAGIC
+    except OSError:
+        return False
+
+
 def read_ldr_image(path: str | os.PathLike) -> np.ndarray:
-    """Read an 8- or 16-bit image as RGB codes. Raises InputError if missing, unreadable or float."""
+    """Read an 8- or 16-bit image (PNG, TIFF, JPEG: baseline or progressive, 8-bit, decoded as
+    stored, EXIF orientation not applied so a bracket's frames stay aligned) as RGB codes.
+    Raises InputError if missing, unreadable or float."""
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: no such file")

@@ -199,13 +199,86 @@ def _sim_truth(camera):
 
 
 
+# ---------------------------------------------------------------------------------------- calibration
+def load_take_calibration(cfg: dict, calibration: str | Path | None) -> tuple[dict, Path] | None:
+    """The calibration a capture applies: ``calibration`` (``--calibration``), else the rig config's
+    ``[calibration] file``; None when neither names one. Read and checked before any camera opens."""
+    from rig.calibration.records import load_calibration
+
+    src = calibration if calibration not in (None, "") else cfg.get("calibration", {}).get("file") or None
+    if src is None:
+        return None
+    if cfg["one_camera"]["enabled"]:
+        raise InputError("--calibration is for two cameras; with [one_camera] enabled the ball comes from "
+                         "[one_camera] calibration")
+    p = Path(src)
+    return load_calibration(p), p
+
+
+# What calibration.json may record of the camera it was made with, and what describe() calls it.
+_IDENTITY = (("model", "model"), ("serial", "id"), ("id", "id"))
+
+
+def check_calibration_camera(cal: dict, name: Path, role: str, camera, desc: dict) -> None:
+    """Refuse a calibration made for another camera than ``role``'s.
+
+    calibration.json records each camera's image size (``intrinsics.width``/``height``) and, when
+    the wizard knew them, ``model``/``serial``; the size is always compared (intrinsics in pixels
+    are wrong at any other resolution) and the identity wherever both sides have one. The response
+    table must also have the camera's bit depth.
+    """
+    entry = cal.get("cameras", {}).get(role)
+    if not entry:
+        return
+    caps = camera.capabilities()
+    intr = entry.get("intrinsics") or {}
+    w, h = intr.get("width"), intr.get("height")
+    if w is not None and h is not None and (int(w), int(h)) != (int(caps.width), int(caps.height)):
+        raise InputError(f"{name}: made for a {role} camera of {w} x {h} pixels, but the {role} camera "
+                         f"({desc.get('model')}) gives {caps.width} x {caps.height}: calibrate this camera "
+                         "(lightrig calibrate) or set its resolution to match")
+    for key, dkey in _IDENTITY:
+        if entry.get(key) is not None and desc.get(dkey) is not None and str(entry[key]) != str(desc[dkey]):
+            raise InputError(f"{name}: made for the {role} camera {key} {entry[key]!r}, but the {role} camera is "
+                             f"{desc[dkey]!r}: calibrate this camera (lightrig calibrate)")
+    bits = (entry.get("response") or {}).get("bits")
+    if bits is not None and int(bits) != int(caps.bit_depth):
+        raise InputError(f"{name}: its {role} response is for {bits}-bit frames, but the {role} camera gives "
+                         f"{caps.bit_depth}-bit frames")
+
+
+def _check_calibration(loaded: tuple[dict, Path], cams: _Cameras) -> None:
+    cal, name = loaded
+    check_calibration_camera(cal, name, "probe", cams.probe, cams.probe_desc)
+    check_calibration_camera(cal, name, "scene", cams.scene, cams.scene_desc)
+    if "probe" in cal:
+        # the calibrated geometry, not the backend's, is what the bracket is metered on
+        cams.geometry = probe_from_json(cal["probe"])
+        caps = cams.probe.capabilities()
+        cams.roi = cams.geometry.footprint(caps.height, caps.width)
+
+
+def _apply_calibration(manifest: dict, loaded: tuple[dict, Path]) -> dict:
+    """The manifest with the calibration's records in (``apply_to_manifest``) and where they came from."""
+    from rig.calibration.records import apply_to_manifest
+
+    cal, name = loaded
+    m = apply_to_manifest(manifest, cal)
+    m["source"]["calibration"] = {"file": str(name), "created": cal.get("created"),
+                                  "complete": cal.get("complete")}
+    return m
+
+
 # ---------------------------------------------------------------------------------------- capture
 def capture_take(out: str | Path, config: str | Path | None = None, progress: Progress | None = None,
-                 frame_format: str = "png") -> CaptureResult:
+                 frame_format: str = "png", calibration: str | Path | None = None) -> CaptureResult:
     """Capture a take from the rig configured in ``config`` (None: the packaged simulated rig).
 
     ``frame_format``: ``png`` (compact) or ``tiff`` (uncompressed: about 10x faster for the daemon
-    to read, see docs/daemon.md).
+    to read, see docs/daemon.md). ``calibration``: a ``lightrig calibrate`` output
+    (``CAL/calibration.json`` or ``CAL``; default the config's ``[calibration] file``) whose
+    intrinsics, probe geometry, probe-to-scene rotation and response fill the take's manifest
+    (``rig.calibration.records.apply_to_manifest``); one made for another camera is refused.
 
     Returns the take's path, its ``bracket`` record and warnings (unverified frames, a source
     clipped in the shortest frame, shadows under-exposed). Nothing is written unless the whole take
@@ -217,9 +290,12 @@ def capture_take(out: str | Path, config: str | Path | None = None, progress: Pr
     if out.exists():
         raise InputError(f"take {out} already exists; choose another --out (takes are never overwritten)")
     cfg = load_rig_config(config)
+    loaded = load_take_calibration(cfg, calibration)
     b = cfg["bracket"]
     with ExitStack() as stack:
         cams = _open_cameras(stack, cfg)
+        if loaded is not None:
+            _check_calibration(loaded, cams)
         inverse, known = camera_inverse(cams.probe)
         plan, info = make_plan(cfg, cams.probe, inverse, cams.roi, progress)
         step = (lambda i, n: progress("probe bracket", i, n)) if progress else None
@@ -242,6 +318,9 @@ def capture_take(out: str | Path, config: str | Path | None = None, progress: Pr
         cameras = {"probe": cams.probe_desc["camera"], "scene": cams.scene_desc["camera"]}
     records = (frame_records("probe", probe_frames, frame_format=frame_format)
                + frame_records("scene", [scene_frame], frame_format=frame_format))
-    path = write_take(out, _manifest(cfg, cams, geometry, rot, cameras, info), records, extras=truth)
+    manifest = _manifest(cfg, cams, geometry, rot, cameras, info)
+    if loaded is not None:
+        manifest = _apply_calibration(manifest, loaded)
+    path = write_take(out, manifest, records, extras=truth)
     log.info("captured %s: %d probe frames, 1 scene frame", path, len(probe_frames))
     return CaptureResult(path, info, warnings)

@@ -27,6 +27,8 @@ SCHEMA: dict[str, dict[str, type | tuple[type, ...]]] = {
     "scene_exposure": {"auto": bool, "exposure_us": int, "target": NUMBER},
     "one_camera": {"enabled": bool, "calibration": str, "center_px": list, "radius_px": NUMBER, "distance": NUMBER,
                    "crop_margin": NUMBER, "probe_to_world": list},
+    # `lightrig calibrate`'s CAL/calibration.json (or CAL), applied to every take (rig.capture.capture)
+    "calibration": {"file": str},
 }
 
 BRACKET_MODES = ("fixed", "auto")
@@ -88,6 +90,9 @@ def _check_values(name: str, cfg: dict) -> None:
             number_list(r, 3, "[one_camera] probe_to_world row", name)
     if oc["enabled"] and not oc["calibration"] and not ("center_px" in oc and "radius_px" in oc):
         raise _fail(name, "[one_camera] enabled needs the ball: calibration = FILE, or center_px and radius_px")
+    if oc["enabled"] and cfg["calibration"]["file"]:
+        raise _fail(name, "[calibration] file is for two cameras; with [one_camera] enabled the ball comes from "
+                          "[one_camera] calibration")
 
 
 def load_rig_config(path: str | Path | None = None) -> dict[str, Any]:
@@ -98,6 +103,7 @@ def load_rig_config(path: str | Path | None = None) -> dict[str, Any]:
     """
     base, _ = _read(None)
     check_sections(base, SCHEMA, "rig.toml (packaged default)")
+    base.setdefault("calibration", {}).setdefault("file", "")
     name = "rig config"
     if path is not None:
         user, name = _read(path)
@@ -107,6 +113,9 @@ def load_rig_config(path: str | Path | None = None) -> dict[str, Any]:
         cal = user.get("one_camera", {}).get("calibration")
         if cal and not Path(cal).is_absolute():
             base["one_camera"]["calibration"] = str(Path(path).resolve().parent / cal)
+        cal = user.get("calibration", {}).get("file")
+        if cal and not Path(cal).is_absolute():
+            base["calibration"]["file"] = str(Path(path).resolve().parent / cal)
     _check_values(name, base)
     base["_source"] = name
     return base

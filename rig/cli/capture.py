@@ -9,11 +9,12 @@ from pathlib import Path
 
 from processing.errors import InputError
 from processing.formats.take import FRAME_FORMATS
+from rig.cli.options import input_file
 from rig.cli.progress import Progress
 
 
 def cmd_capture(args) -> int:
-    from rig.capture.capture import capture_take
+    from rig.capture.capture import capture_take, load_take_calibration
     from rig.capture.config import load_rig_config
 
     out = Path(args.out)
@@ -21,9 +22,14 @@ def cmd_capture(args) -> int:
         raise InputError(f"take {args.out} already exists; choose another --out (takes are never overwritten)")
     if not out.parent.is_dir():
         raise InputError(f"--out {args.out}: the directory {out.parent} does not exist")
-    load_rig_config(args.config)
+    cfg = load_rig_config(args.config)
+    if args.calibration:
+        input_file(Path(args.calibration) / "calibration.json" if Path(args.calibration).is_dir() else args.calibration,
+                   "--calibration")
+    load_take_calibration(cfg, args.calibration)  # a wrong file is refused before any camera opens
     with Progress(f"capturing {args.out}", args.verbose) as progress:
-        res = capture_take(args.out, args.config, progress.step, frame_format=args.frame_format)
+        res = capture_take(args.out, args.config, progress.step, frame_format=args.frame_format,
+                           calibration=args.calibration)
     b = res.bracket
     ex = b["exposures_us"]
     print(f"wrote take {res.path}: {len(ex)} probe frames ({ex[0]}..{ex[-1]} us, {b['mode']} bracket), 1 scene frame; "
@@ -39,4 +45,7 @@ def add_parser(subparsers, sim_subparsers=None) -> None:
     p.add_argument("--out", required=True, help="take directory to create (never overwritten)")
     p.add_argument("--frame-format", choices=FRAME_FORMATS, default="png",
                    help="png (compact, default) or tiff (uncompressed: fastest for the daemon to read)")
+    p.add_argument("--calibration", metavar="CAL",
+                   help="lightrig calibrate's CAL/calibration.json (or CAL): fills the take's intrinsics, probe, "
+                        "probe-to-scene rotation and response (default: the rig config's [calibration] file)")
     p.set_defaults(func=cmd_capture)

@@ -1,13 +1,17 @@
 """`lightrig hdr calibrate` and `lightrig hdr merge`: response calibration and bracket merging from files.
 
-    lightrig hdr calibrate IMAGES... --exposure-us LIST --out response.json
-    lightrig hdr merge IMAGES... --exposure-us LIST [--response response.json] --out merged.exr
+    lightrig hdr calibrate IMAGES... [EXPOSURES] --out response.json
+    lightrig hdr merge IMAGES... [EXPOSURES] [--response response.json] --out merged.exr
 
-LIST is comma-separated integer microseconds, one per image in the same order. ``merge`` without
-``--response`` calibrates from the same images first. It writes the merged radiance (float32
-OpenEXR), ``<stem>.clipped.png`` (8-bit mask: 255 where a pixel had no unclipped sample, so its
-value is a lower bound; 128 where it was black in every frame; 0 elsewhere) and ``<stem>.json``
-(exposures, response used, frames used, warnings). Existing outputs are kept unless ``--overwrite``.
+EXPOSURES, one source, one value per image in the same order: ``--exposure-s 1/1024,1/256,0.5``
+(seconds, decimals or fractions, kept exact), ``--exposures-file FILE`` (one time in seconds per
+line, as Memorial's ``shutter_times.txt``), ``--exposure-us LIST`` (integer microseconds), or the
+images' EXIF (``--exposure-from-exif``, and the default when no exposure option is given).
+``merge`` without ``--response`` calibrates from the same images first. It writes the merged
+radiance (float32 OpenEXR), ``<stem>.clipped.png`` (8-bit mask: 255 where a pixel had no unclipped
+sample, so its value is a lower bound; 128 where it was black in every frame; 0 elsewhere) and
+``<stem>.json`` (exposures as given and in seconds, response used, frames used, warnings).
+Existing outputs are kept unless ``--overwrite``. See docs/hdr.md.
 """
 from __future__ import annotations
 
@@ -44,6 +48,15 @@ def _exposure_list(text: str) -> list[int]:
     return out
 
 
+def _seconds_list(text: str):
+    from processing.hdr.exposures import parse_seconds_list
+
+    try:
+        return parse_seconds_list(text, where=None)  # argparse names the option
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _gain_list(text: str) -> list[float]:
     try:
         return [float(v) for v in text.split(",") if v.strip()]
@@ -51,41 +64,96 @@ def _gain_list(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"gains are comma-separated numbers, got {text!r}") from None
 
 
+EXPOSURE_OPTIONS = "--exposure-s, --exposures-file or --exposure-us"
+
+
+def _bracket(args, paths: list[Path]):
+    """The exposures from the one source given (the EXIF when none is), checked against the images."""
+    from processing.hdr import exposures
+
+    if args.exposure_us is not None:
+        bad = [v for v in args.exposure_us if v <= 0]
+        if bad:
+            raise InputError(f"exposures must be positive integer microseconds, got {bad[0]}")
+        br, option = exposures.given_bracket(exposures.from_microseconds(args.exposure_us), "--exposure-us"), "--exposure-us"
+    elif args.exposure_s is not None:
+        br, option = exposures.given_bracket(args.exposure_s, "--exposure-s"), "--exposure-s"
+    elif args.exposures_file is not None:
+        f = input_file(args.exposures_file, "--exposures-file")
+        br, option = exposures.given_bracket(exposures.read_exposures_file(f), f"--exposures-file {f}"), "--exposures-file"
+    else:
+        br, option = _exif_bracket(args, paths), "the images' EXIF"
+    exposures.check_count(br, len(paths), option)
+    return br
+
+
+def _exif_bracket(args, paths: list[Path]):
+    from processing.formats.exif import read_exposure_exif
+    from processing.hdr import exposures
+
+    records = [read_exposure_exif(p) for p in paths]
+    if not args.exposure_from_exif and any(r.exposure_s is None for r in records):
+        raise InputError(f"no exposure times: give {EXPOSURE_OPTIONS}, one per image "
+                         f"({sum(r.exposure_s is None for r in records)} of {len(paths)} images have no EXIF ExposureTime)")
+    br = exposures.exif_bracket(records, [str(p) for p in paths],
+                                allow_aperture=args.allow_varying or args.allow_varying_aperture,
+                                allow_iso=args.allow_varying or args.allow_varying_iso)
+    if br.gains is not None and args.gains is not None:
+        raise InputError("--gains and the images' EXIF ISO both give the gains: drop --gains, or give the exposures "
+                         f"with {EXPOSURE_OPTIONS}")
+    return br
+
+
 def _check_inputs(args) -> list[Path]:
     """Images, exposures, gains and the response file, checked before any image is decoded."""
+    from processing.formats.image_files import JPEG_REFUSAL, is_jpeg
+
     paths = [input_file(p, "image") for p in args.images]
-    us = args.exposure_us
-    if len(us) != len(paths):
-        raise InputError(f"{len(paths)} images but {len(us)} exposures in --exposure-us")
-    bad = [v for v in us if v <= 0]
-    if bad:
-        raise InputError(f"exposures must be positive integer microseconds, got {bad[0]}")
+    jpegs = [p for p in paths if is_jpeg(p)]
+    if jpegs and not args.allow_jpeg:
+        raise InputError(f"{jpegs[0]}: {len(jpegs)} of {len(paths)} frames are JPEG, refused: {JPEG_REFUSAL}")
+    args.bracket = _bracket(args, paths)
     if args.gains is not None:
         if len(args.gains) != len(paths):
             raise InputError(f"{len(paths)} images but {len(args.gains)} gains in --gains")
         bad = [v for v in args.gains if not (math.isfinite(v) and 0 < v <= MAX_GAIN)]
         if bad:
             raise InputError(f"gains must be multipliers in (0, {MAX_GAIN:g}], got {bad[0]:g}")
+    if args.bracket.gains is not None:
+        bad = [v for v in args.bracket.gains if v > MAX_GAIN]
+        if bad:
+            raise InputError(f"the EXIF ISO gives a gain of {bad[0]:g}, over the {MAX_GAIN:g} a sensor may have")
     if getattr(args, "response", None):
         input_file(args.response, "response")
     return paths
 
 
 def _load(args) -> tuple[list[np.ndarray], np.ndarray, np.ndarray | None, list[str]]:
-    from processing.formats.image_files import read_ldr_image
+    from processing.formats.image_files import JPEG_WARNING, is_jpeg, read_ldr_image
 
     paths = [Path(p) for p in args.images]
-    us = args.exposure_us
-    gains = None if args.gains is None else np.asarray(args.gains, dtype=np.float64)
+    br = args.bracket
+    gain_list = br.gains if br.gains is not None else args.gains
+    gains = None if gain_list is None else np.asarray(gain_list, dtype=np.float64)
+    # exact seconds to float64 only here, at the merge's door: float(Fraction) is correctly rounded
+    t = np.asarray(br.seconds, dtype=np.float64)
     images = [read_ldr_image(p) for p in paths]
     warnings: list[str] = []
+    jpegs = [p.name for p in paths if is_jpeg(p)]
+    if jpegs:
+        warnings.append(f"{len(jpegs)} of {len(paths)} frames are {JPEG_WARNING}")
     if getattr(args, "align", False):
         from processing.hdr.align import align_bracket
 
-        images, shifts = align_bracket(images, us)
+        images, shifts = align_bracket(images, t)
         if any(s != (0, 0) for s in shifts):
             warnings.append(f"aligned with shifts (dx, dy) {shifts}")
-    return images, np.asarray(us, dtype=np.float64) * 1e-6, gains, warnings
+    return images, t, gains, warnings
+
+
+def _us_record(br) -> list:
+    """Effective exposures in microseconds, as integers where they are whole (as takes record them)."""
+    return [int(v) if float(v).is_integer() else v for v in br.microseconds]
 
 
 def _refuse_existing(paths: list[Path], inputs: list[str], overwrite: bool) -> None:
@@ -93,13 +161,16 @@ def _refuse_existing(paths: list[Path], inputs: list[str], overwrite: bool) -> N
         output_file(p, overwrite, inputs=tuple(inputs), make_parents=False)
 
 
-def _refuse_contradicting(factors, us: list[int], what: str) -> None:
+def _refuse_contradicting(factors, br, what: str) -> None:
     """As ``lightrig process`` does for a take: two or more frames whose brightness contradicts their
     exposure mean the exposure list itself is wrong (reversed, shifted, in the wrong unit)."""
     from processing.hdr.checks import check_consistency
 
-    check_consistency(factors, us, what, where="--exposure-us (the same order as the images, in microseconds)",
-                      frames="the images")
+    where = {"--exposure-us": "--exposure-us (the same order as the images, in microseconds)",
+             "--exposure-s": "--exposure-s (the same order as the images, in seconds)",
+             "exif": "the images' EXIF (a camera's recorded times are nominal), or give the exposures"}.get(
+        br.source, f"{br.source} (the same order as the images, in seconds)")
+    check_consistency(factors, br.microseconds, what, where=where, frames="the images")
 
 
 # The calibration's residual: scatter of the fit, natural-log units of exposure (0.1 is about 10%).
@@ -133,7 +204,8 @@ def cmd_calibrate(args) -> int:
     extra = {} if args.samples is None else {"samples": args.samples}
     spec = debevec1997.calibrate(images, t, g, **extra, smoothness=args.smoothness,
                                  seed=args.seed, on_mismatch=args.on_mismatch)
-    _refuse_contradicting(spec.get("exposure_factors"), args.exposure_us, "hdr calibrate")
+    _refuse_contradicting(spec.get("exposure_factors"), args.bracket, "hdr calibrate")
+    spec["exposures"] = args.bracket.record()
     spec["warnings"] = notes + spec["warnings"]
     spec["images"] = [Path(p).name for p in args.images]
     if args.camera:
@@ -175,10 +247,11 @@ def cmd_merge(args) -> int:
                   "frames_used": spec["frames_used"]}
     inv = response.inverse_table(spec, bits)
     m = merge.merge(images, t, g, inv, args.radiance_per_unit, on_mismatch=args.on_mismatch)
-    _refuse_contradicting(m.meta.get("exposure_factors"), args.exposure_us, "hdr merge")
+    _refuse_contradicting(m.meta.get("exposure_factors"), args.bracket, "hdr merge")
     warnings = notes + m.warnings
     mask = np.where(m.clipped, 255, np.where(m.black, 128, 0)).astype(np.uint8)
-    meta = {"images": [Path(p).name for p in args.images], "exposures_us": args.exposure_us,
+    meta = {"images": [Path(p).name for p in args.images], "exposures_us": _us_record(args.bracket),
+            "exposures": args.bracket.record(),
             "gains": None if g is None else g.tolist(), "response": source,
             "radiance_per_unit": args.radiance_per_unit, "mask": mask_path.name,
             "mask_values": {"255": "no unclipped sample: the value is a lower bound", "128": "black in every frame"},
@@ -201,12 +274,28 @@ def add_parser(subparsers, sim_subparsers=None) -> None:
     ss = p.add_subparsers(dest="hdr_command", required=True, metavar="SUBCOMMAND")
 
     def common(q, out_help):
-        q.add_argument("images", nargs="+", help="8- or 16-bit frames of one bracket")
-        q.add_argument("--exposure-us", required=True, type=_exposure_list, metavar="LIST",
-                       help="comma-separated exposure of each image, integer microseconds")
+        q.add_argument("images", nargs="+", help="8- or 16-bit PNG or TIFF frames of one bracket (JPEG: --allow-jpeg)")
+        src = q.add_mutually_exclusive_group()
+        src.add_argument("--exposure-s", type=_seconds_list, metavar="LIST",
+                         help="comma-separated exposure of each image in seconds, decimals or fractions "
+                              "(1/1024,1/256,0.5), kept exact")
+        src.add_argument("--exposures-file", metavar="FILE",
+                         help="exposure of each image in seconds, one per line (as shutter_times.txt)")
+        src.add_argument("--exposure-us", type=_exposure_list, metavar="LIST",
+                         help="comma-separated exposure of each image, integer microseconds")
+        src.add_argument("--exposure-from-exif", action="store_true",
+                         help="read ExposureTime, FNumber and ISO from the images' EXIF (the default when "
+                              "no exposure option is given)")
+        q.add_argument("--allow-varying-aperture", action="store_true",
+                       help="EXIF: accept a bracket whose f-number changes (exposure scaled by (N_ref/N)^2)")
+        q.add_argument("--allow-varying-iso", action="store_true",
+                       help="EXIF: accept a bracket whose ISO changes (used as the gain ISO/ISO_lowest)")
+        q.add_argument("--allow-varying", action="store_true", help="both of the above")
         q.add_argument("--gains", type=_gain_list, metavar="LIST",
                        help=f"comma-separated analogue gain multipliers, each in (0, {MAX_GAIN:g}] (default 1)")
         q.add_argument("--out", required=True, help=out_help)
+        q.add_argument("--allow-jpeg", action="store_true",
+                       help="merge JPEG frames anyway (lossy: colour balance off by up to 2x, docs/hdr.md)")
         q.add_argument("--align", action="store_true", help="align a handheld bracket first (median threshold bitmaps)")
         q.add_argument("--on-mismatch", choices=MISMATCH_ACTIONS, default="exclude",
                        help="a frame whose brightness contradicts its exposure: leave out (default), warn, or fail")
