@@ -54,3 +54,42 @@ def test_live_reconnects_with_backoff_and_reports(tmp_path):
     maps = json.loads((latest / "maps.json").read_text())
     assert maps["source"]["take"].startswith("live/live-")
     assert len(list((tmp_path / "captures").iterdir())) == 2  # what was captured is kept
+
+
+def test_live_takes_carry_the_rig_configs_calibration(tmp_path):
+    """[calibration] file in the rig config reaches the live daemon's takes (probe intrinsics,
+    response, ball), as it reaches `lightrig capture`'s; one for another resolution is refused."""
+    import pytest
+
+    from processing.errors import InputError
+    from processing.formats import jsonio
+    from rig.capture.capture import capture_take
+    from tests.test_capture_calibration import SMALL, _calibration_from
+
+    (tmp_path / "rig.toml").write_text(SMALL)
+    plain = capture_take(tmp_path / "plain", tmp_path / "rig.toml").path
+    cal = _calibration_from(json.loads((plain / "manifest.json").read_text()))
+    jsonio.write_json(tmp_path / "calibration.json", cal)
+    (tmp_path / "live.toml").write_text(SMALL + '[calibration]\nfile = "calibration.json"\n')
+    cfg = tmp_path / "scene.toml"
+    cfg.write_text(FAST)
+    profile, config = load_config(cfg)
+    d = Daemon(None, tmp_path / "out", profile, config)
+    with d:
+        src = LiveSource(d, rig_config=tmp_path / "live.toml", interval_s=0.0, max_updates=1,
+                         keep_captures=tmp_path / "captures")
+        assert src.run() == 0
+    kept = next((tmp_path / "captures").iterdir())
+    m = json.loads((kept / "manifest.json").read_text())
+    assert m["probe"]["radius_px"] == cal["probe"]["radius_px"] and m["probe"]["center_px"] == cal["probe"]["center_px"]
+    assert m["cameras"]["probe"]["response"]["inverse"] == cal["cameras"]["probe"]["response"]["inverse"]
+    assert m["source"]["calibration"]["file"].endswith("calibration.json")
+    # a calibration made at another resolution is refused when the camera opens, in one line
+    bad = json.loads(json.dumps(cal))
+    bad["cameras"]["probe"]["intrinsics"]["width"] = 128
+    jsonio.write_json(tmp_path / "calibration.json", bad)
+    d = Daemon(None, tmp_path / "out2", profile, config)
+    with d:
+        src = LiveSource(d, rig_config=tmp_path / "live.toml", interval_s=0.0, max_updates=1)
+        with pytest.raises(InputError, match="128"):
+            src.run()

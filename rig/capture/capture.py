@@ -258,7 +258,7 @@ def _check_calibration(loaded: tuple[dict, Path], cams: _Cameras) -> None:
         cams.roi = cams.geometry.footprint(caps.height, caps.width)
 
 
-def _apply_calibration(manifest: dict, loaded: tuple[dict, Path]) -> dict:
+def apply_calibration(manifest: dict, loaded: tuple[dict, Path]) -> dict:
     """The manifest with the calibration's records in (``apply_to_manifest``) and where they came from."""
     from rig.calibration.records import apply_to_manifest
 
@@ -320,7 +320,7 @@ def capture_take(out: str | Path, config: str | Path | None = None, progress: Pr
                + frame_records("scene", [scene_frame], frame_format=frame_format))
     manifest = _manifest(cfg, cams, geometry, rot, cameras, info)
     if loaded is not None:
-        manifest = _apply_calibration(manifest, loaded)
+        manifest = apply_calibration(manifest, loaded)
     path = write_take(out, manifest, records, extras=truth)
     log.info("captured %s: %d probe frames, 1 scene frame", path, len(probe_frames))
     return CaptureResult(path, info, warnings)

@@ -31,8 +31,11 @@ def bracket_plan(cfg: dict) -> BracketPlan:
     return BracketPlan.geometric(int(b["base_exposure_us"]), int(b["count"]), float(b["ev_step"]), gain)
 
 
-def take_from_frames(name: str, describe: dict, frames, created: str | None = None) -> Take:
-    """A validated in-memory take from a probe camera's description and a captured bracket."""
+def take_from_frames(name: str, describe: dict, frames, created: str | None = None, calibration=None) -> Take:
+    """A validated in-memory take from a probe camera's description and a captured bracket, with
+    ``calibration`` ((calibration.json, its path), ``load_take_calibration``) applied where given:
+    the probe camera's intrinsics and response and the probe geometry (``probe_to_world`` stays the
+    camera's: a live take has no scene camera pose to carry ``probe_to_scene`` to the world)."""
     records = frame_records("probe", frames)
     manifest = {
         "format": FORMAT, "version": VERSION,
@@ -44,6 +47,10 @@ def take_from_frames(name: str, describe: dict, frames, created: str | None = No
     }
     if "probe_to_world" in describe:
         manifest["probe_to_world"] = describe["probe_to_world"]
+    if calibration is not None:
+        from rig.capture.capture import apply_calibration
+
+        manifest = apply_calibration(manifest, calibration)
     root = Path("live") / name
     recs = parse_manifest(root, manifest)
     return Take(root, manifest, recs, {r.file: img for r, img in records})
@@ -68,6 +75,9 @@ class LiveSource:
                  backoff_max_s: float = 30.0, keep_captures: str | Path | None = None):
         self.daemon = daemon
         self.cfg = load_rig_config(rig_config)
+        from rig.capture.capture import load_take_calibration
+
+        self.calibration = load_take_calibration(self.cfg, None)  # [calibration] file, read before any camera opens
         self.plan = bracket_plan(self.cfg)
         self.interval_s = float(interval_s)
         self.max_updates = max_updates
@@ -115,6 +125,11 @@ class LiveSource:
         except DeviceError as exc:
             self._failed(exc)
             return False
+        if self.calibration is not None:
+            from rig.capture.capture import check_calibration_camera
+
+            cal, path = self.calibration
+            check_calibration_camera(cal, path, "probe", self.camera, self.camera.describe())
         if self._ever_open:
             self.state["reconnects"] += 1
         self._ever_open = True
@@ -136,7 +151,7 @@ class LiveSource:
         self.state.update(consecutive_failures=0, camera="connected")
         self.state["brackets"] += 1
         name = f"live-{_dt.datetime.now(_dt.UTC).strftime('%Y%m%dT%H%M%S')}-{self.state['brackets']:06d}"
-        take = take_from_frames(name, describe, frames)
+        take = take_from_frames(name, describe, frames, calibration=self.calibration)
         if self.keep_captures is not None:
             m = {k: v for k, v in take.manifest.items() if k not in ("format", "version", "frames")}
             write_take(self.keep_captures / name, m, frame_records("probe", frames))
