@@ -193,6 +193,113 @@ def render_radiance(cam, planes: list[Plane], ball: Ball | None = None, world: W
     return out
 
 
+# ----------------------------------------------------------------------------------- harder ball views
+@dataclass(frozen=True)
+class BallHazards:
+    """What real chrome balls show near their rim, for views harder than the set's defaults.
+
+    reflectivity: the ball's (None keeps the scene's). horizon_inside_px: the world is turned so
+    that the reflected horizon (sky above, ground below) runs parallel to the rim this many pixels
+    inside it, centred on the image direction ``horizon_side_deg`` from the ball's centre (0 = +u,
+    90 = +v, i.e. the lower side). rim_light_inside_px: a small bright light (a sun of
+    ``rim_light_radius_deg`` and ``rim_light_radiance``) whose reflection lies this far inside the
+    rim at ``rim_light_side_deg``. None leaves that hazard out.
+    """
+
+    reflectivity: float | None = None
+    horizon_inside_px: float | None = None
+    horizon_side_deg: float = 90.0
+    rim_light_inside_px: float | None = None
+    rim_light_side_deg: float = 135.0
+    rim_light_radius_deg: float = 1.0
+    rim_light_radiance: float = 3000.0
+
+
+def _reflected_at(cam, ball: Ball, uv: np.ndarray) -> np.ndarray:
+    """The mirror reflection (camera frame, unit) of the camera ray through pixel ``uv`` off ``ball``."""
+    d = cam.rays(np.array(uv[0]), np.array(uv[1])).reshape(3)
+    b = d @ ball.center
+    disc = b * b - (ball.center @ ball.center - ball.radius ** 2)
+    if disc < 0:
+        raise InputError("the hazard's pixel misses the ball")
+    p = (b - math.sqrt(disc)) * d
+    n = (p - ball.center) / ball.radius
+    return d - 2.0 * (d @ n) * n
+
+
+def _rim_pixel(cam, ball: Ball, inside_px: float, side_deg: float) -> np.ndarray:
+    """The pixel ``inside_px`` inside the ball's outline along the image direction ``side_deg``."""
+    c_px = cam.project(ball.center)
+    dist = float(np.linalg.norm(ball.center))
+    r_px = math.sqrt(cam.fx * cam.fy) * math.tan(math.asin(ball.radius / dist))
+    ang = math.radians(side_deg)
+    return c_px + (r_px - inside_px) * np.array([math.cos(ang), math.sin(ang)])
+
+
+def hazard_world(cam, ball: Ball, world: World, hz: BallHazards, yaw_deg: float) -> tuple[np.ndarray, World]:
+    """The environment rotation (camera -> world, for ``render_radiance``) and the world with the
+    hazards of ``hz`` placed (see ``BallHazards``); ``yaw_deg`` turns the world about its up axis."""
+    from sim.world import Sun
+
+    if hz.horizon_inside_px is None:
+        rot = rotation([0, 1, 0], yaw_deg) @ np.diag([1.0, -1.0, -1.0])
+    else:
+        r = _reflected_at(cam, ball, _rim_pixel(cam, ball, hz.horizon_inside_px, hz.horizon_side_deg))
+        a = ball.center / np.linalg.norm(ball.center)
+        # world up: perpendicular to that reflection, in its plane with the ball's axis (so the
+        # horizon's reflection runs along the rim there, the sky between it and the rim)
+        up = a - (a @ r) * r
+        up /= np.linalg.norm(up)
+        ex = np.cross(up, a)
+        ex /= np.linalg.norm(ex)
+        ez = np.cross(ex, up)
+        rot = rotation([0, 1, 0], yaw_deg) @ np.stack([ex, up, ez])
+    if hz.rim_light_inside_px is not None:
+        r = _reflected_at(cam, ball, _rim_pixel(cam, ball, hz.rim_light_inside_px, hz.rim_light_side_deg))
+        sun = Sun(rot @ (r / np.linalg.norm(r)), math.radians(hz.rim_light_radius_deg),
+                  np.full(3, float(hz.rim_light_radiance)), "rim light")
+        world = World(world.sky_zenith, world.sky_horizon, world.ground_radiance, [*world.suns, sun], world.areas)
+    return rot, world
+
+
+def _in_view(cam, d: np.ndarray, margin_rad: float) -> bool:
+    """Whether direction ``d`` (camera frame) lies within ``margin_rad`` of the camera's image."""
+    if d[2] <= 0:
+        return False
+    pad = margin_rad * math.sqrt(cam.fx * cam.fy)
+    u, v = cam.project(d)
+    return -pad <= u <= cam.width - 1 + pad and -pad <= v <= cam.height - 1 + pad
+
+
+def render_hazard_ball_view(sc: CalibrationScene, spec: BoardSpec, hz: BallHazards, seed: int,
+                            world: World | None = None, sensor: SensorModel | None = None) -> tuple[np.ndarray, dict]:
+    """One probe-camera view of the ball and its marker with the hazards ``hz``: 8-bit codes and
+    the truth (the ball's ``center_px`` and ``radius_px``, as ``truth.json`` records them)."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(seed)
+    cam = sc.probe_cam
+    ball = sc.ball if hz.reflectivity is None else replace(sc.ball, reflectivity=float(hz.reflectivity))
+    if world is None:
+        from importlib import resources
+
+        world = World.from_toml(Path(str(resources.files("rig.defaults") / "world.toml")))
+    Rm, tm = ball_marker_pose(sc, spec, rng)
+    for _ in range(100):
+        rot, hw = hazard_world(cam, ball, world, hz, rng.uniform(0, 360))
+        # the world's own suns out of the direct view (they would set the exposure and hide the marker)
+        if not any(_in_view(cam, rot.T @ sun.direction, 4.0 * sun.angular_radius) for sun in world.suns):
+            break
+    world = hw
+    rad = render_radiance(cam, [marker_plane(spec, Rm, tm, 2.5)], ball, world, rot, supersample=sc.supersample)
+    codes, _ = _expose(sensor or default_sensor(), rad, rng)
+    dist = float(np.linalg.norm(ball.center))
+    truth = {"center_px": cam.project(ball.center).tolist(),
+             "radius_px": math.sqrt(cam.fx * cam.fy) * math.tan(math.asin(ball.radius / dist)),
+             "marker_to_camera_R": Rm.tolist(), "marker_to_camera_t": tm.tolist()}
+    return codes, truth
+
+
 def default_sensor() -> SensorModel:
     return SensorModel(k_electrons=5.0e4, full_well_e=20000.0, read_noise_e=3.0, qe=(0.9, 1.0, 0.8), bit_depth=8,
                        response=Response("filmic", 2.2, 1.3))

@@ -6,12 +6,14 @@
    bottom-left of a marker frame with x right, y up, z out of the face) times the ball's known offset
    in the marker frame gives the ball centre; with the ball radius that predicts its outline.
 2. Radial edge search: along rays from the predicted centre through the predicted outline, the
-   strongest derivative-of-Gaussian response is found to a fraction of a pixel (twice, the second
-   time in a narrow band round the first fit).
+   strongest derivative-of-Gaussian response is found to a fraction of a pixel; round that first
+   fit the rim itself is then located twice by ``rig.calibration.ball_rim`` (the outermost
+   darker-inside edge of each ray, told apart from reflections just inside it, each ray weighted
+   by how well it fixes the rim).
 3. Fit: the outline of a sphere seen by a calibrated camera is a cone of viewing rays, i.e. a small
    circle on the sphere of directions: unit rays r with r . a = cos(alpha). The edge points are
-   undistorted to rays and that circle is fitted robustly (RANSAC, then least squares on the inliers
-   and Gauss-Newton on the angular residuals). This is the ellipse fit constrained to the three
+   undistorted to rays and that circle is fitted robustly (RANSAC, then weighted least squares on
+   the inliers and Gauss-Newton on the angular residuals). This is the ellipse fit constrained to the three
    degrees of freedom a sphere's image has; a free five-parameter ellipse (``cv2.fitEllipseAMS``) is
    fitted as well and reported in the probe record's ``ellipse``.
 
@@ -28,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from processing.probe.geometry import MirrorBall
+from rig.calibration import ball_rim
 from rig.calibration.board import BoardSpec, CalibrationError
 from rig.calibration.intrinsics import normalised_points, to_gray
 
@@ -50,6 +53,10 @@ class BallResult:
     ellipse: dict | None
     marker_reprojection_px: float
     warnings: list[str] = field(default_factory=list)
+    predicted_radius_px: float = float("nan")  # what the marker's distance and ball_radius_m predict
+    sector_bias_px: list[float] = field(default_factory=list)  # per 45-degree sector: mean residual, outward +
+    sector_weight: list[float] = field(default_factory=list)   # each sector's share of the fit's weight
+    center_sigma_px: float = float("nan")  # the fitted centre's standard error (from the weighted fit)
 
 
 def _project(dirs: np.ndarray, K: np.ndarray, dist: np.ndarray, model: str) -> np.ndarray:
@@ -163,17 +170,22 @@ def _edge_search(gray: np.ndarray, centre_px: np.ndarray, outline_px: np.ndarray
     return pts, strength
 
 
-def _circle_lsq(r: np.ndarray) -> tuple[np.ndarray, float]:
-    """Small circle r . a = cos(alpha) through unit rays: linear least squares for w = a / cos(alpha)."""
-    w, *_ = np.linalg.lstsq(r, np.ones(len(r)), rcond=None)
-    nw = float(np.linalg.norm(w))
-    if not nw > 1.0:
+def _circle_lsq(r: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Small circle r . a = cos(alpha) through unit rays: linear least squares for w = a / cos(alpha),
+    each ray weighted by ``w`` (None: equally)."""
+    sw = np.ones(len(r)) if w is None else np.sqrt(w)
+    v, *_ = np.linalg.lstsq(r * sw[:, None], sw, rcond=None)
+    nv = float(np.linalg.norm(v))
+    if not nv > 1.0:
         raise ValueError("degenerate outline")
-    return w / nw, math.acos(min(1.0, 1.0 / nw))
+    return v / nv, math.acos(min(1.0, 1.0 / nv))
 
 
-def _circle_gn(r: np.ndarray, a: np.ndarray, alpha: float, iters: int = 10) -> tuple[np.ndarray, float]:
-    """Gauss-Newton on the angular residuals acos(r . a) - alpha over (a on the sphere, alpha)."""
+def _circle_gn(r: np.ndarray, a: np.ndarray, alpha: float, iters: int = 10, w: np.ndarray | None = None
+               ) -> tuple[np.ndarray, float]:
+    """Gauss-Newton on the angular residuals acos(r . a) - alpha over (a on the sphere, alpha),
+    weighted by ``w`` (None: equally)."""
+    sw = np.ones(len(r)) if w is None else np.sqrt(w)
     for _ in range(iters):
         e1, e2 = _basis(a)
         c = np.clip(r @ a, -1.0, 1.0)
@@ -182,7 +194,7 @@ def _circle_gn(r: np.ndarray, a: np.ndarray, alpha: float, iters: int = 10) -> t
         res = th - alpha
         # d theta / d a along e1, e2: -(r . e) / sin(theta)
         J = np.stack([-(r @ e1) / sn, -(r @ e2) / sn, -np.ones(len(r))], axis=1)
-        delta, *_ = np.linalg.lstsq(J, -res, rcond=None)
+        delta, *_ = np.linalg.lstsq(J * sw[:, None], -res * sw, rcond=None)
         a = a + delta[0] * e1 + delta[1] * e2
         a /= np.linalg.norm(a)
         alpha += float(delta[2])
@@ -191,11 +203,13 @@ def _circle_gn(r: np.ndarray, a: np.ndarray, alpha: float, iters: int = 10) -> t
     return a, alpha
 
 
-def _fit_outline(rays: np.ndarray, px_per_rad: float, rng: np.random.Generator, tol_px: float
-                 ) -> tuple[np.ndarray, float, np.ndarray]:
-    """Robust small-circle fit: RANSAC over triples, least squares and Gauss-Newton on the inliers,
-    then trimming at 3 robust sigmas. Returns axis, alpha and the inlier mask."""
+def _fit_outline(rays: np.ndarray, px_per_rad: float, rng: np.random.Generator, tol_px: float,
+                 w: np.ndarray | None = None) -> tuple[np.ndarray, float, np.ndarray]:
+    """Robust small-circle fit: RANSAC over triples, least squares and Gauss-Newton on the inliers
+    (weighted by ``w``, 1/px^2, when given), then trimming at 3 robust sigmas of the residuals in
+    units of each point's own uncertainty. Returns axis, alpha and the inlier mask."""
     n = len(rays)
+    sw = np.ones(n) if w is None else np.sqrt(w / np.median(w))
     best_in = None
     for _ in range(300):
         idx = rng.choice(n, 3, replace=False)
@@ -211,17 +225,44 @@ def _fit_outline(rays: np.ndarray, px_per_rad: float, rng: np.random.Generator, 
         raise ValueError("no consistent outline")
     inl = best_in
     for _ in range(4):
-        a, al = _circle_lsq(rays[inl])
-        a, al = _circle_gn(rays[inl], a, al)
-        err = (np.arccos(np.clip(rays @ a, -1, 1)) - al) * px_per_rad
-        sig = 1.4826 * np.median(np.abs(err[inl]))
-        new = np.abs(err) < max(3.0 * sig, 0.1)
+        ww = None if w is None else w[inl]
+        a, al = _circle_lsq(rays[inl], ww)
+        a, al = _circle_gn(rays[inl], a, al, w=ww)
+        z = (np.arccos(np.clip(rays @ a, -1, 1)) - al) * px_per_rad * sw
+        sig = 1.4826 * np.median(np.abs(z[inl]))
+        new = np.abs(z) < max(3.0 * sig, 0.1)
         if (new == inl).all():
             break
         inl = new
         if inl.sum() < 12:
             raise ValueError("too few outline points")
     return a, al, inl
+
+
+def _centre_sigma(r: np.ndarray, a: np.ndarray, alpha: float, w: np.ndarray, err_px: np.ndarray, f: float) -> float:
+    """Standard error (px) of the outline's centre: the weighted Gauss-Newton normal matrix at the
+    fit, scaled by the residuals' own weighted variance (so a rim seen along only part of the
+    outline, whose centre the points hardly fix, shows here)."""
+    e1, e2 = _basis(a)
+    c = np.clip(r @ a, -1.0, 1.0)
+    sn = np.sqrt(np.maximum(1 - c * c, 1e-18))
+    J = np.stack([-(r @ e1) / sn, -(r @ e2) / sn, -np.ones(len(r))], axis=1) * f  # px per radian
+    N = J.T @ (J * w[:, None])
+    dof = max(1, len(r) - 3)
+    s2 = float(np.sum(w * err_px ** 2)) / dof
+    try:
+        cov = np.linalg.inv(N) * s2
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return float(f * math.sqrt(max(cov[0, 0] + cov[1, 1], 0.0)))
+
+
+def _fit_or_fail(rays, f, rng, tol, w, name, r_px0):
+    try:
+        return _fit_outline(rays, f, rng, tol, w)
+    except (ValueError, np.linalg.LinAlgError):
+        raise CalibrationError(f"{name}: no ball outline found near the marker's prediction ({r_px0:.0f} px radius): "
+                               f"check ball_radius_m and ball_offset_m, and give the ball a contrasting backdrop") from None
 
 
 def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndarray, model: str = "pinhole",
@@ -248,29 +289,37 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     rng = np.random.default_rng(seed)
     a, alpha = a0, alpha0
     warnings: list[str] = []
-    inl = None
-    # wide search round the marker's prediction, then a narrow one round the first fit
-    for half_width, tol, outer in ((max(5.0, 0.15 * r_px0), 1.5, False), (2.5, 0.5, True)):
+    # a wide search round the marker's prediction (the strongest edge per ray) finds the ball
+    half_width = max(5.0, 0.15 * r_px0)
+    ctr = _project(a[None], K, dist, model)[0]
+    outline = _project(_outline_dirs(a, alpha, phi), K, dist, model)
+    pts, strength = _edge_search(gray, ctr, outline, half_width)
+    ok = strength > 0
+    if ok.sum() < 24:
+        raise CalibrationError(f"{name}: the ball's outline is mostly outside the image: centre the ball in the "
+                               f"probe camera's view")
+    # weak responses (flat regions) are not edges: keep those above a robust floor
+    ok &= strength > 0.25 * np.median(strength[ok])
+    a, alpha = _fit_or_fail(_rays(pts[ok], K, dist, model), f, rng, 1.5, None, name, r_px0)[:2]
+    # then the rim itself, twice, round the fit: the outermost darker-inside edge of each ray
+    for _ in range(2):
         ctr = _project(a[None], K, dist, model)[0]
         outline = _project(_outline_dirs(a, alpha, phi), K, dist, model)
-        pts, strength = _edge_search(gray, ctr, outline, half_width, outermost=outer)
-        ok = strength > 0
+        s, prof, nrm, valid = ball_rim.profiles(gray, ctr, outline)
+        rim = ball_rim.locate_rim(s, prof, valid)
+        ok = rim.ok
         if ok.sum() < 24:
-            raise CalibrationError(f"{name}: the ball's outline is mostly outside the image: centre the ball in the "
-                                   f"probe camera's view")
-        # weak responses (flat regions) are not edges: keep those above a robust floor
-        floor = 0.25 * np.median(strength[ok])
-        ok &= strength > floor
+            raise CalibrationError(f"{name}: too little of the ball's rim stands out from its background: give the "
+                                   f"ball a plain backdrop and keep its whole outline inside the image")
+        pts = outline + rim.offset[:, None] * nrm
         rays = _rays(pts[ok], K, dist, model)
-        try:
-            a, alpha, inl_ok = _fit_outline(rays, f, rng, tol)
-        except (ValueError, np.linalg.LinAlgError):
-            raise CalibrationError(f"{name}: no ball outline found near the marker's prediction ({r_px0:.0f} px radius): "
-                                   f"check ball_radius_m and ball_offset_m, and give the ball a contrasting backdrop") from None
+        a, alpha, inl_ok = _fit_or_fail(rays, f, rng, 1.0, rim.weight[ok], name, r_px0)
         inl = np.zeros(len(pts), bool)
         inl[np.nonzero(ok)[0][inl_ok]] = True
     err = (np.arccos(np.clip(rays @ a, -1, 1)) - alpha) * f
-    edge_rms = float(np.sqrt(np.mean(err[inl_ok] ** 2)))
+    # weighted as in the fit: the rays whose rim is sharp say how well the outline fits
+    wi = rim.weight[ok][inl_ok]
+    edge_rms = float(np.sqrt(np.sum(wi * err[inl_ok] ** 2) / np.sum(wi)))
     used = int(inl.sum())
     if used < n_rays // 3:
         warnings.append(f"{name}: only {used} of {n_rays} outline points agree: part of the rim has no contrast "
@@ -285,8 +334,11 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
         ang = ang if ew >= eh else ang + 90.0
         ellipse = {"center_px": [float(ex), float(ey)], "semi_axes_px": [float(major), float(minor)],
                    "angle_deg": float(ang % 180.0), "coordinates": "undistorted"}
+    bias, share = ball_rim.sector_bias(phi[ok][inl_ok], err[inl_ok], wi)
+    csig = _centre_sigma(rays[inl_ok], a, alpha, wi, err[inl_ok], f)
     return BallResult(name, a, float(alpha), ctr, float(f * math.tan(alpha)), float(1.0 / math.sin(alpha)), pred,
-                      float(np.linalg.norm(pred - ctr)), edge_rms, used, n_rays, ellipse, mk_rms, warnings)
+                      float(np.linalg.norm(pred - ctr)), edge_rms, used, n_rays, ellipse, mk_rms, warnings,
+                      float(r_px0), bias.tolist(), share.tolist(), csig)
 
 
 def combine(results: list[BallResult], K, dist, model: str, radius_m: float | None) -> tuple[MirrorBall, dict]:
@@ -310,3 +362,40 @@ def combine(results: list[BallResult], K, dist, model: str, radius_m: float | No
     spread = max(float(np.linalg.norm(r.center_px - ctr)) for r in results)
     rec["center_spread_px"] = spread
     return ball, rec
+
+
+RADIUS_TOL = 0.06     # fitted radius against the marker's prediction, relative
+SECTOR_TOL_PX = 0.25   # a sector's mean residual about the fitted outline ...
+SECTOR_SHARE = 0.08    # ... in a sector that carries this share of the fit's weight (1/8 is an even share)
+CENTRE_SIGMA_PX = 0.05  # the centre's standard error
+_SIDES = ("right", "lower right", "lower", "lower left", "left", "upper left", "upper", "upper right")
+
+
+def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector_tol_px: float = SECTOR_TOL_PX
+               ) -> list[str]:
+    """What in the ball views says the outline is biased, one line each (empty: nothing).
+
+    - the fitted radius against the one the marker predicts from its distance and ``ball_radius_m``
+      (an outline taken inside the rim, a wrong ball size or offset);
+    - per 45-degree sector of the outline that carries weight in the fit, the mean residual of the
+      rim points it used: the outline has three degrees of freedom, so a rim pulled in along one
+      side (a reflection taken for it) cannot be fitted there and leaves that sector inside it;
+    - the centre's standard error from the weighted fit: a rim sharp along too little of the
+      outline fixes the centre poorly, whatever its residuals.
+    """
+    out = []
+    for r in results:
+        if math.isfinite(r.predicted_radius_px) and abs(r.radius_px / r.predicted_radius_px - 1.0) > radius_tol:
+            out.append(f"{r.name}: the marker predicts a {r.predicted_radius_px:.1f} px radius, the rim fits "
+                       f"{r.radius_px:.1f} px: check ball_radius_m and ball_offset_m; if they are right, an edge inside "
+                       f"the rim was taken for it")
+        bad = [(b, _SIDES[j]) for j, (b, w) in enumerate(zip(r.sector_bias_px, r.sector_weight))
+               if w >= SECTOR_SHARE and math.isfinite(b) and abs(b) > sector_tol_px]
+        if bad:
+            worst = max(bad, key=lambda x: abs(x[0]))
+            out.append(f"{r.name}: the rim does not fit one outline: the {worst[1]} sector lies {abs(worst[0]):.2f} px "
+                       f"{'inside' if worst[0] < 0 else 'outside'} it (a reflection near the rim taken for it)")
+        if not r.center_sigma_px <= CENTRE_SIGMA_PX:
+            out.append(f"{r.name}: the rim's points fix the centre only to {r.center_sigma_px:.2f} px: too little of the "
+                       f"outline is sharp (a reflection or a backdrop matching the ball hides the rest)")
+    return out

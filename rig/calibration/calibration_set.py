@@ -24,6 +24,8 @@ log = logging.getLogger(__name__)
 
 STEPS = ("scene_intrinsics", "probe_intrinsics", "ball", "probe_to_scene", "response")
 SET_FORMAT = "lightrig-calibration-set"
+# the keys calibration_set.json may hold at its top level (anything else is a mistake, refused)
+SET_KEYS = ("board", "format", "probe_type", "source", "truth", "version", "views")
 
 
 @dataclass
@@ -60,6 +62,12 @@ def load_set(root: str | Path, board: BoardSpec | None = None) -> CalibrationSet
             raise InputError(f"{man}: not a {SET_FORMAT} file")
         if d.get("version") != 1:
             raise InputError(f"{man}: unknown version {d.get('version')!r} (this lightrig reads version 1)")
+        unknown = sorted(set(d) - set(SET_KEYS))
+        if "ball_marker" in unknown:
+            raise InputError(f"{man}: 'ball_marker' belongs under 'board' (board.ball_marker), not at the top level")
+        if unknown:
+            raise InputError(f"{man}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} "
+                             f"(known: {', '.join(SET_KEYS)})")
         if board is None and "board" in d:
             b = dict(d["board"])
             bm = b.pop("ball_marker", {})

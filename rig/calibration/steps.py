@@ -233,6 +233,16 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
     if spread > th.ball_views_px:
         fails.append(f"views disagree by {spread:.2f} px")
         guide.append("the ball or the camera moved between views: fix both and capture again")
+    bias = ball.self_check(found)
+    m["self_check"] = bias
+    m["radius_vs_marker_rel"] = [r.radius_px / r.predicted_radius_px - 1.0 for r in found]
+    m["sector_bias_px"] = [r.sector_bias_px for r in found]
+    if bias:
+        fails.append(f"the outline looks biased ({len(bias)} finding{'s' if len(bias) > 1 else ''})")
+        guide += bias
+        guide.append("move the ball (or tilt the camera) so that the horizon's reflection lies well inside the rim, "
+                     "not within a few pixels of it; light the background behind the ball evenly; keep bright lights "
+                     "from grazing its rim; add views from other positions")
     pe = max(r.prediction_error_px for r in found)
     if pe > 0.25 * fitted.radius_px:
         guide.append(f"the marker predicted the ball {pe:.1f} px away from its outline: re-measure ball_offset_m")

@@ -1,0 +1,205 @@
+"""The mirror ball's rim, told apart from the reflections just inside it.
+
+Near its rim a mirror ball shows, compressed into a few pixels, what lies almost straight behind
+it; a horizon, a window frame or a light reflected there is an edge a pixel or two inside the rim,
+often far stronger than the rim itself. The rim has a shape those edges lack: it is the outermost
+edge, and across it the image goes from the ball's reflection of what lies behind it to that
+same background seen directly, so the reflection (times the ball's reflectivity, below 1) is the
+darker side.
+
+Along each ray the intensity profile is fitted, by variable projection (Golub & Pereyra, "The
+differentiation of pseudo-inverses and nonlinear least squares problems whose variables
+separate", SIAM J. Numer. Anal. 10, 1973: the linear coefficients are eliminated, the edge
+positions searched on a grid), with a model of the rim and at most one more edge inside it::
+
+    I(s) = c0 + c1 s + c_in Phi((e_in - s) / sigma) + c_rim Phi((e_rim - s) / sigma),   e_in < e_rim
+
+(s the signed distance along the ray, outward; Phi the normal CDF, a blurred step; sigma the
+optical blur, one for all rays, chosen on the data). The rim is ``e_rim`` with ``c_rim < 0``
+(darker inside). Each ray's weight is the Fisher information of ``e_rim`` (the curvature of the
+residual over ``e_rim``, over the noise variance), so rays whose rim is weak, or has a second
+edge too close to resolve, count little in the outline fit.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import ndtr
+
+STEP = 0.25      # profile sampling along a ray, px
+INNER = 7.0      # window inside the current outline, px
+OUTER = 5.0      # window outside it, px
+SEARCH = 3.0     # the rim is looked for within +-SEARCH px of the current outline
+SIGMAS = (0.35, 0.5, 0.7, 0.95)
+MIN_RIM_SNR = 3.0   # the rim's step over the profile's noise (standard deviation)
+MAX_RIM_STEP = 0.5  # the rim's step at most this fraction of the background's level (image codes)
+
+
+@dataclass
+class RimEdges:
+    """Per ray: rim position (px along the ray from the outline point, outward), its weight (1/px^2),
+    the rim's step (inside minus outside, image units), the background level outside, the inner
+    edge's distance inside the rim (inf when the ray has one edge) and whether the ray was usable."""
+
+    offset: np.ndarray
+    weight: np.ndarray
+    step: np.ndarray
+    outside: np.ndarray
+    gap: np.ndarray
+    ok: np.ndarray
+    sigma: float
+
+
+def profiles(gray: np.ndarray, centre_px: np.ndarray, outline_px: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                                         np.ndarray, np.ndarray]:
+    """Bilinear intensity profiles along the rays from ``centre_px`` through ``outline_px``:
+    sample positions s (J,), profiles (K, J), unit outward directions (K, 2) and which rays lie
+    wholly inside the image (K,)."""
+    import cv2
+
+    n = outline_px - centre_px
+    nn = np.linalg.norm(n, axis=1, keepdims=True)
+    n = n / np.where(nn > 1e-9, nn, 1.0)
+    s = np.arange(-INNER, OUTER + 1e-9, STEP)
+    q = outline_px[:, None, :] + s[None, :, None] * n[:, None, :]
+    prof = cv2.remap(gray.astype(np.float32), q[..., 0].astype(np.float32), q[..., 1].astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    h, w = gray.shape
+    inside = ((q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)).all(axis=1)
+    return s, prof, n, inside
+
+
+def _design(s: np.ndarray, sigma: float, e_rim: np.ndarray, gap: np.ndarray) -> np.ndarray:
+    """The model's columns (..., J, 5) for rim positions and inner-edge gaps broadcast together:
+    level, slope, the rim's step, the inner feature's step and its bump (a thin line, or the step's
+    own shape, which a response curve makes asymmetric), and the reflection's rise or fall towards
+    the rim."""
+    lin = s / max(abs(s[0]), abs(s[-1]))
+    e_rim, gap = np.broadcast_arrays(np.asarray(e_rim, float), np.asarray(gap, float))
+    u_rim = (e_rim[..., None] - s) / sigma
+    u_in = (e_rim[..., None] - gap[..., None] - s) / sigma
+    A = np.empty((*e_rim.shape, len(s), 6))
+    A[..., 0] = 1.0
+    A[..., 1] = lin
+    A[..., 2] = ndtr(u_rim)
+    A[..., 3] = ndtr(u_in)
+    A[..., 4] = np.exp(-0.5 * u_in ** 2)
+    # the reflection inside the rim: at depth d it shows directions 2 sqrt(2 d / r) off the one behind
+    # the ball, so its brightness runs as sqrt(d) there (blurred like the rest)
+    A[..., 5] = math.sqrt(sigma) * _blurred_sqrt(u_rim)
+    return A
+
+
+_SQ_X = np.linspace(-8.0, 80.0, 8801)
+
+
+def _sqrt_table() -> np.ndarray:
+    t = np.linspace(-8.0, 8.0, 1601)
+    w = np.exp(-0.5 * t ** 2)
+    w /= w.sum()
+    return np.array([np.sum(w * np.sqrt(np.maximum(x - t, 0.0))) for x in _SQ_X])
+
+
+_SQ_Y = _sqrt_table()
+
+
+def _blurred_sqrt(u: np.ndarray) -> np.ndarray:
+    """sqrt(max(u, 0)) convolved with the unit normal density (u in blur sigmas)."""
+    return np.interp(u, _SQ_X, _SQ_Y)
+
+
+def _grid(s: np.ndarray, sigma: float, prof: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every ray's fit to every model on the grid: rim positions (E,), gaps (G,), the residual sum
+    of squares (K, E, G), the rim's step c_rim (K, E, G) and the background level at the rim (K, E, G), by
+    projection on each model's basis."""
+    e = np.arange(-SEARCH, SEARCH + 1e-9, 0.1)
+    g = _gaps(sigma)
+    Q, R = np.linalg.qr(_design(s, sigma, e[:, None], g[None, :]))     # (E, G, J, 6), (E, G, 6, 6)
+    E, G, J, P = Q.shape
+    proj = (prof @ Q.transpose(2, 0, 1, 3).reshape(J, E * G * P)).reshape(len(prof), E, G, P)
+    rss = np.sum(prof ** 2, axis=1)[:, None, None] - np.sum(proj ** 2, axis=-1)
+    rinv = np.linalg.inv(R)                                            # coefficients = R^-1 Q^T p
+    c_rim = np.einsum("egp,kegp->keg", rinv[:, :, 2, :], proj)
+    c0 = np.einsum("egp,kegp->keg", rinv[:, :, 0, :], proj)
+    lin = np.einsum("egp,kegp->keg", rinv[:, :, 1, :], proj)
+    outside = c0 + lin * (e[None, :, None] / max(abs(s[0]), abs(s[-1])))   # the background at the rim
+    return e, g, np.maximum(rss, 0.0), c_rim, outside
+
+
+def _gaps(sigma: float) -> np.ndarray:
+    # from just resolvable to the window's depth (a feature that deep is as good as none)
+    # on the rim grid's own 0.1 px lattice, so that the inner edge can hold still while the rim moves
+    return np.arange(math.ceil(max(0.5, 1.25 * sigma) * 10.0) / 10.0, INNER - SEARCH - 0.4, 0.1)
+
+
+def locate_rim(s: np.ndarray, prof: np.ndarray, valid: np.ndarray) -> RimEdges:
+    """The rim along every ray (see the module docstring): per ray the best model over the blur,
+    the rim's position and the inner feature's, among those whose rim is darker inside."""
+    K = len(prof)
+    best = np.full(K, np.inf)
+    keep: dict = {}
+    for sg in SIGMAS:
+        e, g, rss, c_rim, outside = _grid(s, sg, prof)
+        # a silhouette's profile: the reflection of the background just inside the rim, darker than the
+        # background by the ball's reflectivity (over MAX_RIM_STEP of it would take a ball darker than any mirror)
+        # and a step that stands out of the noise: else any ripple outside the rim could play the rim
+        noise = np.maximum(rss.reshape(K, -1).min(axis=1) / (len(s) - 8), 1e-6)
+        real = -c_rim > MIN_RIM_SNR * np.sqrt(noise)[:, None, None]
+        rss = np.where(real & (-c_rim <= MAX_RIM_STEP * np.maximum(outside, 0.0)), rss, np.inf)
+        curve = rss.min(axis=2)                                        # (K, E): best inner feature per rim
+        kbest = np.argmin(curve, axis=1)
+        val = curve[np.arange(K), kbest]
+        better = val < best
+        best = np.where(better, val, best)
+        gi = np.argmin(rss[np.arange(K), kbest], axis=1)
+        for k in np.nonzero(better)[0]:
+            keep[k] = (sg, kbest[k], gi[k], curve[k], c_rim[k, kbest[k], gi[k]], g)
+    pos = np.zeros(K)
+    weight = np.zeros(K)
+    step = np.zeros(K)
+    gap = np.full(K, np.inf)
+    sig = np.zeros(K)
+    ok = np.zeros(K, bool)
+    dof = len(s) - 8
+    for k, (sg, i, j, curve, c, g) in keep.items():
+        if not (1 <= i <= len(e) - 2) or not np.isfinite(curve[i - 1:i + 2]).all():
+            continue
+        y0, y1, y2 = curve[i - 1], curve[i], curve[i + 1]
+        d2 = y0 - 2 * y1 + y2
+        if d2 <= 0:
+            continue
+        pos[k] = e[i] + float(np.clip(0.5 * (y0 - y2) / d2, -0.5, 0.5)) * 0.1
+        noise = max(y1 / dof, 1e-6)
+        # Fisher information of the rim (1/px^2), less where a second edge is too close to tell apart
+        close = float(np.clip((g[j] - sg) / (2.0 * sg), 0.0, 1.0)) ** 2
+        # and never more than the rim's own step can tell (its Fisher information alone)
+        u = (pos[k] - s) / sg
+        own = c * c * float(np.sum(np.exp(-u * u) / (2 * math.pi))) / (sg * sg * noise)
+        weight[k] = min(0.5 * d2 / 0.1 ** 2 / noise, own) * close
+        step[k], gap[k], sig[k] = c, g[j], sg
+        ok[k] = valid[k] and abs(c) > 4.0 * math.sqrt(noise) and weight[k] > 0           # the rim stands out of the noise
+    # a noiseless profile would claim infinite precision: cap each ray at 4x the median's weight
+    if ok.any():
+        weight = np.minimum(weight, 4.0 * np.median(weight[ok]))
+    return RimEdges(pos, np.where(ok, weight, 0.0), step, np.zeros(K), gap, ok,
+                    float(np.median(sig[ok])) if ok.any() else float("nan"))
+
+
+def sector_bias(phi: np.ndarray, resid_px: np.ndarray, weight: np.ndarray, sectors: int = 8
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Per sector of the outline (``sectors`` equal ones, the first centred on +u, then towards +v): the weighted mean
+    residual (px, outward positive; NaN where the sector holds no weight) of the edge points the
+    fit used, and the sector's share of the total weight. A rim pulled in along one side leaves
+    its sector inside the fitted outline and the opposite one outside it."""
+    k = (np.floor(((phi + math.pi / sectors) % (2 * math.pi)) / (2 * math.pi) * sectors)).astype(int) % sectors
+    tot = float(np.sum(weight))
+    bias = np.full(sectors, np.nan)
+    share = np.zeros(sectors)
+    for j in range(sectors):
+        wj = weight[k == j]
+        if wj.sum() > 0:
+            bias[j] = float(np.sum(wj * resid_px[k == j]) / wj.sum())
+            share[j] = float(wj.sum() / tot) if tot > 0 else 0.0
+    return bias, share

@@ -1,0 +1,129 @@
+"""The ball's rim against what real chrome balls show inside it (issue #17).
+
+Truths: analytic 1-D profiles (a blurred silhouette step with a stronger reflection edge inside),
+and the simulator's ray-traced balls (``sim.calibration_views.render_hazard_ball_view``: its
+``center_px``/``radius_px`` are the projection of the true sphere), with the world turned so that
+the reflected horizon lies 1-2 px inside the lower rim, and a bright light at grazing angle.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.special import ndtr
+
+from rig.calibration import ball_rim
+from rig.calibration.ball import locate_ball
+from rig.calibration.ball import self_check as ball_self_check
+from rig.calibration.intrinsics import to_gray
+from sim.calibration_rig import default_scene
+from sim.calibration_views import BallHazards, _default_board, render_hazard_ball_view
+
+SPEC = _default_board("mirror_ball")
+
+
+def _profile(rim: float, inner_gap: float, inner_step: float, rho: float = 0.8, sigma: float = 0.5,
+             noise: float = 0.6, seed: int = 0, n: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """n rays' profiles: background 150 outside ``rim``, the reflection (rho x 150) inside, and an
+    inner edge ``inner_gap`` px inside the rim where the reflection steps up by ``inner_step``."""
+    s = np.arange(-ball_rim.INNER, ball_rim.OUTER + 1e-9, ball_rim.STEP)
+    clean = 150.0 + (rho - 1.0) * 150.0 * ndtr((rim - s) / sigma) + inner_step * ndtr((rim - inner_gap - s) / sigma)
+    rng = np.random.default_rng(seed)
+    return s, clean[None, :] + rng.normal(0.0, noise, (n, len(s)))
+
+
+@pytest.mark.parametrize("gap,step", [(1.0, 80.0), (1.5, -60.0), (2.5, 120.0), (1.2, 0.0)])
+def test_the_rim_is_the_outermost_darker_inside_edge_not_the_stronger_one_inside(gap, step):
+    s, prof = _profile(0.4, gap, step)
+    rim = ball_rim.locate_rim(s, prof, np.ones(len(prof), bool))
+    assert rim.ok.mean() > 0.6  # the others found no rim, which is allowed; a wrong one is not
+    # the strongest edge is the inner one (except for the plain rim): the rim is still found
+    assert abs(np.median(rim.offset[rim.ok]) - 0.4) < 0.08
+    assert np.all(rim.step[rim.ok] < 0)  # darker inside
+
+
+@pytest.fixture(scope="module")
+def hazard_views():
+    """Three rigs: the reflected horizon 1 px and 1.5 px inside the lower rim, and 2 px inside with
+    a bright light 1.5 px inside the lower-left rim."""
+    cases = [(2, BallHazards(reflectivity=0.8, horizon_inside_px=1.0)),
+             (4, BallHazards(reflectivity=0.72, horizon_inside_px=1.5)),
+             (5, BallHazards(reflectivity=0.86, horizon_inside_px=2.0, rim_light_inside_px=1.5))]
+    out = []
+    for seed, hz in cases:
+        sc = default_scene(np.random.default_rng(seed))
+        codes, truth = render_hazard_ball_view(sc, SPEC, hz, seed)
+        out.append((sc, hz, codes, truth))
+    return out
+
+
+def test_the_simulated_horizon_lies_where_asked(hazard_views):
+    # independent of the locator: along the lower radial, the image's strongest step is the
+    # horizon's reflection, at the requested depth inside the true rim
+    for _sc, hz, codes, truth in hazard_views[:2]:
+        g = to_gray(codes).astype(float)
+        c, r = np.asarray(truth["center_px"]), truth["radius_px"]
+        t = np.arange(r - 6.0, r - 0.3, 0.05)
+        u, v = np.full_like(t, c[0]), c[1] + t
+        prof = g[np.floor(v).astype(int), np.round(u).astype(int)] * (1 - v % 1) + \
+            g[np.floor(v).astype(int) + 1, np.round(u).astype(int)] * (v % 1)
+        k = np.argmax(np.abs(np.gradient(prof)))
+        assert abs((r - t[k]) - hz.horizon_inside_px) < 0.6
+
+
+@pytest.mark.parametrize("k", [0, 1, pytest.param(2, marks=pytest.mark.xfail(
+    strict=True, reason="issue #17 open: the horizon 2 px and a light 1.5 px inside the lower rim still cost 0.18 px"))])
+def test_the_ball_is_located_to_a_seventh_of_a_pixel_past_the_reflected_horizon(hazard_views, k):
+    sc, hz, codes, truth = hazard_views[k]
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion))
+    assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
+    assert abs(res.radius_px - truth["radius_px"]) < 0.1
+    assert res.edge_rms_px < 0.5
+
+
+def test_a_rim_pulled_in_along_one_side_is_caught_by_the_self_check():
+    sc = default_scene(np.random.default_rng(1))
+    codes, truth = render_hazard_ball_view(sc, SPEC, BallHazards(), 1)
+    K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
+    clean = locate_ball(codes, SPEC, K, dist)
+    assert np.linalg.norm(clean.center_px - truth["center_px"]) < 0.15
+    assert ball_self_check([clean]) == []
+    # paint the background over the outer 1.5 px of the ball's lower quarter: its silhouette there
+    # moves inwards, and so does a fit that follows it
+    img = codes.copy()
+    c, r = np.asarray(truth["center_px"]), truth["radius_px"]
+    yy, xx = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+    rr = np.hypot(xx - c[0], yy - c[1])
+    ang = np.degrees(np.arctan2(yy - c[1], xx - c[0]))
+    band = (rr > r - 1.5) & (rr < r + 0.5) & (ang > 45) & (ang < 135)
+    outside = (rr > r + 2.5) & (rr < r + 4.0) & (ang > 45) & (ang < 135)
+    img[band] = np.median(img[outside], axis=0).astype(img.dtype)
+    biased = locate_ball(img, SPEC, K, dist)
+    assert np.linalg.norm(biased.center_px - truth["center_px"]) > 0.3  # the case is biased ...
+    problems = ball_self_check([biased])
+    assert problems and "sector" in " ".join(problems)  # ... and the check says so
+
+
+def test_a_wrong_ball_size_is_caught_by_the_radius_check(hazard_views):
+    from dataclasses import replace
+
+    sc, hz, codes, truth = hazard_views[1]
+    wrong = replace(SPEC, ball_marker=replace(SPEC.ball_marker, ball_radius_m=SPEC.ball_marker.ball_radius_m * 1.12))
+    res = locate_ball(codes, wrong, sc.probe_cam.K, np.array(sc.probe_cam.distortion))
+    problems = ball_self_check([res])
+    assert problems and "marker predicts" in " ".join(problems)
+
+
+def test_a_top_level_ball_marker_or_unknown_key_in_the_set_is_refused(tmp_path):
+    import json
+
+    from processing.errors import InputError
+    from rig.calibration.calibration_set import load_set
+
+    base = {"format": "lightrig-calibration-set", "version": 1, "board": SPEC.to_dict(), "views": {}}
+    (tmp_path / "calibration_set.json").write_text(json.dumps(base))
+    assert load_set(tmp_path).board.ball_marker.id == SPEC.ball_marker.id
+    for extra, msg in (({"ball_marker": {"id": 7}}, "belongs under 'board'"), ({"bord": {}}, "unknown key 'bord'")):
+        (tmp_path / "calibration_set.json").write_text(json.dumps({**base, **extra}))
+        with pytest.raises(InputError, match=msg) as ei:
+            load_set(tmp_path)
+        assert "\n" not in str(ei.value)
