@@ -18,15 +18,7 @@ from processing.pipeline import process_take
 from processing.sphere.rotate import euler_deg
 from rig.calibration.records import FORMAT, apply_to_manifest
 from rig.capture.capture import capture_take
-
-SMALL = """
-[probe]
-backend = "sim"
-options = {width = 64, height = 64, supersample = 1, seed = 3}
-[scene]
-backend = "sim"
-options = {width = 48, height = 27, supersample = 1, seed = 3}
-"""
+from tests.test_capture import SMALL  # the small simulated rig of the capture tests
 
 
 def cli(*args):

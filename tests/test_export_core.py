@@ -118,6 +118,10 @@ def test_export_command_checks_first_and_never_replaces_what_it_did_not_write(pr
     assert rc == 2 and "invalid choice" in capsys.readouterr().err
     rc = main(["export", str(tmp_path / "none"), "--format", "hdr", "--out", str(out)])
     assert rc != 0 and "no such directory" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("x")
+    rc = main(["export", str(products_dir), "--format", "hdr", "--out", str(tmp_path / "afile" / "x")])
+    err = capsys.readouterr().err
+    assert rc != 0 and "not a writable directory" in err and err.count("\n") == 1
 
 
 @pytest.mark.parametrize("yaw", [90.0, 33.0])

@@ -34,9 +34,14 @@ def check_formats(formats) -> list[str]:
 
 
 def check_out(out: Path, formats: list[str], overwrite: bool) -> None:
-    """Refuse, before any work, an export that would replace what it must not."""
+    """Refuse, before any work, an export that would replace what it must not, or could not write."""
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: not a directory")
+    base = out
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir() or not os.access(base, os.W_OK | os.X_OK):
+        raise InputError(f"--out {out}: {base} is not a writable directory")
     for name in formats:
         dest = out / name
         if dest.exists() or dest.is_symlink():
