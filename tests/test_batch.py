@@ -26,7 +26,7 @@ from processing.batch.task import PUBLISHED_LOG, STATE  # noqa: E402
 from processing.errors import InputError  # noqa: E402
 from tests.test_daemon_takes import EXPECTED_KINDS, base_take, broken_take, copy_take  # noqa: E402
 
-GOOD = 10  # takes with distinct content (exposure-scaled copies of one recorded take); the issue's 40 only cost time
+GOOD = 37  # takes with distinct content (exposure-scaled copies of one recorded take): 40 with the BAD ones
 BAD = ("garbage_png", "manifest_truncated", "all_black")
 
 
@@ -250,3 +250,19 @@ def test_the_cli_runs_its_own_cluster_exports_reports_progress_and_exits_1_for_a
     assert doc["workers"] == 1 and doc["options"]["profile"]["roughness"] == [0.0, 1.0]
     assert (out / "take_00" / "maps.json").is_file() and (out / "quarantine" / "bad_all_black" / "reason.txt").is_file()
     assert doc["options"]["exports"] == ["hdr"] and list((out / "take_00" / "exports" / "hdr").glob("*.hdr"))
+
+
+def test_the_cli_runs_on_a_running_scheduler(shoot, client, tmp_path):
+    """`--scheduler ADDRESS`: the takes go to a cluster started elsewhere (here the tests' own)."""
+    import subprocess
+    import sys
+
+    address = client.scheduler.address
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "rig.cli", "batch", str(shoot / "take_03"), str(shoot / "take_04"),
+                        "--out", str(out), "--scheduler", address, "--roughness", "0,1"],
+                       capture_output=True, text=True, timeout=180, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr
+    assert f"dask: scheduler {address}, 2 workers" in r.stderr
+    _published_once(out, ["take_03", "take_04"])
+    assert json.loads((out / "batch.json").read_text())["scheduler"] == address

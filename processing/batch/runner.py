@@ -132,9 +132,14 @@ def _client(distributed, workers: int | None, scheduler: str | None, stream):
     """A Dask client: to ``scheduler``, or to a LocalCluster of ``workers`` processes started here."""
     if scheduler:
         try:
-            return distributed.Client(scheduler, timeout="20s"), None
+            client = distributed.Client(scheduler, timeout="20s")
         except (OSError, TimeoutError, ValueError) as exc:  # unreachable, or not an address
             raise InputError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+        if stream is not None:
+            n = len(client.scheduler_info().get("workers", {}))
+            print(f"dask: scheduler {scheduler}, {n} workers; dashboard: {client.dashboard_link or 'none'}",
+                  file=stream, flush=True)
+        return client, None
     if not log.isEnabledFor(logging.DEBUG):  # Dask's INFO lines (each worker's start and stop) only with -vv
         logging.getLogger("distributed").setLevel(logging.WARNING)
     try:
