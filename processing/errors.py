@@ -25,6 +25,7 @@ KINDS: dict[str, str] = {
     "reserved_name": "the take's name is one of the daemon's own names in OUT",
     "output_occupied": "OUT already holds something of that name that the daemon did not make",
     "crashed_daemon": "the daemon died repeatedly while processing the take",
+    "crashed_worker": "the batch's workers died repeatedly while processing the take (lightrig batch)",
     "unreadable": "the take's files could not be read (permissions, I/O errors)",
     "device": "a camera could not be opened, configured or read",
     "internal": "a bug: an error no check anticipated (reported with a traceback in the log)",

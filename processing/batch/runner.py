@@ -6,7 +6,7 @@ connects to a running scheduler, submits one ``processing.batch.task.bake_take``
 progress on a stream as results come in, and writes ``DIR/batch.json``. A worker that dies
 mid-take has its task re-run by Dask on another worker (up to the scheduler's
 ``distributed.scheduler.allowed-failures``); a take that kills workers that often is quarantined
-here, as ``crashed_daemon``. Dask: https://distributed.dask.org/en/stable/ (Client, LocalCluster,
+here, as ``crashed_worker``. Dask: https://distributed.dask.org/en/stable/ (Client, LocalCluster,
 as_completed, KilledWorker).
 """
 from __future__ import annotations
@@ -217,7 +217,7 @@ def _run(distributed, client, jobs: list[TakeJob], report: BatchReport, progress
             try:
                 rec = fut.result()
             except distributed.KilledWorker as exc:
-                rec = quarantine_take(job, "crashed_daemon", f"take {job.name}: the workers processing it died "
+                rec = quarantine_take(job, "crashed_worker", f"take {job.name}: the workers processing it died "
                                                              f"repeatedly ({exc}); quarantined so it cannot stop the batch")
             except OSError as exc:  # DIR could not be written (disk full): the take stays to do, the batch goes on
                 rec = {"take": job.name, "path": job.path, "outcome": "quarantined", "kind": "unreadable",
