@@ -49,21 +49,9 @@ def machine_workers() -> int:
 def check_batch_out(out: Path) -> None:
     """Refuse a DIR a batch must not write into: not a folder, or a folder with things in it that
     no batch made (no ``.lightrig-batch/``). DIR may be absent, empty or an earlier batch's."""
-    if out.is_symlink() and not out.exists():
-        raise InputError(f"--out {out}: a broken symbolic link")
-    if not out.exists():
-        return
-    if not out.is_dir():
-        raise InputError(f"--out {out}: not a folder (give a new or empty folder, or an earlier batch's --out)")
-    if (out / STATE).is_dir():
-        return
-    try:
-        empty = next(os.scandir(out), None) is None
-    except OSError as exc:
-        raise InputError(f"--out {out}: cannot be read ({exc.strerror or exc})") from None
-    if not empty:
-        raise InputError(f"--out {out} is not empty and not an earlier batch's (it has no {STATE}/): "
-                         "give a new or empty folder, or an earlier batch's --out")
+    from processing.daemon.publish import check_out_dir
+
+    check_out_dir(out, marker=STATE, owner="batch")
 
 
 @dataclass

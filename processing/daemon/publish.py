@@ -90,10 +90,11 @@ EXPORTS = "exports"  # OUT/exports/<take>/<format>/: the profile's [export] form
 RESERVED = frozenset({QUARANTINE, EXPORTS, "latest", "latest.json", "status.json", STATE_DIR})
 
 
-def check_out_dir(out: Path) -> None:
-    """Refuse an OUT the daemon must not write into (``InputError``): one that is not a folder, or a
-    folder with other things in it that no lightrig daemon made (no ``STATE_DIR``), such as a take,
-    a products directory or someone's home. OUT may be absent, empty, or an earlier daemon's."""
+def check_out_dir(out: Path, marker: str = STATE_DIR, owner: str = "daemon") -> None:
+    """Refuse an OUT a lightrig ``owner`` (the daemon, a batch) must not write into (``InputError``):
+    one that is not a folder, or a folder with other things in it and no ``marker`` directory (the
+    owner's own state), such as a take, a products directory or someone's home. OUT may be absent,
+    empty, or an earlier run's."""
     from processing.errors import InputError
 
     if out.is_symlink() and not out.exists():
@@ -101,8 +102,8 @@ def check_out_dir(out: Path) -> None:
     if not out.exists():
         return
     if not out.is_dir():
-        raise InputError(f"--out {out}: not a folder (give a new or empty folder, or an earlier daemon's)")
-    if (out / STATE_DIR).is_dir():
+        raise InputError(f"--out {out}: not a folder (give a new or empty folder, or an earlier {owner}'s)")
+    if (out / marker).is_dir():
         return
     try:
         with os.scandir(out) as it:
@@ -112,8 +113,8 @@ def check_out_dir(out: Path) -> None:
     if first is not None:
         what = ("a take" if (out / "manifest.json").exists() else
                 "a products directory" if (out / "maps.json").exists() else "not empty")
-        raise InputError(f"--out {out} is {what} and not a lightrig daemon's output (it has no {STATE_DIR}/): "
-                         "give a new or empty folder, or an earlier daemon's --out")
+        raise InputError(f"--out {out} is {what} and not a lightrig {owner}'s output (it has no {marker}/): "
+                         f"give a new or empty folder, or an earlier {owner}'s --out")
 
 
 def is_products_name(out: Path, name: str) -> bool:

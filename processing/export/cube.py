@@ -129,16 +129,11 @@ def horizontal_cross(faces: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------ the products' maps
-def read_map(path: Path, what: str) -> np.ndarray:
-    """An equirect map file of the products: finite, H x 2H, negatives clamped to 0."""
-    return read_equirect(path, what)
-
-
 def radiance_map(products) -> np.ndarray:
     """The products' radiance map (maps.json ``radiance``); InputError where there is none."""
     if products.radiance_path is None:
         raise InputError("the products have no radiance map (maps.json 'radiance'); nothing to make cube faces of")
-    return read_map(products.radiance_path, "radiance")
+    return read_equirect(products.radiance_path, "radiance")
 
 
 def residual_map(products, radiance: np.ndarray) -> np.ndarray:
@@ -148,7 +143,7 @@ def residual_map(products, radiance: np.ndarray) -> np.ndarray:
         log.warning("the products have no radiance_residual map (older products): exporting the radiance, "
                     "lights included, in its place")
         return radiance
-    return read_map(path, "residual")
+    return read_equirect(path, "residual")
 
 
 def level_name(roughness: float) -> str:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from processing.errors import InputError
 from processing.export import FORMATS
-from processing.formats.atomic import atomic_dir
+from processing.formats.atomic import atomic_dir, existing_ancestor
 from processing.formats.jsonio import write_json
 
 MARKER = "export.json"
@@ -37,9 +37,7 @@ def check_out(out: Path, formats: list[str], overwrite: bool) -> None:
     """Refuse, before any work, an export that would replace what it must not, or could not write."""
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: not a directory")
-    base = out
-    while not base.exists() and base != base.parent:
-        base = base.parent
+    base = existing_ancestor(out)
     if not base.is_dir() or not os.access(base, os.W_OK | os.X_OK):
         raise InputError(f"--out {out}: {base} is not a writable directory")
     for name in formats:

@@ -40,6 +40,14 @@ def temp_prefix(name: str) -> str:
     return f".{name}.tmp-" if readable else f".{hashlib.sha256(raw).hexdigest()[:24]}.tmp-"
 
 
+def existing_ancestor(path: Path) -> Path:
+    """``path`` itself, or its nearest parent that exists: where the directories an output needs
+    will be made (what must be a writable directory before any work starts)."""
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
 def temp_path_beside(path: Path) -> Path:
     """A temporary file name in the same directory as ``path`` (rename it onto ``path`` when done)."""
     fd, name = tempfile.mkstemp(prefix=temp_prefix(path.name), suffix=path.suffix, dir=path.parent)

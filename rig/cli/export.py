@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from processing.errors import InputError
+from rig.cli.options import products_directory
 from rig.cli.progress import Progress
 
 
@@ -19,9 +19,7 @@ def cmd_export(args) -> int:
     from processing.formats.products import load_products
 
     names = check_formats(args.format)
-    if not Path(args.products).is_dir():
-        raise InputError(f"products {args.products}: " + ("no such directory" if not Path(args.products).exists()
-                                                          else "not a directory (give a products directory)"))
+    products_directory(args.products)
     check_out(Path(args.out), names, args.overwrite)
     t0 = time.perf_counter()
     products = load_products(args.products)

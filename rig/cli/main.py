@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from processing.errors import InputError, LightrigError
-from rig.cli.options import Parser, float_in, float_list, input_file, int_in, output_directory, output_file
+from rig.cli.options import Parser, float_in, float_list, input_file, int_in, output_directory, output_file, products_directory
 from rig.cli.progress import Progress
 
 MIN_ENV_HEIGHT, MAX_ENV_HEIGHT = 16, 2048  # as the scene profile's [output] env_height
@@ -199,9 +199,7 @@ def cmd_render(args) -> int:
 
     outs = _render_outputs(args)
     background = input_file(args.background, "background")
-    if not Path(args.products).is_dir():
-        raise InputError(f"products {args.products}: " + ("no such directory" if not Path(args.products).exists()
-                                                          else "not a directory (give a products directory)"))
+    products_directory(args.products)
     scene = load_scene(input_file(args.scene, "scene")) if args.scene else None
     if args.object:
         scene = scene or default_scene()

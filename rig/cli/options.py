@@ -115,15 +115,24 @@ def input_file(path: str | os.PathLike, what: str = "input") -> Path:
 
 def _writable_ancestor(p: Path, what: str, make_parents: bool) -> None:
     """The directory ``p`` will be written in exists (or, with ``make_parents``, can be made) and is writable."""
-    parent = p.parent
-    if not make_parents and not parent.is_dir():
-        raise InputError(f"{what} {p}: the directory {parent} does not exist")
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
+    from processing.formats.atomic import existing_ancestor
+
+    if not make_parents and not p.parent.is_dir():
+        raise InputError(f"{what} {p}: the directory {p.parent} does not exist")
+    parent = existing_ancestor(p.parent)
     if not parent.is_dir():
         raise InputError(f"{what} {p}: {parent} is not a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise InputError(f"{what} {p}: the directory {parent} is not writable")
+
+
+def products_directory(path: str | os.PathLike) -> Path:
+    """``path`` as an existing directory to read products from, or a one-line ``InputError``."""
+    p = Path(path)
+    if not p.is_dir():
+        raise InputError(f"products {path}: " + ("no such directory" if not p.exists()
+                                                 else "not a directory (give a products directory)"))
+    return p
 
 
 def output_file(path: str | os.PathLike, overwrite: bool, *, suffixes: tuple[str, ...] | None = None,
