@@ -55,6 +55,7 @@ CLIP_REACH = 2  # photosites a demosaic (AHD) spreads a clipped site over
 _FULL = 65535.0
 _BAND = 256  # rows merged at once
 SPACES = ("rec709", "acescg")
+DOMAINS = ("mosaic", "developed")
 # chromaticities (x, y): ITU-R BT.709 with D65; ACES AP1 (ACEScg) with the ACES white (SMPTE ST 2065-1)
 _REC709 = ((0.64, 0.33), (0.30, 0.60), (0.15, 0.06)), (0.3127, 0.3290)
 _AP1 = ((0.713, 0.293), (0.165, 0.830), (0.128, 0.044)), (0.32168, 0.33767)
@@ -263,22 +264,54 @@ def _merge_band(ims, masks, t, g, noise: NoiseModel):
 
 
 def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = None, white_balance="camera",
-              space: str = "rec709") -> Merged:
-    """Develop RAW files (``read_raw``) and merge them (``merge_linear``), in linear Rec.709 or ACEScg.
+              space: str = "rec709", domain: str = "mosaic", demosaic: str = "bilinear") -> Merged:
+    """Merge RAW files in linear Rec.709 or ACEScg.
+
+    ``domain="mosaic"`` (default): every photosite merged across the frames, then demosaiced once
+    (``processing.hdr.raw_mosaic``); a file that is not a 2 x 2 Bayer mosaic (X-Trans, Foveon) makes
+    the whole bracket go the developed way; ``demosaic``: "bilinear" or "mhc" there
+    (``raw_mosaic.merge_mosaics``). ``domain="developed"``: each file developed by LibRaw
+    (``read_raw``) and the frames merged (``merge_linear``).
 
     ``exposures_s``: seconds per file (None: each file's own). ``white_balance`` other than
     "camera" is applied to every frame alike; with "camera" the first frame's as-shot multipliers
     are used for all, so one white balance spans the bracket.
     """
+    from processing.hdr import raw_mosaic
+
     sources = list(sources)
     if not sources:
         raise InputError("a RAW bracket needs at least one file")
     if space not in SPACES:
         raise InputError(f"RAW output space must be one of {', '.join(SPACES)}, got {space!r}")
+    if domain not in DOMAINS:
+        raise InputError(f"RAW merge domain must be one of {', '.join(DOMAINS)}, got {domain!r}")
     ts = [None] * len(sources) if exposures_s is None else list(exposures_s)
     gs = [1.0] * len(sources) if gains is None else list(gains)
     if len(ts) != len(sources) or len(gs) != len(sources):
         raise InputError(f"{len(sources)} RAW files but {len(ts)} exposures and {len(gs)} gains")
+    m = None
+    if domain == "mosaic":
+        try:
+            mosaics = [raw_mosaic.read_mosaic(s, t, g) for s, t, g in zip(sources, ts, gs)]
+        except InputError as exc:
+            if exc.kind != "not_bayer":
+                raise
+        else:
+            m = raw_mosaic.merge_mosaics(mosaics, noise, white_balance, demosaic)
+            m.meta.update({"black_levels": [f.black.tolist() for f in mosaics],
+                           "white_levels": [f.white for f in mosaics],
+                           "saturation": [float(f.saturation.min()) for f in mosaics]})
+    if m is None:
+        m = _merge_developed(sources, ts, gs, noise, white_balance)
+    if space == "acescg":  # a linear map: applied to the merged radiance it equals merging converted frames
+        m.radiance = np.maximum(m.radiance @ rec709_to_acescg().T.astype(np.float32), 0).astype(np.float32)
+    m.meta["space"] = "linear Rec.709" if space == "rec709" else "ACEScg"
+    return m
+
+
+def _merge_developed(sources, ts, gs, noise, white_balance) -> Merged:
+    """Each file developed by LibRaw, then the frames merged (``merge_linear``)."""
     wb = white_balance
     if wb == "camera":
         rawpy = _rawpy()
@@ -292,9 +325,7 @@ def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = 
     frames = [read_raw(s, t, g, wb) for s, t, g in zip(sources, ts, gs)]
     m = merge_linear([f.linear for f in frames], [f.exposure_s for f in frames], [f.gain for f in frames],
                      [f.clipped for f in frames], noise)
-    if space == "acescg":  # a linear map: applied to the merged radiance it equals merging converted frames
-        m.radiance = np.maximum(m.radiance @ rec709_to_acescg().T.astype(np.float32), 0).astype(np.float32)
     m.meta.update({"black_levels": [f.black for f in frames], "white_levels": [f.white for f in frames],
                    "saturation": [f.saturation for f in frames], "white_balance": wb,
-                   "space": "linear Rec.709" if space == "rec709" else "ACEScg"})
+                   "domain": "developed (each frame by LibRaw, then merged)"})
     return m

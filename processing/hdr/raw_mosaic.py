@@ -1,0 +1,323 @@
+"""RAW brackets merged in the mosaic domain: one noise-optimal estimate per photosite, demosaiced once.
+
+Developing each RAW frame first (``processing.hdr.raw.read_raw``) makes a clipped photosite spoil
+every pixel the demosaic reaches from it, so whole neighbourhoods of good samples are dropped in
+that frame. Here the Bayer mosaic of each frame is read as it is (LibRaw's ``raw_image_visible``),
+and merged photosite by photosite:
+
+    v_i = (raw_i - black_c) / (white - black_c)          full-scale units (1.0 = white - black)
+    y_i = v_i / (t_i g_i),  w_i = (t_i g_i)^2 / var(v_i),  var(v_i) = shot g_i s_i + read
+
+over the frames where that one photosite is below its channel's clipping point (``s_i`` the
+expected value from a first pass weighted by t g; Hasinoff, Durand and Freeman 2010; Granados et
+al. 2010; see ``processing.hdr.raw``). A photosite clipped in a frame costs only itself in that
+frame. The merged mosaic (full-scale units per second at gain 1) is white balanced (multipliers
+scaled so the smallest is 1, as LibRaw does), demosaiced once by a linear interpolation (linear, so
+right for HDR data at any scale): bilinear by default, or the gradient-corrected interpolation of
+Malvar, He and Cutler 2004 ("High-quality linear interpolation for demosaicing of Bayer-patterned
+color images"), sharper but noisier (measured: log-luminance RMS 0.0063 against 0.0048 bilinear on
+tests/test_raw_vs_ldr.py's scene, where noise dominates). Then the file's camera matrix (LibRaw's
+``rgb_cam``) takes it to linear Rec.709.
+
+A photosite clipped in every frame has no measurement: every output pixel whose demosaic window
+holds one is flagged clipped and given the physical bound, the clipping level over the
+shortest exposure x gain, neutral (white balanced, every channel equal, as LibRaw's clipping
+highlight mode renders a saturated site): the radiance there is at least that. A pixel whose
+demosaiced value is not positive in some channel (noise around black, or the interpolation's
+overshoot at a hard edge) is set to 0 there and flagged black.
+
+Only 2 x 2 Bayer patterns (RGGB and its shifts) are merged here; ``is_bayer`` tells, and other
+sensors (X-Trans, Foveon) go through the developed path. Output float32, never NaN or Inf.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from fractions import Fraction
+
+import numpy as np
+
+from processing.errors import InputError
+from processing.formats import limits
+from processing.hdr.merge import Merged
+from processing.hdr.raw import NoiseModel, _rawpy
+
+_BAND = 512  # mosaic rows merged at once (bounds the float64 working set)
+
+
+def _kernels(rows_g, rows_row, rows_diag, scale):
+    g, row, diag = (np.array(r, np.float32) / scale for r in (rows_g, rows_row, rows_diag))
+    return {"g": g, "row": row, "col": np.ascontiguousarray(row.T), "diag": diag}
+
+
+# per demosaic: its reach (photosites) and kernels: G at R or B; R (B) at G in an R (B) row; its
+# transpose; R at B and B at R
+DEMOSAICS = {
+    # Malvar, He and Cutler 2004 (x 1/8): bilinear plus a share of the site's own Laplacian
+    "mhc": (2, _kernels([[0, 0, -1, 0, 0], [0, 0, 2, 0, 0], [-1, 2, 4, 2, -1], [0, 0, 2, 0, 0], [0, 0, -1, 0, 0]],
+                        [[0, 0, .5, 0, 0], [0, -1, 0, -1, 0], [-1, 4, 5, 4, -1], [0, -1, 0, -1, 0], [0, 0, .5, 0, 0]],
+                        [[0, 0, -1.5, 0, 0], [0, 2, 0, 2, 0], [-1.5, 0, 6, 0, -1.5], [0, 2, 0, 2, 0],
+                         [0, 0, -1.5, 0, 0]], 8)),
+    # the mean of the nearest sites of each colour (x 1/4)
+    "bilinear": (1, _kernels([[0, 1, 0], [1, 0, 1], [0, 1, 0]], [[0, 0, 0], [2, 0, 2], [0, 0, 0]],
+                             [[1, 0, 1], [0, 0, 0], [1, 0, 1]], 4)),
+}
+
+
+@dataclass
+class Mosaic:
+    """One RAW frame's Bayer mosaic as it left the sensor, with what it takes to read it."""
+
+    raw: np.ndarray  # (H, W) uint16 photosite values as stored
+    pattern: np.ndarray  # (2, 2) colour index (0 R, 1 G, 2 B, 3 second G) of the top-left 2 x 2 block
+    black: np.ndarray  # (4,) black level per colour index, raw units
+    white: float  # the file's white level, raw units
+    saturation: np.ndarray  # (4,) clipping point per colour index, raw units
+    exposure_s: float
+    gain: float
+    as_shot_wb: np.ndarray  # (4,) the camera's white balance multipliers as shot (0 where unknown)
+    daylight_wb: np.ndarray  # (4,)
+    rgb_cam: np.ndarray  # (3, 3) camera RGB (white balanced) -> linear Rec.709
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def colors(self) -> np.ndarray:
+        """(H, W) colour index of every photosite."""
+        h, w = self.raw.shape
+        return np.tile(self.pattern, ((h + 1) // 2, (w + 1) // 2))[:h, :w]
+
+    def values(self, rows: slice) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of the mosaic in full-scale units (float64), and where they clipped."""
+        raw = self.raw[rows]
+        col = self.colors[rows]
+        black = self.black[col]
+        v = (raw.astype(np.float64) - black) / (self.white - black)
+        return v, raw >= self.saturation[col]
+
+
+def is_bayer(pattern: np.ndarray) -> bool:
+    """True for a 2 x 2 colour filter of one red, one blue and two greens."""
+    p = np.asarray(pattern)
+    if p.shape != (2, 2):
+        return False
+    flat = sorted(int(c) for c in p.ravel())
+    return flat in ([0, 1, 1, 2], [0, 1, 2, 3])
+
+
+def _open(rawpy, src, max_pixels: int):
+    """An opened, size-checked and unpacked ``rawpy.RawPy`` (the pixel count checked before unpacking)."""
+    name = str(src) if isinstance(src, (str, os.PathLike)) else "RAW data"
+    raw = rawpy.RawPy()
+    try:
+        if isinstance(src, (bytes, bytearray, memoryview)):
+            raw.open_buffer(bytes(src))
+        else:
+            raw.open_file(str(src))
+        s = raw.sizes
+        if s.raw_width * s.raw_height > max_pixels or s.width * s.height > max_pixels:
+            raise InputError(f"{name}: declares {s.raw_width} x {s.raw_height} photosites, over the "
+                             f"{max_pixels / 1e6:.0f} MP a frame may have", kind="too_large")
+        raw.unpack()
+    except InputError:
+        raw.close()
+        raise
+    except (rawpy.LibRawError, OSError, MemoryError) as exc:
+        raw.close()
+        raise InputError(f"{name}: not a RAW file LibRaw reads ({type(exc).__name__})", kind="unreadable_image") from None
+    return raw, name
+
+
+def _file_exposure(raw) -> float | None:
+    """LibRaw's shutter speed (float32 in the file's metadata) as the nearest simple fraction of a second."""
+    t = float(raw.other.shutter_speed)
+    if not (math.isfinite(t) and t > 0):
+        return None
+    return float(Fraction(t).limit_denominator(100_000))
+
+
+def read_mosaic(src, exposure_s: float | None = None, gain: float = 1.0, margin: float = 0.0,
+                max_pixels: int = limits.MAX_FRAME_PIXELS) -> Mosaic:
+    """Read one RAW file's Bayer mosaic and levels (LibRaw), without developing it.
+
+    Parameters
+    ----------
+    src : a path or the file's bytes.
+    exposure_s : exposure time in seconds; None = the file's own.
+    gain : the frame's gain as a multiplier.
+    margin : fraction of (white - black) below the clipping point still counted as clipped.
+    max_pixels : the most photosites a frame may declare (checked before the data is unpacked).
+
+    Raises
+    ------
+    InputError
+        One line: unreadable, too large, not a Bayer sensor, no exposure, bad levels.
+    """
+    rawpy = _rawpy()
+    raw, name = _open(rawpy, src, max_pixels)
+    with raw:
+        pattern = np.asarray(raw.raw_pattern)
+        if raw.num_colors != 3 or not is_bayer(pattern):
+            raise InputError(f"{name}: not a 2 x 2 Bayer sensor ({raw.color_desc.decode('ascii', 'replace')}, pattern "
+                             f"{pattern.shape[0]} x {pattern.shape[1]}); it is developed by LibRaw instead",
+                             kind="not_bayer")
+        black = np.asarray(raw.black_level_per_channel, np.float64)
+        white = float(raw.white_level)
+        cam_white = raw.camera_white_level_per_channel
+        sat = np.asarray(cam_white if cam_white is not None and min(cam_white) > 0 else [white] * 4, np.float64)
+        if exposure_s is None:
+            exposure_s = _file_exposure(raw)
+        t, g = float(exposure_s) if exposure_s is not None else float("nan"), float(gain)
+        if not (math.isfinite(t) and t > 0 and math.isfinite(g) and g > 0):
+            raise InputError(f"{name}: exposure and gain must be positive (got {exposure_s} s, gain {gain}); "
+                             "the file does not say its exposure: give it")
+        if not (black.shape == (4,) and np.all(black >= 0) and np.all(black < white) and np.all(sat > black)):
+            raise InputError(f"{name}: its levels make no sense (black {black.tolist()}, white {white:g})")
+        sat = sat - margin * (white - black)
+        rgb_cam = np.asarray(raw.color_matrix, np.float64)[:, :3]
+        if not (np.isfinite(rgb_cam).all() and abs(np.linalg.det(rgb_cam)) > 1e-9):
+            rgb_cam = np.eye(3)
+        mosaic = np.array(raw.raw_image_visible, np.uint16)  # a copy: the buffer dies with the handle
+        m = Mosaic(mosaic, pattern.astype(np.int64), black, white, sat, t, g,
+                   np.asarray(raw.camera_whitebalance, np.float64), np.asarray(raw.daylight_whitebalance, np.float64),
+                   rgb_cam, {"pattern": raw.color_desc.decode("ascii", "replace"),
+                             "raw_type": str(raw.raw_type).split(".")[-1]})
+    return m
+
+
+def white_balance(m: Mosaic, how="camera") -> np.ndarray:
+    """(4,) multipliers per colour index, the smallest 1: 'camera' (as shot), 'daylight', or 4 numbers."""
+    if isinstance(how, str) and how in ("camera", "daylight"):
+        wb = (m.as_shot_wb if how == "camera" else m.daylight_wb).copy()
+        if not (np.isfinite(wb[:3]).all() and (wb[:3] > 0).all()):
+            wb = m.daylight_wb.copy() if how == "camera" else np.ones(4)
+        if not (np.isfinite(wb[:3]).all() and (wb[:3] > 0).all()):
+            wb = np.ones(4)
+    else:
+        wb = np.asarray([float(v) for v in how], np.float64)
+        if wb.shape != (4,) or not (np.isfinite(wb).all() and (wb > 0).all()):
+            raise InputError(f"white balance: 'camera', 'daylight' or four positive multipliers, not {how!r}")
+    if not (math.isfinite(wb[3]) and wb[3] > 0):  # three-colour files leave the second green at 0
+        wb[3] = wb[1]
+    return wb / wb[:3].min()
+
+
+def merge_sites(mosaics: list[Mosaic], noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
+    """Per-photosite inverse-variance merge; (radiance mosaic float32, clipped-in-every-frame mask).
+
+    Radiance in full-scale units per second at gain 1; a photosite clipped in every frame holds
+    its largest ``v / (t g)`` (the clipping level over the shortest exposure x gain).
+    """
+    h, w = mosaics[0].raw.shape
+    t = np.asarray([m.exposure_s for m in mosaics], np.float64)[:, None, None]
+    g = np.asarray([m.gain for m in mosaics], np.float64)[:, None, None]
+    tg = t * g
+    out = np.empty((h, w), np.float32)
+    none = np.empty((h, w), bool)
+    for r0 in range(0, h, _BAND):
+        sl = slice(r0, min(h, r0 + _BAND))
+        vs, clips = zip(*(m.values(sl) for m in mosaics))
+        y = np.stack(vs) / tg
+        ok = ~np.stack(clips)
+        # pass 1: weights ~ t g (the shot-noise optimum) give each photosite's expected signal
+        w1 = ok * tg
+        est = np.maximum((w1 * y).sum(0) / np.maximum(w1.sum(0), 1e-300), 0.0)
+        # pass 2: inverse variance with the variance at that expected value, never at the sample
+        w2 = ok * tg**2 / (noise.shot * g * (est[None] * tg) + noise.read)
+        rad = (w2 * y).sum(0) / np.maximum(w2.sum(0), 1e-300)
+        nn = ~ok.any(0)
+        rad[nn] = y.max(0)[nn]
+        out[sl], none[sl] = rad, nn
+    return out, none
+
+
+def demosaic(mosaic: np.ndarray, pattern: np.ndarray, method: str = "bilinear") -> np.ndarray:
+    """Linear demosaic (``DEMOSAICS``) of a float Bayer mosaic to (H, W, 3) float32 camera RGB."""
+    import cv2
+
+    mos = np.ascontiguousarray(mosaic, np.float32)
+    h, w = mos.shape
+    f = {k: cv2.filter2D(mos, cv2.CV_32F, kern, borderType=cv2.BORDER_REFLECT_101)
+         for k, kern in DEMOSAICS[method][1].items()}
+    out = np.empty((h, w, 3), np.float32)
+    p = np.where(np.asarray(pattern) == 3, 1, np.asarray(pattern))
+    for dy in (0, 1):
+        for dx in (0, 1):
+            sl = (slice(dy, None, 2), slice(dx, None, 2))
+            c = int(p[dy, dx])
+            if c == 1:  # green site: red and blue from the row or the column they lie in
+                beside = int(p[dy, 1 - dx])  # the colour left and right of this site
+                out[sl + (1,)] = mos[sl]
+                out[sl + (beside,)] = f["row"][sl]
+                out[sl + (2 - beside,)] = f["col"][sl]
+            else:  # red or blue site: green from the cross, the other colour from the diagonals
+                out[sl + (c,)] = mos[sl]
+                out[sl + (1,)] = f["g"][sl]
+                out[sl + (2 - c,)] = f["diag"][sl]
+    return out
+
+
+def _grow(mask: np.ndarray, reach: int) -> np.ndarray:
+    """A (2 reach + 1)^2 dilation (the pixels a demosaic window of that reach sees from a site)."""
+    import cv2
+
+    if not mask.any():
+        return mask.copy()
+    k = np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)
+    return cv2.dilate(mask.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+
+
+def merge_mosaics(mosaics: list[Mosaic], noise: NoiseModel | None = None, white_balance_how="camera",
+                  demosaic_method: str = "bilinear") -> Merged:
+    """Merge RAW mosaics (``read_mosaic``) in the mosaic domain, then develop once to linear Rec.709.
+
+    Parameters
+    ----------
+    mosaics : one per frame, the same size and pattern.
+    noise : the sensor's ``NoiseModel`` in full-scale units at gain 1 (default: typical values).
+    white_balance_how : 'camera' (the first frame's as-shot multipliers, for the whole bracket),
+        'daylight', or four multipliers (R, G, B, G2).
+    demosaic_method : 'bilinear' (default: the least noise, which a light probe's smooth
+        radiance and its later filtering want) or 'mhc' (Malvar-He-Cutler: sharper edges, about
+        1.3x the noise on smooth radiance).
+
+    Returns
+    -------
+    Merged
+        float32 radiance in white-balanced full-scale units per second at gain 1 (the developed
+        path's units), the clipped (a photosite in the window clipped in every frame) and black masks.
+    """
+    noise = noise or NoiseModel()
+    if demosaic_method not in DEMOSAICS:
+        raise InputError(f"demosaic must be one of {', '.join(DEMOSAICS)}, got {demosaic_method!r}")
+    if not mosaics:
+        raise InputError("a RAW bracket needs at least one frame")
+    m0 = mosaics[0]
+    for m in mosaics[1:]:
+        if m.raw.shape != m0.raw.shape or not np.array_equal(m.pattern, m0.pattern):
+            raise InputError(f"RAW bracket frames differ in size or colour pattern ({m0.raw.shape} and {m.raw.shape}): "
+                             "one camera, one crop")
+    wb = white_balance(m0, white_balance_how)
+    site, none = merge_sites(mosaics, noise)
+    col = m0.colors
+    site *= wb[col].astype(np.float32)
+    rgb = demosaic(site, m0.pattern, demosaic_method)
+    rgb = rgb @ m0.rgb_cam.T.astype(np.float32)
+    clipped = _grow(none, DEMOSAICS[demosaic_method][0])
+    tg = np.asarray([m.exposure_s * m.gain for m in mosaics])
+    # clipping level, white balanced, of the weakest channel: what every channel of a saturated site reaches
+    lim = (m0.saturation - m0.black) / (m0.white - m0.black)
+    bound = float(np.min(wb * lim) / tg.min())
+    rgb[clipped] = np.float32(bound)
+    black = (rgb <= 0).any(-1) & ~clipped
+    np.maximum(rgb, 0, out=rgb)
+    if not np.isfinite(rgb).all() or rgb.max(initial=0) > np.finfo(np.float32).max:
+        raise InputError("RAW merge produced non-finite radiance (check exposures and gains)", kind="implausible")
+    meta = {"frames": len(mosaics), "exposures_s": [m.exposure_s for m in mosaics], "gains": [m.gain for m in mosaics],
+            "noise": {"shot": noise.shot, "read": noise.read}, "clipped_pixels": int(clipped.sum()),
+            "black_pixels": int(black.sum()), "weights": "inverse variance per photosite, Poisson + Gaussian",
+            "domain": "mosaic (merged per photosite, then demosaiced once)", "demosaic": demosaic_method,
+            "white_balance": wb.tolist(), "clipped_bound": bound}
+    warn = [f"{int(clipped.sum())} pixels see a photosite clipped in every frame: their radiance is a lower bound"] \
+        if clipped.any() else []
+    return Merged(rgb.astype(np.float32, copy=False), clipped, black, warn, meta)
