@@ -40,6 +40,12 @@ class RawSensor:
         s = self.sensor
         return 1.0 / s.full_well_e, (s.read_noise_e / s.full_well_e) ** 2
 
+    @property
+    def as_shot_neutral(self) -> tuple[float, float, float]:
+        """A neutral's camera values (R, G, B), the brightest 1: the white balance a DNG records."""
+        qe = np.asarray(self.sensor.qe, np.float64)
+        return tuple((qe / qe.max()).tolist())
+
     @staticmethod
     def colors(h: int, w: int) -> np.ndarray:
         """(H, W) colour index 0 R, 1 G, 2 B of each photosite, RGGB."""

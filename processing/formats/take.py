@@ -21,6 +21,7 @@ from processing.formats import limits
 from processing.formats.atomic import atomic_dir
 from processing.formats.image_files import decode_bytes, read_exr, write_encoded
 from processing.formats.members import open_member, read_fd
+from processing.formats.raw_frames import check_raw_frame, decode_raw_frame, is_raw_name
 from processing.probe.geometry import ProbeGeometry, probe_from_json
 from processing.probe.intrinsics import Intrinsics, is_number
 
@@ -277,6 +278,8 @@ def read_image(root: Path, rel: str) -> np.ndarray:
 
 
 def _decode_frame(fd: int, root: Path, rel: str) -> np.ndarray:
+    if is_raw_name(rel):  # DNG, CR2, CR3, NEF, ARW: developed to 16-bit linear RGB
+        return decode_raw_frame(fd, f"frame file {root / rel}")
     if os.pread(fd, 4, 0) == limits.EXR_MAGIC:
         # Float frames (linear cameras, tests); NaN/Inf are kept here for the checks to name.
         try:
@@ -338,7 +341,7 @@ def _load(take: Take, fds: dict[str, int], map_frames: bool) -> None:
 
         todo = []
         for rec in take.frames:
-            is_tiff = os.pread(fds[rec.file], 4, 0) in limits.TIFF_MAGICS
+            is_tiff = os.pread(fds[rec.file], 4, 0) in limits.TIFF_MAGICS and not is_raw_name(rec.file)
             hit = map_uncompressed(None, fd=fds[rec.file]) if is_tiff else None
             if hit is None:
                 todo.append(rec)
@@ -378,7 +381,8 @@ def _check_limits(root: Path, frames: list[FrameRecord], fds: dict[str, int], ma
     """Every frame file's size and declared pixels, and the take's memory, before any decoding."""
     decoded, probe_pixels = [], 0
     for rec in frames:
-        n, pixels = limits.check_frame(fds[rec.file], f"take {root}: frame {rec.file}")
+        check = check_raw_frame if is_raw_name(rec.file) else limits.check_frame
+        n, pixels = check(fds[rec.file], f"take {root}: frame {rec.file}")
         decoded.append(n)
         if rec.role == "probe":
             probe_pixels = max(probe_pixels, pixels)
@@ -388,9 +392,13 @@ def _check_limits(root: Path, frames: list[FrameRecord], fds: dict[str, int], ma
 FRAME_FORMATS = ("png", "tiff")
 
 
-def _write_image(path: Path, img: np.ndarray) -> None:
+def _write_image(path: Path, img: np.ndarray | bytes) -> None:
     import cv2
 
+    if isinstance(img, bytes):  # a file already encoded (a RAW frame's DNG): written as it is
+        with open(path, "wb") as fh:
+            fh.write(img)
+        return
     # TIFF frames are stored uncompressed: ten times faster to read than PNG, for latency-bound rigs.
     params = [cv2.IMWRITE_TIFF_COMPRESSION, 1] if path.suffix.lower() in (".tif", ".tiff") else []
     try:

@@ -47,10 +47,10 @@ from pathlib import Path
 import numpy as np
 
 from processing.errors import InputError
+from processing.formats.raw_frames import RAW_SUFFIXES
 from processing.hdr.merge import Merged
 
 INSTALL = "pip install rawpy"
-RAW_SUFFIXES = (".dng", ".cr2", ".cr3", ".nef", ".arw")
 CLIP_REACH = 2  # photosites a demosaic (AHD) spreads a clipped site over
 _FULL = 65535.0
 _BAND = 256  # rows merged at once

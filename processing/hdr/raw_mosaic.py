@@ -31,6 +31,7 @@ sensors (X-Trans, Foveon) go through the developed path. Output float32, never N
 """
 from __future__ import annotations
 
+import io
 import math
 import os
 from dataclasses import dataclass, field
@@ -111,7 +112,7 @@ def _open(rawpy, src, max_pixels: int):
     raw = rawpy.RawPy()
     try:
         if isinstance(src, (bytes, bytearray, memoryview)):
-            raw.open_buffer(bytes(src))
+            raw.open_buffer(io.BytesIO(bytes(src)))
         else:
             raw.open_file(str(src))
         s = raw.sizes

@@ -1,0 +1,96 @@
+"""RAW frames in takes (DNG, CR2, CR3, NEF, ARW): checked before decoding, developed to 16-bit linear RGB.
+
+A take's frame is a RAW file when its name ends in a RAW suffix (``RAW_SUFFIXES``); LibRaw then
+says whether it is one. Before any photosite is unpacked the file's size is checked against
+``limits.MAX_FRAME_BYTES`` and the sizes LibRaw parses from its metadata against
+``limits.MAX_FRAME_PIXELS`` (``check_raw_frame``); a file LibRaw cannot parse is refused in one
+line (``unreadable_image``), one over a limit as ``too_large``.
+
+A RAW frame is decoded (``decode_raw_frame``) to what every 16-bit frame of a take is: (H, W, 3)
+uint16 RGB, here linear, so the take's manifest names the probe camera's response
+``{"model": "linear"}`` and the pipeline's merge reads ``code / 65535`` as the linear value. The
+development is lightrig's own (``processing.hdr.raw_mosaic``): black level subtracted, the
+file's as-shot white balance (the smallest multiplier 1), a bilinear demosaic, the camera matrix
+to linear Rec.709; 65535 is the sensor's full scale (white - black) of the least amplified
+channel. Every pixel that a photosite at its clipping point reaches through the demosaic is set
+to 65535 in every channel, so the merge treats it as clipped in that frame instead of taking a
+spread saturated value for a measurement.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from processing.errors import InputError, TakeError
+from processing.formats import limits
+from processing.formats.members import read_fd
+
+RAW_SUFFIXES = (".dng", ".cr2", ".cr3", ".nef", ".arw")
+_DEVELOP = "bilinear"
+
+
+def is_raw_name(name: str | os.PathLike) -> bool:
+    """True for a file name with a RAW suffix (any case)."""
+    return Path(str(name)).suffix.lower() in RAW_SUFFIXES
+
+
+def _take_error(exc: InputError, what: str) -> TakeError:
+    msg = str(exc).split(": ", 1)[-1]
+    kind = exc.kind if exc.kind in ("too_large",) else "unreadable_image"
+    return TakeError(f"{what}: {msg}", kind=kind)
+
+
+def check_raw_frame(fd: int, what: str) -> tuple[int, int]:
+    """Refuse an open RAW file over the limits, read from its metadata only; (decoded bytes, pixels)."""
+    import stat
+
+    from processing.hdr.raw import _rawpy
+
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        raise TakeError(f"{what}: not a regular file", kind="unreadable_image")
+    if st.st_size > limits.MAX_FRAME_BYTES:
+        raise TakeError(f"{what}: {st.st_size / 2**20:.0f} MB, over the {limits.MAX_FRAME_BYTES >> 20} MB a frame "
+                        "file may be", kind="too_large")
+    try:
+        rawpy = _rawpy()
+    except InputError as exc:
+        raise TakeError(f"{what}: {exc}", kind="unreadable_image") from None
+    raw = rawpy.RawPy()
+    try:
+        raw.open_file(f"/proc/self/fd/{fd}")  # parses the metadata; nothing is unpacked
+        s = raw.sizes
+        w, h = max(s.raw_width, s.width), max(s.raw_height, s.height)
+    except (rawpy.LibRawError, OSError) as exc:
+        raise TakeError(f"{what}: not a RAW file LibRaw reads ({type(exc).__name__})", kind="unreadable_image") from None
+    finally:
+        raw.close()
+    if w * h > limits.MAX_FRAME_PIXELS:
+        raise TakeError(f"{what}: declares {w} x {h} photosites, over the {limits.MAX_FRAME_PIXELS / 1e6:.0f} MP a "
+                        "frame may have", kind="too_large")
+    # the uint16 mosaic, its float working copies while developing, and the uint16 RGB result
+    return w * h * (2 + 4 * 4 + 6), w * h
+
+
+def develop_linear16(data: bytes, what: str = "RAW frame") -> np.ndarray:
+    """A RAW file's bytes developed to (H, W, 3) uint16 linear Rec.709, clipped pixels at 65535."""
+    from processing.hdr import raw_mosaic
+
+    try:
+        m = raw_mosaic.read_mosaic(data, exposure_s=1.0)  # the take's manifest gives the exposure
+    except InputError as exc:
+        raise _take_error(exc, what) from None
+    wb = raw_mosaic.white_balance(m, "camera")
+    v, clipped = m.values(slice(None))
+    site = (v * wb[m.colors]).astype(np.float32)
+    rgb = raw_mosaic.demosaic(site, m.pattern, _DEVELOP) @ m.rgb_cam.T.astype(np.float32)
+    out = np.clip(np.rint(rgb * 65535.0), 0, 65535).astype(np.uint16)
+    out[raw_mosaic._grow(clipped, raw_mosaic.DEMOSAICS[_DEVELOP][0])] = 65535
+    return out
+
+
+def decode_raw_frame(fd: int, what: str) -> np.ndarray:
+    """The open RAW frame file's pixels (``develop_linear16``), read within the frame limits."""
+    return develop_linear16(read_fd(fd, limits.MAX_FRAME_BYTES, what), what)
