@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean-venv node-readers blender
+.PHONY: demo test lint bench clean-venv node-readers blender browser
 
 $(STAMP): pyproject.toml tests/node/package-lock.json
 	@command -v $(PY) >/dev/null 2>&1 || { echo "error: $(PY) not found (Python 3.11+ is required; set PY=python3.x)"; exit 1; }
@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml tests/node/package-lock.json
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	@$(MAKE) --no-print-directory node-readers
 	@$(MAKE) --no-print-directory blender
+	@$(MAKE) --no-print-directory browser
 	@touch $(STAMP)
 
 # Blender as a Python module, for the test that renders the documented world setup in Cycles. Best
@@ -29,6 +30,13 @@ node-readers:
 	@command -v npm >/dev/null 2>&1 || { command -v apt-get >/dev/null 2>&1 && (apt-get update -qq && apt-get install -y -qq nodejs npm >/dev/null); } || true
 	@command -v npm >/dev/null 2>&1 || { echo "error: npm not found and could not be installed (apt-get install nodejs npm)"; exit 1; }
 	npm ci --prefix tests/node --no-audit --no-fund --loglevel=error
+
+# Debian's Chromium for the operator page's browser tests (driven by Playwright, which downloads no
+# browser of its own here). Where it cannot be installed the tests fail and say so; they never skip.
+browser:
+	@command -v chromium >/dev/null 2>&1 || { command -v apt-get >/dev/null 2>&1 && (apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null); } \
+		|| echo "note: chromium did not install here (apt-get install chromium); tests/test_page_browser.py will fail"
 
 demo: $(STAMP)
 	$(BIN)/lightrig demo --out demo-out --overwrite

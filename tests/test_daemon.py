@@ -267,7 +267,7 @@ def test_http_endpoint_on_loopback(tmp_path, cfg_file, base):
             jpg = r.read()
             assert r.headers["Content-Type"] == "image/jpeg"
         assert jpg[:3] == b"\xff\xd8\xff"  # a JPEG's start-of-image marker
-        assert b"preview.jpg" in urllib.request.urlopen(url + "/", timeout=5).read()
+        assert b"/static/app.js" in urllib.request.urlopen(url + "/", timeout=5).read()  # the operator page
         for bad in ("/latest/../status.json", "/latest/%2e%2e/x", "/etc/passwd", "/latest/.lightrig-daemon"):
             with pytest.raises(urllib.error.HTTPError) as e:
                 urllib.request.urlopen(url + bad, timeout=5)

@@ -20,7 +20,7 @@ _DAEMON_TYPES: dict[str, dict[str, type | tuple[type, ...]]] = {
                "retry_max_s": schema.NUMBER, "heartbeat_s": schema.NUMBER, "dark_fraction": schema.NUMBER,
                "saturated_fraction": schema.NUMBER, "map_frames": bool, "quarantine_copy_mb": int,
                "incomplete_timeout_s": schema.NUMBER, "max_memory_mb": int},
-    "http": {"enabled": bool, "port": int, "max_connections": int, "timeout_s": schema.NUMBER},
+    "http": {"enabled": bool, "address": str, "port": int, "max_connections": int, "timeout_s": schema.NUMBER},
 }
 
 
@@ -40,10 +40,12 @@ class DaemonConfig:
     quarantine copies (the rest is listed). incomplete_timeout_s: how long a take that is still
     arriving (files missing, truncated or changing) is retried before it is quarantined as
     ``incomplete``. max_memory_mb: the memory a take may need (estimated before decoding; 0: half
-    the machine's, at most 8192); a take needing more is ``too_large``. http: a JSON/preview
-    endpoint on 127.0.0.1:port when enabled (port 0 picks a free port; the one used is in the
-    status), serving at most ``max_connections`` clients at once, each dropped after
-    ``timeout_s`` of silence.
+    the machine's, at most 8192); a take needing more is ``too_large``. http: the operator page
+    (``processing.page``) on address:port when enabled (127.0.0.1 by default; port 0 picks a free
+    port, the one used is in the status), serving at most ``max_connections`` connections at once
+    (event streams at most half of them), each dropped after ``timeout_s`` of silence. Any
+    address but loopback needs an access token: ``http_token`` (never read from the file: given on
+    the command line), or one generated at start and logged once.
     """
 
     poll_s: float = 0.25
@@ -59,9 +61,11 @@ class DaemonConfig:
     incomplete_timeout_s: float = 600.0
     max_memory_mb: int = 0
     http_enabled: bool = False
+    http_address: str = "127.0.0.1"
     http_port: int = 8765
-    http_max_connections: int = 16
+    http_max_connections: int = 256
     http_timeout_s: float = 5.0
+    http_token: str | None = None
 
     @classmethod
     def from_dict(cls, doc: dict, source: str = "daemon config") -> DaemonConfig:
@@ -80,6 +84,13 @@ class DaemonConfig:
                 raise InputError(f"{source}: [daemon] {name} must be in (0, 1]")
         if not 0 <= cfg.http_port <= 65535:
             raise InputError(f"{source}: [http] port must be in 0..65535")
+        import ipaddress
+
+        try:
+            ipaddress.ip_address(cfg.http_address)
+        except ValueError:
+            raise InputError(f"{source}: [http] address must be an IP address (127.0.0.1, 0.0.0.0, ::1 ...), "
+                             f"got {cfg.http_address!r}") from None
         if not (0 <= cfg.quarantine_copy_mb <= 1 << 20 and cfg.max_memory_mb >= 0):
             raise InputError(f"{source}: [daemon] quarantine_copy_mb and max_memory_mb must be >= 0 (megabytes)")
         if not (math.isfinite(cfg.incomplete_timeout_s) and cfg.incomplete_timeout_s >= 0):

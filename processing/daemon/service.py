@@ -140,11 +140,26 @@ class Daemon:
             self._watcher = DirWatcher(self.watch)
             self.status["watch_mode"] = self._watcher.kind  # inotify: woken by arrivals; poll: scans only
         if self.config.http_enabled:
-            self.http_server = start_http(self, self.config.http_port, self.config.http_max_connections,
-                                          self.config.http_timeout_s)
-            host, port = self.http_server.server_address[:2]
-            self.status["http"] = {"url": f"http://{host}:{port}/", "port": port}
+            self._start_http()
         self._set_state("idle")
+
+    def _start_http(self) -> None:
+        from processing.page.access import resolve_token
+
+        cfg = self.config
+        token, generated = resolve_token(cfg.http_address, cfg.http_token)
+        try:
+            self.http_server = start_http(self, cfg.http_port, cfg.http_max_connections, cfg.http_timeout_s,
+                                          host=cfg.http_address, token=token)
+        except OSError as exc:
+            raise InputError(f"cannot serve the operator page on {cfg.http_address}:{cfg.http_port}: "
+                             f"{exc.strerror or exc}") from None
+        url = self.http_server.url
+        self.status["http"] = {"url": url, "port": self.http_server.port, "address": cfg.http_address,
+                               "token_required": token is not None}
+        if generated:  # said once, here; never written to status.json
+            log.warning("operator page on %s?token=%s (an access token was generated: off loopback every "
+                        "request must carry it)", url, token)
 
     def _repair_latest(self) -> None:
         # A kill between publishing and repointing leaves `latest` one take behind: finish the job.
@@ -167,8 +182,7 @@ class Daemon:
         if self.journal is not None and self.status["state"] != "stopped":
             self._set_state("stopped")
         if self.http_server is not None:
-            self.http_server.shutdown()
-            self.http_server.server_close()
+            self.http_server.close()
             self.http_server = None
         if self.journal is not None:
             self.journal.close()
@@ -428,7 +442,8 @@ class Daemon:
                 write_products(p, dest, overwrite=False)
             stages["write"] = time.perf_counter() - t0
             t0 = time.perf_counter()
-            self.journal.append({"event": "published", "take": name, "outcome": "products", "run_id": run_id})
+            self.journal.append({"event": "published", "take": name, "outcome": "products", "run_id": run_id,
+                                 "stages_ms": {k: round(1e3 * v, 3) for k, v in stages.items()}})
             self._point_latest(name)
             self.reference = change.Signature.from_products_dir(dest)
             stages["publish"] = time.perf_counter() - t0
@@ -440,7 +455,7 @@ class Daemon:
         self._publish_unchanged(dest, result["take"], cmp, daemon_meta, stages)
         stages["write"] = time.perf_counter() - t0
         self.journal.append({"event": "published", "take": name, "outcome": "unchanged", "run_id": run_id,
-                             "reference": self.reference.take})
+                             "reference": self.reference.take, "stages_ms": {k: round(1e3 * v, 3) for k, v in stages.items()}})
         return Outcome(name, "unchanged", cmp.reason)
 
     def _publish_unchanged(self, dest: Path, take: Take, cmp: change.Comparison, daemon_meta: dict, stages: dict) -> None:

@@ -93,6 +93,7 @@ class StatusFile:
         self._copy_lock = threading.Lock()
         self._write_lock = threading.Lock()
         self._last_write = 0.0
+        self.on_write: Callable[[], None] | None = None  # told after every write (the page's event streams)
 
     def snapshot(self) -> dict:
         with self._copy_lock:
@@ -111,6 +112,8 @@ class StatusFile:
                 write_json(self.path, snap)
             except OSError as exc:
                 log.warning("could not write %s: %s", self.path, exc)
+        if self.on_write is not None:
+            self.on_write()
 
     def set_state(self, state: str, force_write: bool = False) -> None:
         changed = self.status["state"] != state

@@ -22,7 +22,7 @@ from processing.bake.baker import Products
 from processing.bake.lights import Light
 from processing.errors import InputError
 from processing.formats.atomic import publish_dir, temp_dir_beside
-from processing.formats.image_files import HALF_MAX, read_exr, write_exr, write_jpeg
+from processing.formats.image_files import HALF_MAX, read_exr, write_exr, write_jpeg, write_png
 from processing.formats.jsonio import write_json
 from processing.sphere import sh
 
@@ -40,6 +40,16 @@ def _level_name(r: float) -> str:
 
 
 RESIDUAL = "radiance_residual.exr"
+MASKS = "masks.png"  # 8-bit, the radiance map's size: bit 0 filled (unobserved), bit 1 clipped
+
+
+def masks_image(p: Products) -> np.ndarray | None:
+    """The environment's marks as ``masks.png`` stores them, or None when nothing is marked."""
+    filled = ~np.asarray(p.env.valid, bool)
+    clipped = np.asarray(p.env.clipped, bool)
+    if not (filled.any() or clipped.any()):
+        return None
+    return filled.astype(np.uint8) | (clipped.astype(np.uint8) << 1)
 
 
 def has_residual(p: Products) -> bool:
@@ -70,6 +80,7 @@ def products_manifest(p: Products) -> dict:
         "sh": "sh.json",
         "lights": "lights.json",
         "preview": "preview.jpg",
+        **({"masks": MASKS} if masks_image(p) is not None else {}),
         "skipped": p.skipped,
         "repairs": list(p.env.repairs),
         "unobserved_solid_angle_sr": float(4 * np.pi - p.env.observed_solid_angle()),
@@ -146,6 +157,9 @@ class ProductsWriter:
             # the GIL there) while the rest is written.
             sheet = contact_sheet(p, first_row=row, env=env)
             preview = _io_pool().submit(write_jpeg, tmp / "preview.jpg", sheet)
+            masks = masks_image(p)
+            if masks is not None:
+                write_png(tmp / MASKS, masks)
             half = bool(p.meta.get("half_float"))
             try:
                 # Without lights the residual is the map itself: the same file twice, as the mirror level.

@@ -31,6 +31,22 @@ def load_daemon_config(path: str | os.PathLike | None):
     return load_config(path if path is not None else packaged_profile())
 
 
+def with_http_options(config, args):
+    """``--http [ADDR:]PORT`` and ``--token`` over the profile's [http] section (checked before any
+    work: a non-loopback address without --token gets a generated token when the page starts)."""
+    import dataclasses
+
+    from processing.page.access import parse_bind, resolve_token
+
+    if getattr(args, "http", None) is None:
+        if getattr(args, "token", None) is not None:
+            raise InputError("--token needs --http [ADDR:]PORT (or [http] enabled = true in the profile)")
+        return config
+    host, port = parse_bind(args.http)
+    resolve_token(host, args.token)  # a malformed token is refused here, in one line
+    return dataclasses.replace(config, http_enabled=True, http_address=host, http_port=port, http_token=args.token)
+
+
 def install_signal_handlers(stop) -> None:
     """First SIGTERM/SIGINT calls ``stop()``; a second exits the process at once."""
     count = {"n": 0}
@@ -54,6 +70,7 @@ def cmd_daemon(args) -> int:
     level = min(logging.getLogger().level or logging.INFO, logging.INFO)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
     profile, config = load_daemon_config(args.config)
+    config = with_http_options(config, args)
     # The products writer's threads (maps, preview) run beside the take's computation; with the
     # interpreter's default 5 ms switch interval the computing thread can wait that long for the
     # GIL at each hand-over, several times per take. 0.5 ms bounds that wait (see docs/daemon.md).
@@ -94,7 +111,18 @@ def add_parser(subparsers, sim_subparsers=None) -> None:
                    help="--live: seconds between brackets, 0..86400 (default 2)")
     p.add_argument("--max-updates", type=int_in(1), help="--live: stop after this many brackets (1 or more)")
     p.add_argument("--keep-captures", help="--live: also write every bracket as a take into this folder")
+    add_http_arguments(p)
     p.set_defaults(func=cmd_daemon)
+
+
+def add_http_arguments(p, required: bool = False) -> None:
+    """--http [ADDR:]PORT and --token, as `daemon` and `view` take them."""
+    p.add_argument("--http", metavar="[ADDR:]PORT", required=required,
+                   help="serve the operator page (docs/operator-page.md) on ADDR:PORT (ADDR defaults to 127.0.0.1; "
+                        "0.0.0.0 serves every interface and needs an access token; PORT 0 picks a free one)")
+    p.add_argument("--token", help="the access token off loopback (16-256 of A-Z a-z 0-9 _ . ~ -; default: one "
+                                   "generated at start and printed once); also set from $LIGHTRIG_TOKEN",
+                   default=os.environ.get("LIGHTRIG_TOKEN") or None)
 
 
 if __name__ == "__main__":  # pragma: no cover - `python -m rig.cli.daemon` for debugging

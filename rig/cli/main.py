@@ -25,7 +25,7 @@ log = logging.getLogger("lightrig")
 # its sub-command(s) with ``set_defaults(func=...)``.
 COMMAND_MODULES: tuple[str, ...] = (
     "rig.cli.daemon", "rig.cli.capture", "rig.cli.devices", "rig.cli.bench", "rig.cli.hdr", "rig.cli.calibrate",
-    "rig.cli.export", "rig.cli.batch",
+    "rig.cli.export", "rig.cli.batch", "rig.cli.view",
 )
 
 

@@ -1,0 +1,423 @@
+"""What the page shows, read from disk: a daemon's OUT, or one finished products directory.
+
+``OutSource`` reads OUT as the daemon leaves it (status.json, the journal, ``latest``, the products
+and the quarantine: docs/daemon.md), so the same page serves a running daemon (which also hands its
+in-memory status over and pokes the source at every change) and ``lightrig view OUT`` after the
+fact. ``ProductsSource`` serves a single products directory. Both keep a version number that moves
+whenever what they show may have changed; the server's event stream waits on it.
+"""
+from __future__ import annotations
+
+import calendar
+import json
+import math
+import os
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from processing.page.files import SafeDir, open_dir
+
+HISTORY = 50  # takes in the history table
+QUARANTINE_SHOWN = 100
+JOURNAL_TAIL_BYTES = 1 << 20  # the journal's end, read for the history (it grows for days)
+POLL_S = 0.2  # how often the files are looked at for changes
+RESERVED = frozenset({"latest", "latest.json", "status.json", "quarantine", "exports", ".lightrig-daemon"})
+
+
+def name_id(name: str) -> str:
+    """A take's name as the page refers to it: the hex of its bytes (names may hold any bytes)."""
+    return os.fsencode(name).hex()
+
+
+def id_name(token: str) -> str | None:
+    try:
+        return os.fsdecode(bytes.fromhex(token)) if 0 < len(token) <= 1020 else None
+    except ValueError:
+        return None
+
+
+def _iso_seconds(text: Any) -> float | None:
+    try:
+        return float(calendar.timegm(time.strptime(str(text), "%Y-%m-%dT%H:%M:%SZ")))
+    except (TypeError, ValueError):
+        return None
+
+
+def _finite(x) -> float | None:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+def light_rows(lights_json: dict | None) -> list[dict]:
+    """The lights as the page's table: direction as azimuth / elevation (degrees; azimuth 0 is
+    forward, -Z, and 90 is +X; elevation 90 is up), angular radius, irradiance (its luminance and
+    RGB, W m^-2 in the map's units) and colour (irradiance over its luminance, and as sRGB hex)."""
+    rows = []
+    for i, L in enumerate((lights_json or {}).get("lights", []) or []):
+        if not isinstance(L, dict):
+            continue
+        try:
+            x, y, z = (float(v) for v in L["direction"])
+            e = [float(v) for v in L.get("irradiance", [0, 0, 0])]
+            c = [float(v) for v in L.get("colour", [1, 1, 1])]
+        except (KeyError, TypeError, ValueError):
+            continue
+        n = math.sqrt(x * x + y * y + z * z)
+        if not (n > 0 and math.isfinite(n)) or len(e) != 3 or len(c) != 3:
+            continue
+        lum = 0.2126 * e[0] + 0.7152 * e[1] + 0.0722 * e[2]
+        top = max(max(c), 1e-12)
+        hexc = "#" + "".join(f"{int(round(255 * min(max(v / top, 0.0), 1.0) ** (1 / 2.2))):02x}" for v in c)
+        rows.append({
+            "index": i + 1, "direction": [x / n, y / n, z / n],
+            "azimuth_deg": math.degrees(math.atan2(x, -z)), "elevation_deg": math.degrees(math.asin(max(-1.0, min(1.0, y / n)))),
+            "angular_radius_deg": _finite(L.get("angular_radius_deg")), "irradiance": e,
+            "irradiance_luminance": lum, "colour": c, "colour_hex": hexc, "clipped": bool(L.get("clipped", False)),
+        })
+    return rows
+
+
+def products_summary(pdir: SafeDir, pid: str, maps: dict, stamp: str) -> dict:
+    """What the page says of one products directory (``maps``: its maps.json)."""
+    lights = pdir.read_json(str(maps.get("lights", "lights.json")))
+    spec = [e for e in maps.get("specular", []) if isinstance(e, dict)] if isinstance(maps.get("specular"), list) else []
+    unobs = _finite(maps.get("unobserved_solid_angle_sr")) or 0.0
+    warnings = [str(w) for w in maps.get("warnings", []) if isinstance(w, str)] if isinstance(maps.get("warnings"), list) else []
+    daemon = maps.get("daemon") if isinstance(maps.get("daemon"), dict) else {}
+    return {
+        "id": pid, "stamp": stamp, "take": daemon.get("take") or pdir.label.rsplit("/", 1)[-1],
+        "processed_at": daemon.get("processed_at"),
+        "roughness": [_finite(e.get("roughness")) for e in spec],
+        "lights": light_rows(lights), "lights_method": maps.get("lights_method"),
+        "clipped_pixels": int(_finite(maps.get("clipped_pixels")) or 0),
+        "unobserved_sr": unobs, "unobserved_fraction": unobs / (4 * math.pi),
+        "has_masks": isinstance(maps.get("masks"), str), "warnings": warnings,
+        "change": maps.get("unchanged") or maps.get("change"), "skipped": maps.get("skipped") or {},
+        "timings_ms": {k: round(1e3 * v, 1) for k, v in (maps.get("timings_s") or {}).items() if _finite(v) is not None},
+        "files": {"preview": f"/api/products/{pid}/{stamp}/file/preview.jpg",
+                  "images": f"/api/products/{pid}/{stamp}/images.bin"},
+    }
+
+
+def stamp_of(pdir: SafeDir) -> str | None:
+    """A products directory's identity as of now: its maps.json's inode, size and change time."""
+    st = pdir.stat("maps.json")
+    return None if st is None else f"{st.st_ino:x}-{st.st_size:x}-{st.st_mtime_ns:x}"
+
+
+def _clean(x):
+    """JSON-safe: non-finite floats become None (status and maps files are read as they are)."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    return x
+
+
+class Source:
+    """The version counter and the poller both sources share."""
+
+    mode = "?"
+
+    def __init__(self):
+        self._cv = threading.Condition()
+        self.version = 1
+        self._fingerprint = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._cache: tuple[int, dict] | None = None
+
+    def poke(self) -> None:
+        """Something changed: bump the version and wake the event streams."""
+        with self._cv:
+            self.version += 1
+            self._cv.notify_all()
+
+    def wait(self, version: int, timeout: float) -> int:
+        """The version once it differs from ``version`` (or after ``timeout`` seconds, as it is)."""
+        with self._cv:
+            self._cv.wait_for(lambda: self.version != version or self._stop.is_set(), timeout)
+            return self.version
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._poll, name="lightrig-page-poll", daemon=True)
+            self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+        if self._thread is not None:
+            self._thread.join(2)
+            self._thread = None
+
+    def _poll(self) -> None:
+        while not self._stop.wait(POLL_S):
+            try:
+                fp = self.fingerprint()
+            except OSError:
+                fp = None
+            if fp != self._fingerprint:
+                self._fingerprint = fp
+                self.poke()
+
+    def state(self) -> dict:
+        """The page's state as of the current version (made once per version)."""
+        v = self.version
+        cached = self._cache
+        if cached is not None and cached[0] == v:
+            return cached[1]
+        st = _clean(self.build_state())
+        st["version"] = v
+        st["server_time"] = time.time()
+        self._cache = (v, st)
+        return st
+
+    # subclasses
+    def fingerprint(self):
+        raise NotImplementedError
+
+    def build_state(self) -> dict:
+        raise NotImplementedError
+
+    def products_dir(self, pid: str) -> SafeDir | None:
+        raise NotImplementedError
+
+
+class ProductsSource(Source):
+    """One finished products directory (``lightrig view PRODUCTS``)."""
+
+    mode = "products"
+
+    def __init__(self, path: str | os.PathLike):
+        super().__init__()
+        self.path = Path(path)
+
+    def products_dir(self, pid: str) -> SafeDir | None:
+        return open_dir(self.path) if pid == "-" else None
+
+    def fingerprint(self):
+        st = os.stat(self.path / "maps.json", follow_symlinks=False)
+        return st.st_ino, st.st_size, st.st_mtime_ns
+
+    def build_state(self) -> dict:
+        products = None
+        pdir = open_dir(self.path)
+        if pdir is not None:
+            with pdir:
+                maps, stamp = pdir.read_json("maps.json"), stamp_of(pdir)
+                if maps is not None and stamp is not None:
+                    products = products_summary(pdir, "-", maps, stamp)
+        return {"mode": self.mode, "title": str(self.path), "daemon": None, "products": products,
+                "history": [], "quarantine": []}
+
+
+class OutSource(Source):
+    """A daemon's OUT (``lightrig daemon --http`` and ``lightrig view OUT``).
+
+    ``snapshot``: the running daemon's status (its in-memory copy of status.json); None reads
+    status.json and judges from its pid and heartbeat whether that daemon still runs.
+    """
+
+    mode = "out"
+
+    def __init__(self, out: str | os.PathLike, snapshot: Callable[[], dict] | None = None, history: int = HISTORY):
+        super().__init__()
+        self.out = Path(out)
+        self.snapshot = snapshot
+        self.history_n = history
+        self._maps_cache: dict[str, tuple[str, dict]] = {}
+
+    def _open_out(self) -> SafeDir | None:
+        return open_dir(self.out)
+
+    def fingerprint(self):
+        parts = []
+        for rel in ("status.json", "latest", os.path.join(".lightrig-daemon", "journal.jsonl"), "quarantine"):
+            try:
+                st = os.stat(self.out / rel, follow_symlinks=False)
+                parts.append((st.st_ino, st.st_size, st.st_mtime_ns))
+            except OSError:
+                parts.append(None)
+        return tuple(parts)
+
+    def _products_name(self, out: SafeDir, name: str) -> bool:
+        if not name or "/" in name or name in (".", "..") or name in RESERVED or name.startswith("."):
+            return False
+        sub = out.subdir(name)
+        if sub is None:
+            return False
+        with sub:
+            return sub.stat("maps.json") is not None
+
+    def products_dir(self, pid: str) -> SafeDir | None:
+        name = id_name(pid)
+        out = self._open_out()
+        if name is None or out is None:
+            if out is not None:
+                out.close()
+            return None
+        with out:
+            if not self._products_name(out, name):
+                return None
+            return out.subdir(name)
+
+    def _latest(self, out: SafeDir, status: dict) -> str | None:
+        # Only a name of a products directory straight inside OUT; an absolute link, or one out of
+        # OUT, is never followed (as the daemon itself treats it).
+        try:
+            target = os.readlink("latest", dir_fd=out.fd)
+        except OSError:
+            target = status.get("latest") if isinstance(status.get("latest"), str) else None
+        return target if target and self._products_name(out, target) else None
+
+    def _maps(self, out: SafeDir, name: str) -> tuple[str, dict] | None:
+        sub = out.subdir(name)
+        if sub is None:
+            return None
+        with sub:
+            stamp = stamp_of(sub)
+            if stamp is None:
+                return None
+            hit = self._maps_cache.get(name)
+            if hit is not None and hit[0] == stamp:
+                return hit
+            maps = sub.read_json("maps.json")
+            if maps is None:
+                return None
+            if len(self._maps_cache) > 4 * self.history_n:
+                self._maps_cache.clear()
+            self._maps_cache[name] = (stamp, maps)
+            return stamp, maps
+
+    def _status(self, out: SafeDir) -> dict:
+        if self.snapshot is not None:
+            st = self.snapshot()
+            st["running"] = True
+            return st
+        st = out.read_json("status.json") or {}
+        pid = st.get("pid")
+        alive = False
+        if isinstance(pid, int) and pid > 0 and st.get("state") != "stopped":
+            try:
+                os.kill(pid, 0)
+                alive = True
+            except PermissionError:
+                alive = True
+            except OSError:
+                alive = False
+        st["running"] = alive
+        if not alive and st.get("state") not in (None, "stopped"):
+            st["state_note"] = f"the daemon is not running (its last state was {st.get('state')})"
+        return st
+
+    def build_state(self) -> dict:
+        out = self._open_out()
+        if out is None:
+            return {"mode": self.mode, "title": str(self.out), "daemon": None, "products": None, "history": [],
+                    "quarantine": [], "error": f"{self.out} cannot be read"}
+        with out:
+            status = self._status(out)
+            started = _iso_seconds(status.get("started"))
+            daemon = {k: status.get(k) for k in ("state", "state_note", "running", "pid", "started", "updated", "watch",
+                                                 "in_hand", "queue_length", "queue", "counts", "errors", "last_update",
+                                                 "last_error", "last_quarantined", "profile", "watch_mode", "live")}
+            daemon["uptime_s"] = (time.time() - started) if started and status.get("running") else None
+            latest = self._latest(out, status)
+            products = None
+            if latest:
+                got = self._maps(out, latest)
+                sub = out.subdir(latest) if got else None
+                if sub is not None:
+                    with sub:
+                        products = products_summary(sub, name_id(latest), got[1], got[0])
+            history = self._history(out)
+            quarantine = self._quarantine(out)
+        return {"mode": self.mode, "title": str(self.out), "daemon": daemon, "products": products,
+                "history": history, "quarantine": quarantine}
+
+    def _journal_tail(self, out: SafeDir) -> list[dict]:
+        state = out.subdir(".lightrig-daemon")
+        if state is None:
+            return []
+        with state:
+            try:
+                fd = os.open("journal.jsonl", os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK, dir_fd=state.fd)
+            except OSError:
+                return []
+            try:
+                size = os.fstat(fd).st_size
+                start = max(0, size - JOURNAL_TAIL_BYTES)
+                data = os.pread(fd, size - start, start)
+            finally:
+                os.close(fd)
+        lines = data.split(b"\n")
+        if start > 0:
+            lines = lines[1:]  # the first line may be cut
+        events = []
+        for line in lines:
+            try:
+                ev = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(ev, dict) and isinstance(ev.get("take"), str) and ev.get("event") in ("published", "quarantined"):
+                events.append(ev)
+        return events
+
+    def _history(self, out: SafeDir) -> list[dict]:
+        rows = []
+        for ev in reversed(self._journal_tail(out)):
+            if len(rows) >= self.history_n:
+                break
+            name = ev["take"]
+            row = {"take": name, "id": name_id(name), "time": _finite(ev.get("time")),
+                   "outcome": ev.get("outcome", "quarantined") if ev["event"] == "published" else "quarantined"}
+            if ev["event"] == "quarantined":
+                row.update({"kind": ev.get("kind"), "reason": str(ev.get("reason", ""))[:2000]})
+            else:
+                stages = ev.get("stages_ms") if isinstance(ev.get("stages_ms"), dict) else None
+                got = self._maps(out, name) if self._products_name(out, name) else None
+                maps = got[1] if got else {}
+                if stages is None:
+                    stages = {k: round(1e3 * v, 1) for k, v in (maps.get("timings_s") or {}).items() if _finite(v) is not None}
+                row["stages_ms"] = stages
+                row["latency_ms"] = _finite(ev.get("latency_ms")) or round(sum(v for v in stages.values() if _finite(v)), 1)
+                if row["outcome"] == "unchanged":
+                    u = maps.get("unchanged") or {}
+                    row["change"] = {"changed": False, "reason": u.get("reason"), "products_of": u.get("products_of")}
+                else:
+                    row["change"] = maps.get("change")
+                row["skipped"] = {k: v for k, v in (maps.get("skipped") or {}).items() if k != "reprocessing"}
+            rows.append(row)
+        return rows
+
+    def _quarantine(self, out: SafeDir) -> list[dict]:
+        q = out.subdir("quarantine")
+        if q is None:
+            return []
+        with q:
+            entries = [e for e in q.entries() if not e.name.startswith(".") and e.is_dir(follow_symlinks=False)]
+            entries.sort(key=lambda e: e.stat(follow_symlinks=False).st_mtime, reverse=True)
+            rows = []
+            for e in entries[:QUARANTINE_SHOWN]:
+                sub = q.subdir(e.name)
+                if sub is None:
+                    continue
+                with sub:
+                    text = sub.read_text("reason.txt")
+                if text is None:
+                    continue
+                lines = text.splitlines()
+                fields = dict(line.split(": ", 1) for line in lines[1:] if ": " in line)
+                rows.append({"take": e.name, "id": name_id(e.name), "reason": lines[0] if lines else "",
+                             "kind": fields.get("kind"), "time": fields.get("time")})
+            return rows
