@@ -1,4 +1,4 @@
-"""EXIF exposure tags of JPEG, TIFF and PNG frames, read without decoding a pixel.
+"""EXIF exposure tags of JPEG, TIFF, PNG and RAW frames, read without decoding a pixel.
 
 Only the three tags a bracket needs, from the Exif sub-IFD (pointer tag 0x8769 in IFD0; CIPA
 DC-008, the Exif standard): ExposureTime (0x829A, RATIONAL seconds), FNumber (0x829D, RATIONAL)
@@ -9,6 +9,12 @@ The file's size and declared pixel count are checked first (``processing.formats
 Pillow parses the header only: ``Image.open`` is lazy, and JPEG's APP1 segment and TIFF's IFDs are
 read at open. A PNG's ``eXIf`` chunk may follow the image data, and Pillow would decode the pixels
 to reach it, so PNG chunks are walked here by their lengths instead and only ``eXIf`` is read.
+
+RAW files (a RAW suffix, ``processing.formats.raw_frames``): the TIFF-based ones (DNG, CR2, NEF,
+ARW) have the same tags in IFD0 or its Exif sub-IFD, read here exactly by walking those two IFDs
+(``_tiff_exposure``, bounded entry counts, offsets inside the file); others (CR3) and files without
+the tags get LibRaw's metadata (float32 seconds, taken as the nearest fraction with a denominator
+up to 100000, which recovers every nominal shutter speed).
 """
 from __future__ import annotations
 
@@ -101,8 +107,88 @@ def _check_limits(fh, path: Path) -> None:
                          "frame may have")
 
 
+_TIFF_TYPES = {3: ("H", 2), 4: ("I", 4), 5: ("II", 8)}  # SHORT, LONG, RATIONAL
+_MAX_IFD_ENTRIES = 4096
+
+
+def _ifd_tags(fh, bo: str, offset: int, size: int, wanted: set[int]) -> dict[int, object]:
+    """The wanted SHORT, LONG and RATIONAL tags (first value) of one TIFF IFD."""
+    if not 8 <= offset <= size - 2:
+        return {}
+    fh.seek(offset)
+    (n,) = struct.unpack(bo + "H", fh.read(2))
+    if n > _MAX_IFD_ENTRIES:
+        return {}
+    entries = fh.read(12 * n)
+    out: dict[int, object] = {}
+    for k in range(len(entries) // 12):
+        tag, typ, count = struct.unpack(bo + "HHI", entries[12 * k: 12 * k + 8])
+        if tag not in wanted or typ not in _TIFF_TYPES or count < 1:
+            continue
+        fmt, nbytes = _TIFF_TYPES[typ]
+        field = entries[12 * k + 8: 12 * k + 12]
+        if nbytes > 4:
+            (off,) = struct.unpack(bo + "I", field)
+            if off + nbytes > size:
+                continue
+            fh.seek(off)
+            field = fh.read(nbytes)
+        vals = struct.unpack(bo + fmt, field[:nbytes])
+        out[tag] = vals if typ == 5 else vals[0]
+    return out
+
+
+def _tiff_exposure(fh, size: int) -> ExposureExif | None:
+    """ExposureTime, FNumber and ISO of a TIFF-based file from IFD0 and its Exif IFD (None: not a TIFF)."""
+    fh.seek(0)
+    head = fh.read(8)
+    if len(head) < 8 or head[:4] not in limits.TIFF_MAGICS:
+        return None
+    bo = "<" if head[:2] == b"II" else ">"
+    wanted = {EXPOSURE_TIME, F_NUMBER, ISO, EXIF_IFD}
+    tags = _ifd_tags(fh, bo, struct.unpack(bo + "I", head[4:8])[0], size, wanted)
+    if isinstance(tags.get(EXIF_IFD), int):
+        tags = {**tags, **_ifd_tags(fh, bo, tags[EXIF_IFD], size, wanted - {EXIF_IFD})}
+    return ExposureExif(_rational(tags.get(EXPOSURE_TIME)), _rational(tags.get(F_NUMBER)), _iso(tags.get(ISO)))
+
+
+def _libraw_exposure(p: Path) -> ExposureExif:
+    from processing.hdr.raw import _rawpy
+
+    rawpy = _rawpy()
+    raw = rawpy.RawPy()
+    try:
+        raw.open_file(str(p))  # metadata only; nothing is unpacked
+        o = raw.other
+        t, n, iso = float(o.shutter_speed), float(o.aperture), float(o.iso_speed)
+    except (rawpy.LibRawError, OSError) as exc:
+        raise InputError(f"{p}: not a RAW file LibRaw reads ({type(exc).__name__})") from None
+    finally:
+        raw.close()
+
+    def frac(x):
+        return Fraction(x).limit_denominator(100_000) if x > 0 and x == x and x < 1e7 else None
+
+    return ExposureExif(frac(t), frac(n), iso if 0 < iso < 1e7 else None)
+
+
+def _raw_exposure(p: Path) -> ExposureExif:
+    """A RAW file's exposure tags: exact from its TIFF IFDs where it has them, else LibRaw's."""
+    with open(p, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        if size > limits.MAX_FRAME_BYTES:
+            raise InputError(f"{p}: {size / 2**20:.0f} MB, over the {limits.MAX_FRAME_BYTES >> 20} MB a frame file may be")
+        tiff = _tiff_exposure(fh, size)
+    if tiff is not None and tiff.exposure_s is not None:
+        return tiff
+    lr = _libraw_exposure(p)
+    if tiff is None:
+        return lr
+    return ExposureExif(lr.exposure_s, tiff.f_number or lr.f_number, tiff.iso or lr.iso)
+
+
 def read_exposure_exif(path: str | os.PathLike) -> ExposureExif:
-    """The exposure tags of a PNG, JPEG or TIFF file (all None when it has no EXIF).
+    """The exposure tags of a PNG, JPEG, TIFF or RAW file (all None when it has no EXIF).
 
     Raises
     ------
@@ -111,8 +197,12 @@ def read_exposure_exif(path: str | os.PathLike) -> ExposureExif:
     """
     from PIL import Image, UnidentifiedImageError
 
+    from processing.formats.raw_frames import is_raw_name
+
     p = Path(path)
     try:
+        if is_raw_name(p):
+            return _raw_exposure(p)
         with open(p, "rb") as fh:
             _check_limits(fh, p)
             fh.seek(0)  # the header checks read through a duplicate of this descriptor and moved it

@@ -109,6 +109,14 @@ def is_bayer(pattern: np.ndarray) -> bool:
 def _open(rawpy, src, max_pixels: int):
     """An opened, size-checked and unpacked ``rawpy.RawPy`` (the pixel count checked before unpacking)."""
     name = str(src) if isinstance(src, (str, os.PathLike)) else "RAW data"
+    if not isinstance(src, (bytes, bytearray, memoryview)):
+        try:
+            size = os.stat(src).st_size
+        except OSError as exc:
+            raise InputError(f"{name}: {exc.strerror or exc}") from None
+        if size > limits.MAX_FRAME_BYTES:
+            raise InputError(f"{name}: {size / 2**20:.0f} MB, over the {limits.MAX_FRAME_BYTES >> 20} MB a frame file "
+                             "may be", kind="too_large")
     raw = rawpy.RawPy()
     try:
         if isinstance(src, (bytes, bytearray, memoryview)):

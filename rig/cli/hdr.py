@@ -2,6 +2,7 @@
 
     lightrig hdr calibrate IMAGES... [EXPOSURES] --out response.json
     lightrig hdr merge IMAGES... [EXPOSURES] [--response response.json] --out merged.exr
+    lightrig hdr merge RAWS... [EXPOSURES] [--space acescg] --out merged.exr
 
 EXPOSURES, one source, one value per image in the same order: ``--exposure-s 1/1024,1/256,0.5``
 (seconds, decimals or fractions, kept exact), ``--exposures-file FILE`` (one time in seconds per
@@ -11,7 +12,9 @@ images' EXIF (``--exposure-from-exif``, and the default when no exposure option 
 radiance (float32 OpenEXR), ``<stem>.clipped.png`` (8-bit mask: 255 where a pixel had no unclipped
 sample, so its value is a lower bound; 128 where it was black in every frame; 0 elsewhere) and
 ``<stem>.json`` (exposures as given and in seconds, response used, frames used, warnings).
-Existing outputs are kept unless ``--overwrite``. See docs/hdr.md.
+Existing outputs are kept unless ``--overwrite``. RAW frames (DNG, CR2, CR3, NEF, ARW; all of a
+bracket or none) are linear: merged photosite by photosite with no response
+(``processing.hdr.raw.merge_raw``), exposures from the files' own metadata by default. See docs/hdr.md.
 """
 from __future__ import annotations
 
@@ -125,7 +128,28 @@ def _check_inputs(args) -> list[Path]:
             raise InputError(f"the EXIF ISO gives a gain of {bad[0]:g}, over the {MAX_GAIN:g} a sensor may have")
     if getattr(args, "response", None):
         input_file(args.response, "response")
+    _check_raw(args, paths)
     return paths
+
+
+def _check_raw(args, paths: list[Path]) -> None:
+    """A bracket is all RAW or none; RAW is linear (no response to calibrate or apply) and not aligned."""
+    from processing.formats.raw_frames import is_raw_name
+
+    raws = [p for p in paths if is_raw_name(p)]
+    args.raw = bool(raws)
+    if not raws:
+        return
+    if len(raws) != len(paths):
+        raise InputError(f"{raws[0]}: {len(raws)} of {len(paths)} frames are RAW: a bracket is all RAW or all "
+                         "PNG/TIFF, not mixed")
+    if args.hdr_command == "calibrate":
+        raise InputError(f"{raws[0]}: RAW frames are linear: there is no response to calibrate (merge them with "
+                         "`lightrig hdr merge`)")
+    if getattr(args, "response", None):
+        raise InputError("--response: RAW frames are linear, a response does not apply to them")
+    if getattr(args, "align", False):
+        raise InputError("--align: RAW brackets are not aligned (shoot them on a tripod)")
 
 
 def _load(args) -> tuple[list[np.ndarray], np.ndarray, np.ndarray | None, list[str]]:
@@ -224,7 +248,6 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_merge(args) -> int:
-    from processing.formats import image_files, jsonio
     from processing.hdr import debevec1997, merge, response
 
     out = Path(args.out)
@@ -235,6 +258,8 @@ def cmd_merge(args) -> int:
     _check_inputs(args)
     _refuse_existing([out, mask_path, meta_path], args.images, args.overwrite)
     t0 = time.perf_counter()
+    if args.raw:
+        return _merge_raw(args, out, mask_path, meta_path, t0)
     images, t, g, notes = _load(args)
     bits = 8 if images[0].dtype == np.uint8 else 16
     if args.response:
@@ -249,21 +274,54 @@ def cmd_merge(args) -> int:
     m = merge.merge(images, t, g, inv, args.radiance_per_unit, on_mismatch=args.on_mismatch)
     _refuse_contradicting(m.meta.get("exposure_factors"), args.bracket, "hdr merge")
     warnings = notes + m.warnings
-    mask = np.where(m.clipped, 255, np.where(m.black, 128, 0)).astype(np.uint8)
     meta = {"images": [Path(p).name for p in args.images], "exposures_us": _us_record(args.bracket),
             "exposures": args.bracket.record(),
             "gains": None if g is None else g.tolist(), "response": source,
             "radiance_per_unit": args.radiance_per_unit, "mask": mask_path.name,
             "mask_values": {"255": "no unclipped sample: the value is a lower bound", "128": "black in every frame"},
             "warnings": warnings, **m.meta}
-    jsonio.write_json(meta_path, meta)
-    image_files.write_png(mask_path, np.repeat(mask[..., None], 3, axis=2))
-    image_files.write_exr(out, m.radiance)  # last: its presence means the set is complete
+    _write_merged(m, meta, out, mask_path, meta_path)
     _say_warnings(warnings)
     h, w = m.radiance.shape[:2]
     print(f"wrote {out} ({w}x{h}), {mask_path.name}, {meta_path.name}: {len(m.meta['frames_used'])} frames, "
           f"{int(m.clipped.sum())} clipped and {int(m.black.sum())} black pixels, "
           f"radiance {float(m.radiance.min()):.4g} .. {float(m.radiance.max()):.4g}, {time.perf_counter() - t0:.2f} s")
+    return 0
+
+
+def _write_merged(m, meta: dict, out: Path, mask_path: Path, meta_path: Path) -> None:
+    """The JSON, the mask, then the EXR (last: its presence means the set is complete)."""
+    from processing.formats import image_files, jsonio
+
+    mask = np.where(m.clipped, 255, np.where(m.black, 128, 0)).astype(np.uint8)
+    jsonio.write_json(meta_path, meta)
+    image_files.write_png(mask_path, np.repeat(mask[..., None], 3, axis=2))
+    image_files.write_exr(out, m.radiance)
+
+
+def _merge_raw(args, out: Path, mask_path: Path, meta_path: Path, t0: float) -> int:
+    """RAW frames: merged in the mosaic domain (``processing.hdr.raw.merge_raw``), no response."""
+    from processing.hdr.raw import merge_raw
+
+    br = args.bracket
+    gains = br.gains if br.gains is not None else args.gains
+    m = merge_raw(args.images, br.seconds, gains, space=args.space, demosaic=args.demosaic)
+    if args.radiance_per_unit != 1.0:
+        m.radiance *= np.float32(args.radiance_per_unit)
+        if not np.isfinite(m.radiance).all():
+            raise InputError("merge produced non-finite radiance (--radiance-per-unit out of range)")
+    meta = {"images": [Path(p).name for p in args.images], "exposures_us": _us_record(br), "exposures": br.record(),
+            "gains": None if gains is None else [float(v) for v in gains], "response": {"source": "RAW (linear)"},
+            "radiance_per_unit": args.radiance_per_unit, "mask": mask_path.name,
+            "mask_values": {"255": "a photosite clipped in every frame: the value is a lower bound",
+                            "128": "black (no positive estimate)"}, **m.meta, "warnings": list(m.warnings)}
+    _write_merged(m, meta, out, mask_path, meta_path)
+    _say_warnings(m.warnings)
+    h, w = m.radiance.shape[:2]
+    print(f"wrote {out} ({w}x{h}, {m.meta['space']}), {mask_path.name}, {meta_path.name}: {len(args.images)} RAW frames "
+          f"merged in the {m.meta['domain'].split(' ')[0]} domain, {int(m.clipped.sum())} clipped and "
+          f"{int(m.black.sum())} black pixels, radiance {float(m.radiance.min()):.4g} .. {float(m.radiance.max()):.4g}, "
+          f"{time.perf_counter() - t0:.2f} s")
     return 0
 
 
@@ -274,7 +332,8 @@ def add_parser(subparsers, sim_subparsers=None) -> None:
     ss = p.add_subparsers(dest="hdr_command", required=True, metavar="SUBCOMMAND")
 
     def common(q, out_help):
-        q.add_argument("images", nargs="+", help="8- or 16-bit PNG or TIFF frames of one bracket (JPEG: --allow-jpeg)")
+        q.add_argument("images", nargs="+", help="8- or 16-bit PNG or TIFF frames of one bracket (JPEG: --allow-jpeg), "
+                                                 "or RAW frames (DNG, CR2, CR3, NEF, ARW; merge only)")
         src = q.add_mutually_exclusive_group()
         src.add_argument("--exposure-s", type=_seconds_list, metavar="LIST",
                          help="comma-separated exposure of each image in seconds, decimals or fractions "
@@ -316,4 +375,9 @@ def add_parser(subparsers, sim_subparsers=None) -> None:
     q.add_argument("--response", help="response JSON (from `lightrig hdr calibrate`); default: calibrate from the images")
     q.add_argument("--radiance-per-unit", type=float_in(0.0, 1e30, lo_open=True), default=1.0,
                    help="absolute calibration: radiance of linear value 1 at 1 s, gain 1, in (0, 1e30] (default 1)")
+    q.add_argument("--space", choices=["rec709", "acescg"], default="rec709",
+                   help="RAW frames: the merged radiance's primaries, linear Rec.709 (default) or ACEScg")
+    q.add_argument("--demosaic", choices=["bilinear", "mhc"], default="bilinear",
+                   help="RAW frames: demosaic of the merged mosaic, bilinear (least noise, default) or "
+                        "Malvar-He-Cutler (sharper)")
     q.set_defaults(func=cmd_merge)
