@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 # stage -> (module, function taking quick and returning rows)
 STAGE_MODULES = {
     "merge": ("rig.benchmarks.hdr_bench", "run"),
+    "raw_merge": ("rig.benchmarks.raw_bench", "run"),
     "unwrap": ("rig.benchmarks.processing_bench", "bench_unwrap"),
     "sh": ("rig.benchmarks.processing_bench", "bench_sh"),
     "irradiance": ("rig.benchmarks.processing_bench", "bench_irradiance"),
