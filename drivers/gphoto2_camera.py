@@ -11,7 +11,13 @@ deleted from the body. The exposure a frame reports is its own EXIF ``ExposureTi
 ``ISOSpeedRatings`` and ``FNumber``), never the setting: a body whose mode dial is not on M
 accepts a shutter setting and then ignores it, and only the file shows that.
 
-Frames must be JPEG (the body's image format): RAW files are not decoded here. Gain is
+Frames are JPEG by default (the body's image format must be JPEG). With ``image_format="raw"``
+the body's ``imageformat`` (Canon) or ``imagequality`` (Nikon, Sony) widget is set to its RAW-only
+choice, each downloaded file must be a RAW file (DNG, CR2, CR3, NEF, ARW), its exposure is verified
+from the RAW's own metadata (``processing.formats.exif``: the TIFF IFDs' exact ExposureTime, else
+LibRaw's), and the frame's pixels are the file developed to linear 16-bit RGB
+(``processing.formats.raw_frames``); the file itself rides with the frame
+(``processing.formats.take.EncodedFile``) and is what the take stores. Gain is
 ISO / ``iso_base``. The bracket steps the shutter (the body's AEB is not used: its frames and
 their order are the body's own choice).
 """
@@ -24,13 +30,14 @@ import math
 import time
 from dataclasses import dataclass
 from fractions import Fraction
+from pathlib import Path
 
 import numpy as np
 
 from drivers.base import Camera, Capabilities, check_exposure
 from drivers.v4l2 import camera_entry
 from processing.errors import DeviceError
-from processing.formats.take import Frame, FrameMetadata
+from processing.formats.take import ENCODED_KEY, EncodedFile, Frame, FrameMetadata
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +45,8 @@ INSTALL = "pip install gphoto2"
 _ROLES = ("probe", "scene")
 _SHUTTER_WIDGETS = ("shutterspeed", "shutterspeed2")
 _APERTURE_WIDGETS = ("aperture", "f-number")
+_FORMAT_WIDGETS = ("imageformat", "imagequality")
+IMAGE_FORMATS = ("jpeg", "raw")
 # EXIF tags (CIPA DC-008): the Exif IFD pointer and the exposure fields inside it
 _EXIF_IFD, _EXPOSURE_TIME, _F_NUMBER, _ISO = 0x8769, 0x829A, 0x829D, 0x8827
 # libgphoto2 error codes that mean the body is gone (gphoto2-port-result.h)
@@ -186,6 +195,7 @@ class GPhoto2Camera(Camera):
     iso_base : the ISO that counts as gain 1.
     capture_target : a ``capturetarget`` choice to set ("Memory card", "Internal RAM"), None = leave.
     keep_on_camera : leave each frame on the card after download (default: delete it).
+    image_format : "jpeg" (default) or "raw" (the body set to its RAW-only image format).
     mismatch_retries : captures repeated (with the setting written again) when a frame's EXIF
         shows another exposure than the setting, before the body is refused.
     width, height : frame size in pixels when known; otherwise one frame is taken at open to learn it.
@@ -197,13 +207,16 @@ class GPhoto2Camera(Camera):
                  capture_target: str | None = None, keep_on_camera: bool = False, mismatch_retries: int = 1,
                  width: int | None = None, height: int | None = None, response=None, intrinsics=None,
                  radiance_per_unit: float | None = None, probe: dict | None = None, probe_to_world=None,
-                 camera_to_world=None):
+                 camera_to_world=None, image_format: str = "jpeg"):
         if role not in _ROLES:
             raise DeviceError(f"unknown camera role {role!r} (known: {', '.join(_ROLES)})")
         if not (isinstance(iso_base, int) and iso_base > 0):
             raise DeviceError("gphoto2: iso_base must be a positive integer")
         if aperture is not None and not (isinstance(aperture, (int, float)) and aperture > 0):
             raise DeviceError(f"gphoto2: aperture must be a positive f-number, got {aperture!r}")
+        if image_format not in IMAGE_FORMATS:
+            raise DeviceError(f"gphoto2: image_format must be one of {', '.join(IMAGE_FORMATS)}, got {image_format!r}")
+        self.raw = image_format == "raw"
         self.role, self.device, self.aperture, self.iso_base = role, str(device or ""), aperture, iso_base
         self.capture_target, self.keep_on_camera = capture_target, bool(keep_on_camera)
         self.mismatch_retries = int(mismatch_retries)
@@ -329,13 +342,13 @@ class GPhoto2Camera(Camera):
         _, aeb = self._widget(config, ("aeb", "autoexposurebracketing"))
         if aeb is not None:
             self._limits.append("the body's AEB is not used: brackets step the shutter")
-        changed = self._set_aperture(config) | self._set_target(config)
+        changed = self._set_aperture(config) | self._set_target(config) | self._set_format(config)
         if changed:
             self._call("writing the configuration", self._cam.set_config, config)
         us = sorted(_us(t) for t in self._shutter.values())
         gains = [v / self.iso_base for v in self._iso.values()] or [1.0]
         w_, h_ = self._frame_size(config)
-        self._caps = ShutterCapabilities(us[0], us[-1], 1, min(gains), max(gains), w_, h_, 8, True,
+        self._caps = ShutterCapabilities(us[0], us[-1], 1, min(gains), max(gains), w_, h_, 16 if self.raw else 8, True,
                                          gain_tolerance_rel=0.02, shutter_choices_us=tuple(us))
 
     def _set_aperture(self, config) -> bool:
@@ -369,11 +382,28 @@ class GPhoto2Camera(Camera):
         w.set_value(hit[0])
         return True
 
+    def _set_format(self, config) -> bool:
+        """RAW frames asked: the body's RAW-only image format (RAW + JPEG would download two files)."""
+        if not self.raw:
+            return False
+        _, w = self._widget(config, _FORMAT_WIDGETS)
+        if w is None:
+            raise DeviceError(f"{self._name()}: RAW frames asked, but the body has no image format setting "
+                              "(imageformat / imagequality): set it to RAW on the body and leave image_format unset")
+        opts = [str(c) for c in w.get_choices()]
+        raw = [c for c in opts if ("raw" in c.lower() or "nef" in c.lower()) and "+" not in c and "jpeg" not in c.lower()]
+        if not raw:
+            raise DeviceError(f"{self._name()}: the body offers no RAW-only image format (choices: {', '.join(opts)})")
+        if str(w.get_value()) == raw[0]:
+            return False
+        w.set_value(raw[0])
+        return True
+
     def _frame_size(self, config) -> tuple[int, int]:
         if self.width and self.height:
             return int(self.width), int(self.height)
         _, w = self._widget(config, ("imagesize",))
-        if w is not None:
+        if w is not None and not self.raw:  # a RAW file's size is its sensor's, not the JPEG size setting
             try:
                 a, b = str(w.get_value()).lower().split("x")
                 return int(a), int(b)
@@ -457,6 +487,8 @@ class GPhoto2Camera(Camera):
                 self._cam.file_delete(path.folder, path.name)
             except gp.GPhoto2Error as exc:  # RAM targets have nothing to delete; the frame is already here
                 log.debug("%s: %s not deleted (%s)", self._name(), path.name, _why(exc))
+        if self.raw:
+            return (*_raw_frame(data, str(path.name), self._name()), str(path.name), t0)
         exif = read_exif(data)
         return _decode(data), exif, str(path.name), t0
 
@@ -470,6 +502,7 @@ class GPhoto2Camera(Camera):
         tries = 0
         while True:
             img, exif, name, t0 = self._shoot()
+            encoded = exif.pop("encoded", None)
             if self._setting is None or self._exif_agrees(exif):
                 break
             tries += 1
@@ -500,6 +533,8 @@ class GPhoto2Camera(Camera):
             extra["f_number"] = exif["f_number"]
         if tries:
             extra["exif_retries"] = tries
+        if encoded is not None:  # the RAW file, stored in the take as the body wrote it
+            extra[ENCODED_KEY] = encoded
         gain = iso / self.iso_base if (iso is not None and self._iso) else 1.0
         seq, self._seq = self._seq, self._seq + 1
         return Frame(img, FrameMetadata(_us(t), float(gain), seq, int(t0), extra))
@@ -510,7 +545,8 @@ class GPhoto2Camera(Camera):
     def describe(self) -> dict:
         b = self._body
         model = b.model if b else "gphoto2"
-        cam = camera_entry("gphoto2", model, 8, self.response, self.intrinsics, self.radiance_per_unit,
+        response = {"model": "linear"} if self.raw else self.response  # takes decode RAW to linear 16-bit
+        cam = camera_entry("gphoto2", model, 16 if self.raw else 8, response, self.intrinsics, self.radiance_per_unit,
                            self.camera_to_world, self.role)
         if b is not None:
             cam["port"] = b.port
@@ -526,6 +562,30 @@ class GPhoto2Camera(Camera):
         if self.role == "probe" and self.probe_to_world is not None:
             out["probe_to_world"] = [list(map(float, r)) for r in self.probe_to_world]
         return out
+
+
+def _raw_frame(data: bytes, name: str, who: str) -> tuple[np.ndarray, dict]:
+    """A downloaded RAW file: (linear 16-bit RGB, EXIF from its own metadata, with the file as ``encoded``)."""
+    from processing.errors import InputError, TakeError
+    from processing.formats.exif import read_raw_exposure
+    from processing.formats.raw_frames import develop_linear16, is_raw_name
+
+    if not is_raw_name(name):
+        raise DeviceError(f"{who}: the body wrote {name}, not a RAW file (DNG, CR2, CR3, NEF, ARW): set its image "
+                          "format to RAW")
+    try:
+        e = read_raw_exposure(data, name)
+        img = develop_linear16(data, f"{who}: {name}")
+    except (InputError, TakeError) as exc:
+        raise DeviceError(f"{who}: {exc}") from None
+    if e.exposure_s is None:
+        raise DeviceError(f"{who}: {name} has no ExposureTime in its metadata, so its exposure cannot be verified")
+    exif: dict = {"exposure_s": e.exposure_s, "encoded": EncodedFile(Path(name).suffix, data)}
+    if e.iso is not None:
+        exif["iso"] = int(e.iso)
+    if e.f_number is not None:
+        exif["f_number"] = float(e.f_number)
+    return img, exif
 
 
 def _decode(data: bytes) -> np.ndarray:

@@ -3,7 +3,7 @@
 It writes the tags LibRaw needs to read the mosaic as a camera would have stored it (Adobe DNG
 Specification 1.4): CFARepeatPatternDim / CFAPattern (RGGB), DNGVersion, UniqueCameraModel,
 BlackLevel, WhiteLevel, ColorMatrix1 (XYZ -> camera), CalibrationIlluminant1 (D65), AsShotNeutral
-and ExposureTime (seconds, as an exact RATIONAL), and ISOSpeedRatings. The camera's colour space is
+and ExposureTime (seconds, as an exact RATIONAL), ISOSpeedRatings and, when given, FNumber. The camera's colour space is
 linear Rec.709 (ColorMatrix1 is the inverse of the Rec.709 -> XYZ matrix), so the sensor's values
 are Rec.709 radiance times the exposure and the developed image needs no colour conversion.
 """
@@ -28,11 +28,12 @@ def _srational(x: float, den: int = 1_000_000) -> tuple[int, int]:
 
 
 def dng_bytes(mosaic: np.ndarray, black: int, white: int, exposure_s: Fraction, iso: int = 100,
-              as_shot_neutral=(1.0, 1.0, 1.0), model: str = "lightrig sim") -> bytes:
+              as_shot_neutral=(1.0, 1.0, 1.0), model: str = "lightrig sim", f_number: Fraction | None = None) -> bytes:
     """The DNG file of one RGGB mosaic (H, W) of raw values in [0, white], as bytes.
 
     ``exposure_s`` is written as the exact fraction given; ``as_shot_neutral``: the camera's
-    white balance as the neutral's camera values (R, G, B), 1 = none.
+    white balance as the neutral's camera values (R, G, B), 1 = none; ``f_number`` is written as
+    FNumber when given.
     """
     import tifffile
 
@@ -51,6 +52,9 @@ def dng_bytes(mosaic: np.ndarray, black: int, white: int, exposure_s: Fraction, 
             (50721, "2i", 9, srat, True), (50778, "H", 1, 21, True),
             (50728, "2I", 3, neutral, True),
             (33434, "2I", 1, (t.numerator, t.denominator), True), (34855, "H", 1, int(iso), True)]
+    if f_number is not None:
+        n = Fraction(f_number).limit_denominator(1000)
+        tags.append((33437, "2I", 1, (n.numerator, n.denominator), True))
     buf = io.BytesIO()
     tifffile.imwrite(buf, np.clip(mos, 0, white).astype(np.uint16), photometric=32803, extratags=tags,
                      subfiletype=0)

@@ -15,6 +15,8 @@ documented by libgphoto2 and python-gphoto2:
   rational, ISOSpeedRatings, FNumber, Model) written by the body, i.e. by Pillow here;
 - choices are display labels: ``true_times`` maps one to the time really exposed and written to
   the EXIF (Canon labels 1/3 s "0.3");
+- ``image_formats``: the ``imageformat`` widget's choices; with "RAW" set, a capture writes a DNG
+  (the radiance sampled RGGB, black level, clipping, its ExposureTime/ISO/FNumber tags);
 - faults: ``ignore_shutter`` (a body not on M: the widget takes the setting, frames keep the old
   one), ``drop_after`` (the body leaves the bus during capture number ``drop_after`` + 1:
   ``GP_ERROR_IO``, then ``GP_ERROR_IO_USB_FIND`` for every later call), ``claimed``.
@@ -38,6 +40,8 @@ CANON_SHUTTER = ["bulb", "30", "15", "8", "4", "2", "1", "0.5", "1/4", "1/8", "1
                  "1/250", "1/500", "1/1000", "1/2000", "1/4000"]
 CANON_ISO = ["Auto", "100", "200", "400", "800", "1600", "3200"]
 CANON_APERTURE = ["4", "5.6", "8", "11", "16"]
+CANON_FORMATS = ["Large Fine JPEG", "Large Normal JPEG", "RAW + Large Fine JPEG", "RAW"]
+RAW_BLACK, RAW_WHITE = 2048, 15000  # raw units of the fake body's 14-bit sensor
 
 
 def _err(code: int):
@@ -109,7 +113,8 @@ class FakeBody:
     def __init__(self, radiance, model="Canon EOS 5D Mark III", port="usb:001,004", serial="0123456789",
                  shutter=CANON_SHUTTER, iso=CANON_ISO, aperture=CANON_APERTURE, shutter_value="1/60",
                  iso_value="100", aperture_value="8", ignore_shutter=False, drop_after=None, claimed=False,
-                 imagesize=True, shutter_readonly=False, aeb=True, true_times=None, seed=0):
+                 imagesize=True, shutter_readonly=False, aeb=True, true_times=None, seed=0,
+                 image_formats=CANON_FORMATS):
         self.radiance = np.asarray(radiance, np.float64)
         self.model, self.port, self.serial = model, port, serial
         self.ignore_shutter, self.drop_after, self.claimed = ignore_shutter, drop_after, claimed
@@ -127,6 +132,8 @@ class FakeBody:
         image = [Widget("iso", "ISO Speed", radio, iso_value, iso)] if iso is not None else []
         if imagesize:
             image.append(Widget("imagesize", "Image Size", radio, f"{w}x{h}", [f"{w}x{h}"]))
+        if image_formats is not None:
+            image.append(Widget("imageformat", "Image Format", radio, image_formats[0], image_formats))
         status = [Widget("serialnumber", "Serial Number", _gp.GP_WIDGET_TEXT, serial, readonly=True),
                   Widget("cameramodel", "Camera Model", _gp.GP_WIDGET_TEXT, model, readonly=True)]
         sec = _gp.GP_WIDGET_SECTION
@@ -173,6 +180,8 @@ class FakeBody:
         n = float(self._setting("aperture") or 8)
         lin = self.radiance * float(t) * iso / 100.0 * (8.0 / n) ** 2
         lin = lin + self.rng.normal(0, 0.002, lin.shape) * np.sqrt(np.clip(lin, 0, 1) + 1e-4)
+        if self._setting("imageformat") == "RAW":
+            return self._store(self._dng(lin, t, iso, n), "DNG")
         img = Image.fromarray(np.round(np.clip(srgb_encode(np.clip(lin, 0, 1)), 0, 1) * 255).astype(np.uint8))
         exif = Image.Exif()
         exif[0x0110] = self.model
@@ -182,10 +191,26 @@ class FakeBody:
         ifd[0x829D] = TiffImagePlugin.IFDRational(int(round(n * 10)), 10)
         buf = io.BytesIO()
         img.save(buf, "JPEG", quality=98, exif=exif)
+        return self._store(buf.getvalue(), "JPG")
+
+    def _store(self, data: bytes, ext: str) -> tuple[str, str]:
         self.captures += 1
-        key = ("/store_00020001/DCIM/100CANON", f"IMG_{self.captures:04d}.JPG")
-        self.card[key] = buf.getvalue()
+        key = ("/store_00020001/DCIM/100CANON", f"IMG_{self.captures:04d}.{ext}")
+        self.card[key] = data
         return key
+
+    def _dng(self, lin, t: Fraction, iso: int, n: float) -> bytes:
+        """The RAW file: the linear values sampled RGGB, black level added, clipped at white, as a DNG
+        whose tags (ExposureTime, ISO, FNumber) the body writes."""
+        from sim.dng import dng_bytes
+
+        h, w = lin.shape[:2]
+        col = np.ones((h, w), int)
+        col[0::2, 0::2], col[1::2, 1::2] = 0, 2
+        site = np.take_along_axis(lin, col[..., None], -1)[..., 0]
+        dn = np.clip(np.rint(RAW_BLACK + np.clip(site, 0, 1) * (RAW_WHITE - RAW_BLACK)), 0, RAW_WHITE)
+        return dng_bytes(dn.astype(np.uint16), RAW_BLACK, RAW_WHITE, t, iso=iso, model=self.model,
+                         f_number=Fraction(n).limit_denominator(100))
 
 
 def _walk(w: Widget):

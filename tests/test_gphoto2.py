@@ -268,3 +268,67 @@ def test_real_body_bracket_verified_by_exif():
         frames = capture_bracket(cam, BracketPlan((4_000, 16_000, 64_000)))
     assert [f.meta.extra["exposure_source"] for f in frames] == ["exif"] * 3
     assert all(f.meta.extra["verified"] == "metadata" for f in frames)
+
+
+# ------------------------------------------------------------------------------------------ RAW
+def _raw_ratio(a, b) -> float:
+    """Median ratio of two linear 16-bit frames where both hold a measurement (not clipped, above the floor)."""
+    a, b = a.astype(np.float64), b.astype(np.float64)
+    ok = (a > 300) & (b > 300) & (a < 60000) & (b < 60000)
+    return float(np.median(b[ok] / a[ok]))
+
+
+def test_raw_frames_are_downloaded_and_verified_by_their_own_metadata(monkeypatch):
+    pytest.importorskip("rawpy")
+    from processing.formats.take import ENCODED_KEY
+
+    body = fake_gphoto2.FakeBody(_scene())
+    fake_gphoto2.install(monkeypatch, [body])
+    with _cam(image_format="raw") as cam:
+        frames = capture_bracket(cam, BracketPlan((1_000, 4_000, 16_000)))
+        desc = cam.describe()
+    assert body.writes[0]["imageformat"] == "RAW"  # the RAW-only choice, not RAW + JPEG
+    assert [f.meta.extra["exposure_s"] for f in frames] == ["1/1000", "1/250", "1/60"]  # from each DNG's tags
+    for f in frames:
+        assert f.image.dtype == np.uint16 and f.image.shape == (24, 32, 3)
+        assert f.meta.extra["camera_file"].endswith(".DNG") and f.meta.extra[ENCODED_KEY].suffix == ".DNG"
+        assert f.meta.extra["f_number"] == 8.0 and f.meta.extra["iso"] == 100
+    # linear frames: their values scale with the exposures the files report (the fake's radiance x t)
+    assert abs(_raw_ratio(frames[0].image, frames[1].image) / 4 - 1) < 0.03
+    assert abs(_raw_ratio(frames[1].image, frames[2].image) / (250 / 60) - 1) < 0.03
+    assert desc["camera"]["response"] == {"model": "linear"} and desc["camera"]["bit_depth"] == 16
+
+
+def test_a_raw_body_that_ignores_the_shutter_is_caught_by_the_raw_metadata(monkeypatch):
+    pytest.importorskip("rawpy")
+    body = fake_gphoto2.FakeBody(_scene(), ignore_shutter=True)
+    fake_gphoto2.install(monkeypatch, [body])
+    with _cam(image_format="raw") as cam, pytest.raises(DeviceError) as exc:
+        capture_bracket(cam, BracketPlan((1_000, 4_000)))
+    assert "ignores" in _one_line(exc) and "1/60 s" in _one_line(exc)
+
+
+def test_raw_asked_of_a_body_without_a_raw_format_is_refused(monkeypatch):
+    fake_gphoto2.install(monkeypatch, [fake_gphoto2.FakeBody(_scene(), image_formats=["Large Fine JPEG",
+                                                                                      "RAW + Large Fine JPEG"])])
+    with pytest.raises(DeviceError) as exc:
+        _cam(image_format="raw").open()
+    assert "no RAW-only image format" in _one_line(exc)
+
+
+def test_a_raw_take_from_a_tethered_body_stores_the_raw_files(monkeypatch, tmp_path):
+    pytest.importorskip("rawpy")
+    from rig.capture.capture import capture_take
+
+    fake_gphoto2.install(monkeypatch, [fake_gphoto2.FakeBody(_scene())])
+    cfg = tmp_path / "raw.toml"
+    jpeg = open(_rig(tmp_path)).read()
+    cfg.write_text(jpeg.replace('options = {response = {model = "srgb"}, ', 'options = {image_format = "raw", '))
+    res = capture_take(tmp_path / "take", str(cfg))
+    take = read_take(res.path)
+    probe = take.role("probe")
+    assert [f.file for f in probe] == ["probe_000.dng", "probe_001.dng", "probe_002.dng"]
+    assert take.camera("probe")["response"] == {"model": "linear"}
+    assert all("encoded_file" not in f.extra for f in probe)
+    imgs = [take.image(f) for f in probe]  # decoded from the stored RAW files
+    assert abs(_raw_ratio(imgs[0], imgs[1]) / 4 - 1) < 0.03

@@ -18,6 +18,7 @@ up to 100000, which recovers every nominal shutter speed).
 """
 from __future__ import annotations
 
+import io
 import os
 import struct
 import warnings
@@ -152,39 +153,67 @@ def _tiff_exposure(fh, size: int) -> ExposureExif | None:
     return ExposureExif(_rational(tags.get(EXPOSURE_TIME)), _rational(tags.get(F_NUMBER)), _iso(tags.get(ISO)))
 
 
-def _libraw_exposure(p: Path) -> ExposureExif:
+def _libraw_exposure(src, name) -> ExposureExif:
+    """LibRaw's metadata of a RAW file (a path, or an open binary file), nothing unpacked."""
     from processing.hdr.raw import _rawpy
 
     rawpy = _rawpy()
     raw = rawpy.RawPy()
     try:
-        raw.open_file(str(p))  # metadata only; nothing is unpacked
+        if isinstance(src, Path):
+            raw.open_file(str(src))
+        else:
+            src.seek(0)
+            raw.open_buffer(src)
         o = raw.other
         t, n, iso = float(o.shutter_speed), float(o.aperture), float(o.iso_speed)
     except (rawpy.LibRawError, OSError) as exc:
-        raise InputError(f"{p}: not a RAW file LibRaw reads ({type(exc).__name__})") from None
+        raise InputError(f"{name}: not a RAW file LibRaw reads ({type(exc).__name__})") from None
     finally:
         raw.close()
 
     def frac(x):
-        return Fraction(x).limit_denominator(100_000) if x > 0 and x == x and x < 1e7 else None
+        return Fraction(x).limit_denominator(100_000) if 0 < x < 1e7 else None
 
     return ExposureExif(frac(t), frac(n), iso if 0 < iso < 1e7 else None)
 
 
+def _raw_tags(fh, size: int, name, libraw_src) -> ExposureExif:
+    """Exact tags from the TIFF IFDs where the file has them, else (or for what they lack) LibRaw's."""
+    tiff = _tiff_exposure(fh, size)
+    if tiff is not None and tiff.exposure_s is not None:
+        return tiff
+    lr = _libraw_exposure(libraw_src, name)
+    if tiff is None:
+        return lr
+    return ExposureExif(lr.exposure_s, tiff.f_number or lr.f_number, tiff.iso or lr.iso)
+
+
 def _raw_exposure(p: Path) -> ExposureExif:
-    """A RAW file's exposure tags: exact from its TIFF IFDs where it has them, else LibRaw's."""
+    """A RAW file's exposure tags (``_raw_tags``), its size checked first."""
     with open(p, "rb") as fh:
         size = os.fstat(fh.fileno()).st_size
         if size > limits.MAX_FRAME_BYTES:
             raise InputError(f"{p}: {size / 2**20:.0f} MB, over the {limits.MAX_FRAME_BYTES >> 20} MB a frame file may be")
-        tiff = _tiff_exposure(fh, size)
-    if tiff is not None and tiff.exposure_s is not None:
-        return tiff
-    lr = _libraw_exposure(p)
-    if tiff is None:
-        return lr
-    return ExposureExif(lr.exposure_s, tiff.f_number or lr.f_number, tiff.iso or lr.iso)
+        return _raw_tags(fh, size, p, p)
+
+
+def read_raw_exposure(data: bytes, name: str = "RAW data") -> ExposureExif:
+    """The exposure tags of a RAW file's bytes (a camera's download), as ``read_exposure_exif`` reads a file.
+
+    Raises
+    ------
+    InputError
+        Over the frame limits, or not a RAW file LibRaw reads.
+    """
+    if len(data) > limits.MAX_FRAME_BYTES:
+        raise InputError(f"{name}: {len(data) / 2**20:.0f} MB, over the {limits.MAX_FRAME_BYTES >> 20} MB a frame "
+                         "file may be")
+    fh = io.BytesIO(data)
+    try:
+        return _raw_tags(fh, len(data), name, fh)
+    except struct.error:
+        raise InputError(f"{name}: unreadable EXIF (truncated)") from None
 
 
 def read_exposure_exif(path: str | os.PathLike) -> ExposureExif:

@@ -48,6 +48,21 @@ class FrameMetadata:
 
 
 @dataclass(frozen=True)
+class EncodedFile:
+    """A frame's file as the camera wrote it (a RAW file), kept to be stored in the take unchanged.
+
+    A driver puts one under ``FrameMetadata.extra[ENCODED_KEY]``; ``frame_records`` takes it out
+    (it is not manifest JSON) and names the frame's file with its suffix.
+    """
+
+    suffix: str
+    data: bytes = field(repr=False)
+
+
+ENCODED_KEY = "encoded_file"
+
+
+@dataclass(frozen=True)
 class Frame:
     """One captured image (H, W, 3) RGB (uint8, uint16 or float32) with its metadata."""
 
@@ -447,6 +462,13 @@ def frame_records(role: str, frames: Iterable[Frame], prefix: str | None = None,
     prefix = prefix or role
     for i, fr in enumerate(frames):
         m = fr.meta
-        out.append((FrameRecord(role, f"{prefix}_{i:03d}{ext}", int(m.exposure_us), float(m.gain), int(m.sequence),
-                                int(m.timestamp_ns), dict(m.extra)), fr.image))
+        extra = dict(m.extra)
+        enc = extra.pop(ENCODED_KEY, None)
+        name, image = f"{prefix}_{i:03d}{ext}", fr.image
+        if isinstance(enc, EncodedFile):  # the camera's own file (RAW), stored as it is
+            if not is_raw_name(f"frame{enc.suffix}"):
+                raise TakeError(f"frame {i}: a camera file {enc.suffix!r} is not a RAW file a take holds")
+            name, image = f"{prefix}_{i:03d}{enc.suffix.lower()}", enc.data
+        out.append((FrameRecord(role, name, int(m.exposure_us), float(m.gain), int(m.sequence),
+                                int(m.timestamp_ns), extra), image))
     return out
