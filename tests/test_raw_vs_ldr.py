@@ -3,7 +3,8 @@
 One Bayer sensor (sim.raw_sensor) sees the scene of tests/test_raw.py through one bracket. Its
 mosaics go two ways: written as DNGs and merged by lightrig in the mosaic domain, or rendered by the
 camera to 8-bit frames (demosaic, response, rounding, as a camera writing PNGs does) and merged
-with the true response. The same photons reach both; the RAW merge must be the better one."""
+with the true response. The same photons reach both; the RAW merge must be the better one, and
+better than the simulator's 8-bit sensor too (three samples a pixel, the same full well)."""
 from fractions import Fraction
 
 import numpy as np
@@ -70,6 +71,11 @@ def test_raw_beats_the_8bit_path_against_the_truth(tmp_path, seed):
     err_raw, err_ldr = _rms(raw, rad, measurable), _rms(ldr_m, rad, measurable)
     assert err_raw < 0.02, err_raw
     assert err_raw < err_ldr, (err_raw, err_ldr)  # the same photons: no rounding to 8 bits, noise-optimal weights
+    # and the simulator's own 8-bit path (sim.sensor: three samples a pixel, the same full well)
+    rng = np.random.default_rng(100 + seed)
+    frames = [sensor.expose(rad, float(t) * 1e6, 1.0, rng) for t in TIMES]
+    three = merge(frames, [float(t) for t in TIMES], None, sensor.inverse_table(), sensor.radiance_per_unit)
+    assert err_raw < _rms(three, rad, measurable), (err_raw, _rms(three, rad, measurable))
     # beside a saturated photosite the camera's demosaic makes 8-bit codes that look unclipped and
     # are wrong; the RAW merge flags every such pixel
     beside = _inner(cv2.dilate(sat, np.ones((3, 3), np.uint8)).astype(bool) & ~ldr_m.clipped)
