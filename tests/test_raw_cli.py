@@ -78,3 +78,19 @@ def test_bad_raw_input_is_one_line_and_writes_nothing(dngs, tmp_path, capsys, ca
     err = capsys.readouterr().err
     assert words in err and err.count("\n") == 1, err
     assert not out.exists() and not (tmp_path / "bad.json").exists() and not (tmp_path / "bad.clipped.png").exists()
+
+
+def test_raw_frames_that_contradict_their_exposures_are_found(dngs, tmp_path, capsys):
+    rad, paths = dngs
+    secs = [float(t) for t in TIMES]
+    # one frame whose stated time is 4x what it got (a body that ignored a setting): left out, said
+    m = merge_raw(paths, [secs[0], secs[1], 4 * secs[2], secs[3]])
+    assert m.meta["frames_used"] == [0, 1, 3] and abs(m.meta["exposure_factors"][2] - 0.25) < 0.01
+    assert any("frame 2" in w and "left out" in w for w in m.warnings)
+    inner = np.s_[4:-4, 4:-4]
+    assert np.sqrt(np.mean(np.log10(_lum(m.radiance[inner]) / _lum(rad[inner])) ** 2)) < 0.02
+    # the exposure list reversed: refused in one line, nothing written
+    out = tmp_path / "rev.exr"
+    assert main(["hdr", "merge", *paths, "--exposure-s", "1/8,1/60,1/500,1/4000", "--out", str(out)]) != 0
+    err = capsys.readouterr().err
+    assert "contradicts their exposure times" in err and err.count("\n") == 1 and not out.exists()

@@ -264,7 +264,8 @@ def _merge_band(ims, masks, t, g, noise: NoiseModel):
 
 
 def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = None, white_balance="camera",
-              space: str = "rec709", domain: str = "mosaic", demosaic: str = "bilinear") -> Merged:
+              space: str = "rec709", domain: str = "mosaic", demosaic: str = "bilinear",
+              on_mismatch: str = "exclude", exposure_tolerance: float = 1.5) -> Merged:
     """Merge RAW files in linear Rec.709 or ACEScg.
 
     ``domain="mosaic"`` (default): every photosite merged across the frames, then demosaiced once
@@ -272,6 +273,11 @@ def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = 
     the whole bracket go the developed way; ``demosaic``: "bilinear" or "mhc" there
     (``raw_mosaic.merge_mosaics``). ``domain="developed"``: each file developed by LibRaw
     (``read_raw``) and the frames merged (``merge_linear``).
+
+    ``on_mismatch`` / ``exposure_tolerance``: a frame whose photosites' brightness contradicts its
+    exposure (``raw_mosaic.exposure_factors``) is left out, warned about or refused, as
+    ``processing.hdr.merge.merge`` does (``processing.hdr.exposure_screen.screen``; mosaic domain);
+    ``meta["exposure_factors"]`` holds each frame's factor.
 
     ``exposures_s``: seconds per file (None: each file's own). ``white_balance`` other than
     "camera" is applied to every frame alike; with "camera" the first frame's as-shot multipliers
@@ -298,8 +304,11 @@ def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = 
             if exc.kind != "not_bayer":
                 raise
         else:
-            m = raw_mosaic.merge_mosaics(mosaics, noise, white_balance, demosaic)
-            m.meta.update({"black_levels": [f.black.tolist() for f in mosaics],
+            keep, factors, notes = _screen(mosaics, on_mismatch, exposure_tolerance)
+            m = raw_mosaic.merge_mosaics([mosaics[i] for i in keep], noise, white_balance, demosaic)
+            m.warnings[:0] = notes
+            m.meta.update({"frames_used": keep, "exposure_factors": factors,
+                           "black_levels": [f.black.tolist() for f in mosaics],
                            "white_levels": [f.white for f in mosaics],
                            "saturation": [float(f.saturation.min()) for f in mosaics]})
     if m is None:
@@ -308,6 +317,19 @@ def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = 
         m.radiance = np.maximum(m.radiance @ rec709_to_acescg().T.astype(np.float32), 0).astype(np.float32)
     m.meta["space"] = "linear Rec.709" if space == "rec709" else "ACEScg"
     return m
+
+
+def _screen(mosaics, action: str, tolerance: float) -> tuple[list[int], list[float], list[str]]:
+    """The frames kept, each frame's apparent exposure factor, and the warnings (from 2 frames up)."""
+    from processing.hdr import exposure_screen, raw_mosaic
+
+    exposure_screen.check_action(action)
+    if len(mosaics) < 2:
+        return list(range(len(mosaics))), [float("nan")] * len(mosaics), []
+    t = np.asarray([m.exposure_s for m in mosaics])
+    s = exposure_screen.screen(lambda keep: raw_mosaic.exposure_factors([mosaics[i] for i in keep]), t, tolerance,
+                               action, stage="merge")
+    return s.keep, s.factors, s.warnings
 
 
 def _merge_developed(sources, ts, gs, noise, white_balance) -> Merged:

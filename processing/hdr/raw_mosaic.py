@@ -240,6 +240,35 @@ def merge_sites(mosaics: list[Mosaic], noise: NoiseModel) -> tuple[np.ndarray, n
     return out, none
 
 
+def exposure_factors(mosaics: list[Mosaic], max_sites: int = 20000) -> np.ndarray:
+    """Each frame's apparent exposure over its stated one, judged on the photosites against the others.
+
+    As ``processing.hdr.exposure_screen.exposure_factors`` for coded frames, on a regular subsample
+    of the mosaic: a frame is judged where it is well exposed (a tenth of full scale up) and not
+    clipped, against the shot-noise maximum-likelihood radiance ``sum v / g / sum t`` of the other
+    frames' unclipped, positive photosites. NaN where fewer than 50 photosites qualify.
+    """
+    from processing.hdr.exposure_screen import median_factor
+
+    h, w = mosaics[0].raw.shape
+    step = max(1, int(math.ceil(math.sqrt(h * w / max_sites))))
+    rows = slice(step // 2, None, step)
+    t = np.asarray([m.exposure_s for m in mosaics])[:, None]
+    g = np.asarray([m.gain for m in mosaics])[:, None]
+    vs, clips = zip(*(m.values(rows) for m in mosaics))
+    v = np.stack([a[:, step // 2::step].ravel() for a in vs])
+    ok = ~np.stack([c[:, step // 2::step].ravel() for c in clips]) & (v > 0)
+    num = np.where(ok, v / g, 0.0).sum(0)
+    den = np.where(ok, t, 0.0).sum(0)
+    out = np.full(len(mosaics), np.nan)
+    for j in range(len(mosaics)):
+        rest = den - np.where(ok[j], t[j], 0.0)
+        others = (num - np.where(ok[j], v[j] / g[j], 0.0)) / np.where(rest > 0, rest, 1.0)
+        sel = ok[j] & (v[j] >= 0.1) & (rest > 0) & (others > 0)
+        out[j] = median_factor(np.log(v[j][sel] / (t[j] * g[j])) - np.log(others[sel]), 50)
+    return out
+
+
 def demosaic(mosaic: np.ndarray, pattern: np.ndarray, method: str = "bilinear") -> np.ndarray:
     """Linear demosaic (``DEMOSAICS``) of a float Bayer mosaic to (H, W, 3) float32 camera RGB."""
     import cv2

@@ -305,7 +305,8 @@ def _merge_raw(args, out: Path, mask_path: Path, meta_path: Path, t0: float) -> 
 
     br = args.bracket
     gains = br.gains if br.gains is not None else args.gains
-    m = merge_raw(args.images, br.seconds, gains, space=args.space, demosaic=args.demosaic)
+    m = merge_raw(args.images, br.seconds, gains, space=args.space, demosaic=args.demosaic, on_mismatch=args.on_mismatch)
+    _refuse_contradicting(m.meta.get("exposure_factors"), br, "hdr merge")
     if args.radiance_per_unit != 1.0:
         m.radiance *= np.float32(args.radiance_per_unit)
         if not np.isfinite(m.radiance).all():
