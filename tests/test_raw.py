@@ -185,3 +185,15 @@ def test_acescg_matrix_and_output(tmp_path):
     assert b.meta["space"] == "ACEScg" and np.allclose(b.radiance, np.maximum(a.radiance @ m.T, 0), rtol=1e-4, atol=1e-6)
     with pytest.raises(InputError, match="acescg"):
         merge_raw(paths, space="p3")
+
+
+def test_a_dark_bracket_without_read_noise_stays_finite(tmp_path):
+    """Shot noise only (read 0) and photosites at 0: the variance at an expected 0 is not 0."""
+    from processing.hdr.raw import merge_raw
+
+    paths = _bracket(tmp_path)[0]
+    for domain in ("mosaic", "developed"):
+        m = merge_raw(paths, noise=NoiseModel(1 / 12000, 0.0), domain=domain)
+        assert np.isfinite(m.radiance).all(), domain
+    z = np.zeros((2, 2, 3), np.float32)
+    assert np.isfinite(merge_linear([z, z], [0.01, 0.1], noise=NoiseModel(1e-4, 0.0)).radiance).all()

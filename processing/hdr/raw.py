@@ -255,7 +255,7 @@ def _merge_band(ims, masks, t, g, noise: NoiseModel):
     w1 = ok * tg
     est = np.maximum((w1 * y).sum(0) / np.maximum(w1.sum(0), 1e-300), 0.0)
     # pass 2: inverse-variance weights with the variance at the expected value, not at the sample
-    var = noise.shot * g[:, None, None, None] * (est[None] * tg) + noise.read
+    var = np.maximum(noise.shot * g[:, None, None, None] * (est[None] * tg) + noise.read, 1e-300)  # never 0
     w2 = ok * tg**2 / var
     rad = (w2 * y).sum(0) / np.maximum(w2.sum(0), 1e-300)
     none = ~ok.any(0)[..., 0]  # clipped in every frame: the bound over the shortest exposure

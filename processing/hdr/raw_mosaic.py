@@ -44,7 +44,7 @@ from processing.formats import limits
 from processing.hdr.merge import Merged
 from processing.hdr.raw import NoiseModel, _rawpy
 
-_BAND = 512  # mosaic rows merged at once (bounds the float64 working set)
+_BAND = 512  # mosaic rows merged at once (bounds the working set)
 
 
 def _kernels(rows_g, rows_row, rows_diag, scale):
@@ -85,15 +85,20 @@ class Mosaic:
     @property
     def colors(self) -> np.ndarray:
         """(H, W) colour index of every photosite."""
+        return self.colors_of(slice(None))
+
+    def colors_of(self, rows: slice) -> np.ndarray:
+        """(rows, W) uint8 colour index of the photosites of these rows."""
         h, w = self.raw.shape
-        return np.tile(self.pattern, ((h + 1) // 2, (w + 1) // 2))[:h, :w]
+        r = np.arange(h)[rows] % 2
+        return self.pattern.astype(np.uint8)[r[:, None], (np.arange(w) % 2)[None, :]]
 
     def values(self, rows: slice) -> tuple[np.ndarray, np.ndarray]:
-        """Rows of the mosaic in full-scale units (float64), and where they clipped."""
+        """Rows of the mosaic in full-scale units (float32), and where they clipped."""
         raw = self.raw[rows]
-        col = self.colors[rows]
-        black = self.black[col]
-        v = (raw.astype(np.float64) - black) / (self.white - black)
+        col = self.colors_of(rows)
+        black = self.black.astype(np.float32)[col]
+        v = (raw.astype(np.float32) - black) / (np.float32(self.white) - black)
         return v, raw >= self.saturation[col]
 
 
@@ -218,8 +223,9 @@ def merge_sites(mosaics: list[Mosaic], noise: NoiseModel) -> tuple[np.ndarray, n
     its largest ``v / (t g)`` (the clipping level over the shortest exposure x gain).
     """
     h, w = mosaics[0].raw.shape
-    t = np.asarray([m.exposure_s for m in mosaics], np.float64)[:, None, None]
-    g = np.asarray([m.gain for m in mosaics], np.float64)[:, None, None]
+    # float32 throughout: 16 frames' weighted sums keep 1e-6 relative, far below any photosite's noise
+    t = np.asarray([m.exposure_s for m in mosaics], np.float32)[:, None, None]
+    g = np.asarray([m.gain for m in mosaics], np.float32)[:, None, None]
     tg = t * g
     out = np.empty((h, w), np.float32)
     none = np.empty((h, w), bool)
@@ -230,10 +236,11 @@ def merge_sites(mosaics: list[Mosaic], noise: NoiseModel) -> tuple[np.ndarray, n
         ok = ~np.stack(clips)
         # pass 1: weights ~ t g (the shot-noise optimum) give each photosite's expected signal
         w1 = ok * tg
-        est = np.maximum((w1 * y).sum(0) / np.maximum(w1.sum(0), 1e-300), 0.0)
+        est = np.maximum((w1 * y).sum(0) / np.maximum(w1.sum(0), 1e-30), 0.0)
         # pass 2: inverse variance with the variance at that expected value, never at the sample
-        w2 = ok * tg**2 / (noise.shot * g * (est[None] * tg) + noise.read)
-        rad = (w2 * y).sum(0) / np.maximum(w2.sum(0), 1e-300)
+        var = np.maximum(noise.shot * g * (est[None] * tg) + noise.read, 1e-30)  # no read noise, no light: not 0
+        w2 = ok * tg**2 / var
+        rad = (w2 * y).sum(0) / np.maximum(w2.sum(0), 1e-30)
         nn = ~ok.any(0)
         rad[nn] = y.max(0)[nn]
         out[sl], none[sl] = rad, nn
