@@ -4,7 +4,10 @@
 - ``tiff``: uncompressed TIFF frames read or memory-mapped under a read lease;
 - ``image_files``: HDR maps (.hdr, .exr) and 8/16-bit images; ``jsonio``: strict JSON;
 - ``products``: the products directory (docs/products.md), written whole and read back;
-- ``preview``: the operator's contact sheet; ``atomic``: write-then-rename for files and directories.
+- ``preview``: the operator's contact sheet; ``atomic``: write-then-rename for files and directories;
+- ``raw_frames``: RAW frames of takes (checked before decoding, developed to linear 16-bit);
+  ``exif``: the exposure tags of JPEG, TIFF, PNG and RAW files; ``limits``, ``members``: what a
+  take may hold, and its files opened as they are.
 """
 from __future__ import annotations
 

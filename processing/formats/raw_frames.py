@@ -87,7 +87,7 @@ def develop_linear16(data: bytes, what: str = "RAW frame") -> np.ndarray:
     site = (v * wb[m.colors]).astype(np.float32)
     rgb = raw_mosaic.demosaic(site, m.pattern, _DEVELOP) @ m.rgb_cam.T.astype(np.float32)
     out = np.clip(np.rint(rgb * 65535.0), 0, 65535).astype(np.uint16)
-    out[raw_mosaic._grow(clipped, raw_mosaic.DEMOSAICS[_DEVELOP][0])] = 65535
+    out[raw_mosaic.grow_mask(clipped, raw_mosaic.DEMOSAICS[_DEVELOP][0])] = 65535
     return out
 
 

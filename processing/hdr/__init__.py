@@ -6,7 +6,9 @@
   its compiled, OpenCV and numpy paths (``merge_compiled``, ``merge_opencv``, ``merge_numpy``);
 - ``exposure_screen``: frames whose brightness contradicts their stated exposure;
 - ``checks``: brackets no merge can use (black, white, inconsistent); ``align``: handheld brackets
-  (Ward's median-threshold bitmaps).
+  (Ward's median-threshold bitmaps);
+- ``raw``, ``raw_mosaic``: RAW brackets (LibRaw), merged per photosite with noise-optimal weights;
+  ``exposures``: exposure times as people give them.
 """
 from __future__ import annotations
 

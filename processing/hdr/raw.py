@@ -1,12 +1,15 @@
 """RAW brackets (DNG, CR2, CR3, NEF, ARW) through LibRaw (``rawpy``): linear data, merged noise-optimally.
 
 A RAW frame needs no response curve: after the black level is subtracted its photosite values are
-proportional to the light. Each frame is developed by LibRaw with a linear transfer and no
-brightening (``postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16)``), the black and
-white levels and the white balance read from the file, the camera's colour matrix to linear
-Rec.709 primaries (``ColorSpace.sRGB`` with gamma 1). LibRaw maps ``white - black`` of the file to
-65535, so a developed value ``v = out / 65535`` is in units of the sensor's full scale, and
-``v / (t g)`` estimates the same radiance in every frame (t exposure in seconds, g gain).
+proportional to the light. ``merge_raw`` merges a bracket in the mosaic domain by default
+(``processing.hdr.raw_mosaic``: per photosite, then one demosaic); what follows is the developed
+path it falls back to for non-Bayer sensors (``domain="developed"``). Each frame is developed by
+LibRaw with a linear transfer and no brightening
+(``postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16)``), the black and white levels
+and the white balance read from the file, the camera's colour matrix to linear Rec.709 primaries
+(``ColorSpace.sRGB`` with gamma 1). LibRaw maps ``white - black`` of the file to 65535, so a
+developed value ``v = out / 65535`` is in units of the sensor's full scale, and ``v / (t g)``
+estimates the same radiance in every frame (t exposure in seconds, g gain).
 
 Saturation is found in the mosaic, before demosaicing spreads it: a photosite at or above the
 sensor's clipping point (LibRaw's per-channel camera white level when the file gives one, else its

@@ -302,7 +302,7 @@ def demosaic(mosaic: np.ndarray, pattern: np.ndarray, method: str = "bilinear") 
     return out
 
 
-def _grow(mask: np.ndarray, reach: int) -> np.ndarray:
+def grow_mask(mask: np.ndarray, reach: int) -> np.ndarray:
     """A (2 reach + 1)^2 dilation (the pixels a demosaic window of that reach sees from a site)."""
     import cv2
 
@@ -348,7 +348,7 @@ def merge_mosaics(mosaics: list[Mosaic], noise: NoiseModel | None = None, white_
     site *= wb[col].astype(np.float32)
     rgb = demosaic(site, m0.pattern, demosaic_method)
     rgb = rgb @ m0.rgb_cam.T.astype(np.float32)
-    clipped = _grow(none, DEMOSAICS[demosaic_method][0])
+    clipped = grow_mask(none, DEMOSAICS[demosaic_method][0])
     tg = np.asarray([m.exposure_s * m.gain for m in mosaics])
     # clipping level, white balanced, of the weakest channel: what every channel of a saturated site reaches
     lim = (m0.saturation - m0.black) / (m0.white - m0.black)
