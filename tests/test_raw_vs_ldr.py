@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from processing.hdr.merge import merge
-from processing.hdr.raw import NoiseModel, merge_raw
+from processing.hdr.raw import SATURATION_MARGIN, NoiseModel, merge_raw
 from sim.dng import dng_bytes
 from sim.raw_sensor import RawSensor
 from sim.sensor import SensorModel
@@ -84,7 +84,7 @@ def test_raw_beats_the_8bit_path_against_the_truth(tmp_path, seed):
     # clipped in every frame: flagged, and the physical bound (the clipping level over the shortest
     # exposure, neutral), as the 8-bit path gives its clipped pixels
     assert raw.clipped[sun].all()
-    assert np.allclose(raw.radiance[sun], 1 / float(TIMES[0]), rtol=1e-6)
+    assert np.allclose(raw.radiance[sun], (1 - SATURATION_MARGIN) / float(TIMES[0]), rtol=1e-6)
     assert np.isfinite(raw.radiance).all() and raw.radiance.dtype == np.float32
 
 

@@ -59,6 +59,7 @@ _FULL = 65535.0
 _BAND = 256  # rows merged at once
 SPACES = ("rec709", "acescg")
 DOMAINS = ("mosaic", "developed")
+SATURATION_MARGIN = 0.01  # of full scale below the clipping point: counted as clipped
 # chromaticities (x, y): ITU-R BT.709 with D65; ACES AP1 (ACEScg) with the ACES white (SMPTE ST 2065-1)
 _REC709 = ((0.64, 0.33), (0.30, 0.60), (0.15, 0.06)), (0.3127, 0.3290)
 _AP1 = ((0.713, 0.293), (0.165, 0.830), (0.128, 0.044)), (0.32168, 0.33767)
@@ -268,7 +269,8 @@ def _merge_band(ims, masks, t, g, noise: NoiseModel):
 
 def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = None, white_balance="camera",
               space: str = "rec709", domain: str = "mosaic", demosaic: str = "bilinear",
-              on_mismatch: str = "exclude", exposure_tolerance: float = 1.5) -> Merged:
+              on_mismatch: str = "exclude", exposure_tolerance: float = 1.5,
+              saturation_margin: float = SATURATION_MARGIN) -> Merged:
     """Merge RAW files in linear Rec.709 or ACEScg.
 
     ``domain="mosaic"`` (default): every photosite merged across the frames, then demosaiced once
@@ -282,6 +284,10 @@ def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = 
     ``processing.hdr.merge.merge`` does (``processing.hdr.exposure_screen.screen``; mosaic domain);
     ``meta["exposure_factors"]`` holds each frame's factor.
 
+    ``saturation_margin``: a photosite within this fraction of full scale (white - black) of its
+    clipping point counts as clipped (default 1%, as the 8-bit path's 3 codes: sensors leave
+    linearity just before they clip).
+
     ``exposures_s``: seconds per file (None: each file's own). ``white_balance`` other than
     "camera" is applied to every frame alike; with "camera" the first frame's as-shot multipliers
     are used for all, so one white balance spans the bracket.
@@ -293,6 +299,8 @@ def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = 
         raise InputError("a RAW bracket needs at least one file")
     if space not in SPACES:
         raise InputError(f"RAW output space must be one of {', '.join(SPACES)}, got {space!r}")
+    if not (isinstance(saturation_margin, (int, float)) and 0 <= saturation_margin < 0.5):
+        raise InputError(f"saturation_margin must be a fraction in [0, 0.5), got {saturation_margin!r}")
     if domain not in DOMAINS:
         raise InputError(f"RAW merge domain must be one of {', '.join(DOMAINS)}, got {domain!r}")
     ts = [None] * len(sources) if exposures_s is None else list(exposures_s)
@@ -302,7 +310,7 @@ def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = 
     m = None
     if domain == "mosaic":
         try:
-            mosaics = [raw_mosaic.read_mosaic(s, t, g) for s, t, g in zip(sources, ts, gs)]
+            mosaics = [raw_mosaic.read_mosaic(s, t, g, saturation_margin) for s, t, g in zip(sources, ts, gs)]
         except InputError as exc:
             if exc.kind != "not_bayer":
                 raise
@@ -315,7 +323,7 @@ def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = 
                            "white_levels": [f.white for f in mosaics],
                            "saturation": [float(f.saturation.min()) for f in mosaics]})
     if m is None:
-        m = _merge_developed(sources, ts, gs, noise, white_balance)
+        m = _merge_developed(sources, ts, gs, noise, white_balance, saturation_margin)
     if space == "acescg":  # a linear map: applied to the merged radiance it equals merging converted frames
         m.radiance = np.maximum(m.radiance @ rec709_to_acescg().T.astype(np.float32), 0).astype(np.float32)
     m.meta["space"] = "linear Rec.709" if space == "rec709" else "ACEScg"
@@ -335,7 +343,7 @@ def _screen(mosaics, action: str, tolerance: float) -> tuple[list[int], list[flo
     return s.keep, s.factors, s.warnings
 
 
-def _merge_developed(sources, ts, gs, noise, white_balance) -> Merged:
+def _merge_developed(sources, ts, gs, noise, white_balance, margin: float) -> Merged:
     """Each file developed by LibRaw, then the frames merged (``merge_linear``)."""
     wb = white_balance
     if wb == "camera":
@@ -347,7 +355,7 @@ def _merge_developed(sources, ts, gs, noise, white_balance) -> Merged:
             wb = "daylight"
         elif wb[3] <= 0:  # three-colour files leave G2 at 0
             wb[3] = wb[1]
-    frames = [read_raw(s, t, g, wb) for s, t, g in zip(sources, ts, gs)]
+    frames = [read_raw(s, t, g, wb, margin) for s, t, g in zip(sources, ts, gs)]
     m = merge_linear([f.linear for f in frames], [f.exposure_s for f in frames], [f.gain for f in frames],
                      [f.clipped for f in frames], noise)
     m.meta.update({"black_levels": [f.black for f in frames], "white_levels": [f.white for f in frames],
