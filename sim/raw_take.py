@@ -26,10 +26,12 @@ FRAME_NS = 33_000_000  # a nominal 30 frames per second between frames
 
 def record_raw_take(out: str | Path, seed: int = 1, world: str | Path | None = None, rig: str | Path | None = None,
                     probe: str | None = None, config: str | Path | None = None, probe_size: int | None = None,
-                    scene_size: tuple[int, int] | None = None, black: int = 512, white: int = 15600) -> Path:
+                    scene_size: tuple[int, int] | None = None, black: int = 512, white: int = 15600,
+                    progress=None) -> Path:
     """Write a take whose probe frames are simulated RAW (DNG) files; returns its path.
 
-    ``seed`` seeds the sensor noise; ``black``/``white``: the RAW levels (raw units).
+    ``seed`` seeds the sensor noise; ``black``/``white``: the RAW levels (raw units);
+    ``progress(stage, i, n)`` is told of each frame, as ``rig.capture.record.record_sim_take`` tells it.
     """
     from drivers.sim import SimCamera
     from rig.capture.config import load_rig_config
@@ -70,10 +72,14 @@ def record_raw_take(out: str | Path, seed: int = 1, world: str | Path | None = N
         rec = FrameRecord("probe", f"probe_{i:03d}.dng", us, gain, i, t0 + i * FRAME_NS, {"raw": True})
         frames.append((rec, dng_bytes(mosaic, black, white, t, iso=int(round(100 * gain)),
                                       as_shot_neutral=sensor.as_shot_neutral)))
+        if progress:
+            progress("probe bracket", i + 1, len(exposures))
     scam = SimCamera("scene", world=w, rig=simrig, seed=seed)
     se_us = int(cfg["scene_exposure"]["exposure_us"])
     scene_img = scam.sensor.expose(scam.radiance(), se_us, 1.0, np.random.default_rng([int(seed), 8]))
     frames.append((FrameRecord("scene", "scene_000.png", se_us, 1.0, 0, t0 + len(exposures) * FRAME_NS), scene_img))
+    if progress:
+        progress("scene frame", 1, 1)
     shot, read = sensor.noise
     probe_cam = {"backend": "sim", "model": "lightrig-sim-probe-raw", "response": {"model": "linear"},
                  "radiance_per_unit": float(simrig.sensors["probe"].radiance_per_unit), "bit_depth": 16,

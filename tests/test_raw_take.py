@@ -31,6 +31,7 @@ def _angle_deg(a, b):
 def test_a_simulated_raw_take_processes_to_the_truth(tmp_path, capsys):
     take, out = tmp_path / "take", tmp_path / "products"
     assert main(["sim", "record", "--raw", "--seed", "5", "--rig", str(_small_rig(tmp_path)), "--out", str(take)]) == 0
+    assert "probe bracket" in capsys.readouterr().err  # one progress line per stage, as for PNG takes
     m = json.loads((take / "manifest.json").read_text())
     probe = [f for f in m["frames"] if f["role"] == "probe"]
     assert all(f["file"].endswith(".dng") for f in probe) and m["cameras"]["probe"]["response"] == {"model": "linear"}

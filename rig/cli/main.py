@@ -227,15 +227,15 @@ def cmd_sim_record(args) -> int:
     if not Path(args.out).parent.is_dir():
         raise InputError(f"--out {args.out}: the directory {Path(args.out).parent} does not exist")
     t0 = time.perf_counter()
-    if args.raw:  # the probe bracket as Bayer mosaics in DNG files
-        from sim.raw_take import record_raw_take
-
-        path = record_raw_take(args.out, seed=args.seed, world=args.world, rig=args.rig, probe=args.probe)
-        print(f"wrote take {path} in {time.perf_counter() - t0:.2f} s")
-        return 0
     with Progress("recording a simulated take", args.verbose) as progress:
-        path = record_sim_take(args.out, seed=args.seed, world=args.world, rig=args.rig, probe=args.probe,
-                               frame_format=args.frame_format, progress=progress.step)
+        if args.raw:  # the probe bracket as Bayer mosaics in DNG files
+            from sim.raw_take import record_raw_take
+
+            path = record_raw_take(args.out, seed=args.seed, world=args.world, rig=args.rig, probe=args.probe,
+                                   progress=progress.step)
+        else:
+            path = record_sim_take(args.out, seed=args.seed, world=args.world, rig=args.rig, probe=args.probe,
+                                   frame_format=args.frame_format, progress=progress.step)
     print(f"wrote take {path} in {time.perf_counter() - t0:.2f} s")
     return 0
 
