@@ -1,4 +1,4 @@
-"""A minimal DNG writer for the simulator's RAW frames: one uncompressed 16-bit CFA image, RGGB.
+"""A minimal DNG writer for the simulator's RAW frames: one uncompressed 16-bit CFA image, RGGB (or X-Trans).
 
 It writes the tags LibRaw needs to read the mosaic as a camera would have stored it (Adobe DNG
 Specification 1.4): CFARepeatPatternDim / CFAPattern (RGGB), DNGVersion, UniqueCameraModel,
@@ -20,6 +20,9 @@ from processing.errors import InputError
 XYZ_FROM_REC709 = np.array([[0.412453, 0.357580, 0.180423], [0.212671, 0.715160, 0.072169],
                             [0.019334, 0.119193, 0.950227]])
 CFA_RGGB = bytes((0, 1, 1, 2))
+# Fujifilm's X-Trans 6 x 6 filter (0 R, 1 G, 2 B): a sensor that is not 2 x 2 Bayer
+CFA_XTRANS = bytes((1, 1, 0, 1, 1, 2, 1, 1, 2, 1, 1, 0, 2, 0, 1, 0, 2, 1,
+                    1, 1, 2, 1, 1, 0, 1, 1, 0, 1, 1, 2, 0, 2, 1, 2, 0, 1))
 
 
 def _srational(x: float, den: int = 1_000_000) -> tuple[int, int]:
@@ -28,25 +31,29 @@ def _srational(x: float, den: int = 1_000_000) -> tuple[int, int]:
 
 
 def dng_bytes(mosaic: np.ndarray, black: int, white: int, exposure_s: Fraction, iso: int = 100,
-              as_shot_neutral=(1.0, 1.0, 1.0), model: str = "lightrig sim", f_number: Fraction | None = None) -> bytes:
+              as_shot_neutral=(1.0, 1.0, 1.0), model: str = "lightrig sim", f_number: Fraction | None = None,
+              cfa: bytes = CFA_RGGB) -> bytes:
     """The DNG file of one RGGB mosaic (H, W) of raw values in [0, white], as bytes.
 
     ``exposure_s`` is written as the exact fraction given; ``as_shot_neutral``: the camera's
     white balance as the neutral's camera values (R, G, B), 1 = none; ``f_number`` is written as
-    FNumber when given.
+    FNumber when given; ``cfa``: the colour filter, ``CFA_RGGB`` (2 x 2) or ``CFA_XTRANS`` (6 x 6).
     """
     import tifffile
 
     mos = np.asarray(mosaic)
-    if mos.ndim != 2 or mos.shape[0] % 2 or mos.shape[1] % 2:
-        raise InputError(f"a DNG mosaic is (H, W) with even sides, got {mos.shape}")
+    side = {4: 2, 36: 6}.get(len(cfa))
+    if side is None:
+        raise InputError("a DNG colour filter is 2 x 2 or 6 x 6")
+    if mos.ndim != 2 or mos.shape[0] % side or mos.shape[1] % side:
+        raise InputError(f"a DNG mosaic is (H, W) with sides a multiple of {side}, got {mos.shape}")
     if not 0 <= black < white <= 65535:
         raise InputError(f"DNG levels need 0 <= black < white <= 65535, got {black}, {white}")
     t = Fraction(exposure_s)
     cm = np.linalg.inv(XYZ_FROM_REC709).ravel()
     srat = [v for x in cm for v in _srational(x)]
     neutral = [v for x in as_shot_neutral for v in _srational(x)]
-    tags = [(33421, "H", 2, (2, 2), True), (33422, "B", 4, CFA_RGGB, True),
+    tags = [(33421, "H", 2, (side, side), True), (33422, "B", len(cfa), bytes(cfa), True),
             (50706, "B", 4, bytes((1, 4, 0, 0)), True), (50708, "s", 0, model, True),
             (50714, "H", 1, int(black), True), (50717, "H", 1, int(white), True),
             (50721, "2i", 9, srat, True), (50778, "H", 1, 21, True),

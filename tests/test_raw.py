@@ -197,3 +197,22 @@ def test_a_dark_bracket_without_read_noise_stays_finite(tmp_path):
         assert np.isfinite(m.radiance).all(), domain
     z = np.zeros((2, 2, 3), np.float32)
     assert np.isfinite(merge_linear([z, z], [0.01, 0.1], noise=NoiseModel(1e-4, 0.0)).radiance).all()
+
+
+def test_a_sensor_that_is_not_bayer_goes_the_developed_way(tmp_path):
+    """An X-Trans DNG: merge_raw and a take's frame fall back to LibRaw's development, and stay right."""
+    pytest.importorskip("rawpy")
+    from processing.formats.raw_frames import develop_linear16
+    from processing.hdr.raw import merge_raw
+    from sim.dng import CFA_XTRANS, dng_bytes
+
+    data = dng_bytes(np.full((48, 72), 3000, np.uint16), 512, 15600, Fraction(1, 100), cfa=CFA_XTRANS)
+    p = tmp_path / "xt.dng"
+    p.write_bytes(data)
+    m = merge_raw([p])
+    assert m.meta["domain"].startswith("developed")
+    v = (3000 - 512) / (15600 - 512) * 100  # full-scale units per second of the flat field
+    assert np.allclose(np.median(m.radiance[8:-8, 8:-8], axis=(0, 1)), v, rtol=0.01)
+    img = develop_linear16(data)
+    assert img.dtype == np.uint16 and img.shape == (48, 72, 3)
+    assert np.allclose(np.median(img[8:-8, 8:-8], axis=(0, 1)) / 65535, v / 100, rtol=0.01)

@@ -14,7 +14,8 @@ file's as-shot white balance (the smallest multiplier 1), a bilinear demosaic, t
 to linear Rec.709; 65535 is the sensor's full scale (white - black) of the least amplified
 channel. Every pixel that a photosite at its clipping point reaches through the demosaic is set
 to 65535 in every channel, so the merge treats it as clipped in that frame instead of taking a
-spread saturated value for a measurement.
+spread saturated value for a measurement. A sensor that is not 2 x 2 Bayer (X-Trans, Foveon) is
+developed by LibRaw instead (``processing.hdr.raw.read_raw``), its clip mask as that gives it.
 """
 from __future__ import annotations
 
@@ -80,6 +81,8 @@ def develop_linear16(data: bytes, what: str = "RAW frame") -> np.ndarray:
 
     try:
         m = raw_mosaic.read_mosaic(data, exposure_s=1.0)  # the take's manifest gives the exposure
+    except raw_mosaic.NotBayer:
+        return _developed_by_libraw(data, what)
     except InputError as exc:
         raise _take_error(exc, what) from None
     wb = raw_mosaic.white_balance(m, "camera")
@@ -88,6 +91,19 @@ def develop_linear16(data: bytes, what: str = "RAW frame") -> np.ndarray:
     rgb = raw_mosaic.demosaic(site, m.pattern, _DEVELOP) @ m.rgb_cam.T.astype(np.float32)
     out = np.clip(np.rint(rgb * 65535.0), 0, 65535).astype(np.uint16)
     out[raw_mosaic.grow_mask(clipped, raw_mosaic.DEMOSAICS[_DEVELOP][0])] = 65535
+    return out
+
+
+def _developed_by_libraw(data: bytes, what: str) -> np.ndarray:
+    """A sensor that is not 2 x 2 Bayer (X-Trans, Foveon): LibRaw's linear development, clipped pixels at 65535."""
+    from processing.hdr.raw import read_raw
+
+    try:
+        f = read_raw(data, exposure_s=1.0)
+    except InputError as exc:
+        raise _take_error(exc, what) from None
+    out = np.clip(np.rint(f.linear * 65535.0), 0, 65535).astype(np.uint16)
+    out[f.clipped] = 65535
     return out
 
 

@@ -192,7 +192,16 @@ def read_raw(src, exposure_s: float | None = None, gain: float = 1.0, white_bala
         try:
             out = raw.postprocess(**kw)
         except rawpy.LibRawError as exc:
-            raise InputError(f"{name}: LibRaw cannot develop it ({type(exc).__name__})") from None
+            if np.asarray(raw.raw_pattern).shape == (2, 2):
+                raise InputError(f"{name}: LibRaw cannot develop it ({type(exc).__name__})") from None
+            # LibRaw's X-Trans interpolation fails on some builds (an I/O error): its linear one does not,
+            # on a fresh handle (a failed development leaves this one unusable)
+            again, _ = _open(rawpy, src)
+            with again:
+                try:
+                    out = again.postprocess(**kw, demosaic_algorithm=rawpy.DemosaicAlgorithm.LINEAR)
+                except rawpy.LibRawError as exc2:
+                    raise InputError(f"{name}: LibRaw cannot develop it ({type(exc2).__name__})") from None
         model = {"pattern": raw.color_desc.decode("ascii", "replace"), "raw_type": str(raw.raw_type).split(".")[-1]}
     if out.shape[:2] != clipped.shape:  # a rotated or cropped development: judge clipping from the output only
         clipped = np.zeros(out.shape[:2], bool)
@@ -311,9 +320,8 @@ def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = 
     if domain == "mosaic":
         try:
             mosaics = [raw_mosaic.read_mosaic(s, t, g, saturation_margin) for s, t, g in zip(sources, ts, gs)]
-        except InputError as exc:
-            if exc.kind != "not_bayer":
-                raise
+        except raw_mosaic.NotBayer:
+            pass  # the developed path below
         else:
             keep, factors, notes = _screen(mosaics, on_mismatch, exposure_tolerance)
             m = raw_mosaic.merge_mosaics([mosaics[i] for i in keep], noise, white_balance, demosaic)

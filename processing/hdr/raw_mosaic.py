@@ -66,6 +66,10 @@ DEMOSAICS = {
 }
 
 
+class NotBayer(InputError):
+    """The file's sensor is not a 2 x 2 Bayer mosaic (X-Trans, Foveon): develop it with LibRaw instead."""
+
+
 @dataclass
 class Mosaic:
     """One RAW frame's Bayer mosaic as it left the sensor, with what it takes to read it."""
@@ -165,16 +169,15 @@ def read_mosaic(src, exposure_s: float | None = None, gain: float = 1.0, margin:
     Raises
     ------
     InputError
-        One line: unreadable, too large, not a Bayer sensor, no exposure, bad levels.
+        One line: unreadable, too large, no exposure, bad levels; ``NotBayer`` for other sensors.
     """
     rawpy = _rawpy()
     raw, name = _open(rawpy, src, max_pixels)
     with raw:
         pattern = np.asarray(raw.raw_pattern)
         if raw.num_colors != 3 or not is_bayer(pattern):
-            raise InputError(f"{name}: not a 2 x 2 Bayer sensor ({raw.color_desc.decode('ascii', 'replace')}, pattern "
-                             f"{pattern.shape[0]} x {pattern.shape[1]}); it is developed by LibRaw instead",
-                             kind="not_bayer")
+            raise NotBayer(f"{name}: not a 2 x 2 Bayer sensor ({raw.color_desc.decode('ascii', 'replace')}, pattern "
+                           f"{pattern.shape[0]} x {pattern.shape[1]}); it is developed by LibRaw instead")
         black = np.asarray(raw.black_level_per_channel, np.float64)
         white = float(raw.white_level)
         cam_white = raw.camera_white_level_per_channel
