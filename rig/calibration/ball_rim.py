@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.special import ndtr
@@ -110,22 +111,31 @@ def _blurred_sqrt(u: np.ndarray) -> np.ndarray:
     return np.interp(u, _SQ_X, _SQ_Y)
 
 
-def _grid(s: np.ndarray, sigma: float, prof: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Every ray's fit to every model on the grid: rim positions (E,), gaps (G,), the residual sum
-    of squares (K, E, G), the rim's step c_rim (K, E, G) and the background level at the rim (K, E, G), by
-    projection on each model's basis."""
+@lru_cache(maxsize=16)
+def _basis(s_key: tuple[float, ...], sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The grid's models, which the profiles do not change (so one view's passes share them): rim
+    positions (E,), gaps (G,), each model's orthonormal basis (J, E*G*P) and the rows that give its
+    level, slope and rim step from a profile (J, E*G*3)."""
+    s = np.asarray(s_key)
     e = np.arange(-SEARCH, SEARCH + 1e-9, 0.1)
     g = _gaps(sigma)
     Q, R = np.linalg.qr(_design(s, sigma, e[:, None], g[None, :]))     # (E, G, J, 6), (E, G, 6, 6)
     E, G, J, P = Q.shape
-    proj = (prof @ Q.transpose(2, 0, 1, 3).reshape(J, E * G * P)).reshape(len(prof), E, G, P)
-    rss = np.sum(prof ** 2, axis=1)[:, None, None] - np.sum(proj ** 2, axis=-1)
-    rinv = np.linalg.inv(R)                                            # coefficients = R^-1 Q^T p
-    c_rim = np.einsum("egp,kegp->keg", rinv[:, :, 2, :], proj)
-    c0 = np.einsum("egp,kegp->keg", rinv[:, :, 0, :], proj)
-    lin = np.einsum("egp,kegp->keg", rinv[:, :, 1, :], proj)
-    outside = c0 + lin * (e[None, :, None] / max(abs(s[0]), abs(s[-1])))   # the background at the rim
-    return e, g, np.maximum(rss, 0.0), c_rim, outside
+    coef = Q @ np.linalg.inv(R).transpose(0, 1, 3, 2)[..., :3]          # coefficients = R^-1 Q^T p
+    return e, g, Q.transpose(2, 0, 1, 3).reshape(J, E * G * P), coef.transpose(2, 0, 1, 3).reshape(J, E * G * 3)
+
+
+def _grid(s: np.ndarray, sigma: float, prof: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every ray's fit to every model on the grid: rim positions (E,), gaps (G,), the residual sum
+    of squares (K, E, G), the rim's step c_rim (K, E, G) and the background level at the rim (K, E, G), by
+    projection on each model's basis."""
+    e, g, Q, coef = _basis(tuple(float(x) for x in s), float(sigma))
+    K, E, G = len(prof), len(e), len(g)
+    proj = (prof @ Q).reshape(K, E, G, -1)
+    rss = np.sum(prof ** 2, axis=1)[:, None, None] - np.einsum("kegp,kegp->keg", proj, proj)
+    c = (prof @ coef).reshape(K, E, G, 3)
+    outside = c[..., 0] + c[..., 1] * (e[None, :, None] / max(abs(s[0]), abs(s[-1])))   # the background at the rim
+    return e, g, np.maximum(rss, 0.0), c[..., 2], outside
 
 
 def _gaps(sigma: float) -> np.ndarray:
@@ -138,9 +148,12 @@ def locate_rim(s: np.ndarray, prof: np.ndarray, valid: np.ndarray) -> RimEdges:
     """The rim along every ray (see the module docstring): per ray the best model over the blur,
     the rim's position and the inner feature's, among those whose rim is darker inside."""
     K = len(prof)
+    rows = np.arange(K)
     best = np.full(K, np.inf)
-    keep: dict = {}
-    for sg in SIGMAS:
+    pick = np.zeros((K, 3), int)          # per ray: blur index, rim index, gap index of its best model
+    c_best = np.zeros(K)
+    curves = np.empty((len(SIGMAS), K, 2 * int(round(SEARCH / 0.1)) + 1))
+    for si, sg in enumerate(SIGMAS):
         e, g, rss, c_rim, outside = _grid(s, sg, prof)
         # a silhouette's profile: the reflection of the background just inside the rim, darker than the
         # background by the ball's reflectivity (over MAX_RIM_STEP of it would take a ball darker than any mirror)
@@ -148,43 +161,40 @@ def locate_rim(s: np.ndarray, prof: np.ndarray, valid: np.ndarray) -> RimEdges:
         noise = np.maximum(rss.reshape(K, -1).min(axis=1) / (len(s) - 8), 1e-6)
         real = -c_rim > MIN_RIM_SNR * np.sqrt(noise)[:, None, None]
         rss = np.where(real & (-c_rim <= MAX_RIM_STEP * np.maximum(outside, 0.0)), rss, np.inf)
-        curve = rss.min(axis=2)                                        # (K, E): best inner feature per rim
-        kbest = np.argmin(curve, axis=1)
-        val = curve[np.arange(K), kbest]
+        gi_all = np.argmin(rss, axis=2)                                 # (K, E): best inner feature per rim
+        curves[si] = np.take_along_axis(rss, gi_all[..., None], axis=2)[..., 0]
+        kbest = np.argmin(curves[si], axis=1)
+        val = curves[si][rows, kbest]
         better = val < best
         best = np.where(better, val, best)
-        gi = np.argmin(rss[np.arange(K), kbest], axis=1)
-        for k in np.nonzero(better)[0]:
-            keep[k] = (sg, kbest[k], gi[k], curve[k], c_rim[k, kbest[k], gi[k]], g)
-    pos = np.zeros(K)
-    weight = np.zeros(K)
-    step = np.zeros(K)
-    gap = np.full(K, np.inf)
-    sig = np.zeros(K)
-    ok = np.zeros(K, bool)
-    dof = len(s) - 8
-    for k, (sg, i, j, curve, c, g) in keep.items():
-        if not (1 <= i <= len(e) - 2) or not np.isfinite(curve[i - 1:i + 2]).all():
-            continue
-        y0, y1, y2 = curve[i - 1], curve[i], curve[i + 1]
-        d2 = y0 - 2 * y1 + y2
-        if d2 <= 0:
-            continue
-        pos[k] = e[i] + float(np.clip(0.5 * (y0 - y2) / d2, -0.5, 0.5)) * 0.1
-        noise = max(y1 / dof, 1e-6)
-        # Fisher information of the rim (1/px^2), less where a second edge is too close to tell apart
-        close = float(np.clip((g[j] - sg) / (2.0 * sg), 0.0, 1.0)) ** 2
-        # and never more than the rim's own step can tell (its Fisher information alone)
-        u = (pos[k] - s) / sg
-        own = c * c * float(np.sum(np.exp(-u * u) / (2 * math.pi))) / (sg * sg * noise)
-        weight[k] = min(0.5 * d2 / 0.1 ** 2 / noise, own) * close
-        step[k], gap[k], sig[k] = c, g[j], sg
-        ok[k] = valid[k] and abs(c) > 4.0 * math.sqrt(noise) and weight[k] > 0           # the rim stands out of the noise
+        gi = gi_all[rows, kbest]
+        pick[better] = np.stack([np.full(K, si), kbest, gi], axis=1)[better]
+        c_best = np.where(better, c_rim[rows, kbest, gi], c_best)
+    si, i, j = pick.T
+    sig = np.asarray(SIGMAS, float)[si]
+    gaps = [_gaps(sg) for sg in SIGMAS]
+    gap = np.array([gaps[a][b] for a, b in zip(si, j)])
+    ii = np.clip(i, 1, len(e) - 2)
+    y0, y1, y2 = curves[si, rows, ii - 1], curves[si, rows, ii], curves[si, rows, ii + 1]
+    found = np.isfinite(best) & (i >= 1) & (i <= len(e) - 2) & np.isfinite(y0) & np.isfinite(y1) & np.isfinite(y2)
+    y0, y1, y2 = (np.where(found, y, 0.0) for y in (y0, y1, y2))
+    d2 = y0 - 2 * y1 + y2
+    found &= d2 > 0
+    d2 = np.where(found, d2, 1.0)
+    pos = np.where(found, e[ii] + np.clip(0.5 * (y0 - y2) / d2, -0.5, 0.5) * 0.1, 0.0)
+    noise = np.maximum(y1 / (len(s) - 8), 1e-6)
+    # Fisher information of the rim (1/px^2), less where a second edge is too close to tell apart
+    close = np.clip((gap - sig) / (2.0 * sig), 0.0, 1.0) ** 2
+    # and never more than the rim's own step can tell (its Fisher information alone)
+    u = (pos[:, None] - s[None, :]) / sig[:, None]
+    own = c_best ** 2 * np.sum(np.exp(-u * u), axis=1) / (2 * math.pi) / (sig * sig * noise)
+    weight = np.where(found, np.minimum(0.5 * d2 / 0.1 ** 2 / noise, own) * close, 0.0)
+    ok = found & valid & (np.abs(c_best) > 4.0 * np.sqrt(noise)) & (weight > 0)   # the rim stands out of the noise
     # a noiseless profile would claim infinite precision: cap each ray at 4x the median's weight
     if ok.any():
         weight = np.minimum(weight, 4.0 * np.median(weight[ok]))
-    return RimEdges(pos, np.where(ok, weight, 0.0), step, np.zeros(K), gap, ok,
-                    float(np.median(sig[ok])) if ok.any() else float("nan"))
+    return RimEdges(np.where(found, pos, 0.0), np.where(ok, weight, 0.0), np.where(found, c_best, 0.0), np.zeros(K),
+                    np.where(found, gap, np.inf), ok, float(np.median(sig[ok])) if ok.any() else float("nan"))
 
 
 def sector_bias(phi: np.ndarray, resid_px: np.ndarray, weight: np.ndarray, sectors: int = 8
