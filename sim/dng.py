@@ -39,8 +39,10 @@ def dng_bytes(mosaic: np.ndarray, black: int, white: int, exposure_s: Fraction, 
     white balance as the neutral's camera values (R, G, B), 1 = none; ``f_number`` is written as
     FNumber when given; ``cfa``: the colour filter, ``CFA_RGGB`` (2 x 2) or ``CFA_XTRANS`` (6 x 6).
     """
-    import tifffile
-
+    try:
+        import tifffile
+    except ImportError:
+        raise InputError("simulated RAW frames are written with tifffile: pip install tifffile") from None
     mos = np.asarray(mosaic)
     side = {4: 2, 36: 6}.get(len(cfa))
     if side is None:

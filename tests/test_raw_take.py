@@ -73,3 +73,12 @@ def test_a_raw_frame_declaring_too_many_photosites_is_refused_unread(tmp_path, m
     with pytest.raises(TakeError) as exc:
         read_take(take)
     assert exc.value.kind == "too_large" and "photosites" in str(exc.value)
+
+
+def test_sim_record_raw_without_tifffile_says_what_to_install(tmp_path, monkeypatch, capsys):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "tifffile", None)
+    assert main(["sim", "record", "--raw", "--rig", str(_small_rig(tmp_path)), "--out", str(tmp_path / "t")]) != 0
+    err = capsys.readouterr().err
+    assert "pip install tifffile" in err and err.count("\n") == 1 and not (tmp_path / "t").exists()
