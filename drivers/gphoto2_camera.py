@@ -394,6 +394,7 @@ class GPhoto2Camera(Camera):
         raw = [c for c in opts if ("raw" in c.lower() or "nef" in c.lower()) and "+" not in c and "jpeg" not in c.lower()]
         if not raw:
             raise DeviceError(f"{self._name()}: the body offers no RAW-only image format (choices: {', '.join(opts)})")
+        raw.sort(key=lambda c: c.strip().lower() != "raw")  # plain RAW before Canon's lossy cRAW
         if str(w.get_value()) == raw[0]:
             return False
         w.set_value(raw[0])

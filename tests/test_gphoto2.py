@@ -308,6 +308,14 @@ def test_a_raw_body_that_ignores_the_shutter_is_caught_by_the_raw_metadata(monke
     assert "ignores" in _one_line(exc) and "1/60 s" in _one_line(exc)
 
 
+def test_raw_prefers_the_plain_raw_format(monkeypatch):
+    body = fake_gphoto2.FakeBody(_scene(), image_formats=["Large Fine JPEG", "cRAW", "RAW + Large Fine JPEG", "RAW"])
+    fake_gphoto2.install(monkeypatch, [body])
+    with _cam(image_format="raw"):
+        pass
+    assert body.writes[0]["imageformat"] == "RAW"
+
+
 def test_raw_asked_of_a_body_without_a_raw_format_is_refused(monkeypatch):
     fake_gphoto2.install(monkeypatch, [fake_gphoto2.FakeBody(_scene(), image_formats=["Large Fine JPEG",
                                                                                       "RAW + Large Fine JPEG"])])
