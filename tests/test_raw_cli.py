@@ -54,10 +54,15 @@ def test_hdr_merge_of_raw_frames_reads_their_exposures_and_matches_the_truth(dng
     assert main(["hdr", "merge", *paths, "--exposure-s", "1/4000,1/500,1/60,1/8", "--space", "acescg",
                  "--out", str(out2)]) == 0, capsys.readouterr().err
     assert json.loads((tmp_path / "m2.json").read_text())["space"] == "ACEScg"
+    # the body's noise, for the weights: given in electrons, recorded in full-scale units
+    out3 = tmp_path / "m3.exr"
+    assert main(["hdr", "merge", *paths, "--full-well-e", "12000", "--read-noise-e", "4", "--out", str(out3)]) == 0
+    noise = json.loads((tmp_path / "m3.json").read_text())["noise"]
+    assert noise["shot"] == pytest.approx(1 / 12000) and noise["read"] == pytest.approx((4 / 12000) ** 2)
     assert np.allclose(_lum(image_files.read_exr(out2)), _lum(got), rtol=0.05)
 
 
-@pytest.mark.parametrize("case", ["garbage", "mixed", "calibrate", "response"])
+@pytest.mark.parametrize("case", ["garbage", "mixed", "calibrate", "response", "raw_option"])
 def test_bad_raw_input_is_one_line_and_writes_nothing(dngs, tmp_path, capsys, case):
     _, paths = dngs
     out = tmp_path / "bad.exr"
@@ -70,6 +75,12 @@ def test_bad_raw_input_is_one_line_and_writes_nothing(dngs, tmp_path, capsys, ca
         argv, words = ["hdr", "merge", *paths[:3], str(png), "--exposure-s", "1,2,3,4", "--out", str(out)], "not mixed"
     elif case == "calibrate":
         argv, words = ["hdr", "calibrate", *paths, "--out", str(tmp_path / "r.json")], "no response to calibrate"
+    elif case == "raw_option":
+        png = [tmp_path / f"x{i}.png" for i in range(2)]
+        for p in png:
+            image_files.write_png(p, np.full((48, 64, 3), 100, np.uint8))
+        argv = ["hdr", "merge", *map(str, png), "--exposure-s", "1,2", "--full-well-e", "9000", "--out", str(out)]
+        words = "--full-well-e is for RAW frames"
     else:
         resp = tmp_path / "r.json"
         resp.write_text("{}")

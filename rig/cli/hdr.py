@@ -139,6 +139,12 @@ def _check_raw(args, paths: list[Path]) -> None:
     raws = [p for p in paths if is_raw_name(p)]
     args.raw = bool(raws)
     if not raws:
+        raw_only = [o for o, on in (("--full-well-e", getattr(args, "full_well_e", None) is not None),
+                                    ("--read-noise-e", getattr(args, "read_noise_e", None) is not None),
+                                    ("--space", getattr(args, "space", "rec709") != "rec709"),
+                                    ("--demosaic", getattr(args, "demosaic", "bilinear") != "bilinear")) if on]
+        if raw_only:
+            raise InputError(f"{raw_only[0]} is for RAW frames; these are PNG/TIFF (use --response for their camera)")
         return
     if len(raws) != len(paths):
         raise InputError(f"{raws[0]}: {len(raws)} of {len(paths)} frames are RAW: a bracket is all RAW or all "
@@ -301,11 +307,16 @@ def _write_merged(m, meta: dict, out: Path, mask_path: Path, meta_path: Path) ->
 
 def _merge_raw(args, out: Path, mask_path: Path, meta_path: Path, t0: float) -> int:
     """RAW frames: merged in the mosaic domain (``processing.hdr.raw.merge_raw``), no response."""
-    from processing.hdr.raw import merge_raw
+    from processing.hdr.raw import NoiseModel, merge_raw
 
     br = args.bracket
     gains = br.gains if br.gains is not None else args.gains
-    m = merge_raw(args.images, br.seconds, gains, space=args.space, demosaic=args.demosaic, on_mismatch=args.on_mismatch)
+    d = NoiseModel()
+    full_well = args.full_well_e or 1.0 / d.shot
+    read_e = args.read_noise_e if args.read_noise_e is not None else math.sqrt(d.read) * full_well
+    noise = NoiseModel(1.0 / full_well, (read_e / full_well) ** 2)  # full-scale units at gain 1
+    m = merge_raw(args.images, br.seconds, gains, noise=noise, space=args.space, demosaic=args.demosaic,
+                  on_mismatch=args.on_mismatch)
     _refuse_contradicting(m.meta.get("exposure_factors"), br, "hdr merge")
     if args.radiance_per_unit != 1.0:
         m.radiance *= np.float32(args.radiance_per_unit)
@@ -378,6 +389,11 @@ def add_parser(subparsers, sim_subparsers=None) -> None:
                    help="absolute calibration: radiance of linear value 1 at 1 s, gain 1, in (0, 1e30] (default 1)")
     q.add_argument("--space", choices=["rec709", "acescg"], default="rec709",
                    help="RAW frames: the merged radiance's primaries, linear Rec.709 (default) or ACEScg")
+    q.add_argument("--full-well-e", type=float_in(1.0, 1e7), default=None, metavar="E",
+                   help="RAW frames: the sensor's full well at base ISO in electrons, 1..1e7 (default 20000), "
+                        "for the noise-optimal weights")
+    q.add_argument("--read-noise-e", type=float_in(0.0, 1e5), default=None, metavar="E",
+                   help="RAW frames: read noise at base ISO in electrons, 0..1e5 (default 4)")
     q.add_argument("--demosaic", choices=["bilinear", "mhc"], default="bilinear",
                    help="RAW frames: demosaic of the merged mosaic, bilinear (least noise, default) or "
                         "Malvar-He-Cutler (sharper)")
