@@ -80,7 +80,7 @@ class DaemonProcess:
                 break
             except (OSError, ValueError, KeyError, TypeError):
                 if self.proc.poll() is not None or time.monotonic() - t0 > 60:
-                    raise AssertionError("the daemon did not start: " + (root / "daemon.log").read_text()[-2000:])
+                    raise AssertionError("the daemon did not start: " + (root / "daemon.log").read_text()[-2000:]) from None
                 time.sleep(0.05)
         self.url = f"http://127.0.0.1:{self.port}/"
 
@@ -145,7 +145,8 @@ def test_the_page_follows_the_daemon_live(browser, daemon, base, tmp_path):
         assert page.evaluate(f"""(() => {{ const c = document.getElementById({cid!r}); const d = c.getContext('2d')
             .getImageData(0, 0, c.width, c.height).data; let n = 0; for (let i = 0; i < d.length; i += 4)
             if (d[i+3] && (d[i] || d[i+1] || d[i+2])) n++; return n; }})()""") > 0, cid
-    assert page.locator("#lights tbody tr").count() == len(json.loads((daemon.out / "take-1" / "lights.json").read_text())["lights"])
+    lights = json.loads((daemon.out / "take-1" / "lights.json").read_text())["lights"]
+    assert page.locator("#lights tbody tr").count() == len(lights)
     # the exposure slider changes the displayed pixels (and nothing is fetched for it)
     before = page.evaluate(ENV_SUM)
     page.locator("#ev").fill("2")
@@ -161,7 +162,8 @@ def test_the_page_follows_the_daemon_live(browser, daemon, base, tmp_path):
              timeout=10)
     seen = time.monotonic()
     assert seen - published < 2.0, f"take-2 appeared {seen - published:.2f} s after it was published"
-    wait_for(page, "window.lightrig.state.products.take === 'take-2' && window.lightrig.stamp.endsWith(window.lightrig.state.products.stamp)")
+    wait_for(page, "window.lightrig.state.products.take === 'take-2' && "
+                   "window.lightrig.stamp.endsWith(window.lightrig.state.products.stamp)")
     assert page.evaluate("window.lightrig.loads") == 1  # never reloaded
     # a quarantined take shows its reason
     daemon.drop("take-bad", lambda d: broken_take(base, d, "garbage_png"))

@@ -116,7 +116,11 @@ def test_the_bundle_holds_the_products_maps_scaled_and_the_masks(served, out_dir
     p = st["products"]
     assert p["take"] == "b" and p["id"] == name_id("b")
     status, headers, body = get(served.port, p["files"]["images"])
-    assert status == 200
+    assert status == 200 and "Content-Encoding" not in headers
+    import gzip
+
+    status, headers, packed = get(served.port, p["files"]["images"], {"Accept-Encoding": "gzip, deflate, br"})
+    assert headers["Content-Encoding"] == "gzip" and gzip.decompress(packed) == body and len(packed) < len(body)
     header, images = parse_bundle(body)
     scale = header["exposure_scale"]
     rad = read_equirect(out_dir / "b" / "radiance.exr")
@@ -363,3 +367,24 @@ def test_view_serves_a_products_directory_and_refuses_other_folders(out_dir, tmp
     finally:
         proc.terminate()
         assert proc.wait(10) == 0
+
+
+def test_http_options_over_the_profile(monkeypatch):
+    import argparse
+
+    from processing.errors import InputError
+    from rig.cli.daemon import with_http_options
+
+    cfg = DaemonConfig()
+    ns = argparse.Namespace
+    c = with_http_options(cfg, ns(http="0.0.0.0:0", token=None))
+    assert c.http_enabled and c.http_address == "0.0.0.0" and c.http_port == 0 and c.http_token is None
+    with pytest.raises(InputError, match="--token needs --http"):
+        with_http_options(cfg, ns(http=None, token="x" * 20))
+    monkeypatch.setenv("LIGHTRIG_TOKEN", "y" * 20)
+    assert with_http_options(cfg, ns(http=None, token=None)) == cfg  # the environment alone enables nothing
+    assert with_http_options(cfg, ns(http="9000", token=None)).http_token == "y" * 20
+    on = DaemonConfig(http_enabled=True, http_address="0.0.0.0")
+    assert with_http_options(on, ns(http=None, token=None)).http_token == "y" * 20
+    with pytest.raises(InputError, match="--token must be"):
+        with_http_options(cfg, ns(http="9000", token="no spaces allowed here"))

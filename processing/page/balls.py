@@ -7,12 +7,43 @@ what is in front of it (-Z), as a real mirror ball photographed from the camera'
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from processing.sphere import equirect
 
 GREY_ALBEDO = 0.18  # an on-set grey ball's reflectance
 BACKGROUND = -1.0  # value of the pixels outside the ball (the page draws them as background)
+
+
+@functools.lru_cache(maxsize=8)
+def _lookup(size: int, h: int, w: int, kind: str) -> tuple[np.ndarray, ...]:
+    """The bilinear taps (flat indices into an (h, w) map, weights) of a ball's directions, made
+    once per ball and map size: a new map then costs one gather."""
+    n, inside = ball_normals(size)
+    if kind == "chrome":
+        v = np.array([0.0, 0.0, -1.0])
+        d = v - 2.0 * (n @ v)[..., None] * n
+    else:
+        d = n
+    u, vv = equirect.dir_to_uv(d)
+    x = u * w - 0.5
+    y = np.clip(vv * h - 0.5, 0.0, h - 1.0)
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    y1 = np.minimum(y0 + 1, h - 1)
+    idx = [(yy * w + xx % w) for yy in (y0, y1) for xx in (x0, x0 + 1)]
+    wts = [(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx]
+    return tuple(idx), tuple(np.asarray(a, np.float32) for a in wts), inside
+
+
+def _sample(img: np.ndarray, size: int, kind: str) -> tuple[np.ndarray, np.ndarray]:
+    h, w = img.shape[:2]
+    idx, wts, inside = _lookup(size, h, w, kind)
+    flat = np.asarray(img, np.float32).reshape(h * w, -1)
+    out = sum(flat[i] * wt for i, wt in zip(idx, wts))
+    return out, inside
 
 
 def ball_normals(size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -42,8 +73,8 @@ def grey_ball(irradiance: np.ndarray, size: int = 160, albedo: float = GREY_ALBE
     (size, size, 3) float32
         Scene-linear radiance; ``BACKGROUND`` outside the ball.
     """
-    n, inside = ball_normals(size)
-    rad = float(albedo) * equirect.sample(np.asarray(irradiance, np.float32), n)
+    got, inside = _sample(irradiance, size, "grey")
+    rad = float(albedo) * got
     return np.where(inside[..., None], rad, BACKGROUND).astype(np.float32)
 
 
@@ -57,8 +88,6 @@ def chrome_ball(radiance: np.ndarray, size: int = 160, reflectivity: float = 1.0
     (size, size, 3) float32
         Scene-linear radiance; ``BACKGROUND`` outside the ball.
     """
-    n, inside = ball_normals(size)
-    v = np.array([0.0, 0.0, -1.0])
-    r = v - 2.0 * (n @ v)[..., None] * n
-    rad = float(reflectivity) * equirect.sample(np.asarray(radiance, np.float32), r)
+    got, inside = _sample(radiance, size, "chrome")
+    rad = float(reflectivity) * got
     return np.where(inside[..., None], rad, BACKGROUND).astype(np.float32)

@@ -91,10 +91,13 @@ def build_bundle(pdir: SafeDir, maps: dict) -> tuple[bytes, dict]:
     scale = exposure_scale(radiance)
     images: list[tuple[str, np.ndarray]] = [("env", _shrink(radiance, ENV_HEIGHT))]
     levels = []
+    rad_st = pdir.stat(str(maps.get("radiance", "radiance.exr")))
     for entry in maps.get("specular", []) if isinstance(maps.get("specular"), list) else []:
         if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
             continue
-        img = pdir.read_map(entry["file"])
+        st = pdir.stat(entry["file"])
+        same = st is not None and rad_st is not None and (st.st_ino, st.st_dev) == (rad_st.st_ino, rad_st.st_dev)
+        img = radiance if same else pdir.read_map(entry["file"])  # the mirror level is the radiance's own file
         if img is not None:
             levels.append((float(entry.get("roughness", 0.0)), img))
     irr = pdir.read_map(str(maps.get("irradiance", "irradiance.exr")))

@@ -13,6 +13,7 @@ files, and, as before, ``/status`` and ``/latest/<file>``.
 """
 from __future__ import annotations
 
+import gzip
 import http.server
 import json
 import logging
@@ -32,12 +33,19 @@ PRODUCT_FILES = {"preview.jpg": "image/jpeg", "maps.json": "application/json", "
                  "sh.json": "application/json"}
 LATEST_TYPES = {".json": "application/json", ".png": "image/png", ".jpg": "image/jpeg", ".exr": "image/x-exr"}
 HEARTBEAT_S = 10.0  # an event stream's keep-alive comment: proxies and browsers keep it open
+EVENT_GAP_S = 0.1  # changes closer than this reach a stream as one event (a take's end is a burst of them)
 CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; connect-src 'self'; "
        "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 
 
 def _static(name: str) -> bytes:
     return (resources.files("processing.page") / "static" / name).read_bytes()
+
+
+def _with_gzip(data: bytes) -> tuple[bytes, bytes]:
+    # Compressed once for every client: half the bytes (float16 compresses to about 0.5 at level 1,
+    # the balls' background and the masks to nearly nothing), for about 40 ms per products directory.
+    return data, gzip.compress(data, compresslevel=1, mtime=0)
 
 
 class _BoundedServer(http.server.ThreadingHTTPServer):
@@ -97,6 +105,7 @@ class PageServer:
         self._streams = threading.BoundedSemaphore(max_streams or max(1, max_connections // 2))
         self._bundles = BundleCache()
         self._encoded: tuple[int, bytes] | None = None
+        self._encode_lock = threading.Lock()
         self._closing = threading.Event()
         self._static = {name: _static(name) for name in STATIC}
         self._index = _static("index.html")
@@ -130,15 +139,18 @@ class PageServer:
 
     # ------------------------------------------------------------------ content
     def state_bytes(self) -> bytes:
-        st = self.source.state()
-        cached = self._encoded
-        if cached is not None and cached[0] == st["version"]:
-            return cached[1]
-        data = json.dumps(st, default=str, allow_nan=False).encode()
-        self._encoded = (st["version"], data)
-        return data
+        """The state as JSON, encoded once per version (every stream sends the same bytes)."""
+        with self._encode_lock:
+            st = self.source.state()
+            cached = self._encoded
+            if cached is not None and cached[0] == st["version"]:
+                return cached[1]
+            data = json.dumps(st, default=str, allow_nan=False).encode()
+            self._encoded = (st["version"], data)
+            return data
 
-    def bundle(self, pid: str, stamp: str) -> bytes | None:
+    def bundle(self, pid: str, stamp: str) -> tuple[bytes, bytes] | None:
+        """The products' image bundle, and its gzip: made once, sent to every client."""
         pdir = self.source.products_dir(pid)
         if pdir is None:
             return None
@@ -148,7 +160,7 @@ class PageServer:
             maps = pdir.read_json("maps.json")
             if maps is None:
                 return None
-            return self._bundles.get((pid, stamp), lambda: build_bundle(pdir, maps)[0])
+            return self._bundles.get((pid, stamp), lambda: _with_gzip(build_bundle(pdir, maps)[0]))
 
     def product_file(self, pid: str, stamp: str, name: str) -> bytes | None:
         if name not in PRODUCT_FILES:
@@ -255,16 +267,20 @@ class PageServer:
                 if path == "/api/events":
                     return self._events()
                 if path in ("/status", "/status.json"):
-                    doc = page.snapshot() if page.snapshot is not None else page.source.state()
+                    doc = page.snapshot() if page.snapshot is not None else page.source.status_document()
                     return self._send(200, json.dumps(doc, indent=1, default=str).encode(), "application/json")
                 m = re.fullmatch(r"/api/products/([0-9a-f]{1,1020}|-)/([0-9a-f-]{1,80})/(images\.bin|file/([A-Za-z0-9_.]{1,64}))",
                                  path)
                 if m:
                     pid, stamp, what, fname = m.groups()
                     if what == "images.bin":
-                        body = page.bundle(pid, stamp)
-                        if body is not None:
-                            return self._send(200, body, "application/octet-stream", cache="private, max-age=3600")
+                        both = page.bundle(pid, stamp)
+                        if both is not None:
+                            if "gzip" in self.headers.get("Accept-Encoding", ""):
+                                return self._send(200, both[1], "application/octet-stream", cache="private, max-age=3600",
+                                                  extra={"Content-Encoding": "gzip", "Vary": "Accept-Encoding"})
+                            return self._send(200, both[0], "application/octet-stream", cache="private, max-age=3600",
+                                              extra={"Vary": "Accept-Encoding"})
                     else:
                         body = page.product_file(pid, stamp, fname)
                         if body is not None:
@@ -296,6 +312,7 @@ class PageServer:
                             version = now
                             self.wfile.write(b"event: state\ndata: " + data + b"\n\n")
                             self.wfile.flush()
+                            page._closing.wait(EVENT_GAP_S)
                             continue
                         if page.source.wait(version, HEARTBEAT_S) == version and not page._closing.is_set():
                             self.wfile.write(b": keep-alive\n\n")

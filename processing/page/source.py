@@ -134,6 +134,7 @@ class Source:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._cache: tuple[int, dict] | None = None
+        self._build_lock = threading.Lock()  # one build per version, however many streams ask at once
 
     def poke(self) -> None:
         """Something changed: bump the version and wake the event streams."""
@@ -141,14 +142,29 @@ class Source:
             self.version += 1
             self._cv.notify_all()
 
+    def changed_on_disk(self) -> None:
+        """``poke``, from someone who knows the files changed (the daemon, through the page's pipe):
+        the poller then has nothing new to report for the same change."""
+        try:
+            self._fingerprint = self.fingerprint()
+        except OSError:
+            self._fingerprint = None
+        self.poke()
+
+    def status_document(self) -> dict:
+        """What ``/status`` answers: the state (a daemon's OUT answers its status.json)."""
+        return self.state()
+
     def wait(self, version: int, timeout: float) -> int:
         """The version once it differs from ``version`` (or after ``timeout`` seconds, as it is)."""
         with self._cv:
             self._cv.wait_for(lambda: self.version != version or self._stop.is_set(), timeout)
             return self.version
 
+    polls = True  # whether changes must be looked for on disk (a running daemon pokes instead)
+
     def start(self) -> None:
-        if self._thread is None:
+        if self._thread is None and self.polls:
             self._thread = threading.Thread(target=self._poll, name="lightrig-page-poll", daemon=True)
             self._thread.start()
 
@@ -172,15 +188,16 @@ class Source:
 
     def state(self) -> dict:
         """The page's state as of the current version (made once per version)."""
-        v = self.version
-        cached = self._cache
-        if cached is not None and cached[0] == v:
-            return cached[1]
-        st = _clean(self.build_state())
-        st["version"] = v
-        st["server_time"] = time.time()
-        self._cache = (v, st)
-        return st
+        with self._build_lock:
+            v = self.version
+            cached = self._cache
+            if cached is not None and cached[0] == v:
+                return cached[1]
+            st = _clean(self.build_state())
+            st["version"] = v
+            st["server_time"] = time.time()
+            self._cache = (v, st)
+            return st
 
     # subclasses
     def fingerprint(self):
@@ -234,6 +251,9 @@ class OutSource(Source):
         super().__init__()
         self.out = Path(out)
         self.snapshot = snapshot
+        # A running daemon writes its status at every change and pokes the source then; nothing
+        # else in OUT changes without a status write, so there is nothing to poll for.
+        self.polls = snapshot is None
         self.history_n = history
         self._maps_cache: dict[str, tuple[str, dict]] = {}
 
@@ -250,8 +270,12 @@ class OutSource(Source):
                 parts.append(None)
         return tuple(parts)
 
+    @staticmethod
+    def _plain_name(name: str) -> bool:
+        return bool(name) and "/" not in name and name not in (".", "..") and name not in RESERVED and not name.startswith(".")
+
     def _products_name(self, out: SafeDir, name: str) -> bool:
-        if not name or "/" in name or name in (".", "..") or name in RESERVED or name.startswith("."):
+        if not self._plain_name(name):
             return False
         sub = out.subdir(name)
         if sub is None:
@@ -270,6 +294,13 @@ class OutSource(Source):
             if not self._products_name(out, name):
                 return None
             return out.subdir(name)
+
+    def status_document(self) -> dict:
+        out = self._open_out()
+        if out is None:
+            return {"error": f"{self.out} cannot be read"}
+        with out:
+            return _clean(self._status(out))
 
     def _latest(self, out: SafeDir, status: dict) -> str | None:
         # Only a name of a products directory straight inside OUT; an absolute link, or one out of
@@ -385,7 +416,7 @@ class OutSource(Source):
                 row.update({"kind": ev.get("kind"), "reason": str(ev.get("reason", ""))[:2000]})
             else:
                 stages = ev.get("stages_ms") if isinstance(ev.get("stages_ms"), dict) else None
-                got = self._maps(out, name) if self._products_name(out, name) else None
+                got = self._maps(out, name) if self._plain_name(name) else None  # (opened without following links)
                 maps = got[1] if got else {}
                 if stages is None:
                     stages = {k: round(1e3 * v, 1) for k, v in (maps.get("timings_s") or {}).items() if _finite(v) is not None}

@@ -38,13 +38,24 @@ def with_http_options(config, args):
 
     from processing.page.access import parse_bind, resolve_token
 
+    token = given_token(args)
     if getattr(args, "http", None) is None:
-        if getattr(args, "token", None) is not None:
-            raise InputError("--token needs --http [ADDR:]PORT (or [http] enabled = true in the profile)")
-        return config
+        if token is None or not config.http_enabled:
+            if getattr(args, "token", None) is not None:
+                raise InputError("--token needs --http [ADDR:]PORT (or [http] enabled = true in the profile)")
+            return config
+        resolve_token(config.http_address, token)
+        return dataclasses.replace(config, http_token=token)
     host, port = parse_bind(args.http)
-    resolve_token(host, args.token)  # a malformed token is refused here, in one line
-    return dataclasses.replace(config, http_enabled=True, http_address=host, http_port=port, http_token=args.token)
+    resolve_token(host, token)  # a malformed token is refused here, in one line
+    return dataclasses.replace(config, http_enabled=True, http_address=host, http_port=port, http_token=token)
+
+
+def given_token(args) -> str | None:
+    """--token, else $LIGHTRIG_TOKEN, else None."""
+    if getattr(args, "token", None) is not None:
+        return args.token
+    return os.environ.get("LIGHTRIG_TOKEN") or None
 
 
 def install_signal_handlers(stop) -> None:
@@ -121,8 +132,7 @@ def add_http_arguments(p, required: bool = False) -> None:
                    help="serve the operator page (docs/operator-page.md) on ADDR:PORT (ADDR defaults to 127.0.0.1; "
                         "0.0.0.0 serves every interface and needs an access token; PORT 0 picks a free one)")
     p.add_argument("--token", help="the access token off loopback (16-256 of A-Z a-z 0-9 _ . ~ -; default: one "
-                                   "generated at start and printed once); also set from $LIGHTRIG_TOKEN",
-                   default=os.environ.get("LIGHTRIG_TOKEN") or None)
+                                   "generated at start and printed once); also read from $LIGHTRIG_TOKEN")
 
 
 if __name__ == "__main__":  # pragma: no cover - `python -m rig.cli.daemon` for debugging

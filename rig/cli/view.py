@@ -13,7 +13,7 @@ import threading
 from pathlib import Path
 
 from processing.errors import InputError
-from rig.cli.daemon import add_http_arguments
+from rig.cli.daemon import add_http_arguments, given_token
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +34,7 @@ def cmd_view(args) -> int:
         raise InputError(f"{path}: neither a products directory (no maps.json) nor a daemon's OUT "
                          "(no .lightrig-daemon/ or status.json)")
     host, port = parse_bind(args.http)
-    token, generated = resolve_token(host, args.token)
+    token, generated = resolve_token(host, given_token(args))
     try:
         server = PageServer(source, host, port, token, max_connections=args.max_connections).start()
     except OSError as exc:
