@@ -1,4 +1,5 @@
-"""The daemon's HTTP endpoint: the operator page (``processing.page``) over the daemon's OUT.
+"""The daemon's HTTP endpoint: the operator page (``processing.page``) over the daemon's OUT,
+served from a process of its own.
 
 127.0.0.1 by default; any other address needs an access token (``processing.page.access``).
 Bounded so that no client can starve the daemon: at most ``max_connections`` at once (one more is
@@ -15,15 +16,12 @@ log = logging.getLogger(__name__)
 def start_http(daemon, port: int, max_connections: int = 256, timeout_s: float = 5.0, host: str = "127.0.0.1",
                token: str | None = None):
     """Serve the operator page, ``/status`` and ``/latest/<file>`` for ``daemon`` (a
-    ``processing.daemon.service.Daemon``: its ``snapshot()`` and ``out``); the page's event
-    streams are woken at every status write. Returns the started ``PageServer``."""
-    from processing.page.server import PageServer
-    from processing.page.source import OutSource
+    ``processing.daemon.service.Daemon``: its ``out`` and status board) from a process of its own
+    (``processing.page.process``: the page's work never holds the daemon's interpreter lock, and
+    runs niced), woken at every status write. Returns the running ``PageProcess``."""
+    from processing.page.process import PageProcess
 
-    source = OutSource(daemon.out, snapshot=daemon.snapshot)
-    server = PageServer(source, host, port, token, max_connections=max_connections,
-                        max_streams=max(1, max_connections // 2), timeout_s=timeout_s, snapshot=daemon.snapshot)
-    daemon.board.on_write = source.poke
-    server.start()
-    log.info("operator page on %s", server.url)
-    return server
+    page = PageProcess(daemon.out, host, port, token, max_connections, timeout_s)
+    daemon.board.on_write = page.poke
+    log.info("operator page on %s", page.url)
+    return page
