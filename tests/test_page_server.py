@@ -388,3 +388,23 @@ def test_http_options_over_the_profile(monkeypatch):
     assert with_http_options(on, ns(http=None, token=None)).http_token == "y" * 20
     with pytest.raises(InputError, match="--token must be"):
         with_http_options(cfg, ns(http="9000", token="no spaces allowed here"))
+
+
+def test_view_follows_an_out_that_changes_on_disk(out_dir, tmp_path):
+    """``lightrig view OUT`` (and the daemon's page process between its pokes) sees OUT change by
+    looking at its files: a new status write bumps the version within a poll or two."""
+    src = OutSource(out_dir)
+    src.start()
+    original = (out_dir / "status.json").read_text()
+    try:
+        v = src.version
+        st = json.loads(original)
+        st["queue_length"] = 7
+        tmp = out_dir / ".status.tmp"
+        tmp.write_text(json.dumps(st))
+        os.replace(tmp, out_dir / "status.json")
+        assert src.wait(v, 5.0) != v
+        assert src.state()["daemon"]["queue_length"] == 7
+    finally:
+        src.close()
+        (out_dir / "status.json").write_text(original)
