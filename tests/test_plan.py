@@ -91,3 +91,18 @@ def test_hot_flux_share_matches_a_direct_count():
     # float32 luminance (the map's own precision) against this float64 count: rounding only
     assert plan.hot_flux_share(env.radiance, 8.0) == pytest.approx(flux[lum > 8 * mean].sum() / flux.sum(), rel=1e-6)
     assert plan.hot_flux_share(np.zeros((H, 2 * H, 3), np.float32), 8.0) == 0.0
+
+
+def test_skipped_names_lights_only_when_none_were_extracted():
+    """``bake`` with extract_lights=False records the skip, unless the caller handed in an
+    extraction that holds lights (then lights were extracted, whatever the options say)."""
+    from processing.bake import lights
+    from processing.bake.baker import BakeOptions, bake
+
+    sun, _ = _env(2000.0)
+    o = BakeOptions(extract_lights=False, roughness=(), irradiance_height=16)
+    assert bake(sun, o).skipped["lights"] == "not requested"
+    ex = lights.extract(sun)
+    assert ex.lights
+    p = bake(sun, o, extraction=ex)
+    assert "lights" not in p.skipped and len(p.lights) == len(ex.lights)

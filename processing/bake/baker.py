@@ -112,8 +112,8 @@ def bake(env: EnvMap, options: BakeOptions | None = None, extraction: lights.Ext
     t: dict[str, float] = {} if timings is None else timings
     t0 = time.perf_counter()
     skipped = {}
-    if not o.extract_lights:
-        skipped["lights"] = o.skip_reason
+    if not o.extract_lights and (extraction is None or not extraction.lights):
+        skipped["lights"] = o.skip_reason  # (an extraction handed in with lights was made: nothing skipped)
     if extraction is not None:
         ex = extraction
     elif o.extract_lights:
