@@ -66,7 +66,10 @@ def resolve_token(host: str, given: str | None) -> tuple[str | None, bool]:
 def request_token(path_query: str, headers) -> tuple[str | None, bool]:
     """The token a request carries, and whether it came in the query (then the page sets the cookie)."""
     if "?" in path_query:
-        q = parse_qs(path_query.split("?", 1)[1], max_num_fields=16)
+        try:
+            q = parse_qs(path_query.split("?", 1)[1], max_num_fields=16)
+        except ValueError:  # more fields than any address of the page has: no token from it
+            q = {}
         if q.get("token"):
             return q["token"][0], True
     auth = headers.get("Authorization", "")
@@ -81,6 +84,11 @@ def request_token(path_query: str, headers) -> tuple[str | None, bool]:
         if COOKIE in c:
             return c[COOKIE].value, False
     return None, False
+
+
+def redact(text: str) -> str:
+    """``text`` (a request line, a path) with any token in it masked, for the logs."""
+    return re.sub(r"(token=)[^&\s\"']*", r"\1...", text)
 
 
 def token_ok(expected: str | None, got: str | None) -> bool:

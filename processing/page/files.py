@@ -10,14 +10,18 @@ from __future__ import annotations
 import json
 import os
 import stat
+import struct
 from pathlib import Path
 
 import numpy as np
 
-MAX_JSON_BYTES = 16 << 20  # maps.json, lights.json, status.json are kilobytes
+MAX_JSON_BYTES = 4 << 20  # maps.json, lights.json, status.json are kilobytes
 MAX_TEXT_BYTES = 64 << 10  # reason.txt
 MAX_MAP_BYTES = 1 << 30  # one EXR map
-MAX_MAP_PIXELS = 64 << 20  # a 2048-row map is 8 MP; anything far past that is not ours
+MAX_MAP_PIXELS = 16 << 20  # the largest map lightrig writes (2048 rows) is 8 MP; anything far past that is not ours
+# What one map may decode to (every channel of every part as float32, then the RGB image): a
+# 16 MP RGB map's 24 bytes a pixel. An EXR declaring 40 channels or 10 parts is refused unread.
+MAX_MAP_DECODED_BYTES = MAX_MAP_PIXELS * 24
 _RDONLY = os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
 
 
@@ -46,17 +50,23 @@ class SafeDir:
         return open_dir(name, self.fd, f"{self.label}/{name}")
 
     def _open(self, name: str, limit: int) -> tuple[int, os.stat_result] | None:
-        if not name or "/" in name or name in (".", ".."):
+        if not isinstance(name, str) or not name or "/" in name or name in (".", ".."):
             return None
         try:
             fd = os.open(name, _RDONLY, dir_fd=self.fd)
-        except OSError:
+        except (OSError, ValueError):  # ValueError: a NUL, or a surrogate no file name can hold
             return None
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode) or st.st_size > limit:
             os.close(fd)
             return None
         return fd, st
+
+    def open_file(self, name: str, limit: int) -> tuple[int, int] | None:
+        """An open descriptor on the regular file ``name`` and its size, for the caller to read in
+        pieces and close (a big file is never held in memory whole); None as ``read_bytes``."""
+        opened = self._open(name, limit)
+        return None if opened is None else (opened[0], opened[1].st_size)
 
     def stat(self, name: str) -> os.stat_result | None:
         """The file's own stat (a link is not followed: None for a link or a non-regular file)."""
@@ -94,7 +104,7 @@ class SafeDir:
             return None
         try:
             value = json.loads(data.decode("utf-8", errors="replace"))
-        except ValueError:
+        except (ValueError, RecursionError):  # RecursionError: nested past the decoder's depth
             return None
         return value if isinstance(value, dict) else None
 
@@ -117,7 +127,7 @@ class SafeDir:
             if os.pread(fd, 4, 0) != EXR_MAGIC:
                 return None
             size = declared_size(fd)
-            if size is None or size[0] * size[1] > MAX_MAP_PIXELS:
+            if size is None or size[0] * size[1] > MAX_MAP_PIXELS or size[0] * size[1] * size[2] > MAX_MAP_DECODED_BYTES:
                 return None
             # The descriptor's own name: the decoder reads exactly the file that was checked.
             img = read_exr(f"/proc/self/fd/{fd}")
@@ -129,19 +139,17 @@ class SafeDir:
 
     def read_png_mask(self, name: str) -> np.ndarray | None:
         """A single-channel 8-bit PNG (masks.png), its declared size checked first; None if not."""
-        from processing.formats.image_files import decode_bytes
-        from processing.formats.limits import _png_size
+        import cv2
 
         data = self.read_bytes(name, 64 << 20)
-        if data is None or data[:8] != b"\x89PNG\r\n\x1a\n":
+        if data is None or data[:8] != b"\x89PNG\r\n\x1a\n" or len(data) < 26 or data[12:16] != b"IHDR":
             return None
-        size = _png_size(data[:32])
-        if size is None or size[0] * size[1] > MAX_MAP_PIXELS:
+        w, h, depth, colour = struct.unpack(">IIBB", data[16:26])
+        # The masks are 8-bit grey: any other kind (16-bit RGBA decodes to 8x the bytes) is not ours.
+        if depth != 8 or colour != 0 or w * h > MAX_MAP_PIXELS:
             return None
-        img = decode_bytes(data)
-        if img is None:
-            return None
-        return img if img.ndim == 2 else img[..., 0]
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        return img if img is not None and img.ndim == 2 and img.dtype == np.uint8 else None
 
     def entries(self, limit: int = 4096) -> list[os.DirEntry]:
         """Up to ``limit`` entries (unsorted)."""

@@ -35,6 +35,7 @@ LEVEL_HEIGHT = 64  # each specular level's thumbnail
 BALL_SIZE = 160
 HALF_MAX = 65504.0
 MASK_FILLED, MASK_CLIPPED = 1, 2
+MAX_LEVELS = 8  # specular levels in a bundle (lightrig writes five)
 
 
 def _shrink(img: np.ndarray, height: int) -> np.ndarray:
@@ -85,29 +86,38 @@ def light_marks(lights: list, height: int) -> list[dict]:
 
 def build_bundle(pdir: SafeDir, maps: dict) -> tuple[bytes, dict]:
     """The bundle of one products directory (``maps``: its maps.json) and its header."""
-    radiance = pdir.read_map(str(maps.get("radiance", "radiance.exr")))
+    rad_name = maps.get("radiance", "radiance.exr")
+    radiance = pdir.read_map(rad_name) if isinstance(rad_name, str) else None
     if radiance is None:
         raise OSError("the radiance map cannot be read")
     scale = exposure_scale(radiance)
     images: list[tuple[str, np.ndarray]] = [("env", _shrink(radiance, ENV_HEIGHT))]
-    levels = []
-    rad_st = pdir.stat(str(maps.get("radiance", "radiance.exr")))
-    for entry in maps.get("specular", []) if isinstance(maps.get("specular"), list) else []:
+    # At most MAX_LEVELS levels, each shrunk as soon as it is read (only the mirror level is kept
+    # whole, for the chrome ball): a maps.json listing a file a thousand times costs nothing more.
+    levels, mirror = [], None
+    rad_st = pdir.stat(rad_name)
+    for entry in maps["specular"][:MAX_LEVELS] if isinstance(maps.get("specular"), list) else []:
         if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
+            continue
+        r = entry.get("roughness", 0.0)
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r <= 1.0:
             continue
         st = pdir.stat(entry["file"])
         same = st is not None and rad_st is not None and (st.st_ino, st.st_dev) == (rad_st.st_ino, rad_st.st_dev)
         img = radiance if same else pdir.read_map(entry["file"])  # the mirror level is the radiance's own file
         if img is not None:
-            levels.append((float(entry.get("roughness", 0.0)), img))
-    irr = pdir.read_map(str(maps.get("irradiance", "irradiance.exr")))
+            if r == 0.0 and mirror is None:
+                mirror = img
+            levels.append((float(r), _shrink(img, LEVEL_HEIGHT)))
+        del img
+    irr_name = maps.get("irradiance", "irradiance.exr")
+    irr = pdir.read_map(irr_name) if isinstance(irr_name, str) else None
     if irr is not None:
         images.append(("irradiance", irr if irr.shape[0] <= ENV_HEIGHT else _shrink(irr, ENV_HEIGHT)))
         images.append(("grey_ball", balls.grey_ball(irr, BALL_SIZE)))
-    mirror = next((img for r, img in levels if r == 0.0), radiance)
-    images.append(("chrome_ball", balls.chrome_ball(mirror, BALL_SIZE)))
+    images.append(("chrome_ball", balls.chrome_ball(radiance if mirror is None else mirror, BALL_SIZE)))
     for r, img in levels:
-        images.append((f"specular:{r:g}", _shrink(img, LEVEL_HEIGHT)))
+        images.append((f"specular:{r:g}", img))
     del radiance, mirror, levels
     masks = pdir.read_png_mask("masks.png") if isinstance(maps.get("masks"), str) else None
     shown_h = images[0][1].shape[0]
@@ -168,10 +178,13 @@ class BundleCache:
             with self._lock:
                 if key in self._items:
                     return self._items[key]
-            data = make()
+            try:
+                data = make()
+            finally:  # a build that fails leaves no gate behind (one per products version, for days)
+                with self._lock:
+                    self._making.pop(key, None)
             with self._lock:
                 self._items[key] = data
-                self._making.pop(key, None)
                 while len(self._items) > self.keep:
                     self._items.popitem(last=False)
             return data

@@ -14,12 +14,16 @@ files, and, as before, ``/status`` and ``/latest/<file>``.
 from __future__ import annotations
 
 import gzip
+import http.client
 import http.server
+import io
 import json
 import logging
+import os
 import re
 import socket
 import threading
+import time
 from importlib import resources
 
 from processing.page import access
@@ -34,6 +38,9 @@ PRODUCT_FILES = {"preview.jpg": "image/jpeg", "maps.json": "application/json", "
 LATEST_TYPES = {".json": "application/json", ".png": "image/png", ".jpg": "image/jpeg", ".exr": "image/x-exr"}
 HEARTBEAT_S = 10.0  # an event stream's keep-alive comment: proxies and browsers keep it open
 EVENT_GAP_S = 0.1  # changes closer than this reach a stream as one event (a take's end is a burst of them)
+MAX_HEAD_BYTES = 32 << 10  # a request line and its headers (a browser sends about 1 KB)
+BUILD_SLOTS = 2  # image bundles built at once: each decodes a products directory's maps (hundreds of MB)
+FILE_CHUNK = 256 << 10  # a file is sent in pieces of this size, never held whole
 CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; connect-src 'self'; "
        "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 
@@ -46,6 +53,46 @@ def _with_gzip(data: bytes) -> tuple[bytes, bytes]:
     # Compressed once for every client: half the bytes (float16 compresses to about 0.5 at level 1,
     # the balls' background and the masks to nearly nothing), for about 40 ms per products directory.
     return data, gzip.compress(data, compresslevel=1, mtime=0)
+
+
+class _HeadReader(io.RawIOBase):
+    """A connection's reads, bounded as a whole while a request head is read.
+
+    The socket's timeout bounds each recv only: a client trickling a byte a second never reaches
+    it, and would hold its thread (and a connection slot) forever. While ``deadline`` is set, every
+    recv waits at most until it, and at most ``budget`` bytes are taken (past them: 431).
+    """
+
+    def __init__(self, sock: socket.socket, timeout_s: float):
+        self.sock, self.timeout_s = sock, timeout_s
+        self.deadline: float | None = None
+        self.budget: int | None = None
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        if self.deadline is not None:
+            left = self.deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError("the request head took too long")
+            self.sock.settimeout(min(self.timeout_s, left))
+        view = memoryview(b)
+        if self.budget is not None:
+            if self.budget <= 0:
+                raise http.client.LineTooLong("request head")
+            view = view[: self.budget]
+        n = self.sock.recv_into(view)
+        if self.budget is not None:
+            self.budget -= n
+        return n
+
+    def start(self) -> None:
+        self.deadline, self.budget = time.monotonic() + self.timeout_s, MAX_HEAD_BYTES
+
+    def stop(self) -> None:
+        self.deadline = self.budget = None
+        self.sock.settimeout(self.timeout_s)  # writes get the whole timeout again
 
 
 class _BoundedServer(http.server.ThreadingHTTPServer):
@@ -78,6 +125,17 @@ class _BoundedServer(http.server.ThreadingHTTPServer):
         finally:
             self._slots.release()
 
+    def handle_error(self, request, client_address):
+        # The standard library prints a traceback to stderr (the daemon's log, for its page) for
+        # anything a connection raises, a client's reset included: anyone could fill the log.
+        import sys
+
+        exc = sys.exc_info()[1]
+        if isinstance(exc, (OSError, http.client.HTTPException)):
+            log.debug("http: connection from %s ended: %s", client_address[0], exc)
+        else:
+            log.warning("http: connection from %s failed: %r", client_address[0], exc)
+
 
 class _BoundedServer6(_BoundedServer):
     address_family = socket.AF_INET6
@@ -104,6 +162,7 @@ class PageServer:
         self.host = host
         self._streams = threading.BoundedSemaphore(max_streams or max(1, max_connections // 2))
         self._bundles = BundleCache()
+        self._build_slots = threading.BoundedSemaphore(BUILD_SLOTS)
         self._encoded: tuple[int, bytes] | None = None
         self._encode_lock = threading.Lock()
         self._closing = threading.Event()
@@ -160,9 +219,21 @@ class PageServer:
             maps = pdir.read_json("maps.json")
             if maps is None:
                 return None
-            return self._bundles.get((pid, stamp), lambda: _with_gzip(build_bundle(pdir, maps)[0]))
+            return self._bundles.get((pid, stamp), lambda: self._build(pdir, maps))
 
-    def product_file(self, pid: str, stamp: str, name: str) -> bytes | None:
+    def _build(self, pdir, maps) -> tuple[bytes, bytes] | None:
+        # A few at a time: every products directory in OUT can be asked for at once, and each
+        # build decodes its maps. A directory that cannot be shown is remembered as such (None)
+        # for its stamp, so asking again costs nothing and logs nothing.
+        with self._build_slots:
+            try:
+                return _with_gzip(build_bundle(pdir, maps)[0])
+            except Exception as exc:  # what a products directory holds is not trusted
+                log.warning("http: no images for %s: %s", pdir.label[-200:], str(exc)[:200])
+                return None
+
+    def product_file(self, pid: str, stamp: str, name: str) -> tuple[int, int] | None:
+        """An open descriptor on one of the page's product files, and its size (or None)."""
         if name not in PRODUCT_FILES:
             return None
         pdir = self.source.products_dir(pid)
@@ -171,9 +242,9 @@ class PageServer:
         with pdir:
             if stamp_of(pdir) != stamp:
                 return None
-            return pdir.read_bytes(name, 64 << 20)
+            return pdir.open_file(name, 64 << 20)
 
-    def latest_file(self, name: str) -> bytes | None:
+    def latest_file(self, name: str) -> tuple[int, int] | None:
         st = self.source.state()
         p = st.get("products")
         if not p or not re.fullmatch(r"[A-Za-z0-9_.-]+", name) or name.startswith("."):
@@ -182,7 +253,7 @@ class PageServer:
         if pdir is None:
             return None
         with pdir:
-            return pdir.read_bytes(name, 1 << 30)
+            return pdir.open_file(name, 1 << 30)
 
     # ------------------------------------------------------------------ the handler
     def _handler_class(self, timeout_s: float):
@@ -194,8 +265,31 @@ class PageServer:
             server_version = "lightrig"
             sys_version = ""
 
+            def setup(self):
+                super().setup()
+                self._head = _HeadReader(self.connection, timeout_s)
+                self.rfile = io.BufferedReader(self._head)
+
+            def handle_one_request(self):
+                self._head.start()
+                try:
+                    super().handle_one_request()
+                except http.client.LineTooLong:  # the head's budget spent on its request line
+                    self.close_connection = True
+                    try:
+                        self.send_error(431)
+                    except OSError:
+                        pass
+                finally:
+                    self._head.stop()
+
+            def parse_request(self):
+                ok = super().parse_request()  # the headers are read: what follows is not bounded so
+                self._head.stop()
+                return ok
+
             def log_message(self, fmt, *args):
-                log.debug("http: " + fmt, *args)
+                log.debug("http: %s", access.redact(fmt % args))
 
             def _send(self, code: int, body: bytes, ctype: str, extra: dict | None = None, cache: str = "no-store"):
                 self.send_response(code)
@@ -232,7 +326,7 @@ class PageServer:
                 except (TimeoutError, BrokenPipeError, ConnectionResetError):
                     self.close_connection = True
                 except Exception:  # one request's bug never stops the server (nor the daemon)
-                    log.exception("http: error serving %s", self.path[:200])
+                    log.exception("http: error serving %s", access.redact(self.path[:200]))
                     self.close_connection = True
                     try:
                         self._error(500, "internal error")
@@ -282,16 +376,39 @@ class PageServer:
                             return self._send(200, both[0], "application/octet-stream", cache="private, max-age=3600",
                                               extra={"Vary": "Accept-Encoding"})
                     else:
-                        body = page.product_file(pid, stamp, fname)
-                        if body is not None:
-                            return self._send(200, body, PRODUCT_FILES[fname], cache="private, max-age=3600")
+                        opened = page.product_file(pid, stamp, fname)
+                        if opened is not None:
+                            return self._send_file(opened, PRODUCT_FILES[fname], cache="private, max-age=3600")
                     return self._error(404, "no such products (they may have been replaced: reload the state)")
                 if path.startswith("/latest/"):
-                    body = page.latest_file(path[len("/latest/"):])
-                    if body is not None:
+                    opened = page.latest_file(path[len("/latest/"):])
+                    if opened is not None:
                         suffix = path[path.rfind("."):] if "." in path else ""
-                        return self._send(200, body, LATEST_TYPES.get(suffix, "application/octet-stream"))
+                        return self._send_file(opened, LATEST_TYPES.get(suffix, "application/octet-stream"))
                 return self._error(404, "not found")
+
+            def _send_file(self, opened: tuple[int, int], ctype: str, cache: str = "no-store"):
+                """A file from its open descriptor, in pieces: never more than one piece in memory."""
+                fd, size = opened
+                try:
+                    self.send_response(200)
+                    for k, v in (("Content-Type", ctype), ("Content-Length", str(size)), ("Cache-Control", cache),
+                                 ("X-Content-Type-Options", "nosniff"), ("Referrer-Policy", "no-referrer"),
+                                 ("Content-Security-Policy", CSP)):
+                        self.send_header(k, v)
+                    self.end_headers()
+                    if self.command == "HEAD":
+                        return
+                    sent = 0
+                    while sent < size:
+                        chunk = os.pread(fd, min(FILE_CHUNK, size - sent), sent)
+                        if not chunk:  # cut short since it was opened: the length said cannot be kept
+                            self.close_connection = True
+                            return
+                        self.wfile.write(chunk)
+                        sent += len(chunk)
+                finally:
+                    os.close(fd)
 
             def _events(self):
                 if not page._streams.acquire(blocking=False):
@@ -303,6 +420,8 @@ class PageServer:
                     self.send_header("Cache-Control", "no-store")
                     self.send_header("X-Content-Type-Options", "nosniff")
                     self.end_headers()
+                    if self.command == "HEAD":  # the headers a stream would have, and no stream
+                        return
                     self.wfile.write(b"retry: 1000\n\n")
                     version = None
                     while not page._closing.is_set():

@@ -22,6 +22,8 @@ from processing.page.files import SafeDir, open_dir
 
 HISTORY = 50  # takes in the history table
 QUARANTINE_SHOWN = 100
+MAX_LIGHTS = 256  # lights in the table (a real take has a handful)
+MAX_LEVELS = 8  # specular levels shown (lightrig writes five)
 JOURNAL_TAIL_BYTES = 1 << 20  # the journal's end, read for the history (it grows for days)
 POLL_S = 0.2  # how often the files are looked at for changes
 RESERVED = frozenset({"latest", "latest.json", "status.json", "quarantine", "exports", ".lightrig-daemon"})
@@ -29,7 +31,10 @@ RESERVED = frozenset({"latest", "latest.json", "status.json", "quarantine", "exp
 
 def name_id(name: str) -> str:
     """A take's name as the page refers to it: the hex of its bytes (names may hold any bytes)."""
-    return os.fsencode(name).hex()
+    try:
+        return os.fsencode(name).hex()
+    except UnicodeError:  # a surrogate that no file name holds (a journal line can say anything)
+        return name.encode("utf-8", "surrogatepass").hex()
 
 
 def id_name(token: str) -> str | None:
@@ -47,11 +52,46 @@ def _iso_seconds(text: Any) -> float | None:
 
 
 def _finite(x) -> float | None:
+    if isinstance(x, str):
+        return None  # numbers in the products are JSON numbers; "5" is not one
     try:
         x = float(x)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer of 400 digits
         return None
     return x if math.isfinite(x) else None
+
+
+def _dict(x) -> dict:
+    return x if isinstance(x, dict) else {}
+
+
+def _ms(timings) -> dict:
+    """A ``timings_s`` object as milliseconds per stage (what is not a finite number is left out)."""
+    out = {}
+    for k, v in list(_dict(timings).items())[:64]:
+        f = _finite(v)
+        if f is not None:
+            out[str(k)[:200]] = round(1e3 * f, 1)
+    return out
+
+
+def bounded(x, depth: int = 6, items: int = 64, chars: int = 2000):
+    """A value read from a file, as the page may show it: strings cut to ``chars``, lists and
+    objects to ``items`` entries, nesting to ``depth`` (what a hostile OUT writes cannot bloat the
+    state every client is sent, nor nest past what the encoder can recurse through)."""
+    if isinstance(x, str):
+        return x[:chars]
+    if isinstance(x, bool) or x is None:
+        return x
+    if isinstance(x, (int, float)):
+        return _finite(x)
+    if depth <= 0:
+        return None
+    if isinstance(x, dict):
+        return {str(k)[:200]: bounded(v, depth - 1, items, chars) for k, v in list(x.items())[:items]}
+    if isinstance(x, (list, tuple)):
+        return [bounded(v, depth - 1, items, chars) for v in list(x)[:items]]
+    return str(x)[:chars]
 
 
 def light_rows(lights_json: dict | None) -> list[dict]:
@@ -59,17 +99,18 @@ def light_rows(lights_json: dict | None) -> list[dict]:
     forward, -Z, and 90 is +X; elevation 90 is up), angular radius, irradiance (its luminance and
     RGB, W m^-2 in the map's units) and colour (irradiance over its luminance, and as sRGB hex)."""
     rows = []
-    for i, L in enumerate((lights_json or {}).get("lights", []) or []):
+    lights = (lights_json or {}).get("lights")
+    for i, L in enumerate(lights[:MAX_LIGHTS] if isinstance(lights, list) else []):
         if not isinstance(L, dict):
             continue
         try:
             x, y, z = (float(v) for v in L["direction"])
             e = [float(v) for v in L.get("irradiance", [0, 0, 0])]
             c = [float(v) for v in L.get("colour", [1, 1, 1])]
-        except (KeyError, TypeError, ValueError):
+        except (KeyError, TypeError, ValueError, OverflowError):
             continue
-        n = math.sqrt(x * x + y * y + z * z)
-        if not (n > 0 and math.isfinite(n)) or len(e) != 3 or len(c) != 3:
+        n = math.sqrt(x * x + y * y + z * z) if all(math.isfinite(v) for v in (x, y, z)) else math.inf
+        if not (n > 0 and math.isfinite(n)) or len(e) != 3 or len(c) != 3 or not all(math.isfinite(v) for v in e + c):
             continue
         lum = 0.2126 * e[0] + 0.7152 * e[1] + 0.0722 * e[2]
         top = max(max(c), 1e-12)
@@ -85,21 +126,23 @@ def light_rows(lights_json: dict | None) -> list[dict]:
 
 def products_summary(pdir: SafeDir, pid: str, maps: dict, stamp: str) -> dict:
     """What the page says of one products directory (``maps``: its maps.json)."""
-    lights = pdir.read_json(str(maps.get("lights", "lights.json")))
-    spec = [e for e in maps.get("specular", []) if isinstance(e, dict)] if isinstance(maps.get("specular"), list) else []
+    lights_name = maps.get("lights", "lights.json")
+    lights = pdir.read_json(lights_name) if isinstance(lights_name, str) else None
+    spec = [e for e in maps["specular"][:MAX_LEVELS] if isinstance(e, dict)] if isinstance(maps.get("specular"), list) else []
     unobs = _finite(maps.get("unobserved_solid_angle_sr")) or 0.0
-    warnings = [str(w) for w in maps.get("warnings", []) if isinstance(w, str)] if isinstance(maps.get("warnings"), list) else []
-    daemon = maps.get("daemon") if isinstance(maps.get("daemon"), dict) else {}
+    warnings = [w[:2000] for w in maps["warnings"][:32] if isinstance(w, str)] if isinstance(maps.get("warnings"), list) else []
+    daemon = _dict(maps.get("daemon"))
+    take = daemon.get("take") if isinstance(daemon.get("take"), str) else None
     return {
-        "id": pid, "stamp": stamp, "take": daemon.get("take") or pdir.label.rsplit("/", 1)[-1],
-        "processed_at": daemon.get("processed_at"),
+        "id": pid, "stamp": stamp, "take": (take or pdir.label.rsplit("/", 1)[-1])[:1000],
+        "processed_at": bounded(daemon.get("processed_at"), 0),
         "roughness": [_finite(e.get("roughness")) for e in spec],
-        "lights": light_rows(lights), "lights_method": maps.get("lights_method"),
-        "clipped_pixels": int(_finite(maps.get("clipped_pixels")) or 0),
+        "lights": light_rows(lights), "lights_method": bounded(maps.get("lights_method"), 0),
+        "clipped_pixels": int(min(_finite(maps.get("clipped_pixels")) or 0, 2.0 ** 53)),
         "unobserved_sr": unobs, "unobserved_fraction": unobs / (4 * math.pi),
         "has_masks": isinstance(maps.get("masks"), str), "warnings": warnings,
-        "change": maps.get("unchanged") or maps.get("change"), "skipped": maps.get("skipped") or {},
-        "timings_ms": {k: round(1e3 * v, 1) for k, v in (maps.get("timings_s") or {}).items() if _finite(v) is not None},
+        "change": bounded(maps.get("unchanged") or maps.get("change")), "skipped": bounded(_dict(maps.get("skipped"))),
+        "timings_ms": _ms(maps.get("timings_s")),
         "files": {"preview": f"/api/products/{pid}/{stamp}/file/preview.jpg",
                   "images": f"/api/products/{pid}/{stamp}/images.bin"},
     }
@@ -111,14 +154,17 @@ def stamp_of(pdir: SafeDir) -> str | None:
     return None if st is None else f"{st.st_ino:x}-{st.st_size:x}-{st.st_mtime_ns:x}"
 
 
-def _clean(x):
-    """JSON-safe: non-finite floats become None (status and maps files are read as they are)."""
+def _clean(x, depth: int = 32):
+    """JSON-safe: non-finite floats become None (status and maps files are read as they are), and
+    nothing nested deeper than ``depth`` (the encoder, and this, recurse)."""
     if isinstance(x, float):
         return x if math.isfinite(x) else None
+    if isinstance(x, (dict, list, tuple)) and depth <= 0:
+        return None
     if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
+        return {str(k): _clean(v, depth - 1) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
+        return [_clean(v, depth - 1) for v in x]
     return x
 
 
@@ -312,6 +358,8 @@ class OutSource(Source):
         return target if target and self._products_name(out, target) else None
 
     def _maps(self, out: SafeDir, name: str) -> tuple[str, dict] | None:
+        """A products directory's maps.json as the history shows it (its stamp, and the few fields
+        the history uses, bounded: what is kept between versions is small whatever the file holds)."""
         sub = out.subdir(name)
         if sub is None:
             return None
@@ -325,10 +373,13 @@ class OutSource(Source):
             maps = sub.read_json("maps.json")
             if maps is None:
                 return None
+            view = {"timings_ms": _ms(maps.get("timings_s")), "unchanged": bounded(_dict(maps.get("unchanged"))),
+                    "change": bounded(maps.get("change")),
+                    "skipped": bounded({k: v for k, v in _dict(maps.get("skipped")).items() if k != "reprocessing"})}
             if len(self._maps_cache) > 4 * self.history_n:
                 self._maps_cache.clear()
-            self._maps_cache[name] = (stamp, maps)
-            return stamp, maps
+            self._maps_cache[name] = (stamp, view)
+            return stamp, view
 
     def _status(self, out: SafeDir) -> dict:
         if self.snapshot is not None:
@@ -344,7 +395,7 @@ class OutSource(Source):
                 alive = True
             except PermissionError:
                 alive = True
-            except OSError:
+            except (OSError, OverflowError):  # OverflowError: a pid no process can have
                 alive = False
         st["running"] = alive
         if not alive and st.get("state") not in (None, "stopped"):
@@ -359,18 +410,18 @@ class OutSource(Source):
         with out:
             status = self._status(out)
             started = _iso_seconds(status.get("started"))
-            daemon = {k: status.get(k) for k in ("state", "state_note", "running", "pid", "started", "updated", "watch",
+            daemon = {k: bounded(status.get(k)) for k in ("state", "state_note", "running", "pid", "started", "updated", "watch",
                                                  "in_hand", "queue_length", "queue", "counts", "errors", "last_update",
                                                  "last_error", "last_quarantined", "profile", "watch_mode", "live")}
             daemon["uptime_s"] = (time.time() - started) if started and status.get("running") else None
             latest = self._latest(out, status)
             products = None
-            if latest:
-                got = self._maps(out, latest)
-                sub = out.subdir(latest) if got else None
-                if sub is not None:
-                    with sub:
-                        products = products_summary(sub, name_id(latest), got[1], got[0])
+            sub = out.subdir(latest) if latest else None
+            if sub is not None:
+                with sub:
+                    maps, stamp = sub.read_json("maps.json"), stamp_of(sub)
+                    if maps is not None and stamp is not None:
+                        products = products_summary(sub, name_id(latest), maps, stamp)
             history = self._history(out)
             quarantine = self._quarantine(out)
         return {"mode": self.mode, "title": str(self.out), "daemon": daemon, "products": products,
@@ -381,14 +432,17 @@ class OutSource(Source):
         if state is None:
             return []
         with state:
-            try:
-                fd = os.open("journal.jsonl", os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK, dir_fd=state.fd)
-            except OSError:
+            # A regular file only (a FIFO or a directory in its place cannot be read at an offset);
+            # the journal grows for days: only its end is read.
+            opened = state.open_file("journal.jsonl", 1 << 62)
+            if opened is None:
                 return []
+            fd, size = opened
             try:
-                size = os.fstat(fd).st_size
                 start = max(0, size - JOURNAL_TAIL_BYTES)
                 data = os.pread(fd, size - start, start)
+            except OSError:
+                return []
             finally:
                 os.close(fd)
         lines = data.split(b"\n")
@@ -398,7 +452,7 @@ class OutSource(Source):
         for line in lines:
             try:
                 ev = json.loads(line)
-            except ValueError:
+            except (ValueError, RecursionError):
                 continue
             if isinstance(ev, dict) and isinstance(ev.get("take"), str) and ev.get("event") in ("published", "quarantined"):
                 events.append(ev)
@@ -410,24 +464,24 @@ class OutSource(Source):
             if len(rows) >= self.history_n:
                 break
             name = ev["take"]
-            row = {"take": name, "id": name_id(name), "time": _finite(ev.get("time")),
-                   "outcome": ev.get("outcome", "quarantined") if ev["event"] == "published" else "quarantined"}
+            outcome = ev.get("outcome", "quarantined") if ev["event"] == "published" else "quarantined"
+            row = {"take": name[:1000], "id": name_id(name[:1000]), "time": _finite(ev.get("time")),
+                   "outcome": outcome[:64] if isinstance(outcome, str) else "?"}
             if ev["event"] == "quarantined":
-                row.update({"kind": ev.get("kind"), "reason": str(ev.get("reason", ""))[:2000]})
+                row.update({"kind": bounded(ev.get("kind"), 0, chars=200), "reason": str(ev.get("reason", ""))[:2000]})
             else:
-                stages = ev.get("stages_ms") if isinstance(ev.get("stages_ms"), dict) else None
                 got = self._maps(out, name) if self._plain_name(name) else None  # (opened without following links)
-                maps = got[1] if got else {}
-                if stages is None:
-                    stages = {k: round(1e3 * v, 1) for k, v in (maps.get("timings_s") or {}).items() if _finite(v) is not None}
+                maps = got[1] if got else {"timings_ms": {}, "unchanged": {}, "change": None, "skipped": {}}
+                stages = {str(k)[:200]: _finite(v) for k, v in list(ev["stages_ms"].items())[:64]} \
+                    if isinstance(ev.get("stages_ms"), dict) else maps["timings_ms"]
                 row["stages_ms"] = stages
-                row["latency_ms"] = _finite(ev.get("latency_ms")) or round(sum(v for v in stages.values() if _finite(v)), 1)
+                row["latency_ms"] = _finite(ev.get("latency_ms")) or round(sum(v for v in stages.values() if v is not None), 1)
                 if row["outcome"] == "unchanged":
-                    u = maps.get("unchanged") or {}
+                    u = maps["unchanged"]
                     row["change"] = {"changed": False, "reason": u.get("reason"), "products_of": u.get("products_of")}
                 else:
-                    row["change"] = maps.get("change")
-                row["skipped"] = {k: v for k, v in (maps.get("skipped") or {}).items() if k != "reprocessing"}
+                    row["change"] = maps["change"]
+                row["skipped"] = maps["skipped"]
             rows.append(row)
         return rows
 
@@ -436,8 +490,15 @@ class OutSource(Source):
         if q is None:
             return []
         with q:
-            entries = [e for e in q.entries() if not e.name.startswith(".") and e.is_dir(follow_symlinks=False)]
-            entries.sort(key=lambda e: e.stat(follow_symlinks=False).st_mtime, reverse=True)
+            dated = []
+            for e in q.entries():
+                try:
+                    if not e.name.startswith(".") and e.is_dir(follow_symlinks=False):
+                        dated.append((e.stat(follow_symlinks=False).st_mtime, e))
+                except OSError:  # gone since it was listed
+                    continue
+            dated.sort(key=lambda d: d[0], reverse=True)
+            entries = [e for _, e in dated]
             rows = []
             for e in entries[:QUARANTINE_SHOWN]:
                 sub = q.subdir(e.name)
@@ -449,6 +510,6 @@ class OutSource(Source):
                     continue
                 lines = text.splitlines()
                 fields = dict(line.split(": ", 1) for line in lines[1:] if ": " in line)
-                rows.append({"take": e.name, "id": name_id(e.name), "reason": lines[0] if lines else "",
-                             "kind": fields.get("kind"), "time": fields.get("time")})
+                rows.append({"take": e.name, "id": name_id(e.name), "reason": lines[0][:2000] if lines else "",
+                             "kind": fields.get("kind", "")[:200] or None, "time": fields.get("time", "")[:64] or None})
             return rows

@@ -1,0 +1,520 @@
+"""The operator page under attack: a hostile network client, and a hostile OUT or products directory.
+
+Each test is a hole found in review (or a check that a suspected one is closed): requests that
+trickle or bloat their headers, malformed queries, HEAD on the event stream, files that would be
+read whole into memory, bundle builds without bound, products and OUT files with names and values
+of every odd kind, and the page process beside its daemon.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import select
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from processing.page import files, images
+from processing.page import server as server_mod
+from processing.page.files import open_dir
+from processing.page.images import BundleCache
+from processing.page.server import PageServer
+from processing.page.source import OutSource, ProductsSource, name_id, stamp_of
+from tests.test_page_server import base, get, out_dir  # noqa: F401 (fixtures)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def products(out_dir, tmp_path) -> Path:  # noqa: F811
+    p = tmp_path / "products"
+    shutil.copytree(out_dir / "a", p)
+    return p
+
+
+@pytest.fixture
+def out_copy(out_dir, tmp_path) -> Path:  # noqa: F811
+    o = tmp_path / "out"
+    shutil.copytree(out_dir, o, symlinks=True)
+    return o
+
+
+def serve(source, **kw) -> PageServer:
+    return PageServer(source, "127.0.0.1", 0, **kw).start()
+
+
+def closed_within(sock: socket.socket, seconds: float, trickle: bytes = b"") -> float | None:
+    """Seconds until the server closes ``sock`` (sending ``trickle`` a byte every 0.2 s), or None."""
+    t0 = time.monotonic()
+    i = 0
+    while time.monotonic() - t0 < seconds:
+        r, _, _ = select.select([sock], [], [], 0.2)
+        if r:
+            try:
+                if sock.recv(65536) == b"":
+                    return time.monotonic() - t0
+            except OSError:
+                return time.monotonic() - t0
+            continue
+        if i < len(trickle):
+            try:
+                sock.sendall(trickle[i:i + 1])
+            except OSError:
+                return time.monotonic() - t0
+            i += 1
+    return None
+
+
+def assert_no_server_errors(caplog):
+    bad = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert not bad, [r.getMessage()[:300] for r in bad]
+
+
+# ------------------------------------------------------------------ hostile network clients
+def test_headers_trickled_a_byte_at_a_time_cannot_hold_a_connection(products):
+    # Each recv is bounded by timeout_s, but a client sending one byte per 0.2 s never hits it:
+    # without a deadline for the whole request head it held its thread (and a slot) forever.
+    srv = serve(ProductsSource(products), timeout_s=1.0)
+    try:
+        s = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+        trickle = b"GET /api/state HTTP/1.1\r\n" + b"X-Slow: " + b"a" * 200
+        took = closed_within(s, 8.0, trickle)
+        s.close()
+        assert took is not None and took < 5.0, took
+        assert get(srv.port, "/api/state")[0] == 200
+    finally:
+        srv.close()
+
+
+def test_a_huge_header_block_is_refused_not_buffered(products):
+    srv = serve(ProductsSource(products))
+    try:
+        s = socket.create_connection(("127.0.0.1", srv.port), timeout=10)
+        head = b"GET /api/state HTTP/1.1\r\nHost: 127.0.0.1\r\n" + b"".join(
+            b"X-%d: %s\r\n" % (i, b"v" * 60000) for i in range(90))  # 5 MB: under the stdlib's own limits
+        try:
+            s.sendall(head + b"\r\n")
+        except OSError:
+            pass  # refused (and closed) before the client finished sending
+        reply = s.recv(4096)
+        s.close()
+        assert reply.startswith(b"HTTP/1.1 431"), reply[:80]
+    finally:
+        srv.close()
+
+
+def test_a_query_with_many_fields_is_an_answer_not_a_logged_server_error(products, caplog):
+    srv = serve(ProductsSource(products))
+    try:
+        with caplog.at_level(logging.DEBUG, logger="processing.page"):
+            status, _, _ = get(srv.port, "/api/state?" + "&".join(f"f{i}=1" for i in range(40)))
+        assert status == 200
+        assert_no_server_errors(caplog)
+    finally:
+        srv.close()
+
+
+def test_the_token_never_reaches_the_logs(products, caplog, monkeypatch):
+    token = "a-very-secret-token-0123456789"
+    srv = PageServer(ProductsSource(products), "0.0.0.0", 0, token=token).start()
+    try:
+        with caplog.at_level(logging.DEBUG, logger="processing.page"):
+            assert get(srv.port, f"/?token={token}")[0] == 303
+            assert get(srv.port, f"/static/app.js?x=1&token={token}")[0] == 200
+            monkeypatch.setattr(srv, "state_bytes", lambda: 1 / 0)  # a bug while serving: logged with the path
+            assert get(srv.port, f"/api/state?token={token}")[0] == 500
+        assert caplog.records
+        for r in caplog.records:
+            assert token not in r.getMessage() and token not in (r.exc_text or ""), r.getMessage()
+    finally:
+        srv.close()
+
+
+def test_head_of_the_event_stream_is_headers_only(products):
+    srv = serve(ProductsSource(products))
+    try:
+        s = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+        s.sendall(b"HEAD /api/events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        data = b""
+        took = None
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 4:
+            r, _, _ = select.select([s], [], [], 0.2)
+            if r:
+                chunk = s.recv(65536)
+                if not chunk:
+                    took = time.monotonic() - t0
+                    break
+                data += chunk
+        s.close()
+        head, _, body = data.partition(b"\r\n\r\n")
+        assert head.startswith(b"HTTP/1.1 200") and b"text/event-stream" in head
+        assert body == b"" and took is not None, (body[:100], took)
+    finally:
+        srv.close()
+
+
+def test_a_stream_reader_that_never_reads_is_dropped(out_copy):
+    # Sound already (sendall is bounded by the timeout); kept so that it stays so.
+    for i in range(100):  # a state of some 200 KB: a few events fill the socket's buffers
+        (out_copy / "quarantine" / f"q{i}").mkdir(parents=True)
+        (out_copy / "quarantine" / f"q{i}" / "reason.txt").write_text(f"{i} " + "r" * 1990 + "\nkind: k\n")
+    src = OutSource(out_copy)
+    srv = serve(src, timeout_s=1.0, max_connections=4, max_streams=1)
+    try:
+        s = socket.socket()
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # before connecting: a small window
+        s.connect(("127.0.0.1", srv.port))
+        s.sendall(b"GET /api/events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 8:
+            src.poke()  # a new state for every stream, again and again: the stuck one's buffers fill
+            time.sleep(0.1)
+            probe = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+            probe.sendall(b"GET /api/events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+            first = probe.recv(12)
+            probe.close()
+            if first.startswith(b"HTTP/1.1 200"):  # the only stream slot came back: the stuck one was dropped
+                break
+        else:
+            raise AssertionError("a stream that never reads kept its slot")
+        s.close()
+    finally:
+        srv.close()
+
+
+# ------------------------------------------------------------------ files read whole, builds without bound
+def test_large_files_are_streamed_not_read_into_memory(products):
+    with open(products / "big.exr", "wb") as f:
+        f.truncate(256 << 20)  # sparse: costs no disk
+    srv = serve(ProductsSource(products))
+    tracemalloc.start()
+    try:
+        s = socket.create_connection(("127.0.0.1", srv.port), timeout=10)
+        s.sendall(b"GET /latest/big.exr HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        got = b""
+        while len(got) < (2 << 20):
+            chunk = s.recv(1 << 20)
+            assert chunk, got[:200]
+            got += chunk
+        assert got.startswith(b"HTTP/1.1 200") and b"Content-Length: %d" % (256 << 20) in got
+        _, peak = tracemalloc.get_traced_memory()
+        s.close()
+        assert peak < 64 << 20, f"{peak / 2**20:.0f} MiB held to serve one file"
+    finally:
+        tracemalloc.stop()
+        srv.close()
+
+
+def test_image_bundles_are_built_a_few_at_a_time(out_copy, monkeypatch):
+    names = [f"p{i}" for i in range(6)]
+    for n in names:
+        shutil.copytree(out_copy / "a", out_copy / n)
+    running, most = [0], [0]
+    lock = threading.Lock()
+    real = server_mod.build_bundle
+
+    def counting(pdir, maps):
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        try:
+            time.sleep(0.15)
+            return real(pdir, maps)
+        finally:
+            with lock:
+                running[0] -= 1
+
+    monkeypatch.setattr(server_mod, "build_bundle", counting)
+    srv = serve(OutSource(out_copy))
+    try:
+        paths = []
+        for n in names:
+            with open_dir(out_copy / n) as d:
+                paths.append(f"/api/products/{name_id(n)}/{stamp_of(d)}/images.bin")
+        codes = []
+        threads = [threading.Thread(target=lambda p=p: codes.append(get(srv.port, p)[0])) for p in paths]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        assert codes == [200] * len(names)
+        assert most[0] <= server_mod.BUILD_SLOTS < len(names), most[0]
+    finally:
+        srv.close()
+
+
+def test_a_failed_build_leaves_nothing_behind():
+    cache = BundleCache()
+    for i in range(5):
+        with pytest.raises(OSError):
+            cache.get(("x", str(i)), lambda: (_ for _ in ()).throw(OSError("broken")))
+    assert not cache._making
+
+
+def test_masks_of_the_wrong_kind_are_not_decoded(products):
+    import cv2
+
+    cv2.imwrite(str(products / "masks.png"), np.zeros((16, 32, 4), np.uint16))  # 16-bit RGBA: 8x the bytes
+    with open_dir(products) as d:
+        assert d.read_png_mask("masks.png") is None
+    cv2.imwrite(str(products / "masks.png"), np.zeros((16, 32), np.uint8))
+    with open_dir(products) as d:
+        assert d.read_png_mask("masks.png").shape == (16, 32)
+
+
+def test_an_exr_that_decodes_to_too_many_bytes_is_refused(products, monkeypatch):
+    import OpenEXR
+
+    px = np.zeros((32, 64), np.float32)
+    chans = {c: px for c in ["R", "G", "B"] + [f"x{i}" for i in range(40)]}
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, chans) as f:
+        f.write(str(products / "wide.exr"))
+    monkeypatch.setattr(files, "MAX_MAP_DECODED_BYTES", 64 * 32 * 4 * 20)  # this map's 43 channels are past it
+    with open_dir(products) as d:
+        assert d.read_map("wide.exr") is None
+        assert d.read_map("irradiance.exr") is not None  # an ordinary map is not
+
+
+# ------------------------------------------------------------------ hostile products directories
+DEEP = "[" * 100000 + "]" * 100000
+HOSTILE_MAPS = {
+    "nul in a name": {"lights": "lig\u0000hts.json", "radiance": "rad\u0000.exr"},
+    "lone surrogate": {"lights": "\ud800", "daemon": {"take": "\udfff\ud800<b>"}},
+    "timings a list": {"timings_s": [1, 2]},
+    "timings strings": {"timings_s": {"merge": "5", "x": None}},
+    "huge integers": {"clipped_pixels": 10 ** 400, "unobserved_solid_angle_sr": 10 ** 400,
+                      "timings_s": {"merge": 10 ** 400}},
+    "roughness not a number": {"specular": [{"file": "specular_r0250.exr", "roughness": "rough"}]},
+    "specular by the thousand": {"specular": [{"file": "specular_r0250.exr", "roughness": i / 3000} for i in range(3000)]},
+    "names out of the directory": {"radiance": "../a/radiance.exr", "irradiance": "/etc/passwd",
+                                   "lights": "..", "masks": "/dev/zero"},
+    "wrong types": {"specular": {"file": 1}, "warnings": "w", "daemon": [1], "skipped": [1], "unchanged": "x",
+                    "change": 5, "masks": 7},
+}
+
+
+def _write_maps(products: Path, extra) -> None:
+    maps = json.loads((products / "maps.json").read_text())
+    if isinstance(extra, str):
+        (products / "maps.json").write_text(extra)
+        return
+    maps.update(extra)
+    (products / "maps.json").write_text(json.dumps(maps))
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE_MAPS) + ["deep nesting", "nearly too deep"])
+def test_a_hostile_maps_json_never_breaks_the_page(products, case, caplog):
+    if case == "deep nesting":
+        _write_maps(products, '{"change": ' + DEEP + "}")
+    elif case == "nearly too deep":
+        _write_maps(products, {"change": json.loads("[" * 900 + "]" * 900)})
+    else:
+        _write_maps(products, HOSTILE_MAPS[case])
+    srv = serve(ProductsSource(products))
+    try:
+        with caplog.at_level(logging.WARNING, logger="processing.page"):
+            status, _, body = get(srv.port, "/api/state")
+            assert status == 200, body[:300]
+            st = json.loads(body)
+            assert get(srv.port, "/status")[0] == 200
+            if st["products"] is not None:
+                status, _, data = get(srv.port, st["products"]["files"]["images"])
+                assert status in (200, 404)
+                if status == 200:
+                    header, imgs = images.parse_bundle(data)
+                    assert len(header["images"]) <= 3 + images.MAX_LEVELS + 1
+                assert get(srv.port, "/latest/maps.json")[0] == 200
+        assert_no_server_errors(caplog)
+    finally:
+        srv.close()
+
+
+def test_hostile_lights_json_never_breaks_the_page(products, caplog):
+    for lights in ({"lights": 5}, {"lights": True}, {"lights": [{"direction": [10 ** 400, 0, 0]}]},
+                   {"lights": [{"direction": [0, 1, 0], "angular_radius_deg": 10 ** 400, "irradiance": [10 ** 400, 1, 1]}]},
+                   {"lights": [{"direction": "abc"}, {"direction": [0, 0]}, {"direction": [1e308, 1e308, 1e308]}]}):
+        (products / "lights.json").write_text(json.dumps(lights))
+        os.utime(products / "maps.json")
+        src = ProductsSource(products)
+        with caplog.at_level(logging.WARNING, logger="processing.page"):
+            st = src.state()
+        json.dumps(st, allow_nan=False)
+    assert_no_server_errors(caplog)
+
+
+# ------------------------------------------------------------------ hostile OUT directories
+def _journal(out: Path, lines: list[str]) -> None:
+    with open(out / ".lightrig-daemon" / "journal.jsonl", "a") as f:
+        for line in lines:
+            f.write(line + "\n")
+
+
+def _state_ok(out: Path) -> dict:
+    srv = serve(OutSource(out))
+    try:
+        status, _, body = get(srv.port, "/api/state")
+        assert status == 200, body[:300]
+        assert get(srv.port, "/status")[0] == 200
+        return json.loads(body)
+    finally:
+        srv.close()
+
+
+def test_hostile_journal_lines_never_break_the_page(out_copy, caplog):
+    _journal(out_copy, [
+        '{"event": "published", "take": "\\ud800", "outcome": "products"}',
+        '{"event": "published", "take": "a", "outcome": "products", "stages_ms": {"merge": "5", "x": [1]}}',
+        '{"event": "published", "take": "a\\u0000b", "outcome": "products", "latency_ms": 1e999}',
+        '{"event": "published", "take": "a", "outcome": "unchanged", "latency_ms": ' + "9" * 400 + "}",
+        '{"event": "quarantined", "take": "q", "reason": {"x": 1}, "kind": [1]}',
+        '{"event": "published", "take": "x", "deep": ' + DEEP + "}",
+        "\xff\xfe not json",
+    ])
+    with caplog.at_level(logging.WARNING, logger="processing.page"):
+        st = _state_ok(out_copy)
+    assert len(st["history"]) >= 5
+    assert_no_server_errors(caplog)
+
+
+def test_a_journal_that_is_not_a_file_never_breaks_the_page(out_copy):
+    j = out_copy / ".lightrig-daemon" / "journal.jsonl"
+    j.unlink()
+    os.mkfifo(j)  # opened, then read: a FIFO cannot be read at an offset
+    assert _state_ok(out_copy)["history"] == []
+    j.unlink()
+    j.mkdir()
+    assert _state_ok(out_copy)["history"] == []
+
+
+def test_history_products_with_odd_maps_never_break_the_page(out_copy, caplog):
+    for name, extra in (("a", {"skipped": [1], "unchanged": "x", "timings_s": []}),
+                        ("b", {"skipped": "s", "change": {"x": DEEP[:1000]}, "timings_s": {"a": "1"}})):
+        _write_maps(out_copy / name, extra)
+    _journal(out_copy, ['{"event": "published", "take": "a", "outcome": "unchanged"}',
+                        '{"event": "published", "take": "b", "outcome": "products"}'])
+    with caplog.at_level(logging.WARNING, logger="processing.page"):
+        _state_ok(out_copy)
+    assert_no_server_errors(caplog)
+
+
+def test_hostile_status_json_never_breaks_the_page(out_copy):
+    for doc in ('{"state": "idle", "counts": ' + DEEP + "}", '{"pid": ' + "9" * 400 + ', "started": 5}',
+                '{"state": [1], "latest": "../a", "counts": "x", "last_update": 5}', "[1, 2]", "\x00"):
+        (out_copy / "status.json").write_text(doc)
+        _state_ok(out_copy)
+
+
+def test_what_a_hostile_out_puts_in_the_state_is_bounded(out_copy):
+    blob = "x" * (1 << 20)
+    names = []
+    for i in range(8):
+        n = f"big{i}"
+        shutil.copytree(out_copy / "a", out_copy / n)
+        _write_maps(out_copy / n, {"change": {"reason": blob}, "skipped": {"k": blob}})
+        names.append(n)
+    _journal(out_copy, [json.dumps({"event": "published", "take": n, "outcome": "products", "stages_ms": {"m": 1}})
+                        for n in names])
+    q = out_copy / "quarantine"
+    for i in range(20):
+        (q / f"long{i}").mkdir(parents=True, exist_ok=True)
+        (q / f"long{i}" / "reason.txt").write_text("r" * 60000 + "\nkind: k\n")
+    srv = serve(OutSource(out_copy))
+    try:
+        status, _, body = get(srv.port, "/api/state")
+        assert status == 200 and len(body) < (1 << 20), len(body)
+    finally:
+        srv.close()
+
+
+def test_names_of_any_bytes_and_markup_reach_the_state_as_text(out_copy):
+    names = ["<img src=x onerror=alert(1)>", "line\nbreak", "quote\"'&", os.fsdecode(b"bad-\xff\xfe-utf8")]
+    for n in names:
+        (out_copy / "quarantine" / n).mkdir(parents=True)
+        (out_copy / "quarantine" / n / "reason.txt").write_text("<script>alert(2)</script>\nkind: <b>x</b>\n")
+    st = _state_ok(out_copy)
+    got = {q["take"] for q in st["quarantine"]}
+    assert set(names) <= got
+    assert {q["id"] for q in st["quarantine"]} >= {name_id(n) for n in names}
+
+
+# ------------------------------------------------------------------ the page process beside its daemon
+CHILD = """
+import os, sys, time
+sys.path.insert(0, {repo!r})
+from processing.page.process import PageProcess
+p = PageProcess({out!r}, "127.0.0.1", 0, None, 8, 2.0)
+print(p.proc.pid, p.port, flush=True)
+time.sleep(60)
+"""
+
+
+def test_the_page_process_ends_with_its_daemon_even_when_killed(out_copy):
+    child = subprocess.Popen([sys.executable, "-c", CHILD.format(repo=str(REPO), out=str(out_copy))],
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        page_pid, port = (int(x) for x in child.stdout.readline().split())
+        assert get(port, "/api/state")[0] == 200
+        child.kill()  # the daemon dies without closing anything
+        child.wait(10)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 10:
+            try:
+                os.kill(page_pid, 0)
+            except ProcessLookupError:
+                break
+            with open(f"/proc/{page_pid}/stat") as f:
+                if f.read().split(") ", 1)[1].startswith("Z"):
+                    break  # exited (a zombie until init reaps it)
+            time.sleep(0.05)
+        else:
+            os.kill(page_pid, signal.SIGKILL)
+            raise AssertionError("the page process outlived its daemon")
+    finally:
+        if child.poll() is None:
+            child.kill()
+
+
+def test_a_stopped_page_process_never_blocks_the_daemon(out_copy):
+    from processing.page.process import PageProcess
+
+    p = PageProcess(out_copy, "127.0.0.1", 0, None, 8, 2.0)
+    try:
+        os.kill(p.proc.pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        for _ in range(200000):  # far more than the pipe holds
+            p.poke()
+        assert time.monotonic() - t0 < 10
+        os.kill(p.proc.pid, signal.SIGCONT)
+        assert get(p.port, "/api/state")[0] == 200
+    finally:
+        os.kill(p.proc.pid, signal.SIGCONT)
+        p.close()
+
+
+def test_a_client_resetting_mid_request_leaves_no_traceback(products, capfd):
+    # The standard library prints a traceback to stderr (for the daemon's page: the daemon's log)
+    # for an error out of a connection: any client could fill the log with resets.
+    srv = serve(ProductsSource(products))
+    try:
+        for _ in range(5):
+            s = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+            s.sendall(b"GET /api/state HTTP/1.1\r\nHost: 127.0")
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
+            s.close()  # RST
+        time.sleep(0.3)
+        assert get(srv.port, "/api/state")[0] == 200
+    finally:
+        srv.close()
+    err = capfd.readouterr().err
+    assert "Traceback" not in err, err[-2000:]
