@@ -448,6 +448,46 @@ def test_names_of_any_bytes_and_markup_reach_the_state_as_text(out_copy):
     assert {q["id"] for q in st["quarantine"]} >= {name_id(n) for n in names}
 
 
+
+def test_markup_in_names_and_odd_status_values_render_as_text_in_a_browser(out_copy, tmp_path):
+    from tests.test_page_browser import CHROMIUM_ARGS, chromium_path, open_page, wait_for
+
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.fail("Playwright is not installed: pip install 'playwright>=1.50' (make test does it)")
+    names = ['<img src=x onerror="window.pwned=1">', "<script>window.pwned=2<\\script>",
+             os.fsdecode(b"bytes-\xff\xfe")]
+    for n in names:
+        (out_copy / "quarantine" / n).mkdir(parents=True)
+        (out_copy / "quarantine" / n / "reason.txt").write_text("<img src=x onerror=window.pwned=3>\nkind: <b>k</b>\n")
+    (out_copy / "status.json").write_text(json.dumps({
+        "state": "<b>odd</b>", "pid": os.getpid(), "counts": "x", "last_update": 5, "queue_length": {"a": 1},
+        "last_error": {"message": "<img src=x onerror=window.pwned=4>", "time": [1]}, "in_hand": {"x": 1}}))
+    _journal(out_copy, [json.dumps({"event": "published", "take": "<svg onload=window.pwned=5>", "outcome": "<i>o</i>",
+                                    "stages_ms": {"<b>": 1}})])
+    srv = serve(OutSource(out_copy))
+    try:
+        with sync_playwright() as p:
+            b = p.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
+            page, problems = open_page(b, srv.url)
+            try:
+                wait_for(page, "window.lightrig.events > 0 && document.querySelectorAll('#quarantine tbody tr').length >= 4")
+            except AssertionError:
+                raise AssertionError((problems, page.evaluate("document.body.innerText.slice(0, 3000)"))) from None
+            shown = page.evaluate("[...document.querySelectorAll('#quarantine tbody tr td:nth-child(2)')]"
+                                  ".map(t => t.textContent)")
+            assert set(names) <= set(shown)
+            assert page.evaluate("window.pwned") is None
+            assert page.evaluate("document.querySelectorAll('main img, main script, main svg image').length") == 1  # #preview
+            assert "<svg onload=window.pwned=5>" in page.locator("#history tbody").inner_text()
+            page.screenshot(path=str(tmp_path / "page-hostile-names.png"), full_page=True)
+            assert not [x for x in problems if "images.bin" not in x], problems
+            page.close()
+            b.close()
+    finally:
+        srv.close()
+
 # ------------------------------------------------------------------ the page process beside its daemon
 CHILD = """
 import os, sys, time

@@ -41,7 +41,7 @@ class PageProcess:
                repr(float(timeout_s)), str(read_end)]
         try:
             self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, pass_fds=(read_end,),
-                                         env=env, text=True)
+                                         env=env, text=True, errors="replace")  # its log relayed whatever bytes it holds
         finally:
             os.close(read_end)
         self.host = host

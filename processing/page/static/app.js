@@ -156,7 +156,7 @@ function renderDaemon(st) {
     if (d.watch) add("watching", d.watch);
     if (d.state_note) add("note", d.state_note);
     const lu = d.last_update;
-    if (lu) add("last update", `${lu.take} (${lu.outcome}) in ${fmt(lu.arrival_to_publish_ms, 4)} ms from arrival`);
+    if (lu && typeof lu === "object") add("last update", `${lu.take} (${lu.outcome}) in ${fmt(lu.arrival_to_publish_ms, 4)} ms from arrival`);
   } else {
     add("products", st.title || "");
   }
