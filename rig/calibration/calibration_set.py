@@ -26,6 +26,8 @@ STEPS = ("scene_intrinsics", "probe_intrinsics", "ball", "probe_to_scene", "resp
 SET_FORMAT = "lightrig-calibration-set"
 # the keys calibration_set.json may hold at its top level (anything else is a mistake, refused)
 SET_KEYS = ("board", "format", "probe_type", "source", "truth", "version", "views")
+# the view lists under "views" (probe_to_scene's views are the "shared" pairs)
+VIEW_KEYS = ("scene_intrinsics", "probe_intrinsics", "ball", "shared", "response")
 
 
 @dataclass
@@ -47,8 +49,10 @@ class CalibrationSet:
         return image_files.read_ldr_image(p)
 
 
-def load_set(root: str | Path, board: BoardSpec | None = None) -> CalibrationSet:
-    """Read a calibration set (see the module docstring). ``board`` overrides the set's board."""
+def load_set(root: str | Path, board: BoardSpec | None = None, overrides: dict | None = None) -> CalibrationSet:
+    """Read a calibration set (see the module docstring). ``board`` replaces the set's board (a
+    ``--board`` file); ``overrides`` (field -> value, None values ignored: the single board flags)
+    then replace only their own fields of whichever board holds, its ball marker included."""
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: no such calibration directory")
@@ -75,6 +79,10 @@ def load_set(root: str | Path, board: BoardSpec | None = None) -> CalibrationSet
         views = d.get("views", {})
         if not isinstance(views, dict):
             raise InputError(f"{man}: 'views' must be an object")
+        odd = sorted(set(views) - set(VIEW_KEYS))
+        if odd:
+            raise InputError(f"{man}: unknown view list{'s' if len(odd) > 1 else ''} {', '.join(map(repr, odd))} "
+                             f"under 'views' (known: {', '.join(VIEW_KEYS)})")
         truth = None
         if d.get("truth"):
             tp = root / d["truth"]
@@ -92,13 +100,16 @@ def load_set(root: str | Path, board: BoardSpec | None = None) -> CalibrationSet
         raise InputError(f"{root}: unknown probe type {probe_type!r} (mirror_ball or fisheye)")
     for k in STEPS:
         views.setdefault({"ball": "ball", "probe_to_scene": "shared"}.get(k, k), [])
-    return CalibrationSet(root, board or BoardSpec.from_toml(None), probe_type, views, truth)
+    board = (board or BoardSpec.from_toml(None)).with_overrides(**(overrides or {}))
+    return CalibrationSet(root, board, probe_type, views, truth)
 
 
 def _views_from_layout(root: Path) -> dict:
     def pngs(sub):
         d = root / sub
-        return sorted(str(p.relative_to(root)) for p in d.glob("*.png")) if d.is_dir() else []
+        # the wizard keeps frames in which no board was found as no-board-*.png: not views
+        return sorted(str(p.relative_to(root)) for p in d.glob("*.png")
+                      if not p.name.startswith("no-board-")) if d.is_dir() else []
 
     views = {"scene_intrinsics": pngs("scene_intrinsics"), "probe_intrinsics": pngs("probe_intrinsics"),
              "ball": pngs("ball"), "shared": [], "response": []}

@@ -38,20 +38,24 @@ INSTRUCTIONS = {
                 "a 7-frame bracket, one stop apart.",
 }
 
+NO_BOARD = "no-board-"  # the name prefix of a captured frame in which no board was found (not a view)
 PROMPT = "[Enter] capture  u undo  n next step  s skip  q quit > "
 DEFAULT_THRESHOLDS = Thresholds()
 
 
 def _live_feedback(step: str, rel: list[str], vdir: Path, spec: BoardSpec, probe_type: str, state: dict,
-                   say: Progress) -> None:
-    """What the operator sees after each capture: corners found, coverage, a running calibration."""
+                   say: Progress) -> bool:
+    """What the operator sees after each capture: corners found, coverage, a running calibration.
+    Returns whether the view is worth keeping (False: a board step's view in which no board was found)."""
     if step.endswith("_intrinsics"):
         role = step.split("_")[0]
         d = intrinsics.detect_charuco(image_files.read_ldr_image(vdir / rel[0]), spec, rel[0])
-        state.setdefault(step, []).append(d)
         if d.n == 0:
-            say(f"  board not found ({d.markers} markers): move it closer, light it evenly, avoid glare")
-        elif d.n < intrinsics.MIN_CORNERS:
+            say(f"  board not found ({d.markers} markers), view not kept: move it closer, light it evenly, "
+                f"avoid glare")
+            return False
+        state.setdefault(step, []).append(d)
+        if d.n < intrinsics.MIN_CORNERS:
             say(f"  only {d.n} corners: show more of the board")
         else:
             say(f"  {d.n} corners")
@@ -72,7 +76,7 @@ def _live_feedback(step: str, rel: list[str], vdir: Path, spec: BoardSpec, probe
         res = state.get("probe_result")
         if res is None:
             say("  (the probe camera is not calibrated yet: the ball is checked at the end)")
-            return
+            return True
         try:
             r = ball.locate_ball(image_files.read_ldr_image(vdir / rel[0]), spec, res.K, res.dist, res.model, rel[0])
             say(f"  ball at ({r.center_px[0]:.2f}, {r.center_px[1]:.2f}) px, radius {r.radius_px:.2f} px, "
@@ -83,8 +87,13 @@ def _live_feedback(step: str, rel: list[str], vdir: Path, spec: BoardSpec, probe
         ds = intrinsics.detect_charuco(image_files.read_ldr_image(vdir / rel[0]), spec, rel[0])
         dp = intrinsics.detect_charuco(image_files.read_ldr_image(vdir / rel[1]), spec, rel[1])
         common = len(np.intersect1d(ds.ids, dp.ids))
+        if common == 0:
+            say(f"  scene {ds.n} corners, probe {dp.n} corners, none seen by both: pair not kept; hold the board "
+                f"where both cameras see it")
+            return False
         say(f"  scene {ds.n} corners, probe {dp.n} corners, {common} seen by both"
             + ("" if common >= 8 else ": hold the board where both cameras see it"))
+    return True
 
 
 
@@ -168,7 +177,14 @@ class _Session:
             self.views[key].append(rel[0])
         for r, fr in zip(rel, frames):
             image_files.write_png(self.vdir / r, _codes(fr.image))
-        _live_feedback(step, rel, self.vdir, self.spec, self.probe_type, self.state, self.say)
+        if not _live_feedback(step, rel, self.vdir, self.spec, self.probe_type, self.state, self.say):
+            # a frame without the board is no view: not listed in the set, and kept on disk only under a
+            # name that says so (what the operator captured is never thrown away)
+            self.views[key].pop()
+            n = len(list((self.vdir / key).glob(f"{NO_BOARD}*")))
+            for r in rel:
+                side = f"-{Path(r).stem.split('_')[0]}" if step == "probe_to_scene" else ""
+                (self.vdir / r).rename(self.vdir / key / f"{NO_BOARD}{n // len(rel):03d}{side}.png")
 
     def capture_bracket(self) -> None:
         """A 7-frame bracket of the probe camera, one stop apart around its current exposure."""
@@ -185,11 +201,18 @@ class _Session:
                                            "gain": float(fr.meta.gain)})
         self.say(f"  bracket of 7 frames around {base} us")
 
+    def write_set(self) -> None:
+        """``calibration_set.json`` listing the views captured so far (and so not the frames set aside)."""
+        jsonio.write_json(self.vdir / "calibration_set.json",
+                          {"format": SET_FORMAT, "version": 1, "source": {"backend": "wizard"},
+                           "board": self.spec.to_dict(), "probe_type": self.probe_type, "views": self.views})
+
     def keep_views(self, out: Path) -> None:
         """What the operator captured is kept, under a visible name, whatever went wrong."""
         if not self.vdir.exists():
             return
-        if any(self.views.values()):
+        if any(self.views.values()) or any(p.is_file() for p in self.vdir.rglob("*")):
+            self.write_set()
             keep = out.with_name(f"{out.name}-views-{time.strftime('%Y%m%d-%H%M%S')}")
             self.vdir.rename(keep)
             self.say(f"captured views kept in {keep} (rerun with: lightrig calibrate --non-interactive {keep} --out CAL)")
@@ -217,9 +240,7 @@ def interactive(out: str | Path, spec: BoardSpec, cameras: dict, probe_type: str
                 raise CalibrationError("standard input closed: calibration abandoned, no calibration written "
                                        "(the wizard prompts at a terminal; to calibrate from saved views: "
                                        "lightrig calibrate --non-interactive DIR --out CAL)") from None
-        jsonio.write_json(session.vdir / "calibration_set.json",
-                          {"format": SET_FORMAT, "version": 1, "source": {"backend": "wizard"}, "board": spec.to_dict(),
-                           "probe_type": probe_type, "views": session.views})
+        session.write_set()
         outcome = run_calibration(load_set(session.vdir, spec), thresholds, say)
         write_outcome(outcome, out, overwrite=overwrite, views_from=session.vdir)
         return outcome

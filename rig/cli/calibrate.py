@@ -58,20 +58,21 @@ def _number(p, flag: str, kind: type, metavar: str, text: str, default=None) -> 
                    help=f"{text} ({metavar} in {_range_text(dest)}{tail})")
 
 
+_FIELD_FLAGS = ("squares_x", "squares_y", "square_length_m", "marker_length_m", "dictionary")
+
+
+def _overrides(args) -> dict:
+    """The single board flags given (field -> value)."""
+    return {k: v for k in _FIELD_FLAGS if (v := getattr(args, k, None)) is not None}
+
+
 def _board(args) -> BoardSpec:
-    spec = BoardSpec.from_toml(getattr(args, "board", None))
-    kw = {k: getattr(args, k, None) for k in ("squares_x", "squares_y", "square_length_m", "marker_length_m", "dictionary")}
-    if any(v is not None for v in kw.values()):
-        spec = BoardSpec(**{**{k: getattr(spec, k) for k in ("squares_x", "squares_y", "square_length_m",
-                                                               "marker_length_m", "dictionary", "legacy_pattern")},
-                            **{k: v for k, v in kw.items() if v is not None}}, ball_marker=spec.ball_marker)
-    return spec
+    """The --board file (or the packaged board) with the single flags over their own fields."""
+    return BoardSpec.from_toml(getattr(args, "board", None)).with_overrides(**_overrides(args))
 
 
 def _board_given(args) -> bool:
-    return bool(getattr(args, "board", None)) or any(
-        getattr(args, k, None) is not None for k in ("squares_x", "squares_y", "square_length_m", "marker_length_m",
-                                                     "dictionary"))
+    return bool(getattr(args, "board", None)) or bool(_overrides(args))
 
 
 def cmd_calibrate(args) -> int:
@@ -84,8 +85,9 @@ def cmd_calibrate(args) -> int:
     th = Thresholds(**({"reprojection_px": args.max_reprojection} if args.max_reprojection else {}))
     t0 = time.perf_counter()
     if args.non_interactive:
-        board = _board(args) if _board_given(args) else None
-        outcome = run_calibration(load_set(args.non_interactive, board), th, print)
+        # a --board file replaces the set's board; a single flag replaces only its own field of it
+        board = BoardSpec.from_toml(args.board) if getattr(args, "board", None) else None
+        outcome = run_calibration(load_set(args.non_interactive, board, _overrides(args)), th, print)
         write_outcome(outcome, args.out, overwrite=args.overwrite)
     else:
         outcome = _interactive(args, th)
