@@ -193,6 +193,67 @@ def test_a_stream_reader_that_never_reads_is_dropped(out_copy):
         srv.close()
 
 
+
+
+ENCODED_PROBES = [b"/latest/..%2fstatus.json", b"/latest/%2e%2e/status.json", b"/latest/%252e%252e/status.json",
+                  b"/latest/..\\status.json", b"/latest/%c0%ae%c0%ae/status.json", b"/latest/\xc0\xae\xc0\xae/status.json",
+                  b"/latest/maps.json%00.png", b"/latest/maps.json\x00", b"/latest/..", b"/latest/.", b"/latest/",
+                  b"/latest/\xef\xbc\x8e\xef\xbc\x8e/status.json", b"//latest/../status.json", b"/static/app.js/",
+                  b"/static//app.js", b"/static/../source.py", b"/STATIC/app.js", b"/latest/.lightrig-daemon",
+                  b"http://127.0.0.1/latest/../status.json", b"/api/products/-/x/file/../../status.json",
+                  b"/api/products/2e2e/0-0-0/file/maps.json", b"/api/products/2f6574632f706173737764/0/images.bin"]
+
+
+@pytest.mark.parametrize("target", ENCODED_PROBES, ids=[p.decode("latin-1") for p in ENCODED_PROBES])
+def test_encoded_traversals_reach_nothing(out_copy, tmp_path, target):
+    # Sound already (no route decodes its path; names are matched whole): kept so that it stays so.
+    (out_copy / "status.json").write_text('{"state": "idle", "secret": "status-secret"}')
+    srv = serve(OutSource(out_copy))
+    try:
+        s = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+        s.sendall(b"GET " + target + b" HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n")
+        reply = b""
+        while chunk := s.recv(65536):
+            reply += chunk
+        s.close()
+        assert reply.split(b" ", 2)[1] in (b"400", b"404"), reply[:100]
+        assert b"status-secret" not in reply and b"import" not in reply
+    finally:
+        srv.close()
+
+
+def test_two_pages_on_one_host_keep_their_own_cookies(products):
+    # Cookies are kept by host, not port: with one cookie name, opening a second page (another
+    # rig's daemon on the same machine) overwrote the first one's token, which then refused the browser.
+    import http.cookiejar
+    import urllib.request
+
+    jar = http.cookiejar.CookieJar()
+    opener = urllib.request.build_opener(urllib.request.HTTPCookieProcessor(jar))
+    tokens = ["first-page-token-0123456789", "second-page-token-0123456789"]
+    servers = [PageServer(ProductsSource(products), "0.0.0.0", 0, token=t).start() for t in tokens]
+    try:
+        for srv, t in zip(servers, tokens):
+            assert opener.open(f"http://127.0.0.1:{srv.port}/?token={t}", timeout=10).status == 200  # via the 303
+        for srv in servers:
+            assert opener.open(f"http://127.0.0.1:{srv.port}/api/state", timeout=10).status == 200
+    finally:
+        for srv in servers:
+            srv.close()
+
+
+def test_ipv6_loopback_binds_and_checks_its_host_names(products):
+    with pytest.raises(ValueError, match="token"):
+        PageServer(ProductsSource(products), "::", 0)
+    srv = PageServer(ProductsSource(products), "::1", 0).start()
+    try:
+        assert srv.url == f"http://[::1]:{srv.port}/"
+        assert get(srv.port, "/api/state", {"Host": f"[::1]:{srv.port}"}, host="::1")[0] == 200
+        for bad in ("evil.example", "[::2]:1", "localhost.evil.example"):
+            assert get(srv.port, "/api/state", {"Host": bad}, host="::1")[0] == 403, bad
+    finally:
+        srv.close()
+
 # ------------------------------------------------------------------ files read whole, builds without bound
 def test_large_files_are_streamed_not_read_into_memory(products):
     with open(products / "big.exr", "wb") as f:

@@ -3,8 +3,10 @@
 On a loopback address (the default, 127.0.0.1) only this machine can connect, and requests must
 name a loopback host (a page elsewhere cannot reach it by DNS rebinding). Any other address needs
 an access token, given or generated; every request must then carry it: as ``?token=`` (the page is
-then redirected to itself without it, with the token set as a cookie), in the ``lightrig_token``
-cookie, or as ``Authorization: Bearer <token>``.
+then redirected to itself without it, with the token set as a cookie), in the
+``lightrig_token_<port>`` cookie, or as ``Authorization: Bearer <token>``. Browsers keep cookies by
+host, not by port: the port in the name keeps two pages on one machine from overwriting each
+other's token (every service on that host is still sent it, as cookies go).
 """
 from __future__ import annotations
 
@@ -63,8 +65,13 @@ def resolve_token(host: str, given: str | None) -> tuple[str | None, bool]:
     return secrets.token_urlsafe(24), True
 
 
-def request_token(path_query: str, headers) -> tuple[str | None, bool]:
-    """The token a request carries, and whether it came in the query (then the page sets the cookie)."""
+def cookie_name(port: int) -> str:
+    return f"{COOKIE}_{int(port)}"
+
+
+def request_token(path_query: str, headers, cookie: str = COOKIE) -> tuple[str | None, bool]:
+    """The token a request carries, and whether it came in the query (then the page sets the cookie
+    named ``cookie``)."""
     if "?" in path_query:
         try:
             q = parse_qs(path_query.split("?", 1)[1], max_num_fields=16)
@@ -81,8 +88,8 @@ def request_token(path_query: str, headers) -> tuple[str | None, bool]:
             c = SimpleCookie(raw)
         except CookieError:
             return None, False
-        if COOKIE in c:
-            return c[COOKIE].value, False
+        if cookie in c:
+            return c[cookie].value, False
     return None, False
 
 

@@ -41,6 +41,9 @@ EVENT_GAP_S = 0.1  # changes closer than this reach a stream as one event (a tak
 MAX_HEAD_BYTES = 32 << 10  # a request line and its headers (a browser sends about 1 KB)
 BUILD_SLOTS = 2  # image bundles built at once: each decodes a products directory's maps (hundreds of MB)
 FILE_CHUNK = 256 << 10  # a file is sent in pieces of this size, never held whole
+# Bodies are written in pieces: the socket's timeout bounds a whole sendall, so one write of a
+# large body would cut off a reader that is slow but keeps reading; per piece, only a stalled one.
+WRITE_CHUNK = 64 << 10
 CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; connect-src 'self'; "
        "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 
@@ -303,7 +306,12 @@ class PageServer:
                     self.send_header(k, v)
                 self.end_headers()
                 if self.command != "HEAD":
-                    self.wfile.write(body)
+                    self._write(body)
+
+            def _write(self, data: bytes):
+                view = memoryview(data)
+                for i in range(0, len(view), WRITE_CHUNK):
+                    self.wfile.write(view[i:i + WRITE_CHUNK])
 
             def _error(self, code: int, message: str):
                 self._send(code, json.dumps({"error": message}).encode(), "application/json")
@@ -336,7 +344,7 @@ class PageServer:
             def _get(self):
                 if not access.host_ok(self.headers.get("Host"), page.host, page.token is not None):
                     return self._refuse(403, "this page answers only to a loopback host name (127.0.0.1 or localhost)")
-                got, in_query = access.request_token(self.path, self.headers)
+                got, in_query = access.request_token(self.path, self.headers, access.cookie_name(page.port))
                 if not access.token_ok(page.token, got):
                     body = (b"<!doctype html><meta charset=utf-8><title>lightrig: access token needed</title>"
                             b"<p>This lightrig page needs its access token: open the address lightrig printed when "
@@ -345,7 +353,7 @@ class PageServer:
                     return self._send(401, body, "text/html; charset=utf-8", {"WWW-Authenticate": "Bearer"})
                 path = self.path.split("?", 1)[0]
                 if in_query and page.token is not None and path == "/":
-                    cookie = f"{access.COOKIE}={got}; Path=/; HttpOnly; SameSite=Strict"
+                    cookie = f"{access.cookie_name(page.port)}={got}; Path=/; HttpOnly; SameSite=Strict"
                     return self._send(303, b"", "text/plain", {"Location": "/", "Set-Cookie": cookie})
                 if path == "/" or path == "/index.html":
                     return self._send(200, page._index, "text/html; charset=utf-8", cache="no-cache")
@@ -405,7 +413,7 @@ class PageServer:
                         if not chunk:  # cut short since it was opened: the length said cannot be kept
                             self.close_connection = True
                             return
-                        self.wfile.write(chunk)
+                        self._write(chunk)
                         sent += len(chunk)
                 finally:
                     os.close(fd)
@@ -429,7 +437,7 @@ class PageServer:
                         if now != version:
                             data = page.state_bytes()
                             version = now
-                            self.wfile.write(b"event: state\ndata: " + data + b"\n\n")
+                            self._write(b"event: state\ndata: " + data + b"\n\n")
                             self.wfile.flush()
                             page._closing.wait(EVENT_GAP_S)
                             continue

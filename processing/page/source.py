@@ -83,7 +83,9 @@ def bounded(x, depth: int = 6, items: int = 64, chars: int = 2000):
         return x[:chars]
     if isinstance(x, bool) or x is None:
         return x
-    if isinstance(x, (int, float)):
+    if isinstance(x, int):
+        return x if abs(x) <= 2 ** 53 else None  # past that, JavaScript cannot hold it exactly
+    if isinstance(x, float):
         return _finite(x)
     if depth <= 0:
         return None
