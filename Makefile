@@ -35,7 +35,7 @@ node-readers:
 # browser of its own here). Where it cannot be installed the tests fail and say so; they never skip.
 browser:
 	@command -v chromium >/dev/null 2>&1 || { command -v apt-get >/dev/null 2>&1 && (apt-get update -qq && \
-		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null); } \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium >/dev/null); } \
 		|| echo "note: chromium did not install here (apt-get install chromium); tests/test_page_browser.py will fail"
 
 demo: $(STAMP)
