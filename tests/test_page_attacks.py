@@ -315,6 +315,23 @@ def test_image_bundles_are_built_a_few_at_a_time(out_copy, monkeypatch):
         srv.close()
 
 
+def test_a_bundle_already_made_costs_no_parse_of_maps_json(products, monkeypatch):
+    # maps.json (up to the JSON cap: megabytes in a hostile directory) was parsed at every request
+    # for the bundle, made or not: a client asking in a loop, on every connection, cost that much.
+    srv = serve(ProductsSource(products))
+    try:
+        path = json.loads(get(srv.port, "/api/state")[2])["products"]["files"]["images"]
+        assert get(srv.port, path)[0] == 200
+        reads = []
+        real = files.SafeDir.read_json
+        monkeypatch.setattr(files.SafeDir, "read_json", lambda self, name, *a: reads.append(name) or real(self, name, *a))
+        for _ in range(5):
+            assert get(srv.port, path)[0] == 200
+        assert reads == []
+    finally:
+        srv.close()
+
+
 def test_a_failed_build_leaves_nothing_behind():
     cache = BundleCache()
     for i in range(5):

@@ -219,16 +219,17 @@ class PageServer:
         with pdir:
             if stamp_of(pdir) != stamp:
                 return None  # replaced since the page was told of it: it asks the state again
-            maps = pdir.read_json("maps.json")
-            if maps is None:
-                return None
-            return self._bundles.get((pid, stamp), lambda: self._build(pdir, maps))
+            # maps.json read only to build (not at every request for a bundle already made)
+            return self._bundles.get((pid, stamp), lambda: self._build(pdir))
 
-    def _build(self, pdir, maps) -> tuple[bytes, bytes] | None:
+    def _build(self, pdir) -> tuple[bytes, bytes] | None:
         # A few at a time: every products directory in OUT can be asked for at once, and each
         # build decodes its maps. A directory that cannot be shown is remembered as such (None)
         # for its stamp, so asking again costs nothing and logs nothing.
         with self._build_slots:
+            maps = pdir.read_json("maps.json")
+            if maps is None:
+                return None
             try:
                 return _with_gzip(build_bundle(pdir, maps)[0])
             except Exception as exc:  # what a products directory holds is not trusted
@@ -270,6 +271,7 @@ class PageServer:
 
             def setup(self):
                 super().setup()
+                self.rfile.close()  # the standard reader, replaced by one bounded per request head
                 self._head = _HeadReader(self.connection, timeout_s)
                 self.rfile = io.BufferedReader(self._head)
 
