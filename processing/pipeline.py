@@ -6,9 +6,9 @@ daemon (watch and live) and every later entry point call them with the same plan
 (``processing.bake.plan``) and the same checks (``processing.hdr.checks``). The stages:
 
 1. check: refuse a black or white bracket (and, for a take, NaN/Inf pixels);
-2. unwrap: the probe's remap table first, then the merge of just the pixels it reads, the
-   consistency of the frames with their exposures, the resampling and the fill of what the
-   probe cannot see;
+2. unwrap: the probe's remap table first, then the merge of just the pixels it reads (a RAW
+   bracket's per photosite, in the mosaic domain), the consistency of the frames with their
+   exposures, the resampling and the fill of what the probe cannot see;
 3. plan: which stages the scene profile needs, and whether light extraction can be skipped;
 4. lights: the extraction (or its planned absence);
 5. bake: SH9, irradiance, specular levels.
@@ -22,6 +22,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -36,10 +37,18 @@ from processing.hdr.merge import Merged, merge
 from processing.hdr.response import inverse_table
 from processing.probe import unwrap
 from processing.probe.geometry import ProbeGeometry
-from processing.probe.intrinsics import Intrinsics
+from processing.probe.intrinsics import Intrinsics, is_number
 from processing.sphere.envmap import EnvMap, from_array
 
+if TYPE_CHECKING:
+    from processing.formats.raw_frames import RawDecoded
+    from processing.hdr.raw import NoiseModel
+    from processing.hdr.raw_mosaic import Mosaic
+
 PREVIEW_FRAME_PX = 256  # the brackets are kept for the preview at about this size (its tiles are 128 px)
+# a RAW frame's own exposure and the manifest's may differ by a camera's nominal rounding (1/60 s
+# is 1/64 s: 7%), not by a bracket step (a third of a stop, 26%)
+RAW_EXPOSURE_TOLERANCE = 2.0 ** (1.0 / 6.0)
 
 
 @dataclass(frozen=True)
@@ -66,6 +75,12 @@ class ProbeCapture:
     ball's unwrap uses them; None infers a focal length from the ball). radiance_per_unit: the
     absolute scale, radiance of a normalised code of 1 at 1 s and gain 1. labels: one per frame,
     for messages and the preview. name: what messages call the capture.
+
+    raw: for a RAW bracket, each frame's Bayer mosaic (``processing.hdr.raw_mosaic.Mosaic``, its
+    exposure and gain taken from ``exposures_s`` and ``gains``): the merge is then made per
+    photosite (``processing.hdr.raw.merge_mosaic_bracket``) and ``response`` is not used, while
+    ``frames`` (the mosaics' linear 16-bit development) serve the bracket checks and the preview.
+    raw_noise: that sensor's noise (``processing.hdr.raw.NoiseModel``; None: typical values).
     """
 
     frames: Sequence[np.ndarray]
@@ -78,6 +93,8 @@ class ProbeCapture:
     radiance_per_unit: float = 1.0
     labels: Sequence[str] | None = None
     name: str = "capture"
+    raw: Sequence[Mosaic] | None = None
+    raw_noise: NoiseModel | None = None
 
     def frame_labels(self) -> list[str]:
         return list(self.labels) if self.labels is not None else [f"{1e6 * t:g} us" for t in self.exposures_s]
@@ -183,18 +200,21 @@ def unwrap_capture(capture: ProbeCapture, env_height: int | None = None, supersa
     spans = table.footprint_spans(img_w, img_h)
     t_table = time.perf_counter() - t0
     t0 = time.perf_counter()
-    if frames[0].dtype not in (np.uint8, np.uint16):
-        raise TakeError(f"{capture.name}: probe frames must be 8- or 16-bit images", kind="unreadable_image")
-    inv, source, notes = _inverse_response(capture, 16 if frames[0].dtype == np.uint16 else 8)
-    try:
-        m = merge(frames, list(capture.exposures_s), list(capture.gains), inv, float(capture.radiance_per_unit),
-                  spans=spans)
-    except TakeError:
-        raise
-    except InputError as exc:  # the bracket itself (or radiance_per_unit's range): say which capture
-        raise take_error(capture.name, exc) from None
-    m.meta["response"] = source
-    m.warnings[:0] = notes
+    if capture.raw is not None:
+        m = _merge_mosaics(capture, spans)
+    else:
+        if frames[0].dtype not in (np.uint8, np.uint16):
+            raise TakeError(f"{capture.name}: probe frames must be 8- or 16-bit images", kind="unreadable_image")
+        inv, source, notes = _inverse_response(capture, 16 if frames[0].dtype == np.uint16 else 8)
+        try:
+            m = merge(frames, list(capture.exposures_s), list(capture.gains), inv, float(capture.radiance_per_unit),
+                      spans=spans)
+        except TakeError:
+            raise
+        except InputError as exc:  # the bracket itself (or radiance_per_unit's range): say which capture
+            raise take_error(capture.name, exc) from None
+        m.meta["response"] = source
+        m.warnings[:0] = notes
     t_merge = time.perf_counter() - t0
     checks.check_consistency(m.meta.get("exposure_factors"), [1e6 * t for t in capture.exposures_s], capture.name)
     t0 = time.perf_counter()
@@ -207,6 +227,37 @@ def unwrap_capture(capture: ProbeCapture, env_height: int | None = None, supersa
     preview = {"brackets": preview_brackets(frames, capture.frame_labels()), "merged": m.radiance}
     timings = {"merge": t_merge, "unwrap": time.perf_counter() - t0 + t_table}
     return Unwrapped(env, m, filled, preview, timings)
+
+
+def _merge_mosaics(capture: ProbeCapture, spans: np.ndarray) -> Merged:
+    """A RAW bracket merged per photosite (``processing.hdr.raw.merge_mosaic_bracket``: exposure
+    screen, noise-optimal weights, each photosite's own clipping, one bilinear demosaic), scaled by
+    ``radiance_per_unit`` and, as ``merge(spans=...)`` gives it, 0 and unflagged outside the spans."""
+    from processing.hdr import raw
+
+    frames, mosaics = list(capture.frames), list(capture.raw or [])
+    if len(mosaics) != len(frames) or any(mo.raw.shape != f.shape[:2] for mo, f in zip(mosaics, frames)):
+        raise TakeError(f"{capture.name}: {len(mosaics)} RAW mosaics for {len(frames)} frames, or of another size",
+                        kind="unreadable_image")
+    rpu = float(capture.radiance_per_unit)
+    try:
+        if not (np.isfinite(rpu) and rpu > 0):
+            raise InputError(f"radiance_per_unit must be positive, got {rpu}")
+        exposed = [mo.exposed(t, g, raw.SATURATION_MARGIN) for mo, t, g in zip(mosaics, capture.exposures_s,
+                                                                                 capture.gains)]
+        cols = np.arange(frames[0].shape[1])[None, :]
+        m = raw.merge_mosaic_bracket(exposed, capture.raw_noise, footprint=(cols >= spans[:, :1]) & (cols < spans[:, 1:]))
+    except TakeError:
+        raise
+    except InputError as exc:
+        raise take_error(capture.name, exc) from None
+    if rpu != 1.0:
+        m.radiance *= np.float32(rpu)
+        if not np.isfinite(m.radiance).all():
+            raise TakeError(f"{capture.name}: the merge produced non-finite radiance (radiance_per_unit out of range)",
+                            kind="implausible")
+    m.meta["response"] = {"source": "RAW: linear photosites, no response"}
+    return m
 
 
 def process(capture: ProbeCapture, profile: planner.SceneProfile | None = None, *, options: BakeOptions | None = None,
@@ -298,11 +349,48 @@ def capture_from_take(take: Take) -> ProbeCapture:
         intr = take.intrinsics("probe")
     except InputError as exc:
         raise TakeError(f"take {take.root}: cameras.probe.{exc}") from None
+    raws = [take.raw_frame(r) for r in recs]
+    _check_raw_exposures(take, recs, raws)
+    # every frame a Bayer mosaic: merged per photosite; otherwise (X-Trans, Foveon) the developed frames
+    bayer = all(r is not None and r.mosaic is not None for r in raws)
     return ProbeCapture(
         frames=[take.image(r) for r in recs], exposures_s=[r.exposure_us * 1e-6 for r in recs],
         gains=[r.gain for r in recs], geometry=take.probe, probe_to_world=take.probe_to_world,
         response=cam.get("response"), intrinsics=intr, radiance_per_unit=float(cam.get("radiance_per_unit", 1.0)),
-        labels=[f"{r.exposure_us} us" for r in recs], name=f"take {take.root}")
+        labels=[f"{r.exposure_us} us" for r in recs], name=f"take {take.root}",
+        raw=[r.mosaic for r in raws] if bayer else None, raw_noise=_raw_noise(take, cam) if bayer else None)
+
+
+def _check_raw_exposures(take: Take, recs, raws: Sequence[RawDecoded | None]) -> None:
+    """Refuse RAW probe frames whose own exposure time contradicts the manifest's (``TakeError``, kind
+    ``exposures``), unless the manifest says its exposures were taken from the files (``exposure_source``)."""
+    bad = []
+    for rec, r in zip(recs, raws):
+        if r is None or not (r.file_exposure_s or 0) > 0 or rec.extra.get("exposure_source") in ("exif", "file"):
+            continue
+        ratio = rec.exposure_us * 1e-6 / r.file_exposure_s
+        if not 1 / RAW_EXPOSURE_TOLERANCE <= ratio <= RAW_EXPOSURE_TOLERANCE:
+            bad.append(f"{rec.file} says {r.file_exposure_s:.6g} s, the manifest {rec.exposure_us} us")
+    if bad:
+        raise TakeError(f"take {take.root}: {len(bad)} of {len(recs)} RAW probe frames state an exposure time that "
+                        f"contradicts the manifest's ({'; '.join(bad[:3])}): check exposure_us", kind="exposures")
+
+
+def _raw_noise(take: Take, cam: dict) -> NoiseModel | None:
+    """The probe sensor's noise from ``cameras.probe.raw.noise`` (``shot``, ``read`` in full-scale
+    units at gain 1), None when the manifest gives none."""
+    from processing.hdr.raw import NoiseModel
+
+    noise = (cam.get("raw") or {}).get("noise") if isinstance(cam.get("raw"), dict) else None
+    if noise is None:
+        return None
+    if not (isinstance(noise, dict) and is_number(noise.get("shot")) and is_number(noise.get("read"))):
+        raise TakeError(f"take {take.root}: cameras.probe.raw.noise must be {{\"shot\": number, \"read\": number}}, "
+                        f"got {noise!r}"[:300], kind="manifest")
+    try:
+        return NoiseModel(float(noise["shot"]), float(noise["read"]))
+    except InputError as exc:
+        raise TakeError(f"take {take.root}: cameras.probe.raw.noise: {exc}", kind="manifest") from None
 
 
 def scene_exposure(take: Take) -> dict | None:

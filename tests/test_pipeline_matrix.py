@@ -1,8 +1,9 @@
-"""One pipeline through every door: each probe model x frame format gives the same products from
-``lightrig process`` and from the daemon (maps equal, ``maps.json`` equal but for times and paths),
-and a fisheye calibration applied to a manifest validates and processes."""
+"""One pipeline through every door: each probe model x frame format, and a RAW (DNG) take, gives
+the same products from ``lightrig process`` and from the daemon (maps equal, ``maps.json`` equal
+but for times and paths), and a fisheye calibration applied to a manifest validates and processes."""
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import shutil
@@ -23,6 +24,7 @@ FORMATS = ("png8", "png16", "tiff8", "tiff16")
 PROFILE = "[change]\nenabled = false\n[output]\nenv_height = 32\nspecular_max_height = 32\n"
 # what may differ between the doors: when and by whom the products were made, and where the take lay
 VOLATILE = ("timings_s", "daemon", "change")
+RAW_TAKE = "mirror_ball-dng"  # merged per photosite, through the same doors
 
 
 def _recorded(root: Path, probe: str) -> Path:
@@ -79,6 +81,11 @@ def matrix(tmp_path_factory):
                 _with_geometry(take, model)
             if fmt != "png8":
                 _with_format(take, fmt)
+    if importlib.util.find_spec("rawpy") and importlib.util.find_spec("tifffile"):
+        from sim.raw_take import record_raw_take
+
+        record_raw_take(inbox / RAW_TAKE, seed=5, probe_size=64, scene_size=(48, 32))
+        shutil.rmtree(inbox / RAW_TAKE / "truth")
     profile = root / "profile.toml"
     profile.write_text(PROFILE)
     return inbox, profile
@@ -112,12 +119,13 @@ def test_every_model_and_format_gives_the_same_products_through_process_and_the_
     scene, cfg = load_config(profile)
     with Daemon(inbox, tmp_path / "daemon", scene, cfg) as d:
         d.run(until_idle=True)
-        assert d.status["counts"] == {"products": len(MODELS) * len(FORMATS), "unchanged": 0, "quarantined": 0}, \
+        assert d.status["counts"] == {"products": len(list(inbox.iterdir())), "unchanged": 0, "quarantined": 0}, \
             d.status["last_error"]
     for take in sorted(inbox.iterdir()):
         _same_products(cli / take.name, tmp_path / "daemon" / take.name)
         maps = json.loads((cli / take.name / "maps.json").read_text())
         assert maps["source"]["probe"] == ("mirror_ball" if take.name.startswith("mirror_ball") else "fisheye")
+        assert maps["merge"].get("domain", "").startswith("mosaic") == (take.name == RAW_TAKE)
     # the formats carry the same picture: within a model, 8- and 16-bit, PNG and TIFF agree
     for model in MODELS:
         ref = read_exr(cli / f"{model}-png8" / "radiance.exr")

@@ -216,3 +216,18 @@ def test_a_sensor_that_is_not_bayer_goes_the_developed_way(tmp_path):
     img = develop_linear16(data)
     assert img.dtype == np.uint16 and img.shape == (48, 72, 3)
     assert np.allclose(np.median(img[8:-8, 8:-8], axis=(0, 1)) / 65535, v / 100, rtol=0.01)
+
+
+def test_a_raw_file_states_its_exposure_even_under_ten_microseconds():
+    """LibRaw gives the ExposureTime as float32; a 1 us exposure (the simulator's shortest) is not the
+    0 its nearest fraction of denominator 100000 would be, and 1/3 s is 1/3, not 0.33333334."""
+    pytest.importorskip("rawpy")
+    pytest.importorskip("tifffile")
+    from processing.hdr.raw_mosaic import read_mosaic
+    from sim.dng import dng_bytes
+
+    mosaic = np.full((64, 64), 2000, np.uint16)
+    for t in (Fraction(1, 1_000_000), Fraction(1, 3), Fraction(7, 1_000_000), Fraction(30)):
+        m = read_mosaic(dng_bytes(mosaic, 512, 15600, t))
+        assert m.exposure_s == pytest.approx(float(t), rel=1e-6) and m.meta["file_exposure_s"] == m.exposure_s
+    assert read_mosaic(dng_bytes(mosaic, 512, 15600, Fraction(1, 3))).exposure_s == 1 / 3

@@ -7,6 +7,7 @@ import os
 import numpy as np
 import pytest
 
+from processing.bake import reference
 from processing.errors import TakeError
 from processing.formats.image_files import read_exr
 from processing.formats.take import read_take
@@ -48,6 +49,16 @@ def test_a_simulated_raw_take_processes_to_the_truth(tmp_path, capsys):
     lights = json.loads((out / maps["lights"]).read_text())
     first = lights[0] if isinstance(lights, list) else lights["lights"][0]
     assert _angle_deg(first["direction"], sun["direction"]) < 1.0
+    # merged per photosite, the sun is measured, not clipped: the developed frames' white balance pushed
+    # its red and blue past 65535, so the frame-domain merge flagged it and gave it 7% too much (seeds 1, 2, 5)
+    assert maps["merge"]["domain"].startswith("mosaic")
+    e_sun = float((np.asarray(sun["irradiance"]) - sun["background_irradiance"]) @ reference.LUMA)
+    e_got = float(np.asarray(first["irradiance"]) @ reference.LUMA)
+    assert not first["clipped"] and abs(e_got / e_sun - 1) < 0.03, (first, e_sun)
+    n = reference.fibonacci_sphere(200)
+    irr = equirect.sample(read_exr(out / maps["irradiance"]).astype(np.float64), n)
+    full_truth = read_exr(take / "truth" / "environment.exr").astype(np.float64)
+    assert reference.rel_rms(irr, reference.irradiance(full_truth, n) / np.pi) < 0.03  # was 0.066-0.076
 
 
 def test_raw_frames_are_checked_before_decoding(tmp_path):
@@ -82,3 +93,108 @@ def test_sim_record_raw_without_tifffile_says_what_to_install(tmp_path, monkeypa
     assert main(["sim", "record", "--raw", "--rig", str(_small_rig(tmp_path)), "--out", str(tmp_path / "t")]) != 0
     err = capsys.readouterr().err
     assert "pip install tifffile" in err and err.count("\n") == 1 and not (tmp_path / "t").exists()
+
+
+def _bracket(tmp_path, base_us: int, ev_step: float, count: int):
+    cfg = tmp_path / "bracket.toml"
+    cfg.write_text(f"[bracket]\ncount = {count}\nbase_exposure_us = {base_us}\nev_step = {ev_step}\n")
+    return cfg
+
+
+def test_a_sun_clipped_in_every_raw_frame_is_flagged_with_its_physical_bound(tmp_path):
+    from processing.hdr.raw import SATURATION_MARGIN
+    from processing.pipeline import capture_from_take, process_take, unwrap_capture
+    from sim.raw_take import record_raw_take
+
+    # 1, 2 and 4 ms: the sun's photosites clip in every frame
+    take = record_raw_take(tmp_path / "take", seed=3, config=_bracket(tmp_path, 1000, 1.0, 3), probe_size=64,
+                           scene_size=(32, 18))
+    rpu = json.loads((take / "manifest.json").read_text())["cameras"]["probe"]["radiance_per_unit"]
+    sun = max(json.loads((take / "truth" / "lights.json").read_text()), key=lambda L: L["irradiance"][1])
+    with read_take(take) as t:
+        m = unwrap_capture(capture_from_take(t)).merged
+        products = process_take(t)
+    assert m.meta["domain"].startswith("mosaic") and m.clipped.any()
+    # the clipping level (full scale less the margin, the least amplified channel) over the shortest
+    # exposure, in every channel: below the sun's true radiance, as a lower bound must be
+    bound = (1 - SATURATION_MARGIN) / 1e-3 * rpu
+    assert np.allclose(m.radiance[m.clipped], bound, rtol=1e-5)
+    assert bound <= min(sun["radiance"])
+    assert products.env.clipped.any() and products.extraction.lights[0].clipped
+    assert _angle_deg(products.extraction.lights[0].direction, sun["direction"]) < 3.0
+    assert np.isfinite(products.env.radiance).all()
+
+
+def _rewrite_manifest(take, edit):
+    m = json.loads((take / "manifest.json").read_text())
+    edit(m)
+    (take / "manifest.json").write_text(json.dumps(m))
+
+
+def test_a_raw_frame_whose_own_exposure_contradicts_the_manifest_is_refused(tmp_path):
+    from processing.pipeline import process_take
+    from sim.raw_take import record_raw_take
+
+    # 1 EV apart (10 to 160 ms): most photosites well exposed in every frame, for the screen to judge by
+    take = record_raw_take(tmp_path / "take", seed=1, config=_bracket(tmp_path, 10000, 1.0, 5), probe_size=64,
+                           scene_size=(32, 18))
+
+    def quadruple(m):
+        m["frames"][2]["exposure_us"] *= 4
+    _rewrite_manifest(take, quadruple)
+    with read_take(take) as t, pytest.raises(TakeError) as exc:
+        process_take(t)
+    msg = str(exc.value)
+    assert exc.value.kind == "exposures" and "probe_002.dng says 0.04 s, the manifest 160000 us" in msg, msg
+    assert "\n" not in msg
+
+    # a manifest whose exposures were taken from the files is not second-guessed: the merge's screen
+    # then finds the one frame whose photosites contradict it, and leaves it out
+    def from_files(m):
+        m["frames"][2]["exposure_source"] = "exif"
+    _rewrite_manifest(take, from_files)
+    with read_take(take) as t:
+        products = process_take(t)
+    assert 2 not in products.meta["merge"]["frames_used"]
+    assert any("frame 2" in w for w in products.meta["warnings"]), products.meta["warnings"]
+
+
+def test_raw_takes_keep_the_bracket_checks(tmp_path):
+    from processing.pipeline import process_take
+    from sim.raw_take import record_raw_take
+
+    dark = record_raw_take(tmp_path / "dark", seed=1, config=_bracket(tmp_path, 1, 1.0, 2), probe_size=64,
+                           scene_size=(32, 18))
+    with read_take(dark) as t, pytest.raises(TakeError) as exc:
+        process_take(t)
+    assert exc.value.kind == "all_black", exc.value
+
+    # exposures reversed (and said to come from the files, so only the photosites can tell)
+    take = record_raw_take(tmp_path / "take", seed=1, probe_size=64, scene_size=(32, 18))
+
+    def reverse(m):
+        probe = [f for f in m["frames"] if f["role"] == "probe"]
+        for f, us in zip(probe, [f["exposure_us"] for f in probe][::-1]):
+            f["exposure_us"], f["exposure_source"] = us, "exif"
+    _rewrite_manifest(take, reverse)
+    with read_take(take) as t, pytest.raises(TakeError) as exc:
+        process_take(t)
+    assert exc.value.kind == "exposures" and "contradicts their exposure times" in str(exc.value), exc.value
+
+
+def test_a_raw_take_merges_with_its_sensor_noise_and_refuses_a_malformed_one(tmp_path):
+    from processing.pipeline import capture_from_take, process_take
+    from sim.raw_take import record_raw_take
+
+    take = record_raw_take(tmp_path / "take", seed=2, probe_size=64, scene_size=(32, 18))
+    noise = json.loads((take / "manifest.json").read_text())["cameras"]["probe"]["raw"]["noise"]
+    with read_take(take) as t:
+        products = process_take(t)
+    assert products.meta["merge"]["noise"] == noise  # the simulated sensor's full well and read noise
+
+    def loud(m):
+        m["cameras"]["probe"]["raw"]["noise"] = {"shot": -1.0, "read": 0.0}
+    _rewrite_manifest(take, loud)
+    with read_take(take) as t, pytest.raises(TakeError) as exc:
+        capture_from_take(t)
+    assert exc.value.kind == "manifest" and "cameras.probe.raw.noise" in str(exc.value) and "\n" not in str(exc.value)

@@ -6,27 +6,36 @@ says whether it is one. Before any photosite is unpacked the file's size is chec
 ``limits.MAX_FRAME_PIXELS`` (``check_raw_frame``); a file LibRaw cannot parse is refused in one
 line (``unreadable_image``), one over a limit as ``too_large``.
 
-A RAW frame is decoded (``decode_raw_frame``) to what every 16-bit frame of a take is: (H, W, 3)
-uint16 RGB, here linear, so the take's manifest names the probe camera's response
-``{"model": "linear"}`` and the pipeline's merge reads ``code / 65535`` as the linear value. The
-development is lightrig's own (``processing.hdr.raw_mosaic``): black level subtracted, the
-file's as-shot white balance (the smallest multiplier 1), a bilinear demosaic, the camera matrix
-to linear Rec.709; 65535 is the sensor's full scale (white - black) of the least amplified
-channel. Every pixel that a photosite at its clipping point reaches through the demosaic is set
-to 65535 in every channel, so the merge treats it as clipped in that frame instead of taking a
-spread saturated value for a measurement. A sensor that is not 2 x 2 Bayer (X-Trans, Foveon) is
-developed by LibRaw instead (``processing.hdr.raw.read_raw``), its clip mask as that gives it.
+A RAW frame is read once (``decode_raw_frame``). Its Bayer mosaic is kept (``RawDecoded.mosaic``)
+with the exposure its file states: the pipeline merges a RAW take's probe bracket per photosite
+from these (``processing.hdr.raw_mosaic``, ``processing.pipeline``). It is also developed to what
+every 16-bit frame of a take is, (H, W, 3) uint16 linear RGB, for the bracket checks, the preview
+and any reader of the take's images; the manifest names the probe camera's response
+``{"model": "linear"}``. The development is lightrig's own: black level subtracted, the file's
+as-shot white balance (the smallest multiplier 1), a bilinear demosaic, the camera matrix to
+linear Rec.709; 65535 is the sensor's full scale (white - black) of the least amplified channel.
+Every pixel that a photosite at its clipping point reaches through the demosaic is set to 65535
+in every channel, so a merge of these frames (a sensor that is not Bayer) treats it as clipped in
+that frame instead of taking a spread saturated value for a measurement. A sensor that is not
+2 x 2 Bayer (X-Trans, Foveon) has no mosaic here: it is developed by LibRaw
+(``processing.hdr.raw.read_raw``), its clip mask as that gives it, and the pipeline merges the
+developed frames.
 """
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from processing.errors import InputError, TakeError
 from processing.formats import limits
 from processing.formats.members import read_fd
+
+if TYPE_CHECKING:
+    from processing.hdr.raw_mosaic import Mosaic
 
 RAW_SUFFIXES = (".dng", ".cr2", ".cr3", ".nef", ".arw")
 _DEVELOP = "bilinear"
@@ -75,8 +84,23 @@ def check_raw_frame(fd: int, what: str) -> tuple[int, int]:
     return w * h * (2 + 4 * 4 + 6), w * h
 
 
+@dataclass
+class RawDecoded:
+    """A RAW frame as a take holds it: its linear 16-bit development, its Bayer mosaic (None for a
+    sensor that is not 2 x 2 Bayer) for the mosaic-domain merge, and the exposure its file states."""
+
+    image: np.ndarray  # (H, W, 3) uint16 linear Rec.709, clipped pixels at 65535
+    mosaic: Mosaic | None
+    file_exposure_s: float | None  # the file's own exposure time (LibRaw's), None where it gives none
+
+
 def develop_linear16(data: bytes, what: str = "RAW frame") -> np.ndarray:
     """A RAW file's bytes developed to (H, W, 3) uint16 linear Rec.709, clipped pixels at 65535."""
+    return decode_raw(data, what).image
+
+
+def decode_raw(data: bytes, what: str = "RAW frame") -> RawDecoded:
+    """A RAW file's bytes read once: its mosaic, and its development (``develop_mosaic16``)."""
     from processing.hdr import raw_mosaic
 
     try:
@@ -85,6 +109,14 @@ def develop_linear16(data: bytes, what: str = "RAW frame") -> np.ndarray:
         return _developed_by_libraw(data, what)
     except InputError as exc:
         raise _take_error(exc, what) from None
+    return RawDecoded(develop_mosaic16(m), m, m.meta.get("file_exposure_s"))
+
+
+def develop_mosaic16(m: Mosaic) -> np.ndarray:
+    """A mosaic developed to (H, W, 3) uint16 linear Rec.709 (its own as-shot white balance, bilinear),
+    every pixel a clipped photosite reaches through the demosaic at 65535."""
+    from processing.hdr import raw_mosaic
+
     wb = raw_mosaic.white_balance(m, "camera")
     v, clipped = m.values(slice(None))
     site = (v * wb[m.colors]).astype(np.float32)
@@ -94,7 +126,7 @@ def develop_linear16(data: bytes, what: str = "RAW frame") -> np.ndarray:
     return out
 
 
-def _developed_by_libraw(data: bytes, what: str) -> np.ndarray:
+def _developed_by_libraw(data: bytes, what: str) -> RawDecoded:
     """A sensor that is not 2 x 2 Bayer (X-Trans, Foveon): LibRaw's linear development, clipped pixels at 65535."""
     from processing.hdr.raw import read_raw
 
@@ -104,9 +136,9 @@ def _developed_by_libraw(data: bytes, what: str) -> np.ndarray:
         raise _take_error(exc, what) from None
     out = np.clip(np.rint(f.linear * 65535.0), 0, 65535).astype(np.uint16)
     out[f.clipped] = 65535
-    return out
+    return RawDecoded(out, None, f.meta.get("file_exposure_s"))
 
 
-def decode_raw_frame(fd: int, what: str) -> np.ndarray:
-    """The open RAW frame file's pixels (``develop_linear16``), read within the frame limits."""
-    return develop_linear16(read_fd(fd, limits.MAX_FRAME_BYTES, what), what)
+def decode_raw_frame(fd: int, what: str) -> RawDecoded:
+    """The open RAW frame file, read within the frame limits and decoded (``decode_raw``)."""
+    return decode_raw(read_fd(fd, limits.MAX_FRAME_BYTES, what), what)

@@ -21,7 +21,7 @@ from processing.formats import limits
 from processing.formats.atomic import atomic_dir
 from processing.formats.image_files import decode_bytes, read_exr, write_encoded
 from processing.formats.members import open_member, read_fd
-from processing.formats.raw_frames import check_raw_frame, decode_raw_frame, is_raw_name
+from processing.formats.raw_frames import RawDecoded, check_raw_frame, decode_raw_frame, is_raw_name
 from processing.probe.geometry import ProbeGeometry, probe_from_json
 from processing.probe.intrinsics import Intrinsics, is_number
 
@@ -100,7 +100,9 @@ class Take:
     """A take read and validated once: manifest, frame records and (when loaded) their images.
 
     A context manager: leaving the ``with`` block releases frames mapped with ``map_frames``
-    (``release``), so their files may be rewritten again.
+    (``release``), so their files may be rewritten again. ``raw``: per RAW frame file, what it was
+    read as (``processing.formats.raw_frames.RawDecoded``: its mosaic and stated exposure; its
+    development is in ``images``).
     """
 
     root: Path
@@ -108,6 +110,7 @@ class Take:
     frames: list[FrameRecord]
     images: dict[str, np.ndarray] = field(default_factory=dict)
     mapped: list = field(default_factory=list, repr=False)  # processing.formats.tiff.MappedFrame of mapped frames
+    raw: dict[str, RawDecoded] = field(default_factory=dict, repr=False)
     _probe: ProbeGeometry | None = field(default=None, repr=False, compare=False)
 
     @property
@@ -138,8 +141,26 @@ class Take:
 
     def image(self, rec: FrameRecord) -> np.ndarray:
         if rec.file not in self.images:
-            self.images[rec.file] = read_image(self.root, rec.file)
+            self.images[rec.file] = self._read(rec)
         return self.images[rec.file]
+
+    def raw_frame(self, rec: FrameRecord) -> RawDecoded | None:
+        """A RAW frame's mosaic and stated exposure (``RawDecoded``); None for a frame that is not RAW."""
+        if not is_raw_name(rec.file):
+            return None
+        if rec.file not in self.raw:
+            self.images[rec.file] = self._read(rec)
+        return self.raw[rec.file]
+
+    def _read(self, rec: FrameRecord) -> np.ndarray:
+        fd = open_member(self.root, rec.file, f"take {self.root}: frame file")
+        try:
+            img, raw = _decode_frame(fd, self.root, rec.file)
+        finally:
+            os.close(fd)
+        if raw is not None:
+            self.raw[rec.file] = raw
+        return img
 
     @property
     def probe(self) -> ProbeGeometry:
@@ -287,14 +308,20 @@ def read_image(root: Path, rel: str) -> np.ndarray:
     ``processing.formats.members`` opens take files. Raises TakeError if missing or unreadable."""
     fd = open_member(root, rel, f"take {root}: frame file")
     try:
-        return _decode_frame(fd, root, rel)
+        return _decode_frame(fd, root, rel)[0]
     finally:
         os.close(fd)
 
 
-def _decode_frame(fd: int, root: Path, rel: str) -> np.ndarray:
-    if is_raw_name(rel):  # DNG, CR2, CR3, NEF, ARW: developed to 16-bit linear RGB
-        return decode_raw_frame(fd, f"frame file {root / rel}")
+def _decode_frame(fd: int, root: Path, rel: str) -> tuple[np.ndarray, RawDecoded | None]:
+    """A frame's pixels, and for a RAW frame what it was read as (its mosaic, its stated exposure)."""
+    if is_raw_name(rel):  # DNG, CR2, CR3, NEF, ARW: the mosaic kept, developed to 16-bit linear RGB
+        raw = decode_raw_frame(fd, f"frame file {root / rel}")
+        return raw.image, raw
+    return _decode_image(fd, root, rel), None
+
+
+def _decode_image(fd: int, root: Path, rel: str) -> np.ndarray:
     if os.pread(fd, 4, 0) == limits.EXR_MAGIC:
         # Float frames (linear cameras, tests); NaN/Inf are kept here for the checks to name.
         try:
@@ -365,8 +392,10 @@ def _load(take: Take, fds: dict[str, int], map_frames: bool) -> None:
                 take.images[rec.file] = hit.pixels
     # Decoding dominates reading a take; OpenCV releases the GIL, so decode frames in parallel.
     decode = pool("decode", max(2, min(8, os.cpu_count() or 2)))
-    for rec, img in zip(todo, decode.map(lambda r: _decode_frame(fds[r.file], take.root, r.file), todo)):
+    for rec, (img, raw) in zip(todo, decode.map(lambda r: _decode_frame(fds[r.file], take.root, r.file), todo)):
         take.images[rec.file] = img
+        if raw is not None:
+            take.raw[rec.file] = raw
     take.images = {rec.file: take.images[rec.file] for rec in take.frames}  # the manifest's order
 
 

@@ -44,7 +44,6 @@ import io
 import math
 import os
 from dataclasses import dataclass, field
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -170,8 +169,11 @@ def read_raw(src, exposure_s: float | None = None, gain: float = 1.0, white_bala
         white = float(raw.white_level)
         cam_white = raw.camera_white_level_per_channel
         sat = np.asarray(cam_white if cam_white is not None and min(cam_white) > 0 else [white] * 4, float)
+        from processing.hdr.raw_mosaic import simple_seconds
+
+        own = simple_seconds(float(raw.other.shutter_speed))
         if exposure_s is None:
-            exposure_s = float(Fraction(float(raw.other.shutter_speed)).limit_denominator(100_000))
+            exposure_s = own if own is not None else float("nan")
         t, g = float(exposure_s), float(gain)
         if not (math.isfinite(t) and t > 0 and math.isfinite(g) and g > 0):
             raise InputError(f"{name}: exposure and gain must be positive (got {exposure_s} s, gain {gain}); "
@@ -202,7 +204,8 @@ def read_raw(src, exposure_s: float | None = None, gain: float = 1.0, white_bala
                     out = again.postprocess(**kw, demosaic_algorithm=rawpy.DemosaicAlgorithm.LINEAR)
                 except rawpy.LibRawError as exc2:
                     raise InputError(f"{name}: LibRaw cannot develop it ({type(exc2).__name__})") from None
-        model = {"pattern": raw.color_desc.decode("ascii", "replace"), "raw_type": str(raw.raw_type).split(".")[-1]}
+        model = {"pattern": raw.color_desc.decode("ascii", "replace"), "raw_type": str(raw.raw_type).split(".")[-1],
+                 "file_exposure_s": own}
     if out.shape[:2] != clipped.shape:  # a rotated or cropped development: judge clipping from the output only
         clipped = np.zeros(out.shape[:2], bool)
     clipped |= (out >= _FULL).any(axis=-1)
@@ -323,18 +326,36 @@ def merge_raw(sources, exposures_s=None, gains=None, noise: NoiseModel | None = 
         except raw_mosaic.NotBayer:
             pass  # the developed path below
         else:
-            keep, factors, notes = _screen(mosaics, on_mismatch, exposure_tolerance)
-            m = raw_mosaic.merge_mosaics([mosaics[i] for i in keep], noise, white_balance, demosaic)
-            m.warnings[:0] = notes
-            m.meta.update({"frames_used": keep, "exposure_factors": factors,
-                           "black_levels": [f.black.tolist() for f in mosaics],
-                           "white_levels": [f.white for f in mosaics],
-                           "saturation": [float(f.saturation.min()) for f in mosaics]})
+            m = merge_mosaic_bracket(mosaics, noise, white_balance, demosaic, on_mismatch, exposure_tolerance)
     if m is None:
         m = _merge_developed(sources, ts, gs, noise, white_balance, saturation_margin)
     if space == "acescg":  # a linear map: applied to the merged radiance it equals merging converted frames
         m.radiance = np.maximum(m.radiance @ rec709_to_acescg().T.astype(np.float32), 0).astype(np.float32)
     m.meta["space"] = "linear Rec.709" if space == "rec709" else "ACEScg"
+    return m
+
+
+def merge_mosaic_bracket(mosaics, noise: NoiseModel | None = None, white_balance="camera", demosaic: str = "bilinear",
+                         on_mismatch: str = "exclude", exposure_tolerance: float = 1.5,
+                         footprint: np.ndarray | None = None) -> Merged:
+    """A bracket of ``raw_mosaic.Mosaic`` frames screened for exposures that contradict the
+    photosites, then merged in the mosaic domain (``raw_mosaic.merge_mosaics``).
+
+    ``merge_raw``'s mosaic path and the processing pipeline's merge of a RAW take both come here
+    (``footprint``: the pixels wanted, as ``merge_mosaics`` takes it).
+    ``meta`` adds ``frames_used``, each frame's ``exposure_factors`` (NaN with one frame), and the
+    frames' black levels, white levels and clipping points (raw units).
+    """
+    from processing.hdr import raw_mosaic
+
+    mosaics = list(mosaics)
+    keep, factors, notes = _screen(mosaics, on_mismatch, exposure_tolerance)
+    m = raw_mosaic.merge_mosaics([mosaics[i] for i in keep], noise, white_balance, demosaic, footprint)
+    m.warnings[:0] = notes
+    m.meta.update({"frames_used": keep, "exposure_factors": factors,
+                   "black_levels": [f.black.tolist() for f in mosaics],
+                   "white_levels": [f.white for f in mosaics],
+                   "saturation": [float(f.saturation.min()) for f in mosaics]})
     return m
 
 

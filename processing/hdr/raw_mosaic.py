@@ -34,7 +34,7 @@ from __future__ import annotations
 import io
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from fractions import Fraction
 
 import numpy as np
@@ -97,6 +97,12 @@ class Mosaic:
         r = np.arange(h)[rows] % 2
         return self.pattern.astype(np.uint8)[r[:, None], (np.arange(w) % 2)[None, :]]
 
+    def exposed(self, exposure_s: float, gain: float, margin: float = 0.0) -> Mosaic:
+        """This mosaic (its photosites shared, not copied) with another exposure and gain, its clipping
+        point lowered by ``margin`` of full scale (as ``read_mosaic``'s)."""
+        sat = self.saturation - margin * (self.white - self.black)
+        return replace(self, exposure_s=float(exposure_s), gain=float(gain), saturation=sat)
+
     def values(self, rows: slice) -> tuple[np.ndarray, np.ndarray]:
         """Rows of the mosaic in full-scale units (float32), and where they clipped."""
         raw = self.raw[rows]
@@ -147,11 +153,18 @@ def _open(rawpy, src, max_pixels: int):
 
 
 def _file_exposure(raw) -> float | None:
-    """LibRaw's shutter speed (float32 in the file's metadata) as the nearest simple fraction of a second."""
-    t = float(raw.other.shutter_speed)
+    """LibRaw's shutter speed (float32 in the file's metadata) as the nearest simple fraction of a
+    second where one lies within float32's rounding (1/3 s, not 0.33333334), else as it is (1 us)."""
+    return simple_seconds(float(raw.other.shutter_speed))
+
+
+def simple_seconds(t: float) -> float | None:
+    """A float32-rounded time in seconds as the simple fraction (denominator up to 100000) it rounds,
+    if one is within 1e-6 of it relatively; None for a time that is not positive and finite."""
     if not (math.isfinite(t) and t > 0):
         return None
-    return float(Fraction(t).limit_denominator(100_000))
+    f = float(Fraction(t).limit_denominator(100_000))
+    return f if abs(f - t) <= 1e-6 * t else t
 
 
 def read_mosaic(src, exposure_s: float | None = None, gain: float = 1.0, margin: float = 0.0,
@@ -161,7 +174,8 @@ def read_mosaic(src, exposure_s: float | None = None, gain: float = 1.0, margin:
     Parameters
     ----------
     src : a path or the file's bytes.
-    exposure_s : exposure time in seconds; None = the file's own.
+    exposure_s : exposure time in seconds; None = the file's own (LibRaw's, which ``meta["file_exposure_s"]``
+        holds either way: None where the file gives none).
     gain : the frame's gain as a multiplier.
     margin : fraction of (white - black) below the clipping point still counted as clipped.
     max_pixels : the most photosites a frame may declare (checked before the data is unpacked).
@@ -182,8 +196,9 @@ def read_mosaic(src, exposure_s: float | None = None, gain: float = 1.0, margin:
         white = float(raw.white_level)
         cam_white = raw.camera_white_level_per_channel
         sat = np.asarray(cam_white if cam_white is not None and min(cam_white) > 0 else [white] * 4, np.float64)
+        own = _file_exposure(raw)
         if exposure_s is None:
-            exposure_s = _file_exposure(raw)
+            exposure_s = own
         t, g = float(exposure_s) if exposure_s is not None else float("nan"), float(gain)
         if not (math.isfinite(t) and t > 0 and math.isfinite(g) and g > 0):
             raise InputError(f"{name}: exposure and gain must be positive (got {exposure_s} s, gain {gain}); "
@@ -198,7 +213,7 @@ def read_mosaic(src, exposure_s: float | None = None, gain: float = 1.0, margin:
         m = Mosaic(mosaic, pattern.astype(np.int64), black, white, sat, t, g,
                    np.asarray(raw.camera_whitebalance, np.float64), np.asarray(raw.daylight_whitebalance, np.float64),
                    rgb_cam, {"pattern": raw.color_desc.decode("ascii", "replace"),
-                             "raw_type": str(raw.raw_type).split(".")[-1]})
+                             "raw_type": str(raw.raw_type).split(".")[-1], "file_exposure_s": own})
     return m
 
 
@@ -316,7 +331,7 @@ def grow_mask(mask: np.ndarray, reach: int) -> np.ndarray:
 
 
 def merge_mosaics(mosaics: list[Mosaic], noise: NoiseModel | None = None, white_balance_how="camera",
-                  demosaic_method: str = "bilinear") -> Merged:
+                  demosaic_method: str = "bilinear", footprint: np.ndarray | None = None) -> Merged:
     """Merge RAW mosaics (``read_mosaic``) in the mosaic domain, then develop once to linear Rec.709.
 
     Parameters
@@ -328,6 +343,9 @@ def merge_mosaics(mosaics: list[Mosaic], noise: NoiseModel | None = None, white_
     demosaic_method : 'bilinear' (default: the least noise, which a light probe's smooth
         radiance and its later filtering want) or 'mhc' (Malvar-He-Cutler: sharper edges, about
         1.3x the noise on smooth radiance).
+    footprint : optional (H, W) bool, the pixels wanted (a probe's): outside it the radiance is 0
+        and no pixel is flagged, and the counts and warnings cover it only (all is merged, so the
+        demosaic sees every neighbour).
 
     Returns
     -------
@@ -359,6 +377,12 @@ def merge_mosaics(mosaics: list[Mosaic], noise: NoiseModel | None = None, white_
     rgb[clipped] = np.float32(bound)
     black = (rgb <= 0).any(-1) & ~clipped
     np.maximum(rgb, 0, out=rgb)
+    if footprint is not None:
+        if footprint.shape != clipped.shape:
+            raise InputError(f"the footprint is {footprint.shape}, the mosaics {clipped.shape}")
+        rgb[~footprint] = 0.0
+        clipped &= footprint
+        black &= footprint
     if not np.isfinite(rgb).all() or rgb.max(initial=0) > np.finfo(np.float32).max:
         raise InputError("RAW merge produced non-finite radiance (check exposures and gains)", kind="implausible")
     meta = {"frames": len(mosaics), "exposures_s": [m.exposure_s for m in mosaics], "gains": [m.gain for m in mosaics],
