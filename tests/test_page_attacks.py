@@ -465,6 +465,24 @@ def test_hostile_journal_lines_never_break_the_page(out_copy, caplog):
     assert_no_server_errors(caplog)
 
 
+def test_status_json_is_read_once_per_change_not_per_request(out_copy, monkeypatch):
+    # /status parsed status.json (up to the JSON cap in a hostile OUT) for every request.
+    src = OutSource(out_copy)
+    srv = serve(src)
+    try:
+        time.sleep(0.5)  # the poller's first look (it pokes once, having nothing to compare with)
+        reads = []
+        real = files.SafeDir.read_json
+        monkeypatch.setattr(files.SafeDir, "read_json", lambda self, name, *a: reads.append(name) or real(self, name, *a))
+        for _ in range(5):
+            assert get(srv.port, "/status")[0] == 200
+        assert reads.count("status.json") == 1
+        src.poke()
+        assert json.loads(get(srv.port, "/status")[2])["state"] == "stopped" and reads.count("status.json") == 2
+    finally:
+        srv.close()
+
+
 def test_a_journal_that_is_not_a_file_never_breaks_the_page(out_copy):
     j = out_copy / ".lightrig-daemon" / "journal.jsonl"
     j.unlink()

@@ -167,6 +167,7 @@ class PageServer:
         self._bundles = BundleCache()
         self._build_slots = threading.BoundedSemaphore(BUILD_SLOTS)
         self._encoded: tuple[int, bytes] | None = None
+        self._status: tuple[int, bytes] | None = None
         self._encode_lock = threading.Lock()
         self._closing = threading.Event()
         self._static = {name: _static(name) for name in STATIC}
@@ -209,6 +210,20 @@ class PageServer:
                 return cached[1]
             data = json.dumps(st, default=str, allow_nan=False).encode()
             self._encoded = (st["version"], data)
+            return data
+
+    def status_bytes(self) -> bytes:
+        """``/status``: a running daemon's own status, or read from OUT once per version (status.json
+        is read and encoded once per change however many clients ask, as the state is)."""
+        if self.snapshot is not None:
+            return json.dumps(self.snapshot(), indent=1, default=str).encode()
+        with self._encode_lock:
+            version = self.source.version
+            cached = self._status
+            if cached is not None and cached[0] == version:
+                return cached[1]
+            data = json.dumps(self.source.status_document(), indent=1, default=str, allow_nan=False).encode()
+            self._status = (version, data)
             return data
 
     def bundle(self, pid: str, stamp: str) -> tuple[bytes, bytes] | None:
@@ -371,8 +386,7 @@ class PageServer:
                 if path == "/api/events":
                     return self._events()
                 if path in ("/status", "/status.json"):
-                    doc = page.snapshot() if page.snapshot is not None else page.source.status_document()
-                    return self._send(200, json.dumps(doc, indent=1, default=str).encode(), "application/json")
+                    return self._send(200, page.status_bytes(), "application/json")
                 m = re.fullmatch(r"/api/products/([0-9a-f]{1,1020}|-)/([0-9a-f-]{1,80})/(images\.bin|file/([A-Za-z0-9_.]{1,64}))",
                                  path)
                 if m:
