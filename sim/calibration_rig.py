@@ -103,8 +103,10 @@ def _board_pose_for(cam, spec, rng, target_uv, dist, max_tilt=48.0):
     return R, t
 
 
-def intrinsics_poses(cam, spec, rng, n: int, min_visible: float = 0.5) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Board poses covering the camera's field of view (a grid of targets, random tilts)."""
+def intrinsics_poses(cam, spec, rng, n: int, min_visible: float = 0.5, max_tilt_deg: float = 48.0,
+                     max_incidence_deg: float = 65.0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Board poses covering the camera's field of view (a grid of targets, random tilts up to
+    ``max_tilt_deg`` off the line of sight, the board seen at most ``max_incidence_deg`` off its normal)."""
     poses = []
     bw, _ = spec.size_m
     if isinstance(cam, FisheyeCamera):
@@ -127,9 +129,9 @@ def intrinsics_poses(cam, spec, rng, n: int, min_visible: float = 0.5) -> list[t
             gx, gy = g[k % len(g)]
             target = ((gx + rng.uniform(-0.07, 0.07)) * cam.width, (gy + rng.uniform(-0.07, 0.07)) * cam.height)
             dist = bw * f_eff / (rng.uniform(0.4, 0.6) * cam.width)
-        R, t = _board_pose_for(cam, spec, rng, target, dist)
+        R, t = _board_pose_for(cam, spec, rng, target, dist, max_tilt_deg)
         pts = spec.corner_points() @ R.T + t
-        if _visible_fraction(cam, pts) >= min_visible and _incidence_ok(R, t, spec):
+        if _visible_fraction(cam, pts) >= min_visible and _incidence_ok(R, t, spec, max_incidence_deg):
             poses.append((R, t))
     if len(poses) < n:
         raise InputError("could not place enough board views in the simulated camera")

@@ -29,6 +29,10 @@ MIN_CORNERS = 8          # per view: fewer gives an unstable pose
 MIN_VIEWS = 5            # per camera
 COVERAGE_GRID = (8, 6)   # image cells counted for field-of-view coverage
 MAX_FISHEYE_DEG = 80.0   # corners farther off-axis are left out of a cv2.fisheye calibration
+CORNER_TOL_PX = 0.3      # a corner this far from where its neighbours put it may still be kept ...
+CORNER_TOL_MAD = 5.0     # ... or this many robust deviations past the view's median
+STEEP_DEG = 60.0        # a board seen more than this off its normal is a steep view (reported)
+REACH = 2.01            # the neighbours that place a corner: within this many squares of it
 
 
 @dataclass
@@ -72,8 +76,61 @@ def detect_charuco(image: np.ndarray, spec: BoardSpec, name: str = "", detector=
         return Detection(name, (w, h), np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 3)), nm)
     ids = ids.reshape(-1).astype(int)
     obj = spec.corner_points()[ids]
-    pts = refine_corners(gray, corners.reshape(-1, 2).astype(np.float64), ids, spec)
-    return Detection(name, (w, h), ids, pts, obj, nm)
+    first = corners.reshape(-1, 2).astype(np.float64)
+    pts, keep = choose_corners(first, refine_corners(gray, first, ids, spec), obj)
+    return Detection(name, (w, h), ids[keep], pts[keep], obj[keep], nm)
+
+
+def local_prediction(pts: np.ndarray, obj: np.ndarray, reach: float) -> np.ndarray:
+    """Each corner where its neighbours put it: a homography (board plane -> image, least squares)
+    fitted to the corners within ``reach`` metres of it on the board, itself left out, maps its
+    board point. A plane's image is a homography exactly; over a few squares lens distortion
+    bends it by far less than a misplaced corner is off. NaN where fewer than 6 neighbours."""
+    import cv2
+
+    xy = obj[:, :2]
+    out = np.full(pts.shape, np.nan)
+    for k in range(len(pts)):
+        near = np.max(np.abs(xy - xy[k]), axis=1) <= reach
+        near[k] = False
+        if near.sum() < 6:
+            continue
+        H, _ = cv2.findHomography(xy[near], pts[near], 0)
+        if H is None:
+            continue
+        q = H @ np.array([xy[k, 0], xy[k, 1], 1.0])
+        out[k] = q[:2] / q[2]
+    return out
+
+
+def choose_corners(first: np.ndarray, second: np.ndarray, obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per corner the better of two sub-pixel estimates (the detector's and ``refine_corners``'),
+    and which corners to keep.
+
+    "Better" is nearer to where the corner's neighbours (their second estimates) put it
+    (``local_prediction``); a corner still farther from that than CORNER_TOL_PX, and than
+    CORNER_TOL_MAD robust deviations of the view's others, is dropped: at steep views the
+    detector interpolates corners next to a single marker, or the refinement slides along an
+    edge, and a whole view's fit is bent by a few such corners.
+    """
+    if len(first) < 7:
+        return second, np.ones(len(second), bool)
+    sq = float(np.median(np.diff(np.unique(np.round(obj[:, 0], 9))))) if len(np.unique(obj[:, 0])) > 1 else 1.0
+    pred = local_prediction(second, obj, REACH * sq)
+    d1 = np.linalg.norm(first - pred, axis=1)
+    d2 = np.linalg.norm(second - pred, axis=1)
+    pts = np.where((d1 < d2)[:, None], first, second)
+    pts = np.where(np.isfinite(pred), pts, second)
+    # judged again on the chosen corners' own neighbours
+    pred = local_prediction(pts, obj, REACH * sq)
+    r = np.linalg.norm(pts - pred, axis=1)
+    fin = np.isfinite(r)
+    if fin.sum() < 6:
+        return pts, np.ones(len(pts), bool)
+    med = float(np.median(r[fin]))
+    mad = 1.4826 * float(np.median(np.abs(r[fin] - med)))
+    keep = ~fin | (r <= max(CORNER_TOL_PX, med + CORNER_TOL_MAD * mad))
+    return pts, keep
 
 
 def refine_corners(gray: np.ndarray, pts: np.ndarray, ids: np.ndarray, spec: BoardSpec) -> np.ndarray:
@@ -158,6 +215,7 @@ class IntrinsicsResult:
     used: list[str]
     rejected: list[tuple[str, str]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    steep_views: dict[str, float] = field(default_factory=dict)  # name -> degrees off the board's normal
 
     def to_dict(self) -> dict:
         """The take manifest's ``cameras.<role>.intrinsics`` record."""
@@ -169,7 +227,7 @@ class IntrinsicsResult:
         return {"model": self.model, "reprojection_px": self.rms_px, "views_used": len(self.used),
                 "views_rejected": [{"file": f, "reason": r} for f, r in self.rejected],
                 "std_fx_px": self.std_fx_px, "std_fy_px": self.std_fy_px, "coverage": self.coverage,
-                "per_view_reprojection_px": self.per_view_rms}
+                "per_view_reprojection_px": self.per_view_rms, "steep_views_deg": self.steep_views}
 
 
 def usable(detections: list[Detection], role: str) -> tuple[list[Detection], list[tuple[str, str]]]:
@@ -245,7 +303,24 @@ def calibrate_pinhole(detections: list[Detection], role: str = "scene", rational
     std = np.ravel(std_int)
     res = IntrinsicsResult("pinhole", K, np.ravel(dist), size, float(rms), per, float(std[0]), float(std[1]), cov, counts,
                            [d.name for d in good], rejected)
+    res.steep_views = steep_views(good, rvecs, tvecs)
     return res
+
+
+def steep_views(good: list[Detection], rvecs, tvecs) -> dict[str, float]:
+    """The views whose board is seen more than STEEP_DEG off its normal (at its corners' centre),
+    by name, in degrees: their corners are the least sure (foreshortened squares, markers read at
+    a slant), so the operator hears of them."""
+    import cv2
+
+    out = {}
+    for d, rv, tv in zip(good, rvecs, tvecs):
+        R, _ = cv2.Rodrigues(np.asarray(rv, float))
+        c = R @ d.object_points.mean(axis=0) + np.ravel(tv)
+        ang = math.degrees(math.acos(min(1.0, abs(float(R[:, 2] @ c)) / float(np.linalg.norm(c)))))
+        if ang > STEEP_DEG:
+            out[d.name] = round(ang, 1)
+    return out
 
 
 def calibrate_fisheye(detections: list[Detection], role: str = "probe") -> IntrinsicsResult:

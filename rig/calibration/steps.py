@@ -160,6 +160,9 @@ def _intrinsics_step(cset: CalibrationSet, role: str, th: Thresholds, cal: dict,
     fstd = max(res.std_fx_px / res.K[0, 0], res.std_fy_px / res.K[1, 1])
     m["focal_std_rel"] = fstd
     guide = [f"{f}: {r}" for f, r in res.rejected]
+    if res.steep_views:
+        say(f"  steep views (board seen more than {intrinsics.STEEP_DEG:.0f} deg off its normal): "
+            + ", ".join(f"{n} {a:.0f} deg" for n, a in res.steep_views.items()))
     fails = []
     if res.rms_px > th.reprojection_px:
         fails.append(f"reprojection {res.rms_px:.3f} px > {th.reprojection_px} px")
