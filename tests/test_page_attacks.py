@@ -449,6 +449,22 @@ def _state_ok(out: Path) -> dict:
         srv.close()
 
 
+def test_a_state_that_cannot_be_built_is_said_not_a_dead_page(out_copy, monkeypatch, caplog):
+    # Whatever is not foreseen (a bug, a file of a new kind): before, /api/state answered 500 and
+    # every event stream died at each change; now the page says why and keeps its streams.
+    src = OutSource(out_copy)
+    monkeypatch.setattr(src, "build_state", lambda: 1 / 0)
+    srv = serve(src)
+    try:
+        with caplog.at_level(logging.ERROR, logger="processing.page"):
+            for _ in range(3):
+                status, _, body = get(srv.port, "/api/state")
+                assert status == 200 and "cannot be built" in json.loads(body)["error"]
+        assert len([r for r in caplog.records if r.levelno >= logging.ERROR]) == 1  # not once per request
+    finally:
+        srv.close()
+
+
 def test_hostile_journal_lines_never_break_the_page(out_copy, caplog):
     _journal(out_copy, [
         '{"event": "published", "take": "\\ud800", "outcome": "products"}',

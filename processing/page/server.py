@@ -166,7 +166,7 @@ class PageServer:
         self._streams = threading.BoundedSemaphore(max_streams or max(1, max_connections // 2))
         self._bundles = BundleCache()
         self._build_slots = threading.BoundedSemaphore(BUILD_SLOTS)
-        self._encoded: tuple[int, bytes] | None = None
+        self._encoded: tuple[dict, bytes] | None = None
         self._status: tuple[int, bytes] | None = None
         self._encode_lock = threading.Lock()
         self._closing = threading.Event()
@@ -206,10 +206,12 @@ class PageServer:
         with self._encode_lock:
             st = self.source.state()
             cached = self._encoded
-            if cached is not None and cached[0] == st["version"]:
+            # The same state object (made once per version); a state that could not be built is
+            # made anew at each ask, and so encoded anew.
+            if cached is not None and cached[0] is st:
                 return cached[1]
             data = json.dumps(st, default=str, allow_nan=False).encode()
-            self._encoded = (st["version"], data)
+            self._encoded = (st, data)
             return data
 
     def status_bytes(self) -> bytes:

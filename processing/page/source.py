@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import calendar
 import json
+import logging
 import math
 import os
 import threading
@@ -19,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from processing.page.files import SafeDir, open_dir
+
+log = logging.getLogger(__name__)
 
 HISTORY = 50  # takes in the history table
 QUARANTINE_SHOWN = 100
@@ -183,6 +186,7 @@ class Source:
         self._thread: threading.Thread | None = None
         self._cache: tuple[int, dict] | None = None
         self._build_lock = threading.Lock()  # one build per version, however many streams ask at once
+        self._error_logged = -math.inf
 
     def poke(self) -> None:
         """Something changed: bump the version and wake the event streams."""
@@ -241,7 +245,15 @@ class Source:
             cached = self._cache
             if cached is not None and cached[0] == v:
                 return cached[1]
-            st = _clean(self.build_state())
+            try:
+                st = _clean(self.build_state())
+            except Exception as exc:  # a bug, or a file of a kind not foreseen: the page says so and lives on
+                now = time.monotonic()
+                if now - self._error_logged > 60:  # once a minute: every client asks again
+                    self._error_logged = now
+                    log.exception("operator page: the state cannot be built")
+                return {"mode": self.mode, "title": "", "daemon": None, "products": None, "history": [], "quarantine": [],
+                        "error": f"the state cannot be built: {str(exc)[:300]}", "version": v, "server_time": time.time()}
             st["version"] = v
             st["server_time"] = time.time()
             self._cache = (v, st)

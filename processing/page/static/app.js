@@ -169,8 +169,11 @@ function renderDaemon(st) {
     body.append(tr);
   }
   const err = $("last-error");
-  err.hidden = !(d && d.last_error);
-  if (d && d.last_error) err.textContent = `${clock(d.last_error.time)} ${d.last_error.take || ""}: ${d.last_error.message}`;
+  err.hidden = !(st.error || (d && d.last_error));
+  if (st.error) { // OUT unreadable, or the state could not be built: said, not shown as "finished"
+    err.textContent = String(st.error);
+    badge.textContent = "error"; badge.className = "badge output_error";
+  } else if (d && d.last_error) err.textContent = `${clock(d.last_error.time)} ${d.last_error.take || ""}: ${d.last_error.message}`;
 }
 
 function renderProducts(p) {
