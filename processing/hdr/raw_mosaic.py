@@ -95,7 +95,8 @@ class Mosaic:
         """(rows, W) uint8 colour index of the photosites of these rows."""
         h, w = self.raw.shape
         r = np.arange(h)[rows] % 2
-        return self.pattern.astype(np.uint8)[r[:, None], (np.arange(w) % 2)[None, :]]
+        # the pattern's row pairs repeated along the row: a copy, not a per-photosite gather
+        return np.tile(self.pattern.astype(np.uint8)[r], (1, (w + 1) // 2))[:, :w]
 
     def exposed(self, exposure_s: float, gain: float, margin: float = 0.0) -> Mosaic:
         """This mosaic (its photosites shared, not copied) with another exposure and gain, its clipping
@@ -110,6 +111,14 @@ class Mosaic:
         black = self.black.astype(np.float32)[col]
         v = (raw.astype(np.float32) - black) / (np.float32(self.white) - black)
         return v, raw >= self.saturation[col]
+
+    def site_values(self, sites: tuple[slice, slice], color: int) -> tuple[np.ndarray, np.ndarray]:
+        """``values`` of photosites all of one colour index (a strided slice of one Bayer phase):
+        the same numbers, with the channel's levels as scalars."""
+        raw = self.raw[sites]
+        black = np.float32(self.black[color])
+        v = (raw.astype(np.float32) - black) / (np.float32(self.white) - black)
+        return v, raw >= self.saturation[color]
 
 
 def is_bayer(pattern: np.ndarray) -> bool:
@@ -247,9 +256,12 @@ def merge_sites(mosaics: list[Mosaic], noise: NoiseModel) -> tuple[np.ndarray, n
     tg = t * g
     out = np.empty((h, w), np.float32)
     none = np.empty((h, w), bool)
-    for r0 in range(0, h, _BAND):
-        sl = slice(r0, min(h, r0 + _BAND))
-        vs, clips = zip(*(m.values(sl) for m in mosaics))
+    # one Bayer phase at a time: every photosite of it has one colour, so its levels are scalars
+    bands = [(py, px, r0) for py in (0, 1) for px in (0, 1) for r0 in range(py, h, _BAND)]
+    for dy, dx, r0 in bands:
+        sl = (slice(r0, min(h, r0 + _BAND), 2), slice(dx, None, 2))
+        c = int(mosaics[0].pattern[dy, dx])
+        vs, clips = zip(*(m.site_values(sl, c) for m in mosaics))
         y = np.stack(vs) / tg
         ok = ~np.stack(clips)
         # pass 1: weights ~ t g (the shot-noise optimum) give each photosite's expected signal
@@ -365,8 +377,9 @@ def merge_mosaics(mosaics: list[Mosaic], noise: NoiseModel | None = None, white_
                              "one camera, one crop")
     wb = white_balance(m0, white_balance_how)
     site, none = merge_sites(mosaics, noise)
-    col = m0.colors
-    site *= wb[col].astype(np.float32)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            site[dy::2, dx::2] *= np.float32(wb[m0.pattern[dy, dx]])
     rgb = demosaic(site, m0.pattern, demosaic_method)
     rgb = rgb @ m0.rgb_cam.T.astype(np.float32)
     clipped = grow_mask(none, DEMOSAICS[demosaic_method][0])
