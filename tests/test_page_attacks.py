@@ -549,6 +549,76 @@ def test_what_a_hostile_out_puts_in_the_state_is_bounded(out_copy):
         srv.close()
 
 
+def _outside(tmp_path: Path) -> Path:
+    o = tmp_path / "outside"
+    o.mkdir()
+    (o / "maps.json").write_text('{"secret": "outside-secret", "radiance": "radiance.exr"}')
+    (o / "preview.jpg").write_bytes(b"outside-secret")
+    (o / "reason.txt").write_text("outside-secret\nkind: outside-secret\n")
+    return o
+
+
+def test_links_in_out_and_quarantine_are_never_followed(out_copy, tmp_path):
+    # Sound already (every open is O_NOFOLLOW from a directory descriptor): kept so that it stays so.
+    o = _outside(tmp_path)
+    os.symlink(o, out_copy / "quarantine" / "linked-take")  # a quarantined "take" that is a link
+    (out_copy / "quarantine" / "real-take").mkdir()
+    os.symlink(o / "reason.txt", out_copy / "quarantine" / "real-take" / "reason.txt")  # a linked reason
+    latest = os.readlink(out_copy / "latest")
+    os.unlink(out_copy / "latest")
+    os.symlink(o, out_copy / "latest")  # latest pointing out of OUT (absolute)
+    (out_copy / "status.json").write_text(json.dumps({"state": "idle", "latest": str(o)}))
+    srv = serve(OutSource(out_copy))
+    try:
+        for path in ("/api/state", "/status", "/latest/maps.json", "/latest/preview.jpg"):
+            status, _, body = get(srv.port, path)
+            assert b"outside-secret" not in body, path
+        st = json.loads(get(srv.port, "/api/state")[2])
+        assert st["products"] is None and {q["take"] for q in st["quarantine"]} & {"linked-take", "real-take"} == set()
+    finally:
+        srv.close()
+        os.unlink(out_copy / "latest")
+        os.symlink(latest, out_copy / "latest")
+
+
+def test_products_swapped_for_a_link_while_served_never_leak(out_copy, tmp_path):
+    # Sound already: what was checked is what is read (descriptors, not paths). A thread swaps the
+    # latest products for a link out of OUT and back, as fast as it can, while a client reads.
+    o = _outside(tmp_path)
+    shutil.copy(out_copy / "a" / "radiance.exr", o / "radiance.exr")
+    name = os.readlink(out_copy / "latest")
+    real, spare = out_copy / name, out_copy / (name + ".real")
+    stop = threading.Event()
+
+    def swap():
+        while not stop.is_set():
+            os.rename(real, spare)
+            os.symlink(o, real)
+            os.unlink(real)
+            os.rename(spare, real)
+
+    srv = serve(OutSource(out_copy))
+    t = threading.Thread(target=swap, daemon=True)
+    try:
+        st = json.loads(get(srv.port, "/api/state")[2])
+        p = st["products"]
+        paths = ["/latest/maps.json", "/latest/preview.jpg", p["files"]["preview"], p["files"]["images"],
+                 f"/api/products/{p['id']}/{p['stamp']}/file/maps.json"]
+        t.start()
+        t0 = time.monotonic()
+        n = 0
+        while time.monotonic() - t0 < 1.5:
+            for path in paths:
+                _, _, body = get(srv.port, path)
+                assert b"outside-secret" not in body, path
+                n += 1
+        assert n > 20
+    finally:
+        stop.set()
+        t.join(5)
+        srv.close()
+
+
 def test_names_of_any_bytes_and_markup_reach_the_state_as_text(out_copy):
     names = ["<img src=x onerror=alert(1)>", "line\nbreak", "quote\"'&", os.fsdecode(b"bad-\xff\xfe-utf8")]
     for n in names:
