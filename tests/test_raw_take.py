@@ -198,3 +198,30 @@ def test_a_raw_take_merges_with_its_sensor_noise_and_refuses_a_malformed_one(tmp
     with read_take(take) as t, pytest.raises(TakeError) as exc:
         capture_from_take(t)
     assert exc.value.kind == "manifest" and "cameras.probe.raw.noise" in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_a_take_of_non_bayer_raw_frames_merges_their_developed_frames_and_checks_their_exposures(tmp_path):
+    from fractions import Fraction
+
+    from processing.pipeline import capture_from_take, process_take
+    from sim.dng import CFA_XTRANS, dng_bytes
+    from sim.raw_take import record_raw_take
+
+    take = record_raw_take(tmp_path / "take", seed=4, probe_size=72, scene_size=(32, 18))
+    m = json.loads((take / "manifest.json").read_text())
+    with read_take(take) as t:  # the same photosites, said to lie under an X-Trans filter
+        for rec in t.role("probe"):
+            raw = t.raw_frame(rec).mosaic
+            (take / rec.file).write_bytes(dng_bytes(raw.raw, 512, 15600, Fraction(rec.exposure_us, 10**6),
+                                                    cfa=CFA_XTRANS))
+    with read_take(take) as t:
+        cap = capture_from_take(t)
+        assert cap.raw is None and all(f.dtype == np.uint16 for f in cap.frames)
+        products = process_take(t)
+    assert not products.meta["merge"].get("domain") and np.isfinite(products.env.radiance).all()
+
+    m["frames"][1]["exposure_us"] *= 4
+    (take / "manifest.json").write_text(json.dumps(m))
+    with read_take(take) as t, pytest.raises(TakeError) as exc:
+        capture_from_take(t)
+    assert exc.value.kind == "exposures" and "probe_001.dng" in str(exc.value)
