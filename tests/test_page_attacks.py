@@ -124,6 +124,27 @@ def test_a_query_with_many_fields_is_an_answer_not_a_logged_server_error(product
         srv.close()
 
 
+def test_a_cookie_header_costs_no_cpu_to_read(products):
+    # http.cookies unquotes in quadratic time (CVE-2024-7592): an 8 KB header of backslashes cost
+    # 0.4 s of CPU, holding the interpreter lock, before the token was even compared.
+    from processing.page import access
+
+    evil = {"Cookie": 'x="' + "\\\\" * 3900 + '"'}  # under the 8 KB that used to be parsed
+    t0 = time.process_time()
+    for _ in range(5):
+        assert access.request_token("/", evil, "lightrig_token_1") == (None, False)
+    assert time.process_time() - t0 < 0.1
+    jar = {"Cookie": 'other=1; lightrig_token_1=abcdefghijklmnop-0123; lightrig_token_2="q"'}
+    assert access.request_token("/", jar, "lightrig_token_1") == ("abcdefghijklmnop-0123", False)
+    srv = PageServer(ProductsSource(products), "0.0.0.0", 0, token="abcdefghijklmnop-0123").start()
+    try:
+        name = access.cookie_name(srv.port)
+        assert get(srv.port, "/api/state", {"Cookie": f"a=b; {name}=abcdefghijklmnop-0123"})[0] == 200
+        assert get(srv.port, "/api/state", {"Cookie": f"{name}=abcdefghijklmnop-0124"})[0] == 401
+    finally:
+        srv.close()
+
+
 def test_the_token_never_reaches_the_logs(products, caplog, monkeypatch):
     token = "a-very-secret-token-0123456789"
     srv = PageServer(ProductsSource(products), "0.0.0.0", 0, token=token).start()

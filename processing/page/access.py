@@ -14,7 +14,6 @@ import hmac
 import ipaddress
 import re
 import secrets
-from http.cookies import CookieError, SimpleCookie
 from urllib.parse import parse_qs
 
 from processing.errors import InputError
@@ -82,14 +81,13 @@ def request_token(path_query: str, headers, cookie: str = COOKIE) -> tuple[str |
     auth = headers.get("Authorization", "")
     if auth.startswith("Bearer "):
         return auth[7:].strip(), False
-    raw = headers.get("Cookie")
-    if raw and len(raw) < 8192:
-        try:
-            c = SimpleCookie(raw)
-        except CookieError:
-            return None, False
-        if cookie in c:
-            return c[cookie].value, False
+    # Parsed here, not with http.cookies: its unquoting is quadratic in backslashes (CVE-2024-7592,
+    # 0.4 s of CPU for an 8 KB header on Python 3.11.7), and it ran before the token was checked.
+    # A token is never quoted (TOKEN_RE): name=value pairs split on ";" are all there is to read.
+    for part in (headers.get("Cookie") or "").split(";"):
+        name, eq, value = part.strip().partition("=")
+        if eq and name == cookie:
+            return value.strip(), False
     return None, False
 
 
