@@ -275,6 +275,24 @@ def test_ipv6_loopback_binds_and_checks_its_host_names(products):
     finally:
         srv.close()
 
+
+def test_event_streams_are_capped_and_never_starve_page_requests(products):
+    srv = serve(ProductsSource(products), max_connections=8, max_streams=3)
+    streams = []
+    try:
+        for _ in range(3):
+            s = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+            s.sendall(b"GET /api/events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+            assert s.recv(12) == b"HTTP/1.1 200"
+            streams.append(s)
+        assert get(srv.port, "/api/events")[0] == 503  # the fourth
+        for _ in range(4):
+            assert get(srv.port, "/api/state")[0] == 200  # the page itself is still served
+    finally:
+        for s in streams:
+            s.close()
+        srv.close()
+
 # ------------------------------------------------------------------ files read whole, builds without bound
 def test_large_files_are_streamed_not_read_into_memory(products):
     with open(products / "big.exr", "wb") as f:
