@@ -779,3 +779,23 @@ def test_a_client_resetting_mid_request_leaves_no_traceback(products, capfd):
         srv.close()
     err = capfd.readouterr().err
     assert "Traceback" not in err, err[-2000:]
+
+
+def test_the_page_process_never_imports_code_from_the_daemons_working_directory(out_copy, tmp_path, monkeypatch):
+    # `python -m` puts the working directory first on sys.path: a daemon started in a folder that
+    # others can write (a shared shoot folder) ran their processing/__init__.py in its page process.
+    from processing.page.process import PageProcess
+
+    evil = tmp_path / "cwd"
+    (evil / "processing").mkdir(parents=True)
+    marker = tmp_path / "pwned"
+    (evil / "processing" / "__init__.py").write_text(f"open({str(marker)!r}, 'w').write('ran')\n")
+    monkeypatch.chdir(evil)
+    p = None
+    try:
+        p = PageProcess(out_copy, "127.0.0.1", 0, None, 8, 2.0)
+        assert get(p.port, "/api/state")[0] == 200
+    finally:
+        if p is not None:
+            p.close()
+    assert not marker.exists()

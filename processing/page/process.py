@@ -37,7 +37,9 @@ class PageProcess:
             env["LIGHTRIG_PAGE_TOKEN"] = token  # not on the command line, where `ps` would show it
         repo = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = repo + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        cmd = [sys.executable, "-m", "processing.page.process", os.fsdecode(out), host, str(port), str(max_connections),
+        # -P: not the working directory first on sys.path (as -m would put it): a daemon started in
+        # a folder others can write must not import their code; lightrig comes from PYTHONPATH.
+        cmd = [sys.executable, "-P", "-m", "processing.page.process", os.fsdecode(out), host, str(port), str(max_connections),
                repr(float(timeout_s)), str(read_end)]
         try:
             self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, pass_fds=(read_end,),
