@@ -225,20 +225,20 @@ ENCODED_PROBES = [b"/latest/..%2fstatus.json", b"/latest/%2e%2e/status.json", b"
                   b"/api/products/2e2e/0-0-0/file/maps.json", b"/api/products/2f6574632f706173737764/0/images.bin"]
 
 
-@pytest.mark.parametrize("target", ENCODED_PROBES, ids=[p.decode("latin-1") for p in ENCODED_PROBES])
-def test_encoded_traversals_reach_nothing(out_copy, tmp_path, target):
+def test_encoded_traversals_reach_nothing(out_copy, tmp_path):
     # Sound already (no route decodes its path; names are matched whole): kept so that it stays so.
     (out_copy / "status.json").write_text('{"state": "idle", "secret": "status-secret"}')
     srv = serve(OutSource(out_copy))
     try:
-        s = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
-        s.sendall(b"GET " + target + b" HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n")
-        reply = b""
-        while chunk := s.recv(65536):
-            reply += chunk
-        s.close()
-        assert reply.split(b" ", 2)[1] in (b"400", b"404"), reply[:100]
-        assert b"status-secret" not in reply and b"import" not in reply
+        for target in ENCODED_PROBES:
+            s = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+            s.sendall(b"GET " + target + b" HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n")
+            reply = b""
+            while chunk := s.recv(65536):
+                reply += chunk
+            s.close()
+            assert reply.split(b" ", 2)[1] in (b"400", b"404"), (target, reply[:100])
+            assert b"status-secret" not in reply and b"import" not in reply, target
     finally:
         srv.close()
 
