@@ -45,6 +45,7 @@ class Detection:
     image_points: np.ndarray
     object_points: np.ndarray
     markers: int
+    first_points: np.ndarray | None = None  # the detector's own sub-pixel corners, before the second pass
 
     @property
     def n(self) -> int:
@@ -77,8 +78,7 @@ def detect_charuco(image: np.ndarray, spec: BoardSpec, name: str = "", detector=
     ids = ids.reshape(-1).astype(int)
     obj = spec.corner_points()[ids]
     first = corners.reshape(-1, 2).astype(np.float64)
-    pts, keep = choose_corners(first, refine_corners(gray, first, ids, spec), obj)
-    return Detection(name, (w, h), ids[keep], pts[keep], obj[keep], nm)
+    return Detection(name, (w, h), ids, refine_corners(gray, first, ids, spec), obj, nm, first)
 
 
 def local_prediction(pts: np.ndarray, obj: np.ndarray, reach: float) -> np.ndarray:
@@ -279,8 +279,36 @@ def calibrate_pinhole(detections: list[Detection], role: str = "scene", rational
     good, bad = usable(detections, role)
     _check_enough(good, bad, role)
     size = good[0].size
-    rejected = list(bad)
     flags = (cv2.CALIB_RATIONAL_MODEL if rational else 0) | (cv2.CALIB_FIX_K3 if fix_k3 else 0)
+    first = _solve_pinhole(good, list(bad), role, size, flags)
+    if not any(d.first_points is not None for d in first[0]):
+        return _pinhole_result(*first, size)
+    # the corners judged where lens distortion no longer bends the board's image (a homography there),
+    # then the camera solved again on the corners kept
+    K, dist = first[1], first[2]
+    good2 = [d if d.first_points is None else _choose_undistorted(d, K, dist) for d in first[0]]
+    good2 = [d for d in good2 if d.n >= MIN_CORNERS] or first[0]
+    return _pinhole_result(*_solve_pinhole(good2, list(bad), role, size, flags), size)
+
+
+def _choose_undistorted(d: Detection, K: np.ndarray, dist: np.ndarray) -> Detection:
+    """``d`` with per corner the better of its two estimates and the corners its neighbours
+    contradict dropped (``choose_corners``), judged on undistorted points in pixel units."""
+    f = math.sqrt(K[0, 0] * K[1, 1])
+    a = normalised_points(d.first_points, "pinhole", K, dist) * f
+    b = normalised_points(d.image_points, "pinhole", K, dist) * f
+    pts, keep = choose_corners(a, b, d.object_points)
+    which_first = np.all(np.isclose(pts, a), axis=1)
+    img = np.where(which_first[:, None], d.first_points, d.image_points)
+    return Detection(d.name, d.size, d.ids[keep], img[keep], d.object_points[keep], d.markers, None)
+
+
+def _solve_pinhole(good: list[Detection], rejected: list, role: str, size, flags: int) -> tuple:
+    """cv2.calibrateCameraExtended with the views far above the others' reprojection left out (up
+    to twice): the views used, K, distortion, RMS, per-view RMS, intrinsics' standard deviations,
+    the rejected views, and the used views' poses."""
+    import cv2
+
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     for attempt in range(3):
         obj = [d.object_points.astype(np.float32).reshape(-1, 1, 3) for d in good]
@@ -299,6 +327,10 @@ def calibrate_pinhole(detections: list[Detection], role: str = "scene", rational
         good = [d for d in good if d.name not in out]
     if not (np.isfinite(K).all() and np.isfinite(dist).all() and K[0, 0] > 0 and K[1, 1] > 0):
         raise CalibrationError(f"{role} camera: calibration diverged: capture more varied views")
+    return good, K, dist, rms, per, std_int, rejected, rvecs, tvecs
+
+
+def _pinhole_result(good, K, dist, rms, per, std_int, rejected, rvecs, tvecs, size) -> IntrinsicsResult:
     cov, counts = coverage(good, size)
     std = np.ravel(std_int)
     res = IntrinsicsResult("pinhole", K, np.ravel(dist), size, float(rms), per, float(std[0]), float(std[1]), cov, counts,

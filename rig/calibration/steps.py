@@ -117,10 +117,14 @@ def run_calibration(cset: CalibrationSet, thresholds: Thresholds = Thresholds(),
             _, res = timed(_intrinsics_step, cset, role, thresholds, cal, say, detect, use_shared, fix_k3)
             if res is not None:
                 intr[role] = res
-    if "ball" in steps:
-        timed(_ball_step, cset, intr.get("probe"), thresholds, cal, say)
+    # the probe-to-scene step refines both cameras with the pose (joint.py), so it runs before the
+    # ball is traced through the probe camera; the report keeps the steps' order
     if "probe_to_scene" in steps:
         timed(_extrinsics_step, cset, intr, thresholds, cal, say, detect)
+    if "ball" in steps:
+        timed(_ball_step, cset, intr.get("probe"), thresholds, cal, say)
+        if "probe_to_scene" in steps:
+            results.insert(-1, results.pop())
     if "response" in steps:
         timed(_response_step, cset, cal, say)
 
@@ -218,6 +222,15 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
             say(f"  {exc}")
     if not found:
         return StepResult("ball", "error", errors[0] if errors else "ball not found", guidance=errors)
+    # a view its own self-check finds suspect is set aside while two or more views pass it (as a board
+    # view whose corners do not fit is); with fewer, the step fails on the findings below
+    own = {r.name: ball.self_check([r]) for r in found}
+    passing = [r for r in found if not own[r.name]]
+    aside = [r for r in found if own[r.name]] if len(passing) >= 2 else []
+    if aside:
+        found = passing
+        for r in aside:
+            say(f"  {r.name}: set aside: {own[r.name][0]}")
     fitted, facts = ball.combine(found, probe_res.K, probe_res.dist, probe_res.model, cset.board.ball_marker.ball_radius_m)
     cal["probe"] = {**fitted.to_json(), **facts}
     # the camera that sees the ball, for readers of a one-camera calibration (rig.capture)
@@ -228,7 +241,9 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
          "marker_prediction_error_px": [r.prediction_error_px for r in found],
          "marker_reprojection_px": [r.marker_reprojection_px for r in found], "center_px": list(fitted.center_px),
          "radius_px": fitted.radius_px, "distance": fitted.distance}
-    guide = errors + [w for r in found for w in r.warnings]
+    m["views_set_aside"] = {r.name: own[r.name] for r in aside}
+    guide = errors + [w for r in found for w in r.warnings] + [
+        f"{r.name} was left out of the ball's fit: {own[r.name][0]}" for r in aside]
     fails = []
     if edge > th.ball_edge_px:
         fails.append(f"edge RMS {edge:.3f} px > {th.ball_edge_px} px")
@@ -310,9 +325,11 @@ def _extrinsics_step(cset, intr: dict, th: Thresholds, cal: dict, say, detect) -
     except CalibrationError as exc:
         say(f"  FAIL {exc}")
         return StepResult("probe_to_scene", "error", str(exc), guidance=[str(exc)])
+    m = res.summary()
+    if all(intr[r].model == "pinhole" for r in ("scene", "probe")):
+        _refine_jointly(cset, intr, res, cal, m, say, detect)
     cal["probe_to_scene"] = res.probe_to_scene.tolist()
     cal["probe_position_in_scene_m"] = res.probe_position_m.tolist()
-    m = res.summary()
     guide = [f"{f}: {r}" for f, r in res.rejected] + res.warnings
     fails = []
     sem = res.spread_deg / math.sqrt(max(1, len(res.used)))
@@ -326,6 +343,35 @@ def _extrinsics_step(cset, intr: dict, th: Thresholds, cal: dict, say, detect) -
            f"{res.spread_deg:.3f} deg, uncertainty {sem:.3f} deg" + ("; " + "; ".join(fails) if fails else ""))
     say(f"  {status.upper()} {msg}")
     return StepResult("probe_to_scene", status, msg, m, guide)
+
+
+def _refine_jointly(cset, intr: dict, res, cal: dict, m: dict, say, detect) -> None:
+    """Both cameras' intrinsics and the probe-to-scene pose refined together from every board view
+    (``rig.calibration.joint``); ``intr``, ``res`` and the calibration's camera records take the
+    result, which ``m`` (the step's metrics) describes. Kept separate if the joint fit is worse."""
+    from rig.calibration import joint
+
+    own = {r: [detect(f) for f in intr[r].used if f not in {p[r] for p in cset.views.get("shared", [])}]
+           for r in ("scene", "probe")}
+    pairs = [(detect(p["scene"]), detect(p["probe"])) for p in cset.views.get("shared", []) if p["scene"] in res.used]
+    j = joint.refine(own["scene"], own["probe"], pairs, intr["scene"].K, intr["scene"].dist, intr["probe"].K,
+                     intr["probe"].dist, res.probe_to_scene, res.probe_position_m)
+    worst = max(intr["scene"].rms_px, intr["probe"].rms_px)
+    if not j.rms_after_px <= 1.5 * worst:
+        res.warnings.append(f"the joint refinement fitted worse ({j.rms_after_px:.3f} px) than the cameras alone: "
+                            f"kept them apart")
+        return
+    moved = {}
+    for r, K, d in (("scene", j.K_scene, j.dist_scene), ("probe", j.K_probe, j.dist_probe)):
+        moved[r] = {k: float(v) for k, v in zip(("fx", "fy", "cx", "cy"), (K[0, 0] - intr[r].K[0, 0], K[1, 1] - intr[r].K[1, 1],
+                                                                       K[0, 2] - intr[r].K[0, 2], K[1, 2] - intr[r].K[1, 2]))}
+        intr[r].K, intr[r].dist = K, d
+        cal["cameras"][r] = {"intrinsics": intr[r].to_dict()}
+    turn = extrinsics.angle_deg(j.probe_to_scene, res.probe_to_scene)
+    res.probe_to_scene, res.probe_position_m = j.probe_to_scene, j.probe_position_m
+    m["joint_refinement"] = {"reprojection_px": j.rms_after_px, "intrinsics_change_px": moved, "rotation_change_deg": turn}
+    say(f"  both cameras and the pose refined together: reprojection {j.rms_after_px:.3f} px, principal points moved "
+        + ", ".join(f"{r} ({v['cx']:+.2f}, {v['cy']:+.2f}) px" for r, v in moved.items()) + f", rotation {turn:.3f} deg")
 
 
 def _response_step(cset, cal: dict, say) -> StepResult:
