@@ -28,6 +28,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.ndimage import convolve1d
 
 from processing.probe.geometry import MirrorBall
 from rig.calibration import ball_rim
@@ -143,7 +144,7 @@ def _edge_search(gray: np.ndarray, centre_px: np.ndarray, outline_px: np.ndarray
     k = np.arange(-int(round(4 * sigma / step)), int(round(4 * sigma / step)) + 1) * step
     dog = -k * np.exp(-0.5 * (k / sigma) ** 2)
     dog /= np.sum(np.abs(dog)) / 2.0
-    gs = np.apply_along_axis(lambda r: np.convolve(r, dog, mode="same"), 1, prof)  # d/ds of the smoothed profile
+    gs = convolve1d(prof, dog, axis=1, mode="constant", cval=0.0)  # d/ds of the smoothed profile (np.convolve "same")
     core = np.abs(s) <= half_width
     if outermost:
         g = np.abs(gs)
@@ -211,16 +212,20 @@ def _fit_outline(rays: np.ndarray, px_per_rad: float, rng: np.random.Generator, 
     n = len(rays)
     sw = np.ones(n) if w is None else np.sqrt(w / np.median(w))
     best_in = None
-    for _ in range(300):
-        idx = rng.choice(n, 3, replace=False)
-        try:
-            a, al = _circle_lsq(rays[idx])
-        except (ValueError, np.linalg.LinAlgError):
-            continue
-        err = np.abs(np.arccos(np.clip(rays @ a, -1, 1)) - al) * px_per_rad
-        inl = err < tol_px
-        if best_in is None or inl.sum() > best_in.sum():
-            best_in = inl
+    # the 300 triples' circles at once: each is r v = 1 for its three rays (a = v / |v|, cos(alpha) = 1 / |v|)
+    idx = np.array([rng.choice(n, 3, replace=False) for _ in range(300)])
+    tri = rays[idx]                                                    # (300, 3, 3)
+    solvable = np.abs(np.linalg.det(tri)) > 1e-12
+    v = np.zeros((len(idx), 3))
+    v[solvable] = np.linalg.solve(tri[solvable], np.ones((int(solvable.sum()), 3, 1)))[..., 0]
+    nv = np.linalg.norm(v, axis=1)
+    fine = solvable & (nv > 1.0)
+    if fine.any():
+        a_all = v[fine] / nv[fine, None]
+        al_all = np.arccos(np.minimum(1.0, 1.0 / nv[fine]))
+        err = np.abs(np.arccos(np.clip(rays @ a_all.T, -1, 1)) - al_all[None, :]) * px_per_rad   # (n, T)
+        counts = (err < tol_px).sum(axis=0)
+        best_in = err[:, int(np.argmax(counts))] < tol_px             # the first triple with the most inliers
     if best_in is None or best_in.sum() < max(12, n // 4):
         raise ValueError("no consistent outline")
     inl = best_in
