@@ -799,3 +799,27 @@ def test_the_page_process_never_imports_code_from_the_daemons_working_directory(
         if p is not None:
             p.close()
     assert not marker.exists()
+
+
+def test_view_notices_a_daemon_killed_outright(out_copy):
+    # Not an attack, found on the way: status.json does not change when its daemon is killed, so
+    # `lightrig view OUT` showed it running for as long as the page was open.
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (out_copy / "status.json").write_text(json.dumps({"state": "idle", "pid": proc.pid}))
+        src = OutSource(out_copy)
+        srv = serve(src)
+        try:
+            time.sleep(0.5)  # the poller's first look (it pokes once, having nothing to compare with)
+            assert json.loads(get(srv.port, "/api/state")[2])["daemon"]["running"] is True
+            proc.kill()
+            proc.wait(10)
+            t0 = time.monotonic()
+            while json.loads(get(srv.port, "/api/state")[2])["daemon"]["running"]:
+                assert time.monotonic() - t0 < 10, "still shown running"
+                time.sleep(0.05)
+        finally:
+            srv.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()

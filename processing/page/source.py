@@ -173,6 +173,16 @@ def _clean(x, depth: int = 32):
     return x
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+        return True
+    except PermissionError:
+        return True
+    except OSError:
+        return False
+
+
 class Source:
     """The version counter and the poller both sources share."""
 
@@ -316,6 +326,7 @@ class OutSource(Source):
         self.polls = snapshot is None
         self.history_n = history
         self._maps_cache: dict[str, tuple[str, dict]] = {}
+        self._watched_pid: int | None = None  # the daemon that status.json names, while it should run
 
     def _open_out(self) -> SafeDir | None:
         return open_dir(self.out)
@@ -328,6 +339,10 @@ class OutSource(Source):
                 parts.append((st.st_ino, st.st_size, st.st_mtime_ns))
             except OSError:
                 parts.append(None)
+        # A daemon killed outright leaves status.json as it was: whether it still lives is part of
+        # what the page shows, so its end is a change too.
+        pid = self._watched_pid
+        parts.append(None if pid is None else (pid, _alive(pid)))
         return tuple(parts)
 
     @staticmethod
@@ -403,14 +418,10 @@ class OutSource(Source):
         st = out.read_json("status.json") or {}
         pid = st.get("pid")
         alive = False
-        if isinstance(pid, int) and pid > 0 and st.get("state") != "stopped":
-            try:
-                os.kill(pid, 0)
-                alive = True
-            except PermissionError:
-                alive = True
-            except (OSError, OverflowError):  # OverflowError: a pid no process can have
-                alive = False
+        self._watched_pid = None
+        if isinstance(pid, int) and 0 < pid < 1 << 31 and st.get("state") != "stopped":
+            alive = _alive(pid)
+            self._watched_pid = pid
         st["running"] = alive
         if not alive and st.get("state") not in (None, "stopped"):
             st["state_note"] = f"the daemon is not running (its last state was {st.get('state')})"
