@@ -46,6 +46,12 @@ def _sample(img: np.ndarray, size: int, kind: str) -> tuple[np.ndarray, np.ndarr
     return out, inside
 
 
+def _ball(img: np.ndarray, size: int, kind: str, factor: float) -> np.ndarray:
+    """``factor`` times the map seen through the ball's lookup; ``BACKGROUND`` outside it."""
+    got, inside = _sample(img, size, kind)
+    return np.where(inside[..., None], float(factor) * got, BACKGROUND).astype(np.float32)
+
+
 def ball_normals(size: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals (size, size, 3) of a ball filling a square image seen from +Z, and its mask.
 
@@ -73,9 +79,7 @@ def grey_ball(irradiance: np.ndarray, size: int = 160, albedo: float = GREY_ALBE
     (size, size, 3) float32
         Scene-linear radiance; ``BACKGROUND`` outside the ball.
     """
-    got, inside = _sample(irradiance, size, "grey")
-    rad = float(albedo) * got
-    return np.where(inside[..., None], rad, BACKGROUND).astype(np.float32)
+    return _ball(irradiance, size, "grey", albedo)
 
 
 def chrome_ball(radiance: np.ndarray, size: int = 160, reflectivity: float = 1.0) -> np.ndarray:
@@ -88,6 +92,4 @@ def chrome_ball(radiance: np.ndarray, size: int = 160, reflectivity: float = 1.0
     (size, size, 3) float32
         Scene-linear radiance; ``BACKGROUND`` outside the ball.
     """
-    got, inside = _sample(radiance, size, "chrome")
-    rad = float(reflectivity) * got
-    return np.where(inside[..., None], rad, BACKGROUND).astype(np.float32)
+    return _ball(radiance, size, "chrome", reflectivity)
