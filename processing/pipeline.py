@@ -31,6 +31,7 @@ from processing.bake.baker import BakeOptions, Products
 from processing.bake.lights import Extraction
 from processing.errors import InputError, TakeError, take_error
 from processing.formats import limits
+from processing.formats.raw_frames import quicklook16
 from processing.formats.take import Take
 from processing.hdr import checks
 from processing.hdr.merge import Merged, merge
@@ -78,8 +79,10 @@ class ProbeCapture:
 
     raw: for a RAW bracket, each frame's Bayer mosaic (``processing.hdr.raw_mosaic.Mosaic``, its
     exposure and gain taken from ``exposures_s`` and ``gains``): the merge is then made per
-    photosite (``processing.hdr.raw.merge_mosaic_bracket``) and ``response`` is not used, while
-    ``frames`` (the mosaics' linear 16-bit development) serve the bracket checks and the preview.
+    photosite (``processing.hdr.raw.merge_mosaic_bracket``), ``response`` is not used, the frame
+    size is the mosaics', and ``frames`` are their quick looks
+    (``processing.formats.raw_frames.quicklook16``: linear 16-bit, one pixel per 2 x 2 block of
+    photosites), which the bracket checks (on the footprint at that scale) and the preview use.
     raw_noise: that sensor's noise (``processing.hdr.raw.NoiseModel``; None: typical values).
     """
 
@@ -170,9 +173,19 @@ def check_capture(capture: ProbeCapture, frame_checks: FrameChecks | None = None
     fc = frame_checks or FrameChecks()
     frames = list(capture.frames)
     if frames:
-        checks.check_black_white(frames, capture.exposures_s, capture.gains,
-                                 capture.geometry.footprint(*frames[0].shape[:2]), capture.frame_labels(), capture.name,
-                                 fc.dark_fraction, fc.saturated_fraction)
+        footprint = capture.geometry.footprint(*frame_size(capture))
+        if capture.raw is not None:  # quick looks: a pixel per 2 x 2 block of photosites
+            h, w = frames[0].shape[:2]
+            footprint = footprint[: 2 * h: 2, : 2 * w: 2]
+        checks.check_black_white(frames, capture.exposures_s, capture.gains, footprint, capture.frame_labels(),
+                                 capture.name, fc.dark_fraction, fc.saturated_fraction)
+
+
+def frame_size(capture: ProbeCapture) -> tuple[int, int]:
+    """The probe frames' (height, width) in pixels: a RAW bracket's mosaics', else its frames'."""
+    if capture.raw is not None and len(capture.raw):
+        return capture.raw[0].raw.shape[0], capture.raw[0].raw.shape[1]
+    return capture.frames[0].shape[0], capture.frames[0].shape[1]
 
 
 def unwrap_capture(capture: ProbeCapture, env_height: int | None = None, supersample: int | None = None) -> Unwrapped:
@@ -184,7 +197,7 @@ def unwrap_capture(capture: ProbeCapture, env_height: int | None = None, supersa
     frames = list(capture.frames)
     if not frames:
         raise TakeError(f"{capture.name}: no probe frames", kind="missing_frame")
-    img_h, img_w = frames[0].shape[:2]
+    img_h, img_w = frame_size(capture)
     geo = capture.geometry
     h = env_height or geo.default_env_height()
     t0 = time.perf_counter()
@@ -235,17 +248,17 @@ def _merge_mosaics(capture: ProbeCapture, spans: np.ndarray) -> Merged:
     ``radiance_per_unit`` and, as ``merge(spans=...)`` gives it, 0 and unflagged outside the spans."""
     from processing.hdr import raw
 
-    frames, mosaics = list(capture.frames), list(capture.raw or [])
-    if len(mosaics) != len(frames) or any(mo.raw.shape != f.shape[:2] for mo, f in zip(mosaics, frames)):
-        raise TakeError(f"{capture.name}: {len(mosaics)} RAW mosaics for {len(frames)} frames, or of another size",
-                        kind="unreadable_image")
+    mosaics = list(capture.raw or [])
+    if len(mosaics) != len(capture.exposures_s) or len(mosaics) != len(capture.gains):
+        raise TakeError(f"{capture.name}: {len(mosaics)} RAW mosaics for {len(capture.exposures_s)} exposures and "
+                        f"{len(capture.gains)} gains", kind="manifest")
     rpu = float(capture.radiance_per_unit)
     try:
         if not (np.isfinite(rpu) and rpu > 0):
             raise InputError(f"radiance_per_unit must be positive, got {rpu}")
         exposed = [mo.exposed(t, g, raw.SATURATION_MARGIN) for mo, t, g in zip(mosaics, capture.exposures_s,
                                                                                  capture.gains)]
-        cols = np.arange(frames[0].shape[1])[None, :]
+        cols = np.arange(mosaics[0].raw.shape[1])[None, :]
         m = raw.merge_mosaic_bracket(exposed, capture.raw_noise, footprint=(cols >= spans[:, :1]) & (cols < spans[:, 1:]))
     except TakeError:
         raise
@@ -340,6 +353,9 @@ def capture_from_take(take: Take) -> ProbeCapture:
     if not recs:
         raise TakeError(f"take {take.root}: no probe frames", kind="missing_frame")
     for rec in take.frames:
+        raw = take.raw_frame(rec)
+        if raw is not None and raw.mosaic is not None:
+            continue  # integer photosites: nothing to be NaN (and nothing developed)
         img = take.image(rec)
         if img.dtype.kind == "f" and not np.isfinite(img).all():
             n = int((~np.isfinite(img)).any(axis=-1).sum())
@@ -353,8 +369,9 @@ def capture_from_take(take: Take) -> ProbeCapture:
     _check_raw_exposures(take, recs, raws)
     # every frame a Bayer mosaic: merged per photosite; otherwise (X-Trans, Foveon) the developed frames
     bayer = all(r is not None and r.mosaic is not None for r in raws)
+    frames = [quicklook16(r.mosaic) for r in raws] if bayer else [take.image(r) for r in recs]
     return ProbeCapture(
-        frames=[take.image(r) for r in recs], exposures_s=[r.exposure_us * 1e-6 for r in recs],
+        frames=frames, exposures_s=[r.exposure_us * 1e-6 for r in recs],
         gains=[r.gain for r in recs], geometry=take.probe, probe_to_world=take.probe_to_world,
         response=cam.get("response"), intrinsics=intr, radiance_per_unit=float(cam.get("radiance_per_unit", 1.0)),
         labels=[f"{r.exposure_us} us" for r in recs], name=f"take {take.root}",

@@ -225,3 +225,27 @@ def test_a_take_of_non_bayer_raw_frames_merges_their_developed_frames_and_checks
     with read_take(take) as t, pytest.raises(TakeError) as exc:
         capture_from_take(t)
     assert exc.value.kind == "exposures" and "probe_001.dng" in str(exc.value)
+
+
+def test_the_pipeline_checks_a_raw_take_on_quick_looks_and_develops_nothing(tmp_path):
+    from fractions import Fraction
+
+    from processing.formats.raw_frames import decode_raw, quicklook16
+    from processing.pipeline import process_take
+    from sim.dng import dng_bytes
+    from sim.raw_take import record_raw_take
+
+    # a flat field: each 2 x 2 block one pixel at (raw - black) / (white - black) of full scale
+    flat = np.full((64, 96), 3000, np.uint16)
+    flat[10, 20] = 15600  # one clipped photosite: its block is white
+    q = quicklook16(decode_raw(dng_bytes(flat, 512, 15600, Fraction(1, 100))).mosaic)
+    assert q.shape == (32, 48, 3) and q.dtype == np.uint16
+    level = round((3000 - 512) / (15600 - 512) * 65535)
+    assert (q[5, 10] == 65535).all() and np.abs(q.astype(int) - level)[np.arange(32) != 5].max() <= 1
+
+    take = record_raw_take(tmp_path / "take", seed=1, probe_size=64, scene_size=(32, 18))
+    with read_take(take) as t:
+        products = process_take(t)
+        assert not any(name.endswith(".dng") for name in t.images)  # no probe frame was developed
+        assert t.image(t.role("probe")[0]).shape == (64, 64, 3)  # one is when asked for
+    assert products.preview_inputs["brackets"][0][1].shape == (32, 32, 3)

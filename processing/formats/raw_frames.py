@@ -8,23 +8,23 @@ line (``unreadable_image``), one over a limit as ``too_large``.
 
 A RAW frame is read once (``decode_raw_frame``). Its Bayer mosaic is kept (``RawDecoded.mosaic``)
 with the exposure its file states: the pipeline merges a RAW take's probe bracket per photosite
-from these (``processing.hdr.raw_mosaic``, ``processing.pipeline``). It is also developed to what
-every 16-bit frame of a take is, (H, W, 3) uint16 linear RGB, for the bracket checks, the preview
-and any reader of the take's images; the manifest names the probe camera's response
-``{"model": "linear"}``. The development is lightrig's own: black level subtracted, the file's
-as-shot white balance (the smallest multiplier 1), a bilinear demosaic, the camera matrix to
+from these (``processing.hdr.raw_mosaic``, ``processing.pipeline``), and checks it and shows it in
+the preview through ``quicklook16`` (a pixel per 2 x 2 block). When a reader asks for the frame's
+image (``Take.image``) it is developed (``RawDecoded.image``, ``develop_mosaic16``) to what every
+16-bit frame of a take is, (H, W, 3) uint16 linear RGB; the manifest names the probe camera's
+response ``{"model": "linear"}``. The development is lightrig's own: black level subtracted, the
+file's as-shot white balance (the smallest multiplier 1), a bilinear demosaic, the camera matrix to
 linear Rec.709; 65535 is the sensor's full scale (white - black) of the least amplified channel.
 Every pixel that a photosite at its clipping point reaches through the demosaic is set to 65535
-in every channel, so a merge of these frames (a sensor that is not Bayer) treats it as clipped in
-that frame instead of taking a spread saturated value for a measurement. A sensor that is not
-2 x 2 Bayer (X-Trans, Foveon) has no mosaic here: it is developed by LibRaw
-(``processing.hdr.raw.read_raw``), its clip mask as that gives it, and the pipeline merges the
-developed frames.
+in every channel, so a merge of these frames treats it as clipped in that frame instead of taking
+a spread saturated value for a measurement. A sensor that is not 2 x 2 Bayer (X-Trans, Foveon)
+has no mosaic here: it is developed by LibRaw when read (``processing.hdr.raw.read_raw``), its
+clip mask as that gives it, and the pipeline merges the developed frames.
 """
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -86,12 +86,20 @@ def check_raw_frame(fd: int, what: str) -> tuple[int, int]:
 
 @dataclass
 class RawDecoded:
-    """A RAW frame as a take holds it: its linear 16-bit development, its Bayer mosaic (None for a
-    sensor that is not 2 x 2 Bayer) for the mosaic-domain merge, and the exposure its file states."""
+    """A RAW frame as a take holds it: its Bayer mosaic (None for a sensor that is not 2 x 2 Bayer)
+    for the mosaic-domain merge, the exposure its file states, and its linear 16-bit development,
+    made when first asked for (``image``): the pipeline merges and checks a Bayer take without it."""
 
-    image: np.ndarray  # (H, W, 3) uint16 linear Rec.709, clipped pixels at 65535
     mosaic: Mosaic | None
     file_exposure_s: float | None  # the file's own exposure time (LibRaw's), None where it gives none
+    developed: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def image(self) -> np.ndarray:
+        """(H, W, 3) uint16 linear Rec.709, clipped pixels at 65535 (``develop_mosaic16``)."""
+        if self.developed is None:
+            self.developed = develop_mosaic16(self.mosaic)
+        return self.developed
 
 
 def develop_linear16(data: bytes, what: str = "RAW frame") -> np.ndarray:
@@ -100,7 +108,8 @@ def develop_linear16(data: bytes, what: str = "RAW frame") -> np.ndarray:
 
 
 def decode_raw(data: bytes, what: str = "RAW frame") -> RawDecoded:
-    """A RAW file's bytes read once: its mosaic, and its development (``develop_mosaic16``)."""
+    """A RAW file's bytes read once: its mosaic (developed later, if asked), or for a sensor that is
+    not Bayer its development by LibRaw."""
     from processing.hdr import raw_mosaic
 
     try:
@@ -109,7 +118,31 @@ def decode_raw(data: bytes, what: str = "RAW frame") -> RawDecoded:
         return _developed_by_libraw(data, what)
     except InputError as exc:
         raise _take_error(exc, what) from None
-    return RawDecoded(develop_mosaic16(m), m, m.meta.get("file_exposure_s"))
+    return RawDecoded(m, m.meta.get("file_exposure_s"))
+
+
+def quicklook16(m: Mosaic) -> np.ndarray:
+    """A mosaic's (H // 2, W // 2, 3) uint16 linear Rec.709 quick look: every 2 x 2 block of
+    photosites one pixel (its R, the mean of its greens, its B; as-shot white balance; the camera
+    matrix), 65535 = full scale, a block holding a clipped photosite at 65535. No interpolation:
+    what the bracket checks and the preview need, for a fraction of a development's time."""
+    from processing.hdr import raw_mosaic
+
+    h2, w2 = m.raw.shape[0] // 2, m.raw.shape[1] // 2
+    wb = raw_mosaic.white_balance(m, "camera")
+    rgb = np.zeros((h2, w2, 3), np.float32)
+    clipped = np.zeros((h2, w2), bool)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            c = int(m.pattern[dy, dx])
+            ch = 1 if c == 3 else c
+            v, cl = m.site_values((slice(dy, 2 * h2, 2), slice(dx, 2 * w2, 2)), c)
+            rgb[..., ch] += v * np.float32(wb[c] * (0.5 if ch == 1 else 1.0))
+            clipped |= cl
+    rgb = rgb @ m.rgb_cam.T.astype(np.float32)
+    out = np.clip(np.rint(rgb * 65535.0), 0, 65535).astype(np.uint16)
+    out[clipped] = 65535
+    return out
 
 
 def develop_mosaic16(m: Mosaic) -> np.ndarray:
@@ -136,7 +169,7 @@ def _developed_by_libraw(data: bytes, what: str) -> RawDecoded:
         raise _take_error(exc, what) from None
     out = np.clip(np.rint(f.linear * 65535.0), 0, 65535).astype(np.uint16)
     out[f.clipped] = 65535
-    return RawDecoded(out, None, f.meta.get("file_exposure_s"))
+    return RawDecoded(None, f.meta.get("file_exposure_s"), out)
 
 
 def decode_raw_frame(fd: int, what: str) -> RawDecoded:

@@ -101,8 +101,8 @@ class Take:
 
     A context manager: leaving the ``with`` block releases frames mapped with ``map_frames``
     (``release``), so their files may be rewritten again. ``raw``: per RAW frame file, what it was
-    read as (``processing.formats.raw_frames.RawDecoded``: its mosaic and stated exposure; its
-    development is in ``images``).
+    read as (``processing.formats.raw_frames.RawDecoded``: its mosaic and stated exposure); a
+    Bayer RAW frame enters ``images`` when ``image`` first asks for it (its development).
     """
 
     root: Path
@@ -141,7 +141,8 @@ class Take:
 
     def image(self, rec: FrameRecord) -> np.ndarray:
         if rec.file not in self.images:
-            self.images[rec.file] = self._read(rec)
+            raw = self.raw_frame(rec)
+            self.images[rec.file] = raw.image if raw is not None else self._read(rec)
         return self.images[rec.file]
 
     def raw_frame(self, rec: FrameRecord) -> RawDecoded | None:
@@ -149,10 +150,18 @@ class Take:
         if not is_raw_name(rec.file):
             return None
         if rec.file not in self.raw:
-            self.images[rec.file] = self._read(rec)
+            self._read(rec)
         return self.raw[rec.file]
 
-    def _read(self, rec: FrameRecord) -> np.ndarray:
+    def frame_size(self, rec: FrameRecord) -> tuple[int, int]:
+        """A frame's (height, width) in pixels, without developing a RAW frame."""
+        raw = self.raw_frame(rec)
+        if raw is not None and raw.mosaic is not None:
+            return raw.mosaic.raw.shape[0], raw.mosaic.raw.shape[1]
+        return self.image(rec).shape[:2]
+
+    def _read(self, rec: FrameRecord) -> np.ndarray | None:
+        """A frame read from its file; a RAW frame goes to ``raw`` (None returned, nothing developed)."""
         fd = open_member(self.root, rec.file, f"take {self.root}: frame file")
         try:
             img, raw = _decode_frame(fd, self.root, rec.file)
@@ -176,7 +185,7 @@ class Take:
         if not rec:
             return None
         frames = self.role(role)
-        h, w = self.image(frames[0]).shape[:2] if frames else (0, 0)
+        h, w = self.frame_size(frames[0]) if frames else (0, 0)
         return Intrinsics.from_json(rec, w, h)
 
     @property
@@ -308,16 +317,17 @@ def read_image(root: Path, rel: str) -> np.ndarray:
     ``processing.formats.members`` opens take files. Raises TakeError if missing or unreadable."""
     fd = open_member(root, rel, f"take {root}: frame file")
     try:
-        return _decode_frame(fd, root, rel)[0]
+        img, raw = _decode_frame(fd, root, rel)
+        return raw.image if raw is not None else img
     finally:
         os.close(fd)
 
 
-def _decode_frame(fd: int, root: Path, rel: str) -> tuple[np.ndarray, RawDecoded | None]:
-    """A frame's pixels, and for a RAW frame what it was read as (its mosaic, its stated exposure)."""
-    if is_raw_name(rel):  # DNG, CR2, CR3, NEF, ARW: the mosaic kept, developed to 16-bit linear RGB
-        raw = decode_raw_frame(fd, f"frame file {root / rel}")
-        return raw.image, raw
+def _decode_frame(fd: int, root: Path, rel: str) -> tuple[np.ndarray | None, RawDecoded | None]:
+    """A frame's pixels, or for a RAW frame what it was read as (its mosaic, its stated exposure;
+    developed only when asked for)."""
+    if is_raw_name(rel):  # DNG, CR2, CR3, NEF, ARW
+        return None, decode_raw_frame(fd, f"frame file {root / rel}")
     return _decode_image(fd, root, rel), None
 
 
@@ -393,10 +403,14 @@ def _load(take: Take, fds: dict[str, int], map_frames: bool) -> None:
     # Decoding dominates reading a take; OpenCV releases the GIL, so decode frames in parallel.
     decode = pool("decode", max(2, min(8, os.cpu_count() or 2)))
     for rec, (img, raw) in zip(todo, decode.map(lambda r: _decode_frame(fds[r.file], take.root, r.file), todo)):
-        take.images[rec.file] = img
         if raw is not None:
             take.raw[rec.file] = raw
-    take.images = {rec.file: take.images[rec.file] for rec in take.frames}  # the manifest's order
+            if raw.mosaic is None:  # developed as it was read (not Bayer)
+                take.images[rec.file] = raw.image
+        else:
+            take.images[rec.file] = img
+    # the manifest's order (a Bayer RAW frame enters when developed)
+    take.images = {rec.file: take.images[rec.file] for rec in take.frames if rec.file in take.images}
 
 
 def _read_manifest(root: Path) -> Any:
