@@ -168,6 +168,11 @@ def test_raw_takes_keep_the_bracket_checks(tmp_path):
     with read_take(dark) as t, pytest.raises(TakeError) as exc:
         process_take(t)
     assert exc.value.kind == "all_black", exc.value
+    white = record_raw_take(tmp_path / "white", seed=1, config=_bracket(tmp_path, 1_000_000, 1.0, 2), probe_size=64,
+                            scene_size=(32, 18))
+    with read_take(white) as t, pytest.raises(TakeError) as exc:
+        process_take(t)
+    assert exc.value.kind == "all_white", exc.value
 
     # exposures reversed (and said to come from the files, so only the photosites can tell)
     take = record_raw_take(tmp_path / "take", seed=1, probe_size=64, scene_size=(32, 18))
