@@ -41,13 +41,38 @@ def test_the_rim_is_the_outermost_darker_inside_edge_not_the_stronger_one_inside
     assert np.all(rim.step[rim.ok] < 0)  # darker inside
 
 
+@pytest.mark.parametrize("blur", [0.3, 0.5, 0.8])
+def test_the_blur_is_measured_on_printed_edges(blur):
+    # a dark square on white, box-filtered over 4 x 4 sub-samples (the pixel: variance 1/12) and
+    # blurred: its edges' sigma is sqrt(blur^2 + 1/12), plus what the bilinear sampling that reads
+    # both these edges and the rim adds (most at the sharpest)
+    import cv2
+
+    ss, n = 4, 120
+    big = np.full((n * ss, n * ss), 200.0, np.float32)
+    big[30 * ss + 1:90 * ss - 2, 33 * ss + 3:87 * ss + 1] = 20.0
+    img = cv2.resize(big, (n, n), interpolation=cv2.INTER_AREA)
+    img = cv2.GaussianBlur(img, (0, 0), blur) + np.random.default_rng(1).normal(0, 0.5, img.shape).astype(np.float32)
+    x0, x1 = 33 + 3 / ss - 0.5, 87 + 1 / ss - 0.5
+    y0, y1 = 30 + 1 / ss - 0.5, 90 - 2 / ss - 0.5
+    c = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    ends = np.stack([c, np.roll(c, -1, axis=0)], axis=1)
+    out = np.array([[0, -1], [1, 0], [0, 1], [-1, 0]], float)
+    true = np.hypot(blur, np.sqrt(1 / 12))
+    assert true - 0.03 < ball_rim.edge_blur(img, ends, out) < true + 0.15
+
+
 @pytest.fixture(scope="module")
 def hazard_views():
-    """Three rigs: the reflected horizon 1 px and 1.5 px inside the lower rim, and 2 px inside with
-    a bright light 1.5 px inside the lower-left rim."""
+    """Four rigs: the reflected horizon 1 px and 1.5 px inside the lower rim, 2 px inside with a
+    bright light 1.5 px inside the lower-left rim, and 3 px inside the upper rim with a light 2.6 px
+    inside the upper right."""
     cases = [(2, BallHazards(reflectivity=0.8, horizon_inside_px=1.0)),
              (4, BallHazards(reflectivity=0.72, horizon_inside_px=1.5)),
-             (5, BallHazards(reflectivity=0.86, horizon_inside_px=2.0, rim_light_inside_px=1.5))]
+             (5, BallHazards(reflectivity=0.86, horizon_inside_px=2.0, rim_light_inside_px=1.5)),
+             # the horizon 3 px inside the upper rim, a light 2.6 px inside the upper right
+             (12, BallHazards(reflectivity=0.75, horizon_inside_px=3.0, horizon_side_deg=270.0,
+                              rim_light_inside_px=2.56, rim_light_side_deg=313.0))]
     out = []
     for seed, hz in cases:
         sc = default_scene(np.random.default_rng(seed))
@@ -70,8 +95,7 @@ def test_the_simulated_horizon_lies_where_asked(hazard_views):
         assert abs((r - t[k]) - hz.horizon_inside_px) < 0.6
 
 
-@pytest.mark.parametrize("k", [0, 1, pytest.param(2, marks=pytest.mark.xfail(
-    strict=True, reason="issue #17 open: the horizon 2 px and a light 1.5 px inside the lower rim still cost 0.18 px"))])
+@pytest.mark.parametrize("k", [0, 1, 2, 3])
 def test_the_ball_is_located_to_a_seventh_of_a_pixel_past_the_reflected_horizon(hazard_views, k):
     sc, hz, codes, truth = hazard_views[k]
     res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion))

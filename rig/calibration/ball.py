@@ -9,7 +9,7 @@
    strongest derivative-of-Gaussian response is found to a fraction of a pixel; round that first
    fit the rim itself is then located twice by ``rig.calibration.ball_rim`` (the outermost
    darker-inside edge of each ray, told apart from reflections just inside it, each ray weighted
-   by how well it fixes the rim).
+   by how well it fixes the rim, its blur bounded by the one measured on the marker's edges).
 3. Fit: the outline of a sphere seen by a calibrated camera is a cone of viewing rays, i.e. a small
    circle on the sphere of directions: unit rays r with r . a = cos(alpha). The edge points are
    undistorted to rays and that circle is fitted robustly (RANSAC, then weighted least squares on
@@ -106,6 +106,19 @@ def marker_pose(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinho
     t = tv.reshape(3)
     proj = _project(obj @ R.T + t, K, dist, model)
     return R, t, float(np.sqrt(np.mean(np.sum((proj - c) ** 2, axis=1))))
+
+
+def _marker_blur(gray: np.ndarray, R: np.ndarray, t: np.ndarray, spec: BoardSpec, K, dist, model: str) -> float:
+    """The camera's blur at the ball's distance, from the ball marker's outer edges (black border
+    on its white margin): a printed step, which the rim's reflections cannot imitate."""
+    half = spec.ball_marker.length_m / 2.0
+    obj = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]], np.float64)
+    c = _project(obj @ R.T + t, K, dist, model)
+    ends = np.stack([c, np.roll(c, -1, axis=0)], axis=1)
+    d = ends[:, 1] - ends[:, 0]
+    nrm = np.stack([d[:, 1], -d[:, 0]], axis=1) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    nrm *= np.sign(np.sum((ends.mean(axis=1) - c.mean(axis=0)) * nrm, axis=1))[:, None]   # towards the margin
+    return ball_rim.edge_blur(gray, ends, nrm)
 
 
 def _basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -279,6 +292,8 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     K = np.asarray(K, float)
     dist = np.asarray(dist, float)
     R, t, mk_rms = marker_pose(image, spec, K, dist, model, name)
+    gray = to_gray(image).astype(np.float32)
+    blur = _marker_blur(gray, R, t, spec, K, dist, model)
     bm = spec.ball_marker
     c_pred = R @ np.asarray(bm.ball_offset_m, float) + t
     dc = float(np.linalg.norm(c_pred))
@@ -289,7 +304,6 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     alpha0 = math.asin(bm.ball_radius_m / dc)
     f = math.sqrt(K[0, 0] * K[1, 1])
     r_px0 = f * math.tan(alpha0)
-    gray = to_gray(image).astype(np.float32)
     phi = np.arange(n_rays) * (2 * math.pi / n_rays)
     rng = np.random.default_rng(seed)
     a, alpha = a0, alpha0
@@ -311,7 +325,7 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
         ctr = _project(a[None], K, dist, model)[0]
         outline = _project(_outline_dirs(a, alpha, phi), K, dist, model)
         s, prof, nrm, valid = ball_rim.profiles(gray, ctr, outline)
-        rim = ball_rim.locate_rim(s, prof, valid)
+        rim = ball_rim.locate_rim(s, prof, valid, blur)
         ok = rim.ok
         if ok.sum() < 24:
             raise CalibrationError(f"{name}: too little of the ball's rim stands out from its background: give the "

@@ -15,7 +15,9 @@ positions searched on a grid), with a model of the rim and at most one more edge
     I(s) = c0 + c1 s + c_in Phi((e_in - s) / sigma) + c_rim Phi((e_rim - s) / sigma),   e_in < e_rim
 
 (s the signed distance along the ray, outward; Phi the normal CDF, a blurred step; sigma the
-optical blur, one for all rays, chosen on the data). The rim is ``e_rim`` with ``c_rim < 0``
+blur, chosen per ray among SIGMAS up to the one measured on the ball marker's printed edges,
+``edge_blur``: the reflection's compressed fine structure near the rim passes for extra blur, and
+a model rim blurred too much sits inside the true one). The rim is ``e_rim`` with ``c_rim < 0``
 (darker inside). Each ray's weight is the Fisher information of ``e_rim`` (the curvature of the
 residual over ``e_rim``, over the noise variance), so rays whose rim is weak, or has a second
 edge too close to resolve, count little in the outline fit.
@@ -36,6 +38,7 @@ SEARCH = 3.0     # the rim is looked for within +-SEARCH px of the current outli
 SIGMAS = (0.35, 0.5, 0.7, 0.95)
 MIN_RIM_SNR = 3.0   # the rim's step over the profile's noise (standard deviation)
 MAX_RIM_STEP = 0.5  # the rim's step at most this fraction of the background's level (image codes)
+EDGE_HALF = 3.0  # half-window across a printed edge, px
 
 
 @dataclass
@@ -144,7 +147,7 @@ def _gaps(sigma: float) -> np.ndarray:
     return np.arange(math.ceil(max(0.5, 1.25 * sigma) * 10.0) / 10.0, INNER - SEARCH - 0.4, 0.1)
 
 
-def locate_rim(s: np.ndarray, prof: np.ndarray, valid: np.ndarray) -> RimEdges:
+def locate_rim(s: np.ndarray, prof: np.ndarray, valid: np.ndarray, sigma: float | None = None) -> RimEdges:
     """The rim along every ray (see the module docstring): per ray the best model over the blur,
     the rim's position and the inner feature's, among those whose rim is darker inside."""
     K = len(prof)
@@ -152,8 +155,12 @@ def locate_rim(s: np.ndarray, prof: np.ndarray, valid: np.ndarray) -> RimEdges:
     best = np.full(K, np.inf)
     pick = np.zeros((K, 3), int)          # per ray: blur index, rim index, gap index of its best model
     c_best = np.zeros(K)
-    curves = np.empty((len(SIGMAS), K, 2 * int(round(SEARCH / 0.1)) + 1))
-    for si, sg in enumerate(SIGMAS):
+    sigmas = SIGMAS
+    if sigma is not None and math.isfinite(sigma):
+        # the reflection's own fine structure passes for more blur than there is: the measured blur bounds it
+        sigmas = (*[x for x in SIGMAS if x < sigma], float(sigma))
+    curves = np.empty((len(sigmas), K, 2 * int(round(SEARCH / 0.1)) + 1))
+    for si, sg in enumerate(sigmas):
         e, g, rss, c_rim, outside = _grid(s, sg, prof)
         # a silhouette's profile: the reflection of the background just inside the rim, darker than the
         # background by the ball's reflectivity (over MAX_RIM_STEP of it would take a ball darker than any mirror)
@@ -171,8 +178,8 @@ def locate_rim(s: np.ndarray, prof: np.ndarray, valid: np.ndarray) -> RimEdges:
         pick[better] = np.stack([np.full(K, si), kbest, gi], axis=1)[better]
         c_best = np.where(better, c_rim[rows, kbest, gi], c_best)
     si, i, j = pick.T
-    sig = np.asarray(SIGMAS, float)[si]
-    gaps = [_gaps(sg) for sg in SIGMAS]
+    sig = np.asarray(sigmas, float)[si]
+    gaps = [_gaps(sg) for sg in sigmas]
     gap = np.array([gaps[a][b] for a, b in zip(si, j)])
     ii = np.clip(i, 1, len(e) - 2)
     y0, y1, y2 = curves[si, rows, ii - 1], curves[si, rows, ii], curves[si, rows, ii + 1]
@@ -213,3 +220,35 @@ def sector_bias(phi: np.ndarray, resid_px: np.ndarray, weight: np.ndarray, secto
             bias[j] = float(np.sum(wj * resid_px[k == j]) / wj.sum())
             share[j] = float(wj.sum() / tot) if tot > 0 else 0.0
     return bias, share
+
+
+def edge_blur(gray: np.ndarray, ends: np.ndarray, outward: np.ndarray) -> float:
+    """The image's blur (sigma, px, as the rim's profiles see it) from printed straight edges.
+
+    ends: (N, 2, 2) the two end points of each edge (px); outward: (N, 2) unit normals. Profiles
+    across the middle 60% of each edge, sampled as ``profiles`` samples the rim, are fitted with a
+    blurred step (level, slope, step) over a grid of positions and blurs; the median of the
+    profiles' own best blurs is returned (robust to a crowded or damaged edge; NaN: none usable).
+    """
+    import cv2
+
+    t = np.linspace(0.2, 0.8, 16)
+    pts = (ends[:, None, 0] * (1 - t)[None, :, None] + ends[:, None, 1] * t[None, :, None]).reshape(-1, 2)
+    n = np.repeat(outward, len(t), axis=0)
+    s = np.arange(-EDGE_HALF, EDGE_HALF + 1e-9, STEP)
+    q = pts[:, None, :] + s[None, :, None] * n[:, None, :]
+    prof = cv2.remap(gray.astype(np.float32), q[..., 0].astype(np.float32), q[..., 1].astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    h, w = gray.shape
+    inside = ((q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)).all(axis=1)
+    prof = prof[inside]
+    if len(prof) < 8:
+        return float("nan")
+    e = np.arange(-1.5, 1.5 + 1e-9, 0.05)
+    sig = np.arange(0.3, 1.2 + 1e-9, 0.025)
+    step = ndtr((s[None, None, :] - e[None, :, None]) / sig[:, None, None])   # (S, E, J), lighter outwards
+    A = np.stack(np.broadcast_arrays(np.ones_like(step), (s / EDGE_HALF)[None, None, :], step), axis=-1)
+    Q, _ = np.linalg.qr(A)
+    proj = np.einsum("kj,sejp->ksep", prof, Q)
+    rss = np.sum(prof ** 2, axis=1)[:, None, None] - np.sum(proj ** 2, axis=-1)   # (K, S, E)
+    return float(np.median(sig[np.argmin(rss.min(axis=2), axis=1)]))
