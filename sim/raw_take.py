@@ -12,7 +12,6 @@ and whose levels are the sensor's. The manifest names the probe camera's respons
 from __future__ import annotations
 
 import datetime as _dt
-from dataclasses import replace
 from fractions import Fraction
 from pathlib import Path
 
@@ -34,28 +33,15 @@ def record_raw_take(out: str | Path, seed: int = 1, world: str | Path | None = N
     ``progress(stage, i, n)`` is told of each frame, as ``rig.capture.record.record_sim_take`` tells it.
     """
     from drivers.sim import SimCamera
-    from rig.capture.config import load_rig_config
+    from rig.capture.record import prepare_sim_recording
     from sim.dng import dng_bytes
     from sim.ground_truth import save_ground_truth
     from sim.raw_sensor import RawSensor
-    from sim.rig import load_sim_rig
-    from sim.world import World
 
-    out = Path(out)
-    if out.exists():
-        raise InputError(f"take {out} already exists; choose another --out (takes are never overwritten)")
-    cfg = load_rig_config(config)
-    simrig = load_sim_rig(rig)
-    if probe is not None:
-        simrig = replace(simrig, probe=replace(simrig.probe, type=probe))
-    if probe_size:
-        simrig = simrig.with_size("probe", probe_size + probe_size % 2, probe_size + probe_size % 2)
-    if scene_size:
-        simrig = simrig.with_size("scene", *scene_size)
+    out, cfg, simrig, w = prepare_sim_recording(out, world, rig, probe, config, probe_size, scene_size, even_probe=True)
     if simrig.probe.width % 2 or simrig.probe.height % 2:
         raise InputError(f"a RAW probe frame has even sides (a 2 x 2 Bayer pattern), the rig's is "
                          f"{simrig.probe.width} x {simrig.probe.height}")
-    w = World.from_toml(world) if world is not None else simrig.load_world()
     b = cfg["bracket"]
     exposures = [int(round(b["base_exposure_us"] * 2.0 ** (b["ev_step"] * i))) for i in range(b["count"])]
     gain = float(cfg["gain"]["value"])

@@ -44,15 +44,10 @@ def meter_scene(camera, start_us: int, target: float, inverse: np.ndarray, itera
     return frame
 
 
-def record_sim_take(out: str | Path, seed: int = 1, world: str | Path | None = None, rig: str | Path | None = None,
-                    probe: str | None = None, config: str | Path | None = None,
-                    progress: Callable[[str, int, int], None] | None = None, probe_size: int | None = None,
-                    scene_size: tuple[int, int] | None = None, frame_format: str = "png") -> Path:
-    """Capture a probe bracket and a scene frame from the simulated rig; write a take with ground truth.
-
-    ``frame_format``: ``png`` or ``tiff`` (uncompressed, fast to read; see processing.formats.take.frame_records).
-    """
-    from sim.ground_truth import save_ground_truth
+def prepare_sim_recording(out, world, rig, probe, config, probe_size, scene_size, even_probe: bool = False):
+    """What a simulated recording starts from: (out as a Path, refused if it exists; the rig
+    config; the simulated rig with the probe type and frame sizes asked for; the world).
+    ``even_probe`` rounds the probe's size up to even sides (a RAW frame's 2 x 2 Bayer pattern)."""
     from sim.rig import load_sim_rig
     from sim.world import World
 
@@ -64,10 +59,25 @@ def record_sim_take(out: str | Path, seed: int = 1, world: str | Path | None = N
     if probe is not None:
         simrig = replace(simrig, probe=replace(simrig.probe, type=probe))
     if probe_size:
-        simrig = simrig.with_size("probe", probe_size, probe_size)
+        side = probe_size + probe_size % 2 if even_probe else probe_size
+        simrig = simrig.with_size("probe", side, side)
     if scene_size:
         simrig = simrig.with_size("scene", *scene_size)
     w = World.from_toml(world) if world is not None else simrig.load_world()
+    return out, cfg, simrig, w
+
+
+def record_sim_take(out: str | Path, seed: int = 1, world: str | Path | None = None, rig: str | Path | None = None,
+                    probe: str | None = None, config: str | Path | None = None,
+                    progress: Callable[[str, int, int], None] | None = None, probe_size: int | None = None,
+                    scene_size: tuple[int, int] | None = None, frame_format: str = "png") -> Path:
+    """Capture a probe bracket and a scene frame from the simulated rig; write a take with ground truth.
+
+    ``frame_format``: ``png`` or ``tiff`` (uncompressed, fast to read; see processing.formats.take.frame_records).
+    """
+    from sim.ground_truth import save_ground_truth
+
+    out, cfg, simrig, w = prepare_sim_recording(out, world, rig, probe, config, probe_size, scene_size)
     b = cfg["bracket"]
     plan = BracketPlan.geometric(b["base_exposure_us"], b["count"], b["ev_step"], cfg["gain"]["value"])
     step = (lambda i, n: progress("probe bracket", i, n)) if progress else None
