@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
-from rig.calibration import ball_rim
+from rig.calibration import ball, ball_rim
 from rig.calibration.ball import locate_ball
 from rig.calibration.ball import self_check as ball_self_check
 from rig.calibration.intrinsics import to_gray
@@ -125,6 +125,32 @@ def test_a_rim_pulled_in_along_one_side_is_caught_by_the_self_check():
     assert np.linalg.norm(biased.center_px - truth["center_px"]) > 0.3  # the case is biased ...
     problems = ball_self_check([biased])
     assert problems and "sector" in " ".join(problems)  # ... and the check says so
+
+
+def _rng_hazards(seed: int) -> BallHazards:
+    # the randomised hazard cases of the #17 table (horizon 2-3 px inside, a light near the rim on even seeds)
+    rng = np.random.default_rng(1000 + seed)
+    hor = float(rng.choice([2.0, 2.5, 3.0]))
+    side = float(rng.choice([90.0, 270.0, 0.0, 180.0, 45.0]))
+    light = None if seed % 2 else float(rng.uniform(1.0, 3.0))
+    refl = float(rng.uniform(0.7, 0.9))
+    return BallHazards(reflectivity=refl, horizon_inside_px=hor, horizon_side_deg=side, rim_light_inside_px=light,
+                       rim_light_side_deg=side + float(rng.uniform(-60, 60)))
+
+
+def test_a_rim_pulled_in_all_round_is_caught_by_its_outer_step(hazard_views):
+    # the horizon 3 px inside the right rim and a light 1.9 px inside the lower right: the whole outline
+    # comes out 0.2 px small, the centre right and the residuals even, so only the profiles' outer side shows it
+    sc = default_scene(np.random.default_rng(18))
+    codes, truth = render_hazard_ball_view(sc, SPEC, _rng_hazards(18), 18)
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion))
+    assert res.radius_px - truth["radius_px"] < -0.15   # the case is biased ...
+    problems = ball_self_check([res])
+    assert problems and "outer step" in " ".join(problems)   # ... and the check says so
+    # while the rims the locator gets right pass it (1, 1.5 px horizons; 3 px with a light, upper rim)
+    for gsc, _hz, gcodes, _truth in (hazard_views[0], hazard_views[1], hazard_views[3]):
+        good = locate_ball(gcodes, SPEC, gsc.probe_cam.K, np.array(gsc.probe_cam.distortion))
+        assert good.outer_shift_px < ball.OUTER_SHIFT_PX
 
 
 def test_a_wrong_ball_size_is_caught_by_the_radius_check(hazard_views):

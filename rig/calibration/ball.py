@@ -58,6 +58,7 @@ class BallResult:
     sector_bias_px: list[float] = field(default_factory=list)  # per 45-degree sector: mean residual, outward +
     sector_weight: list[float] = field(default_factory=list)   # each sector's share of the fit's weight
     center_sigma_px: float = float("nan")  # the fitted centre's standard error (from the weighted fit)
+    outer_shift_px: float = float("nan")  # median over the rim's rays: its outermost step's position minus the fitted rim
 
 
 def _project(dirs: np.ndarray, K: np.ndarray, dist: np.ndarray, model: str) -> np.ndarray:
@@ -355,9 +356,11 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
                    "angle_deg": float(ang % 180.0), "coordinates": "undistorted"}
     bias, share = ball_rim.sector_bias(phi[ok][inl_ok], err[inl_ok], wi)
     csig = _centre_sigma(rays[inl_ok], a, alpha, wi, err[inl_ok], f)
+    # the rim's own rays seen from outside: a rim an inner edge pulled in lies inside the profiles' outer step
+    shift = float(np.median(ball_rim.outer_step_shift(s, prof[inl], rim.offset[inl], rim.sigma)))
     return BallResult(name, a, float(alpha), ctr, float(f * math.tan(alpha)), float(1.0 / math.sin(alpha)), pred,
                       float(np.linalg.norm(pred - ctr)), edge_rms, used, n_rays, ellipse, mk_rms, warnings,
-                      float(r_px0), bias.tolist(), share.tolist(), csig)
+                      float(r_px0), bias.tolist(), share.tolist(), csig, shift)
 
 
 def combine(results: list[BallResult], K, dist, model: str, radius_m: float | None) -> tuple[MirrorBall, dict]:
@@ -387,6 +390,9 @@ RADIUS_TOL = 0.06     # fitted radius against the marker's prediction, relative
 SECTOR_TOL_PX = 0.25   # a sector's mean residual about the fitted outline ...
 SECTOR_SHARE = 0.08    # ... in a sector that carries this share of the fit's weight (1/8 is an even share)
 CENTRE_SIGMA_PX = 0.05  # the centre's standard error
+# the profiles' outer step outside the fitted rim (median over its rays); on the hazard views a rim that
+# is truly the silhouette gave -0.07..+0.05 px, one a reflected horizon or light pulled 0.1 px in +0.07 or more
+OUTER_SHIFT_PX = 0.06
 _SIDES = ("right", "lower right", "lower", "lower left", "left", "upper left", "upper", "upper right")
 
 
@@ -400,7 +406,10 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
       rim points it used: the outline has three degrees of freedom, so a rim pulled in along one
       side (a reflection taken for it) cannot be fitted there and leaves that sector inside it;
     - the centre's standard error from the weighted fit: a rim sharp along too little of the
-      outline fixes the centre poorly, whatever its residuals.
+      outline fixes the centre poorly, whatever its residuals;
+    - the rim's rays seen from outside alone (``ball_rim.outer_step_shift``): an edge just inside
+      the rim that pulled the whole outline in (a radius bias, which the residuals cannot show)
+      leaves the profiles' outer step outside the fitted rim.
     """
     out = []
     for r in results:
@@ -417,4 +426,8 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
         if not r.center_sigma_px <= CENTRE_SIGMA_PX:
             out.append(f"{r.name}: the rim's points fix the centre only to {r.center_sigma_px:.2f} px: too little of the "
                        f"outline is sharp (a reflection or a backdrop matching the ball hides the rest)")
+        if r.outer_shift_px > OUTER_SHIFT_PX:
+            out.append(f"{r.name}: the ball's silhouette lies {r.outer_shift_px:.2f} px outside the fitted rim (the "
+                       f"profiles' outer step): an edge just inside the rim, a reflected horizon or light, pulled the "
+                       f"outline in")
     return out

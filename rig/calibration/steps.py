@@ -255,6 +255,7 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
     m["self_check"] = bias
     m["radius_vs_marker_rel"] = [r.radius_px / r.predicted_radius_px - 1.0 for r in found]
     m["sector_bias_px"] = [r.sector_bias_px for r in found]
+    m["outer_shift_px"] = [r.outer_shift_px for r in found]
     if bias:
         fails.append(f"the outline looks biased ({len(bias)} finding{'s' if len(bias) > 1 else ''})")
         guide += bias
