@@ -13,6 +13,7 @@ import pytest
 from rig.calibration.board import BallMarker, BoardSpec, CalibrationError
 from rig.calibration.calibration_set import load_set
 from rig.calibration.interactive import interactive
+from tests.test_calib_wizard import _FakeCamera as _Camera  # the wizard tests' camera
 
 SET_BOARD = BoardSpec(6, 5, 0.045, 0.034, "DICT_4X4_50",
                       ball_marker=BallMarker(id=7, length_m=0.05, ball_offset_m=(0.12, 0.01, -0.03), ball_radius_m=0.04))
@@ -63,19 +64,6 @@ def test_the_cli_passes_the_single_flags_as_overrides_of_the_set(tmp_path, monke
     assert seen["board"].ball_marker.id == 7 and seen["board"].ball_marker.ball_radius_m == 0.04
 
 
-class _Camera:
-    """Serves the given frames in turn (the metadata a camera gives)."""
-
-    def __init__(self, images):
-        from processing.formats.take import Frame, FrameMetadata
-
-        self.frames = [Frame(im, FrameMetadata(1000, 1.0, i, i)) for i, im in enumerate(images)]
-        self.i = 0
-
-    def capture(self, timeout_s=2.0):
-        fr = self.frames[self.i % len(self.frames)]
-        self.i += 1
-        return fr
 
 
 def test_a_frame_without_the_board_is_not_kept_as_a_view(tmp_path):
