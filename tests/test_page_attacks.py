@@ -823,3 +823,26 @@ def test_view_notices_a_daemon_killed_outright(out_copy):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_a_refused_request_says_the_connection_closes(products):
+    """A 401 / 403 / 405 closes its connection and says so: an HTTP/1.1 client that reuses it would
+    otherwise get a reset on its next request (seen from Playwright in CI)."""
+    import http.client
+
+    srv = PageServer(ProductsSource(products), "0.0.0.0", 0, token="k" * 24).start()
+    try:
+        c = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=10)
+        c.request("GET", "/api/state")
+        r = c.getresponse()
+        r.read()
+        assert r.status == 401 and r.getheader("Connection") == "close"
+        c.close()
+        c = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=10)
+        c.request("POST", "/api/state", headers={"Authorization": "Bearer " + "k" * 24})
+        r = c.getresponse()
+        r.read()
+        assert r.status == 405 and r.getheader("Connection") == "close"
+        c.close()
+    finally:
+        srv.close()

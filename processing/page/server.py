@@ -323,6 +323,8 @@ class PageServer:
                 self.send_header("Content-Security-Policy", CSP)
                 for k, v in (extra or {}).items():
                     self.send_header(k, v)
+                if self.close_connection:  # said, so an HTTP/1.1 client does not reuse the closing connection
+                    self.send_header("Connection", "close")
                 self.end_headers()
                 if self.command != "HEAD":
                     self._write(body)
@@ -442,6 +444,7 @@ class PageServer:
                 try:
                     self.close_connection = True
                     self.send_response(200)
+                    self.send_header("Connection", "close")  # the stream ends with the connection
                     self.send_header("Content-Type", "text/event-stream")
                     self.send_header("Cache-Control", "no-store")
                     self.send_header("X-Content-Type-Options", "nosniff")
