@@ -8,6 +8,7 @@ whenever what they show may have changed; the server's event stream waits on it.
 """
 from __future__ import annotations
 
+import abc
 import calendar
 import json
 import logging
@@ -183,7 +184,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
-class Source:
+class Source(abc.ABC):
     """The version counter and the poller both sources share."""
 
     mode = "?"
@@ -269,15 +270,18 @@ class Source:
             self._cache = (v, st)
             return st
 
-    # subclasses
+    # what each kind of source says for itself
+    @abc.abstractmethod
     def fingerprint(self):
-        raise NotImplementedError
+        """Something that changes whenever what the page shows may have changed (the poller compares it)."""
 
+    @abc.abstractmethod
     def build_state(self) -> dict:
-        raise NotImplementedError
+        """The page's state, read now (``state`` caches it per version)."""
 
+    @abc.abstractmethod
     def products_dir(self, pid: str) -> SafeDir | None:
-        raise NotImplementedError
+        """The products directory the page calls ``pid``, opened without following links; None if none."""
 
 
 class ProductsSource(Source):
