@@ -3,7 +3,7 @@
 - ``service``: ``Daemon``, the scheduling, change detection and publishing around the pipeline;
 - ``config``: its ``DaemonConfig`` and ``load_config`` (one profile file for scene and daemon);
 - ``inbox``: which takes in IN are complete; ``journal``: attempts and outcomes, fsynced;
-- ``publish``: the ``latest`` pointer and unchanged products; ``quarantine``: bad takes;
+- ``publish``: the ``latest`` pointer and unchanged products; ``layout``: OUT's names; ``quarantine``: bad takes;
 - ``change``: whether the lighting changed; ``status``: ``status.json``; ``http``: the endpoint;
   ``watch``: inotify (or polling) on IN.
 """

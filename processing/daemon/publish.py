@@ -14,6 +14,7 @@ from pathlib import Path
 
 from processing.daemon.change import Comparison
 from processing.daemon.inbox import snapshot
+from processing.daemon.layout import EXPORTS, QUARANTINE, RESERVED, STATE_DIR  # noqa: F401 (OUT's names, re-exported)
 from processing.daemon.status import now_iso
 from processing.formats.atomic import atomic_dir
 from processing.formats.jsonio import write_json
@@ -84,10 +85,6 @@ def remove_stale_temporaries(dirs: Iterable[Path]) -> None:
                 log.info("removed the unpublished temporary %s left by an earlier run", entry.path)
 
 
-STATE_DIR = ".lightrig-daemon"  # OUT's entries the daemon owns: no take may be called so
-QUARANTINE = "quarantine"
-EXPORTS = "exports"  # OUT/exports/<take>/<format>/: the profile's [export] formats of each update
-RESERVED = frozenset({QUARANTINE, EXPORTS, "latest", "latest.json", "status.json", STATE_DIR})
 
 
 def check_out_dir(out: Path, marker: str = STATE_DIR, owner: str = "daemon") -> None:

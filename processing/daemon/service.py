@@ -39,6 +39,7 @@ from processing.daemon.hooks import DaemonHooks
 from processing.daemon.http import start_http
 from processing.daemon.inbox import Inbox, Pending, snapshot
 from processing.daemon.journal import Journal, read_journal  # noqa: F401 (read_journal: the daemon's API)
+from processing.daemon.layout import JOURNAL
 from processing.daemon.publish import (
     DISK_FULL,
     EXPORTS,
@@ -131,7 +132,7 @@ class Daemon:
             fcntl.flock(self._lock_fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             raise LightrigError(f"another lightrig daemon is already running on {self.out}") from None
-        self.journal = Journal(state / "journal.jsonl")
+        self.journal = Journal(state / JOURNAL)
         remove_stale_temporaries((self.out, self.out / QUARANTINE))
         self._repair_latest()
         if self._watcher is None:

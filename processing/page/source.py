@@ -20,6 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from processing.daemon.layout import JOURNAL, LATEST, QUARANTINE, RESERVED, STATE_DIR, STATUS
 from processing.page.files import SafeDir, open_dir
 
 log = logging.getLogger(__name__)
@@ -30,7 +31,6 @@ MAX_LIGHTS = 256  # lights in the table (a real take has a handful)
 MAX_LEVELS = 8  # specular levels shown (lightrig writes five)
 JOURNAL_TAIL_BYTES = 1 << 20  # the journal's end, read for the history (it grows for days)
 POLL_S = 0.2  # how often the files are looked at for changes
-RESERVED = frozenset({"latest", "latest.json", "status.json", "quarantine", "exports", ".lightrig-daemon"})
 
 
 def name_id(name: str) -> str:
@@ -337,7 +337,7 @@ class OutSource(Source):
 
     def fingerprint(self):
         parts = []
-        for rel in ("status.json", "latest", os.path.join(".lightrig-daemon", "journal.jsonl"), "quarantine"):
+        for rel in (STATUS, LATEST, os.path.join(STATE_DIR, JOURNAL), QUARANTINE):
             try:
                 st = os.stat(self.out / rel, follow_symlinks=False)
                 parts.append((st.st_ino, st.st_size, st.st_mtime_ns))
@@ -385,7 +385,7 @@ class OutSource(Source):
         # Only a name of a products directory straight inside OUT; an absolute link, or one out of
         # OUT, is never followed (as the daemon itself treats it).
         try:
-            target = os.readlink("latest", dir_fd=out.fd)
+            target = os.readlink(LATEST, dir_fd=out.fd)
         except OSError:
             target = status.get("latest") if isinstance(status.get("latest"), str) else None
         return target if target and self._products_name(out, target) else None
@@ -419,7 +419,7 @@ class OutSource(Source):
             st = self.snapshot()
             st["running"] = True
             return st
-        st = out.read_json("status.json") or {}
+        st = out.read_json(STATUS) or {}
         pid = st.get("pid")
         alive = False
         self._watched_pid = None
@@ -457,13 +457,13 @@ class OutSource(Source):
                 "history": history, "quarantine": quarantine}
 
     def _journal_tail(self, out: SafeDir) -> list[dict]:
-        state = out.subdir(".lightrig-daemon")
+        state = out.subdir(STATE_DIR)
         if state is None:
             return []
         with state:
             # A regular file only (a FIFO or a directory in its place cannot be read at an offset);
             # the journal grows for days: only its end is read.
-            opened = state.open_file("journal.jsonl", 1 << 62)
+            opened = state.open_file(JOURNAL, 1 << 62)
             if opened is None:
                 return []
             fd, size = opened
@@ -515,7 +515,7 @@ class OutSource(Source):
         return rows
 
     def _quarantine(self, out: SafeDir) -> list[dict]:
-        q = out.subdir("quarantine")
+        q = out.subdir(QUARANTINE)
         if q is None:
             return []
         with q:
