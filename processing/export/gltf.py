@@ -70,6 +70,7 @@ import numpy as np
 
 from processing.errors import InputError
 from processing.export.camera import KEYS, scene_camera
+from processing.sphere.colour import LUMA  # Rec. 709
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +84,6 @@ MAX_FACE = 2048
 ZNEAR, ZFAR = 0.01, 1000.0
 # Lightrig's E/pi SH (no phase, world axes) -> the extension's (Condon-Shortley phase, cube axes c = (x, y, -z)).
 SH_SIGN = np.array([1.0, -1.0, -1.0, -1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
-LUMA = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709
 
 
 @dataclass

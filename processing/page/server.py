@@ -230,14 +230,21 @@ class PageServer:
 
     def bundle(self, pid: str, stamp: str) -> tuple[bytes, bytes] | None:
         """The products' image bundle, and its gzip: made once, sent to every client."""
-        pdir = self.source.products_dir(pid)
+        pdir = self._stamped(pid, stamp)
         if pdir is None:
             return None
         with pdir:
-            if stamp_of(pdir) != stamp:
-                return None  # replaced since the page was told of it: it asks the state again
             # maps.json read only to build (not at every request for a bundle already made)
             return self._bundles.get((pid, stamp), lambda: self._build(pdir))
+
+    def _stamped(self, pid: str, stamp: str):
+        """The products directory ``pid`` if it is still the version ``stamp`` names, else None (it
+        was replaced since the page was told of it: the page asks the state again)."""
+        pdir = self.source.products_dir(pid)
+        if pdir is not None and stamp_of(pdir) != stamp:
+            pdir.close()
+            return None
+        return pdir
 
     def _build(self, pdir) -> tuple[bytes, bytes] | None:
         # A few at a time: every products directory in OUT can be asked for at once, and each
@@ -255,14 +262,10 @@ class PageServer:
 
     def product_file(self, pid: str, stamp: str, name: str) -> tuple[int, int] | None:
         """An open descriptor on one of the page's product files, and its size (or None)."""
-        if name not in PRODUCT_FILES:
-            return None
-        pdir = self.source.products_dir(pid)
+        pdir = self._stamped(pid, stamp) if name in PRODUCT_FILES else None
         if pdir is None:
             return None
         with pdir:
-            if stamp_of(pdir) != stamp:
-                return None
             return pdir.open_file(name, 64 << 20)
 
     def latest_file(self, name: str) -> tuple[int, int] | None:

@@ -22,6 +22,7 @@ from typing import Any
 
 from processing.daemon.layout import JOURNAL, LATEST, QUARANTINE, RESERVED, STATE_DIR, STATUS
 from processing.page.files import SafeDir, open_dir
+from processing.sphere.colour import LUMA
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +119,7 @@ def light_rows(lights_json: dict | None) -> list[dict]:
         n = math.sqrt(x * x + y * y + z * z) if all(math.isfinite(v) for v in (x, y, z)) else math.inf
         if not (n > 0 and math.isfinite(n)) or len(e) != 3 or len(c) != 3 or not all(math.isfinite(v) for v in e + c):
             continue
-        lum = 0.2126 * e[0] + 0.7152 * e[1] + 0.0722 * e[2]
+        lum = float(LUMA @ e)
         top = max(max(c), 1e-12)
         hexc = "#" + "".join(f"{int(round(255 * min(max(v / top, 0.0), 1.0) ** (1 / 2.2))):02x}" for v in c)
         rows.append({
