@@ -408,3 +408,19 @@ def test_view_follows_an_out_that_changes_on_disk(out_dir, tmp_path):
     finally:
         src.close()
         (out_dir / "status.json").write_text(original)
+
+
+def test_the_history_is_the_journal_s_last_outcomes_however_long_it_grew(out_dir, tmp_path):
+    """Read from the journal's end backwards: the same last 50 outcomes as a parse of all of it."""
+    out = tmp_path / "out"
+    shutil.copytree(out_dir, out, symlinks=True)
+    journal = out / ".lightrig-daemon" / "journal.jsonl"
+    with open(journal, "a") as fh:
+        for i in range(3000):  # about 400 KB: past the first read
+            fh.write(json.dumps({"event": "start", "take": f"x{i}", "pad": "p" * 60}) + "\n")
+            if i % 7 == 0:
+                fh.write(json.dumps({"event": "quarantined", "take": f"x{i}", "kind": "manifest", "reason": "r"}) + "\n")
+    every = [json.loads(line) for line in journal.read_text().splitlines()]
+    want = [e["take"] for e in every if e["event"] in ("published", "quarantined")][::-1][:50]
+    got = [h["take"] for h in OutSource(out).state()["history"]]
+    assert got == want and len(got) == 50

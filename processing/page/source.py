@@ -30,7 +30,8 @@ HISTORY = 50  # takes in the history table
 QUARANTINE_SHOWN = 100
 MAX_LIGHTS = 256  # lights in the table (a real take has a handful)
 MAX_LEVELS = 8  # specular levels shown (lightrig writes five)
-JOURNAL_TAIL_BYTES = 1 << 20  # the journal's end, read for the history (it grows for days)
+JOURNAL_TAIL_BYTES = 1 << 20  # the most of the journal's end read for the history (it grows for days)
+JOURNAL_FIRST_BYTES = 64 << 10  # read first: about 150 takes' events
 POLL_S = 0.2  # how often the files are looked at for changes
 
 
@@ -183,6 +184,23 @@ def _alive(pid: int) -> bool:
         return True
     except OSError:
         return False
+
+
+def _outcomes(data: bytes, cut: bool) -> list[dict]:
+    """The journal's published and quarantined events in ``data`` (its first line dropped when
+    ``cut``: it may start mid-line)."""
+    lines = data.split(b"\n")
+    if cut:
+        lines = lines[1:]
+    events = []
+    for line in lines:
+        try:
+            ev = json.loads(line)
+        except (ValueError, RecursionError):
+            continue
+        if isinstance(ev, dict) and isinstance(ev.get("take"), str) and ev.get("event") in ("published", "quarantined"):
+            events.append(ev)
+    return events
 
 
 class Source(abc.ABC):
@@ -469,24 +487,19 @@ class OutSource(Source):
                 return []
             fd, size = opened
             try:
-                start = max(0, size - JOURNAL_TAIL_BYTES)
-                data = os.pread(fd, size - start, start)
+                # From the end backwards, twice as far each time, until the history is full (a
+                # day's journal is megabytes; the last 50 takes are tens of kilobytes of it).
+                reach = min(JOURNAL_FIRST_BYTES, JOURNAL_TAIL_BYTES)
+                while True:
+                    start = max(0, size - reach)
+                    events = _outcomes(os.pread(fd, size - start, start), cut=start > 0)
+                    if len(events) >= self.history_n or start == 0 or reach >= JOURNAL_TAIL_BYTES:
+                        return events
+                    reach = min(2 * reach, JOURNAL_TAIL_BYTES)
             except OSError:
                 return []
             finally:
                 os.close(fd)
-        lines = data.split(b"\n")
-        if start > 0:
-            lines = lines[1:]  # the first line may be cut
-        events = []
-        for line in lines:
-            try:
-                ev = json.loads(line)
-            except (ValueError, RecursionError):
-                continue
-            if isinstance(ev, dict) and isinstance(ev.get("take"), str) and ev.get("event") in ("published", "quarantined"):
-                events.append(ev)
-        return events
 
     def _history(self, out: SafeDir) -> list[dict]:
         rows = []
