@@ -11,14 +11,16 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
-from rig.calibration import ball, ball_rim
+from rig.calibration import ball_rim
 from rig.calibration.ball import locate_ball
 from rig.calibration.ball import self_check as ball_self_check
 from rig.calibration.intrinsics import to_gray
 from sim.calibration_rig import default_scene
-from sim.calibration_views import BallHazards, _default_board, render_hazard_ball_view
+from sim.calibration_views import BallHazards, _default_board, default_sensor, render_hazard_ball_view
 
 SPEC = _default_board("mirror_ball")
+# the simulated sensor's own inverse response, as the calibration's response step would give it
+INV = default_sensor().response.inverse(np.arange(256) / 255.0)
 
 
 def _profile(rim: float, inner_gap: float, inner_step: float, rho: float = 0.8, sigma: float = 0.5,
@@ -98,7 +100,7 @@ def test_the_simulated_horizon_lies_where_asked(hazard_views):
 @pytest.mark.parametrize("k", [0, 1, 2, 3])
 def test_the_ball_is_located_to_a_seventh_of_a_pixel_past_the_reflected_horizon(hazard_views, k):
     sc, hz, codes, truth = hazard_views[k]
-    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion))
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
     assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
     assert abs(res.radius_px - truth["radius_px"]) < 0.1
     assert res.edge_rms_px < 0.5
@@ -108,7 +110,7 @@ def test_a_rim_pulled_in_along_one_side_is_caught_by_the_self_check():
     sc = default_scene(np.random.default_rng(1))
     codes, truth = render_hazard_ball_view(sc, SPEC, BallHazards(), 1)
     K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
-    clean = locate_ball(codes, SPEC, K, dist)
+    clean = locate_ball(codes, SPEC, K, dist, inverse=INV)
     assert np.linalg.norm(clean.center_px - truth["center_px"]) < 0.15
     assert ball_self_check([clean]) == []
     # paint the background over the outer 1.5 px of the ball's lower quarter: its silhouette there
@@ -121,10 +123,12 @@ def test_a_rim_pulled_in_along_one_side_is_caught_by_the_self_check():
     band = (rr > r - 1.5) & (rr < r + 0.5) & (ang > 45) & (ang < 135)
     outside = (rr > r + 2.5) & (rr < r + 4.0) & (ang > 45) & (ang < 135)
     img[band] = np.median(img[outside], axis=0).astype(img.dtype)
-    biased = locate_ball(img, SPEC, K, dist)
+    biased = locate_ball(img, SPEC, K, dist, inverse=INV)
     assert np.linalg.norm(biased.center_px - truth["center_px"]) > 0.3  # the case is biased ...
     problems = ball_self_check([biased])
-    assert problems and "sector" in " ".join(problems)  # ... and the check says so
+    # ... and the check says so (the robust fit gives the painted quarter little weight, so the scatter it
+    # leaves in the centre says it, if its own sector does not)
+    assert problems and ("sector" in " ".join(problems) or "fix the centre only" in " ".join(problems))
 
 
 def _rng_hazards(seed: int) -> BallHazards:
@@ -138,19 +142,28 @@ def _rng_hazards(seed: int) -> BallHazards:
                        rim_light_side_deg=side + float(rng.uniform(-60, 60)))
 
 
-def test_a_rim_pulled_in_all_round_is_caught_by_its_outer_step(hazard_views):
-    # the horizon 3 px inside the right rim and a light 1.9 px inside the lower right: the whole outline
-    # comes out 0.2 px small, the centre right and the residuals even, so only the profiles' outer side shows it
+def test_a_horizon_3px_inside_the_rim_is_not_taken_for_it():
+    # the horizon 3 px inside the upper right rim of a 0.86-reflectivity ball: the profile-fit locator
+    # this replaced had the radius 0.107 px small; in linear light, with the rim's step tied to its
+    # background, it is within the targets (the self-check may still set such a view aside: the
+    # horizon leaves its scatter in the centre's standard error, 0.027 px here)
+    sc = default_scene(np.random.default_rng(17))
+    codes, truth = render_hazard_ball_view(sc, SPEC, _rng_hazards(17), 17)
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
+    assert abs(res.radius_px - truth["radius_px"]) < 0.1
+    assert abs(res.reflectivity - _rng_hazards(17).reflectivity) < 0.04
+
+
+def test_a_rim_disturbed_all_round_is_caught_by_the_self_check():
+    # the horizon 3 px inside the right rim and a light 1.9 px inside the lower right: the radius comes
+    # out over 0.1 px small, with the residuals even round the outline; their scatter is what shows it
     sc = default_scene(np.random.default_rng(18))
     codes, truth = render_hazard_ball_view(sc, SPEC, _rng_hazards(18), 18)
-    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion))
-    assert res.radius_px - truth["radius_px"] < -0.15   # the case is biased ...
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    assert abs(res.radius_px - truth["radius_px"]) > 0.1   # the case is biased ...
     problems = ball_self_check([res])
-    assert problems and "outer step" in " ".join(problems)   # ... and the check says so
-    # while the rims the locator gets right pass it (1, 1.5 px horizons; 3 px with a light, upper rim)
-    for gsc, _hz, gcodes, _truth in (hazard_views[0], hazard_views[1], hazard_views[3]):
-        good = locate_ball(gcodes, SPEC, gsc.probe_cam.K, np.array(gsc.probe_cam.distortion))
-        assert good.outer_shift_px < ball.OUTER_SHIFT_PX
+    assert problems and "fix the centre only" in " ".join(problems)   # ... and the check says so
 
 
 def test_a_wrong_ball_size_is_caught_by_the_radius_check(hazard_views):
@@ -158,7 +171,7 @@ def test_a_wrong_ball_size_is_caught_by_the_radius_check(hazard_views):
 
     sc, hz, codes, truth = hazard_views[1]
     wrong = replace(SPEC, ball_marker=replace(SPEC.ball_marker, ball_radius_m=SPEC.ball_marker.ball_radius_m * 1.12))
-    res = locate_ball(codes, wrong, sc.probe_cam.K, np.array(sc.probe_cam.distortion))
+    res = locate_ball(codes, wrong, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
     problems = ball_self_check([res])
     assert problems and "marker predicts" in " ".join(problems)
 

@@ -9,11 +9,14 @@
    strongest derivative-of-Gaussian response is found to a fraction of a pixel; round that first
    fit the rim itself is then located twice by ``rig.calibration.ball_rim`` (the outermost
    darker-inside edge of each ray, told apart from reflections just inside it, each ray weighted
-   by how well it fixes the rim, its blur bounded by the one measured on the marker's edges).
+   by how well it fixes the rim, its blur bounded by the one measured on the marker's edges);
+   last, round that, the silhouette is fitted to the pixels in linear light with the step at the
+   rim tied to the background by the ball's reflectivity (``rig.calibration.ball_silhouette``).
 3. Fit: the outline of a sphere seen by a calibrated camera is a cone of viewing rays, i.e. a small
    circle on the sphere of directions: unit rays r with r . a = cos(alpha). The edge points are
    undistorted to rays and that circle is fitted robustly (RANSAC, then weighted least squares on
-   the inliers and Gauss-Newton on the angular residuals). This is the ellipse fit constrained to the three
+   the inliers and Gauss-Newton on the angular residuals; the last fits by iteratively reweighted
+   least squares from the one before). This is the ellipse fit constrained to the three
    degrees of freedom a sphere's image has; a free five-parameter ellipse (``cv2.fitEllipseAMS``) is
    fitted as well and reported in the probe record's ``ellipse``.
 
@@ -31,7 +34,7 @@ import numpy as np
 from scipy.ndimage import convolve1d
 
 from processing.probe.geometry import MirrorBall
-from rig.calibration import ball_rim
+from rig.calibration import ball_rim, ball_silhouette
 from rig.calibration.board import BoardSpec, CalibrationError
 from rig.calibration.intrinsics import normalised_points, to_gray
 
@@ -58,7 +61,8 @@ class BallResult:
     sector_bias_px: list[float] = field(default_factory=list)  # per 45-degree sector: mean residual, outward +
     sector_weight: list[float] = field(default_factory=list)   # each sector's share of the fit's weight
     center_sigma_px: float = float("nan")  # the fitted centre's standard error (from the weighted fit)
-    outer_shift_px: float = float("nan")  # median over the rim's rays: its outermost step's position minus the fitted rim
+    reflectivity: float = float("nan")    # the ball's reflectivity at its rim, as this view measured it
+    blur_px: float = float("nan")         # the blur sigma of pixel-sampled edges, from the ball marker
 
 
 def _project(dirs: np.ndarray, K: np.ndarray, dist: np.ndarray, model: str) -> np.ndarray:
@@ -109,12 +113,17 @@ def marker_pose(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinho
     return R, t, float(np.sqrt(np.mean(np.sum((proj - c) ** 2, axis=1))))
 
 
+def _marker_corners(R: np.ndarray, t: np.ndarray, spec: BoardSpec, K, dist, model: str) -> np.ndarray:
+    """The ball marker's four outer corners (px) as its pose projects them."""
+    half = spec.ball_marker.length_m / 2.0
+    obj = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]], np.float64)
+    return _project(obj @ R.T + t, K, dist, model)
+
+
 def _marker_blur(gray: np.ndarray, R: np.ndarray, t: np.ndarray, spec: BoardSpec, K, dist, model: str) -> float:
     """The camera's blur at the ball's distance, from the ball marker's outer edges (black border
     on its white margin): a printed step, which the rim's reflections cannot imitate."""
-    half = spec.ball_marker.length_m / 2.0
-    obj = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]], np.float64)
-    c = _project(obj @ R.T + t, K, dist, model)
+    c = _marker_corners(R, t, spec, K, dist, model)
     ends = np.stack([c, np.roll(c, -1, axis=0)], axis=1)
     d = ends[:, 1] - ends[:, 0]
     nrm = np.stack([d[:, 1], -d[:, 0]], axis=1) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
@@ -258,6 +267,30 @@ def _fit_outline(rays: np.ndarray, px_per_rad: float, rng: np.random.Generator, 
     return a, al, inl
 
 
+def _fit_outline_robust(rays: np.ndarray, px_per_rad: float, w: np.ndarray, a: np.ndarray, alpha: float,
+                        iters: int = 12, c: float = 4.685) -> tuple[np.ndarray, float, np.ndarray]:
+    """The small circle refined from (a, alpha) by iteratively reweighted least squares with
+    Tukey's biweight on the residuals in units of each point's own uncertainty (``w``, 1/px^2):
+    deterministic (no random triples), for an outline already within a fraction of a pixel.
+    Returns axis, alpha and the points that keep weight."""
+    sw = np.sqrt(w / np.median(w))
+    keep = np.ones(len(rays), bool)
+    for _ in range(iters):
+        z = (np.arccos(np.clip(rays @ a, -1, 1)) - alpha) * px_per_rad * sw
+        scale = max(1.4826 * float(np.median(np.abs(z - np.median(z)))), 0.02)
+        u = z / (c * scale)
+        tukey = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        keep = tukey > 0
+        if keep.sum() < 12:
+            raise ValueError("too few outline points")
+        a_new, al_new = _circle_gn(rays[keep], a, alpha, w=(w * tukey)[keep])
+        moved = float(np.linalg.norm(a_new - a)) + abs(al_new - alpha)
+        a, alpha = a_new, al_new
+        if moved * px_per_rad < 1e-4:
+            break
+    return a, alpha, keep
+
+
 def _centre_sigma(r: np.ndarray, a: np.ndarray, alpha: float, w: np.ndarray, err_px: np.ndarray, f: float) -> float:
     """Standard error (px) of the outline's centre: the weighted Gauss-Newton normal matrix at the
     fit, scaled by the residuals' own weighted variance (so a rim seen along only part of the
@@ -285,9 +318,10 @@ def _fit_or_fail(rays, f, rng, tol, w, name, r_px0):
 
 
 def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndarray, model: str = "pinhole",
-                name: str = "", n_rays: int = 360, seed: int = 0) -> BallResult:
-    """Find the ball in one probe view (see the module docstring). Raises CalibrationError with
-    guidance when the marker is not seen or no outline is found near its prediction."""
+                name: str = "", n_rays: int = 360, seed: int = 0, inverse: np.ndarray | None = None) -> BallResult:
+    """Find the ball in one probe view (see the module docstring). ``inverse``: the probe camera's
+    inverse response (``linear_table``; None: sRGB). Raises CalibrationError with guidance when the
+    marker is not seen or no outline is found near its prediction."""
     import cv2
 
     K = np.asarray(K, float)
@@ -333,34 +367,72 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
                                    f"ball a plain backdrop and keep its whole outline inside the image")
         pts = outline + rim.offset[:, None] * nrm
         rays = _rays(pts[ok], K, dist, model)
-        a, alpha, inl_ok = _fit_or_fail(rays, f, rng, 1.0, rim.weight[ok], name, r_px0)
-        inl = np.zeros(len(pts), bool)
-        inl[np.nonzero(ok)[0][inl_ok]] = True
+        a, alpha = _fit_or_fail(rays, f, rng, 1.0, rim.weight[ok], name, r_px0)[:2]
+    # last, the silhouette in linear light with the rim's reflectivity (ball_silhouette), twice round that fit
+    codes = to_gray(image)
+    lin = linear_table(inverse)[codes]
+    usable_px = codes < ball_silhouette.SATURATED
+    sigma = ball_silhouette.printed_edge_blur(lin, usable_px, _marker_corners(R, t, spec, K, dist, model))
+    if not math.isfinite(sigma):
+        sigma = blur if math.isfinite(blur) else 0.5
+        warnings.append(f"{name}: the ball marker's edges gave no blur measurement; {sigma:.2f} px assumed")
+    bins = ball_silhouette.binned_profiles(lin, usable_px, a, alpha, K, dist, model)
+    rho, _ = ball_silhouette.rim_reflectivity(bins, sigma)
+    if not (math.isfinite(rho) and 0.05 < rho < 1.0):
+        raise CalibrationError(f"{name}: the ball's rim is nowhere darker than the background beside it: give the ball "
+                               f"a plain, evenly lit backdrop")
+    for search in (1.0, 0.6):
+        edges = ball_silhouette.locate_silhouette(bins, sigma, rho, search)
+        ok = edges.ok
+        if ok.sum() < 24:
+            raise CalibrationError(f"{name}: too little of the ball's rim stands out from its background: give the "
+                                   f"ball a plain backdrop and keep its whole outline inside the image")
+        rays = ball_silhouette.edge_rays(bins, edges, a, alpha)[ok]
+        try:
+            a, alpha, inl_ok = _fit_outline_robust(rays, f, edges.weight[ok], a, alpha)
+        except (ValueError, np.linalg.LinAlgError):
+            raise CalibrationError(f"{name}: the ball's rim does not fit one outline: give the ball a plain backdrop "
+                                   f"and keep bright reflections off its rim") from None
+        if search > 0.6:
+            bins = ball_silhouette.binned_profiles(lin, usable_px, a, alpha, K, dist, model)
     err = (np.arccos(np.clip(rays @ a, -1, 1)) - alpha) * f
-    # weighted as in the fit: the rays whose rim is sharp say how well the outline fits
-    wi = rim.weight[ok][inl_ok]
+    # weighted as in the fit: the bins whose rim is sharp say how well the outline fits
+    wi = edges.weight[ok][inl_ok]
     edge_rms = float(np.sqrt(np.sum(wi * err[inl_ok] ** 2) / np.sum(wi)))
-    used = int(inl.sum())
-    if used < n_rays // 3:
-        warnings.append(f"{name}: only {used} of {n_rays} outline points agree: part of the rim has no contrast "
+    used, searched = int(inl_ok.sum()), len(bins.phi)
+    if used < searched // 3:
+        warnings.append(f"{name}: only {used} of {searched} outline sectors agree: part of the rim has no contrast "
                         f"(a darker or lighter backdrop behind the ball helps)")
     ctr = _project(a[None], K, dist, model)[0]
     pred = _project(a0[None], K, dist, model)[0]
     ellipse = None
-    ideal = normalised_points(pts[inl], model, K, dist) * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+    ideal = normalised_points(_project(rays[inl_ok], K, dist, model), model, K, dist) * np.array([K[0, 0], K[1, 1]]) \
+        + np.array([K[0, 2], K[1, 2]])
     if len(ideal) >= 6:
         (ex, ey), (ew, eh), ang = cv2.fitEllipseAMS(ideal.astype(np.float32))
         major, minor = max(ew, eh) / 2.0, min(ew, eh) / 2.0
         ang = ang if ew >= eh else ang + 90.0
         ellipse = {"center_px": [float(ex), float(ey)], "semi_axes_px": [float(major), float(minor)],
                    "angle_deg": float(ang % 180.0), "coordinates": "undistorted"}
-    bias, share = ball_rim.sector_bias(phi[ok][inl_ok], err[inl_ok], wi)
+    bias, share = ball_rim.sector_bias(bins.phi[ok][inl_ok], err[inl_ok], wi)
     csig = _centre_sigma(rays[inl_ok], a, alpha, wi, err[inl_ok], f)
-    # the rim's own rays seen from outside: a rim an inner edge pulled in lies inside the profiles' outer step
-    shift = float(np.median(ball_rim.outer_step_shift(s, prof[inl], rim.offset[inl], rim.sigma)))
     return BallResult(name, a, float(alpha), ctr, float(f * math.tan(alpha)), float(1.0 / math.sin(alpha)), pred,
-                      float(np.linalg.norm(pred - ctr)), edge_rms, used, n_rays, ellipse, mk_rms, warnings,
-                      float(r_px0), bias.tolist(), share.tolist(), csig, shift)
+                      float(np.linalg.norm(pred - ctr)), edge_rms, used, searched, ellipse, mk_rms, warnings,
+                      float(r_px0), bias.tolist(), share.tolist(), csig, float(rho), float(sigma))
+
+
+def linear_table(inverse: np.ndarray | None) -> np.ndarray:
+    """The 256-code table to linear light for a grey view: the probe camera's inverse response
+    (``processing.hdr.response.inverse_table``; (256,) or its green row of (3, 256)), or sRGB's when
+    none is calibrated."""
+    from processing.hdr.response import inverse_table
+
+    table = inverse_table(None, 8)[1] if inverse is None else np.asarray(inverse, np.float64)
+    if table.ndim == 2:
+        table = table[1]
+    if table.shape != (256,) or not np.all(np.isfinite(table)):
+        raise CalibrationError("the probe camera's response must map the 256 codes of an 8-bit view to finite values")
+    return table
 
 
 def combine(results: list[BallResult], K, dist, model: str, radius_m: float | None) -> tuple[MirrorBall, dict]:
@@ -389,10 +461,9 @@ def combine(results: list[BallResult], K, dist, model: str, radius_m: float | No
 RADIUS_TOL = 0.06     # fitted radius against the marker's prediction, relative
 SECTOR_TOL_PX = 0.25   # a sector's mean residual about the fitted outline ...
 SECTOR_SHARE = 0.08    # ... in a sector that carries this share of the fit's weight (1/8 is an even share)
-CENTRE_SIGMA_PX = 0.05  # the centre's standard error
-# the profiles' outer step outside the fitted rim (median over its rays); on the hazard views a rim that
-# is truly the silhouette gave -0.07..+0.05 px, one a reflected horizon or light pulled 0.1 px in +0.07 or more
-OUTER_SHIFT_PX = 0.06
+# the centre's standard error: on the hazard views (horizons 1-3 px and lights 1-3 px inside the rim) every
+# view whose centre or radius was off by over 0.15 / 0.1 px scored 0.026 or more, those within 0.015-0.031
+CENTRE_SIGMA_PX = 0.025
 _SIDES = ("right", "lower right", "lower", "lower left", "left", "upper left", "upper", "upper right")
 
 
@@ -405,11 +476,9 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
     - per 45-degree sector of the outline that carries weight in the fit, the mean residual of the
       rim points it used: the outline has three degrees of freedom, so a rim pulled in along one
       side (a reflection taken for it) cannot be fitted there and leaves that sector inside it;
-    - the centre's standard error from the weighted fit: a rim sharp along too little of the
-      outline fixes the centre poorly, whatever its residuals;
-    - the rim's rays seen from outside alone (``ball_rim.outer_step_shift``): an edge just inside
-      the rim that pulled the whole outline in (a radius bias, which the residuals cannot show)
-      leaves the profiles' outer step outside the fitted rim.
+    - the centre's standard error from the weighted fit, which the rim's residuals scale: a rim
+      sharp along too little of the outline, or disturbed by reflections just inside it (a horizon,
+      a light) that the model could not separate from it, fixes the centre and radius poorly.
     """
     out = []
     for r in results:
@@ -424,10 +493,6 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
             out.append(f"{r.name}: the rim does not fit one outline: the {worst[1]} sector lies {abs(worst[0]):.2f} px "
                        f"{'inside' if worst[0] < 0 else 'outside'} it (a reflection near the rim taken for it)")
         if not r.center_sigma_px <= CENTRE_SIGMA_PX:
-            out.append(f"{r.name}: the rim's points fix the centre only to {r.center_sigma_px:.2f} px: too little of the "
-                       f"outline is sharp (a reflection or a backdrop matching the ball hides the rest)")
-        if r.outer_shift_px > OUTER_SHIFT_PX:
-            out.append(f"{r.name}: the ball's silhouette lies {r.outer_shift_px:.2f} px outside the fitted rim (the "
-                       f"profiles' outer step): an edge just inside the rim, a reflected horizon or light, pulled the "
-                       f"outline in")
+            out.append(f"{r.name}: the rim's points fix the centre only to {r.center_sigma_px:.3f} px: reflections just "
+                       f"inside the rim (a horizon, a light) or a backdrop matching the ball disturb too much of it")
     return out

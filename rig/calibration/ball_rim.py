@@ -252,35 +252,3 @@ def edge_blur(gray: np.ndarray, ends: np.ndarray, outward: np.ndarray) -> float:
     proj = np.einsum("kj,sejp->ksep", prof, Q)
     rss = np.sum(prof ** 2, axis=1)[:, None, None] - np.sum(proj ** 2, axis=-1)   # (K, S, E)
     return float(np.median(sig[np.argmin(rss.min(axis=2), axis=1)]))
-
-
-OUTER_FROM = 0.75  # the outer-step fit starts this far inside the fitted rim, px
-
-
-def outer_step_shift(s: np.ndarray, prof: np.ndarray, offset: np.ndarray, sigma: float, inside: float = OUTER_FROM
-                     ) -> np.ndarray:
-    """Per ray: where the profile's outermost step lies, relative to the fitted rim ``offset`` (px,
-    outward positive), from the profile outside the rim alone (from ``inside`` px inside it on).
-
-    At a silhouette the background is seen directly just outside the rim, so a blurred step (level,
-    slope, step; blur ``sigma``) fitted to that side alone sits where the two-edge model put the rim.
-    When an edge inside the rim (a reflected horizon or light) pulled the model in, the outer side
-    still shows the true silhouette's step, further out: a check that shares nothing with the model's
-    inner terms.
-    """
-    grid = np.arange(-0.8, 0.8 + 1e-9, 0.04)
-    m = (s[None, :] >= offset[:, None] - inside).astype(float)                      # (K, J)
-    e = offset[:, None] + grid[None, :]                                              # (K, E)
-    A = np.stack(np.broadcast_arrays(np.ones((1, 1, len(s))), (s / max(abs(s[0]), abs(s[-1])))[None, None, :],
-                                     ndtr((e[..., None] - s[None, None, :]) / sigma)), axis=-1)  # (K, E, J, 3)
-    Aw = A * m[:, None, :, None]
-    N = np.einsum("kejp,kejq->kepq", Aw, A) + 1e-9 * np.eye(3)
-    b = np.einsum("kejp,kj->kep", Aw, prof)
-    c = np.linalg.solve(N, b[..., None])[..., 0]
-    rss = np.einsum("kj,kj->k", m * prof, prof)[:, None] - np.einsum("kep,kep->ke", b, c)
-    i = np.clip(np.argmin(rss, axis=1), 1, len(grid) - 2)
-    rows = np.arange(len(prof))
-    y0, y1, y2 = rss[rows, i - 1], rss[rows, i], rss[rows, i + 1]
-    d2 = y0 - 2 * y1 + y2
-    frac = np.where(d2 > 0, np.clip(0.5 * (y0 - y2) / np.where(d2 > 0, d2, 1.0), -0.5, 0.5), 0.0)
-    return grid[i] + frac * (grid[1] - grid[0])

@@ -121,12 +121,12 @@ def run_calibration(cset: CalibrationSet, thresholds: Thresholds = Thresholds(),
     # ball is traced through the probe camera; the report keeps the steps' order
     if "probe_to_scene" in steps:
         timed(_extrinsics_step, cset, intr, thresholds, cal, say, detect)
-    if "ball" in steps:
-        timed(_ball_step, cset, intr.get("probe"), thresholds, cal, say)
-        if "probe_to_scene" in steps:
-            results.insert(-1, results.pop())
+    # the response before the ball, which is located in linear light; the report keeps the steps' order
     if "response" in steps:
         timed(_response_step, cset, cal, say)
+    if "ball" in steps:
+        timed(_ball_step, cset, intr.get("probe"), thresholds, cal, say)
+        results.insert(len(results) - 1 - ("response" in steps) - ("probe_to_scene" in steps), results.pop())
 
     cal["steps"] = {s.name: s.status for s in results}
     cal["complete"] = all(s.status in ("pass", "skipped") for s in results)
@@ -210,9 +210,18 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
         return StepResult("ball", "error", "no ball views", guidance=[
             "capture the mirror ball with its marker beside it, both in full view of the probe camera"])
     found, errors = [], []
+    # the ball's rim is fitted in linear light: through the response step's curve, or sRGB's
+    response = cal["cameras"].get("probe", {}).get("response")
+    inverse = None
+    if response is not None:
+        from processing.hdr.response import inverse_table
+
+        inverse = inverse_table(response, 8)
+    say(f"  codes to linear light through {'the calibrated response' if response is not None else 'the sRGB curve'}")
     for f in files:
         try:
-            r = ball.locate_ball(cset.image(f), cset.board, probe_res.K, probe_res.dist, probe_res.model, f)
+            r = ball.locate_ball(cset.image(f), cset.board, probe_res.K, probe_res.dist, probe_res.model, f,
+                                 inverse=inverse)
             found.append(r)
             say(f"  {f}: centre ({r.center_px[0]:.2f}, {r.center_px[1]:.2f}) px, radius {r.radius_px:.2f} px, "
                 f"distance {r.distance:.2f} radii, edge RMS {r.edge_rms_px:.3f} px, marker predicted it "
@@ -255,7 +264,9 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
     m["self_check"] = bias
     m["radius_vs_marker_rel"] = [r.radius_px / r.predicted_radius_px - 1.0 for r in found]
     m["sector_bias_px"] = [r.sector_bias_px for r in found]
-    m["outer_shift_px"] = [r.outer_shift_px for r in found]
+    m["reflectivity"] = [r.reflectivity for r in found]
+    m["blur_px"] = [r.blur_px for r in found]
+    m["center_sigma_px"] = [r.center_sigma_px for r in found]
     if bias:
         fails.append(f"the outline looks biased ({len(bias)} finding{'s' if len(bias) > 1 else ''})")
         guide += bias

@@ -1,0 +1,298 @@
+"""The mirror ball's silhouette, fitted to pixels in linear light with the rim's reflectivity known.
+
+A mirror ball's rim is where a camera ray grazes the sphere. The ray it reflects there goes on
+almost undeviated, so just inside the rim the ball shows, times its reflectivity rho, the very
+background that is seen directly just outside it. Deeper in, at depth d (px) on a ball of radius
+R px, the reflection turns by 2 sqrt(2 d / R) radians, so whatever the environment holds there
+(a horizon, a window, a light) is compressed into the first pixels. In linear light, along the
+outward distance s from a rim at e::
+
+    I(s) = B(s) [1 - (1 - rho) Phi((e - s) / sigma)]          the background, dimmed by rho inside
+         + c_sqrt blur(sqrt(e - s)) + c_ramp blur(e - s)       the reflection's drift, zero at the rim
+         + c_in Phi((e - g - s) / sigma) + c_bump phi(...)     one edge g px inside the rim (optional)
+
+with B(s) = b0 + b1 s, Phi the normal CDF and sigma the image's blur. Tying the step at the rim to
+the background (the first line) is what holds the rim in place: with a free step height, the
+drift terms and an inner edge trade against the rim's position, and a horizon or a light a pixel
+or two inside pulls the fitted rim in by 0.1-0.3 px. The inner edge must pay for its two columns
+(``INNER_PENALTY`` noise variances) so that it is used only where the profile shows one.
+
+Profiles are not interpolated. Every pixel near the outline is assigned to the angular bin that
+holds it and to its exact signed distance from the outline (0.125 px bins), and each bin's model
+is fitted to those samples, each weighted by its pixel count; a pixel's own area then adds the
+same blur in every direction, which the blur measured on the ball marker's printed edges, sampled
+the same way, includes (``printed_edge_blur``). Codes are linearised with the probe camera's
+response (sRGB when none is calibrated); saturated pixels are left out.
+
+The reflectivity comes from the view itself (``rim_reflectivity``): per bin, the reflection just
+inside the blur extrapolated to the rim along its sqrt(depth) drift, over the background just
+outside; the median over the bins where that drift fits.
+
+The linear coefficients are eliminated by variable projection (Golub & Pereyra, SIAM J. Numer.
+Anal. 10, 1973) on a grid of rim positions and inner-edge gaps; each bin's weight is the Fisher
+information of its rim position, capped by what the rim's own step can tell.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import ndtr
+
+from rig.calibration import ball_rim
+
+STEP = 0.125          # distance bins, px
+INNER = 7.0           # profile window inside the outline, px
+OUTER = 5.0           # and outside it
+BIN_WIDTH_PX = 3.5    # angular bins round the outline about this wide (36 to 180 of them)
+RATIO_SECTORS = 30    # the reflectivity is measured on this many sectors (groups of bins)
+GRID = 0.05           # rim positions searched at this spacing, px
+GAP_MAX = 3.6         # an inner edge deeper than this is fitted by nothing (the window's inner part holds it)
+INNER_PENALTY = 10.0  # what an inner edge must take off a bin's residual, in noise variances
+MIN_PIXELS_SIDE = 8   # a bin needs this many pixels on each side of the rim
+SATURATED = 254       # codes at or above this are left out (8-bit scale)
+FLAT_TOL = 0.03       # the reflection's sqrt(depth) line must fit to this fraction of the background (RMS)
+RATIO_WINDOW = (2.3,)  # the reflectivity's levels start this many blur sigmas from the rim on each side
+RATIO_DEPTH = 2.5     # and reach this deep inside it, px
+
+
+@dataclass
+class BinnedProfiles:
+    """Per angular bin k (azimuth ``phi`` round the ball's axis): the mean linear value and the
+    pixel count in each distance bin ``s`` (px, outward from the outline), the outline's scale
+    (px per radian of cone angle, along its normal) and whether the bin sees both sides."""
+
+    phi: np.ndarray
+    scale: np.ndarray
+    s: np.ndarray
+    value: np.ndarray
+    count: np.ndarray
+    usable: np.ndarray
+
+
+@dataclass
+class SilhouetteEdges:
+    """Per bin: the rim (px from the outline, outward), its weight (1/px^2), whether an inner
+    edge was fitted and whether the bin's rim is usable."""
+
+    offset: np.ndarray
+    weight: np.ndarray
+    inner: np.ndarray
+    ok: np.ndarray
+
+
+def _basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    from rig.calibration.ball import _basis as basis
+
+    return basis(a)
+
+
+def bin_count(radius_px: float) -> int:
+    """How many angular bins an outline of this radius gets: about BIN_WIDTH_PX each, 36 to 180."""
+    n = int(round(2 * math.pi * radius_px / BIN_WIDTH_PX)) if math.isfinite(radius_px) else 36
+    return int(np.clip(n - n % RATIO_SECTORS if n >= RATIO_SECTORS else n, 36, 180))
+
+
+def binned_profiles(lin: np.ndarray, usable_px: np.ndarray, axis: np.ndarray, alpha: float, K, dist, model: str,
+                    n_bins: int | None = None) -> BinnedProfiles:
+    """Profiles of the linear image ``lin`` round the outline cone (``axis``, half-angle ``alpha``),
+    from the pixels where ``usable_px`` is true (see the module docstring); ``n_bins`` None: by
+    ``bin_count`` of the outline's radius."""
+    from rig.calibration.ball import _outline_dirs, _project, _rays
+
+    if n_bins is None:
+        n_bins = bin_count(math.sqrt(K[0][0] * K[1][1]) * math.tan(alpha))
+    h, w = lin.shape
+    dphi = 2 * math.pi / n_bins
+    phi = (np.arange(n_bins) + 0.5) * dphi
+    eps = 1e-4
+    o = _project(_outline_dirs(axis, alpha, phi), K, dist, model)
+    o2 = _project(_outline_dirs(axis, alpha + eps, phi), K, dist, model)
+    ctr = _project(axis[None], K, dist, model)[0]
+    t = np.roll(o, -1, axis=0) - np.roll(o, 1, axis=0)
+    n = np.stack([t[:, 1], -t[:, 0]], axis=1)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    n *= np.sign(np.sum(n * (o - ctr), axis=1))[:, None]
+    scale = np.sum((o2 - o) * n, axis=1) / eps
+    s = np.arange(-INNER, OUTER + 1e-9, STEP)
+    value = np.zeros((n_bins, len(s)))
+    count = np.zeros((n_bins, len(s)))
+    rr = np.linalg.norm(o - ctr, axis=1)
+    x0, x1 = max(0, math.floor(o[:, 0].min() - OUTER - 3)), min(w - 1, math.ceil(o[:, 0].max() + OUTER + 3))
+    y0, y1 = max(0, math.floor(o[:, 1].min() - OUTER - 3)), min(h - 1, math.ceil(o[:, 1].max() + OUTER + 3))
+    if x1 > x0 and y1 > y0 and np.all(np.isfinite(scale)) and np.all(scale > 0):
+        yy, xx = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+        p = np.stack([xx.ravel(), yy.ravel()], axis=1).astype(np.float64)
+        d = np.linalg.norm(p - ctr, axis=1)
+        m = (d >= rr.min() - INNER - 2) & (d <= rr.max() + OUTER + 2)
+        m &= usable_px[p[:, 1].astype(int), p[:, 0].astype(int)]
+        p = p[m]
+        if len(p):
+            r = _rays(p, K, dist, model)
+            e1, e2 = _basis(axis)
+            th = np.arccos(np.clip(r @ axis, -1.0, 1.0))
+            ph = np.arctan2(r @ e2, r @ e1) % (2 * math.pi)
+            k = np.minimum((ph / dphi).astype(int), n_bins - 1)
+            j = np.round(((th - alpha) * scale[k] - s[0]) / STEP).astype(int)
+            keep = (j >= 0) & (j < len(s))
+            idx = k[keep] * len(s) + j[keep]
+            vals = lin[p[keep, 1].astype(int), p[keep, 0].astype(int)]
+            count = np.bincount(idx, minlength=n_bins * len(s)).reshape(n_bins, len(s)).astype(np.float64)
+            total = np.bincount(idx, vals, minlength=n_bins * len(s)).reshape(n_bins, len(s))
+            value = np.where(count > 0, total / np.maximum(count, 1.0), 0.0)
+    usable = (count[:, s < -1.5].sum(axis=1) >= MIN_PIXELS_SIDE) & (count[:, s > 1.5].sum(axis=1) >= MIN_PIXELS_SIDE)
+    return BinnedProfiles(phi, scale, s, value, count, usable)
+
+
+def _blurred_ramp(u: np.ndarray) -> np.ndarray:
+    """max(u, 0) convolved with the unit normal density (u in blur sigmas)."""
+    return u * ndtr(u) + np.exp(-0.5 * u * u) / math.sqrt(2 * math.pi)
+
+
+def _design(s: np.ndarray, sigma: float, rho: float, e: np.ndarray, gap: np.ndarray | None) -> np.ndarray:
+    """The model's columns (..., J, P) for rim positions ``e`` (and inner-edge gaps broadcast with
+    them; None: no inner edge)."""
+    lin = s / max(abs(s[0]), abs(s[-1]))
+    e = np.asarray(e, float)
+    u = (e[..., None] - s) / sigma
+    dim = 1.0 - (1.0 - rho) * ndtr(u)
+    cols = [dim, dim * lin, math.sqrt(sigma) * ball_rim._blurred_sqrt(u), sigma * _blurred_ramp(u)]
+    if gap is not None:
+        u_in = (e[..., None] - np.asarray(gap, float)[..., None] - s) / sigma
+        cols += [ndtr(u_in), np.exp(-0.5 * u_in * u_in)]
+    return np.stack(np.broadcast_arrays(*cols), axis=-1)
+
+
+def _fit(value: np.ndarray, count: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least squares of every bin's profile on every model: residual sums (K, ...) and
+    coefficients (K, ..., P)."""
+    K, J = value.shape
+    P = A.shape[-1]
+    outer = np.einsum("...jp,...jq->j...pq", A, A).reshape(J, -1)
+    N = (count @ outer).reshape(K, *A.shape[:-2], P, P) + 1e-9 * np.eye(P)
+    b = np.einsum("kj,...jp->k...p", count * value, A)
+    coef = np.linalg.solve(N, b[..., None])[..., 0]
+    rss = np.sum(count * value * value, axis=1).reshape((K,) + (1,) * (A.ndim - 2)) - np.sum(b * coef, axis=-1)
+    return np.maximum(rss, 0.0), coef
+
+
+def locate_silhouette(p: BinnedProfiles, sigma: float, rho: float, search: float = 1.0) -> SilhouetteEdges:
+    """Each bin's rim within +-``search`` px of the outline (see the module docstring)."""
+    e = np.arange(-search, search + 1e-9, GRID)
+    gaps = np.arange(math.ceil(max(0.5, 1.25 * sigma) * 10.0) / 10.0, GAP_MAX, 0.1)
+    K = len(p.value)
+    rows = np.arange(K)
+    n_obs = p.count.sum(axis=1)
+    rss1, c1 = _fit(p.value, p.count, _design(p.s, sigma, rho, e, None))                       # (K, E)
+    rss2, _ = _fit(p.value, p.count, _design(p.s, sigma, rho, e[:, None], gaps[None, :]))      # (K, E, G)
+    noise = np.maximum(rss2.reshape(K, -1).min(axis=1) / np.maximum(n_obs - 8, 1.0), 1e-9)
+    with_inner = rss2.min(axis=2) + INNER_PENALTY * noise[:, None]
+    curve = np.minimum(rss1, with_inner)
+    # a rim needs a background there: the dimmed level must be positive
+    curve = np.where(c1[..., 0] > 0, curve, np.inf)
+    i = np.argmin(curve, axis=1)
+    ii = np.clip(i, 1, len(e) - 2)
+    y0, y1, y2 = curve[rows, ii - 1], curve[rows, ii], curve[rows, ii + 1]
+    ok = np.isfinite(y0) & np.isfinite(y1) & np.isfinite(y2) & (i >= 1) & (i <= len(e) - 2) & p.usable
+    y0, y1, y2 = (np.where(ok, y, 0.0) for y in (y0, y1, y2))
+    d2 = y0 - 2 * y1 + y2
+    ok &= d2 > 0
+    pos = e[ii] + np.clip(0.5 * (y0 - y2) / np.where(d2 > 0, d2, 1.0), -0.5, 0.5) * GRID
+    weight = 0.5 * d2 / (GRID * GRID) / noise
+    # never more than the rim's own step can tell: ((1 - rho) B)^2 sum(count phi^2) / sigma^2 / noise
+    step = (1.0 - rho) * np.abs(c1[rows, ii, 0])
+    u = (pos[:, None] - p.s[None, :]) / sigma
+    own = step ** 2 * np.sum(p.count * np.exp(-u * u), axis=1) / (2 * math.pi) / (sigma * sigma * noise)
+    weight = np.where(ok, np.minimum(weight, own), 0.0)
+    ok &= weight > 0
+    if ok.any():   # a noiseless bin would claim infinite precision
+        weight = np.minimum(weight, 4.0 * np.median(weight[ok]))
+    return SilhouetteEdges(np.where(ok, pos, 0.0), np.where(ok, weight, 0.0), with_inner[rows, ii] < rss1[rows, ii], ok)
+
+
+def rim_reflectivity(p: BinnedProfiles, sigma: float) -> tuple[float, int]:
+    """The ball's reflectivity at its rim from one view, and how many sectors gave it; NaN when
+    no sector shows a rim darker inside.
+
+    Per sector (``RATIO_SECTORS`` groups of bins), the reflection from ``RATIO_WINDOW[0]`` blur
+    sigmas to ``RATIO_DEPTH`` px inside the rim (clear of the rim's blur) is fitted with a line in
+    sqrt(depth), which is how a smooth environment drifts there (its direction turns as
+    sqrt(depth)), and extrapolated to the rim; over the background level just outside the blur
+    that is the reflectivity. Sectors where the line does not fit (an edge or a light in that
+    range) are left out while six or more others remain. The median over the sectors is returned."""
+    # on sectors of neighbouring bins: a bin alone holds too few pixels in these windows
+    k = len(p.phi)
+    g = max(1, k // RATIO_SECTORS)
+    m = k // g * g
+    count = p.count[:m].reshape(-1, g, len(p.s)).sum(axis=1)
+    value = (p.count[:m] * p.value[:m]).reshape(-1, g, len(p.s)).sum(axis=1) / np.maximum(count, 1e-9)
+    usable = p.usable[:m].reshape(-1, g).all(axis=1)
+    inner = (p.s <= -RATIO_WINDOW[0] * sigma) & (p.s >= -RATIO_DEPTH)
+    x = np.sqrt(-p.s[inner])[None, :]
+    w, y = count[:, inner], value[:, inner]
+    n = w.sum(axis=1)
+    mx = (w * x).sum(axis=1) / np.maximum(n, 1e-9)
+    my = (w * y).sum(axis=1) / np.maximum(n, 1e-9)
+    sxx = (w * (x - mx[:, None]) ** 2).sum(axis=1)
+    slope = (w * (x - mx[:, None]) * (y - my[:, None])).sum(axis=1) / np.maximum(sxx, 1e-12)
+    at_rim = my - slope * mx
+    misfit = np.sqrt((w * (y - at_rim[:, None] - slope[:, None] * x) ** 2).sum(axis=1) / np.maximum(n, 1e-9))
+    outer = (p.s >= RATIO_WINDOW[0] * sigma) & (p.s <= RATIO_WINDOW[0] * sigma + 1.5)
+    n_out = count[:, outer].sum(axis=1)
+    outside = (count[:, outer] * value[:, outer]).sum(axis=1) / np.maximum(n_out, 1e-9)
+    base = usable & (n >= 6) & (n_out >= 3) & (sxx > 0) & (outside > 0) & (at_rim > 0) & (at_rim < outside)
+    smooth = base & (misfit < FLAT_TOL * outside)
+    use = smooth if smooth.sum() >= 6 else base
+    if not use.any():
+        return float("nan"), 0
+    return float(np.median(at_rim[use] / outside[use])), int(use.sum())
+
+
+def printed_edge_blur(lin: np.ndarray, usable_px: np.ndarray, corners_px: np.ndarray, half: float = 3.0) -> float:
+    """The image's blur sigma (px) as pixel-sampled profiles see it, from the ball marker's four
+    outer edges (black border on white margin): per edge, the blurred step (level, slope, step)
+    that fits its middle 60% best over a grid of positions and blurs; the median over the edges
+    (NaN: none usable)."""
+    h, w = lin.shape
+    c = np.asarray(corners_px, float)
+    centre = c.mean(axis=0)
+    sigmas = np.arange(0.25, 1.5 + 1e-9, 0.01)
+    pos = np.arange(-1.0, 1.0 + 1e-9, 0.02)
+    found = []
+    for i in range(4):
+        p0, p1 = c[i], c[(i + 1) % 4]
+        t = p1 - p0
+        length = float(np.linalg.norm(t))
+        if not length > 4.0:
+            continue
+        t /= length
+        n = np.array([t[1], -t[0]])
+        if n @ ((p0 + p1) / 2 - centre) < 0:
+            n = -n
+        x0, x1 = max(0, math.floor(min(p0[0], p1[0]) - half - 2)), min(w - 1, math.ceil(max(p0[0], p1[0]) + half + 2))
+        y0, y1 = max(0, math.floor(min(p0[1], p1[1]) - half - 2)), min(h - 1, math.ceil(max(p0[1], p1[1]) + half + 2))
+        if x1 <= x0 or y1 <= y0:
+            continue
+        yy, xx = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+        q = np.stack([xx.ravel(), yy.ravel()], axis=1).astype(np.float64)
+        along, s = (q - p0) @ t, (q - p0) @ n
+        m = (along > 0.2 * length) & (along < 0.8 * length) & (np.abs(s) <= half)
+        m &= usable_px[q[:, 1].astype(int), q[:, 0].astype(int)]
+        if m.sum() < 20:
+            continue
+        s, v = s[m], lin[q[m, 1].astype(int), q[m, 0].astype(int)]
+        u = (s[None, None, :] - pos[None, :, None]) / sigmas[:, None, None]
+        A = np.stack(np.broadcast_arrays(np.ones_like(u), (s / half)[None, None, :], ndtr(u)), axis=-1)
+        Q, _ = np.linalg.qr(A)
+        rss = np.sum(v * v) - np.sum(np.einsum("j,sejp->sep", v, Q) ** 2, axis=-1)
+        found.append(float(sigmas[np.unravel_index(np.argmin(rss), rss.shape)[0]]))
+    return float(np.median(found)) if found else float("nan")
+
+
+def edge_rays(p: BinnedProfiles, edges: SilhouetteEdges, axis: np.ndarray, alpha: float) -> np.ndarray:
+    """Unit rays (K, 3) through each bin's rim: the outline cone widened by offset / scale."""
+    th = alpha + edges.offset / p.scale
+    e1, e2 = _basis(axis)
+    return (np.cos(th)[:, None] * axis
+            + np.sin(th)[:, None] * (np.cos(p.phi)[:, None] * e1 + np.sin(p.phi)[:, None] * e2))
