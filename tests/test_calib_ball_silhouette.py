@@ -59,7 +59,8 @@ def test_the_rim_is_found_in_every_sector_and_its_reflectivity_measured(rho, hor
     codes, a, alpha = _ball_image(rho, horizon)
     p = _profiles(codes, a, alpha)
     sigma = math.sqrt(0.45 ** 2 + 1 / 12)
-    est, n = ball_silhouette.rim_reflectivity(p, sigma)
+    refl = ball_silhouette.rim_reflectivity(p, sigma)
+    est, n = refl.median, refl.sectors
     assert abs(est - rho) < 0.02 and n >= 10
     edges = ball_silhouette.locate_silhouette(p, sigma, est, 1.0)
     assert edges.ok.mean() > 0.8
@@ -112,5 +113,5 @@ def test_the_blur_of_pixel_sampled_printed_edges(blur):
 def test_a_view_without_a_darker_rim_has_no_reflectivity():
     codes, a, alpha = _ball_image(1.0, False)    # a "ball" as bright as its background: no rim step
     p = _profiles(codes, a, alpha)
-    est, _ = ball_silhouette.rim_reflectivity(p, 0.55)
+    est = ball_silhouette.rim_reflectivity(p, 0.55).median
     assert not (est < 0.97)

@@ -377,12 +377,13 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
         sigma = blur if math.isfinite(blur) else 0.5
         warnings.append(f"{name}: the ball marker's edges gave no blur measurement; {sigma:.2f} px assumed")
     bins = ball_silhouette.binned_profiles(lin, usable_px, a, alpha, K, dist, model)
-    rho, _ = ball_silhouette.rim_reflectivity(bins, sigma)
+    refl = ball_silhouette.rim_reflectivity(bins, sigma)
+    rho = refl.median
     if not (math.isfinite(rho) and 0.05 < rho < 1.0):
         raise CalibrationError(f"{name}: the ball's rim is nowhere darker than the background beside it: give the ball "
                                f"a plain, evenly lit backdrop")
     for search in (1.0, 0.6):
-        edges = ball_silhouette.locate_silhouette(bins, sigma, rho, search)
+        edges = ball_silhouette.locate_silhouette(bins, sigma, refl.per_bin(bins, sigma), search)
         ok = edges.ok
         if ok.sum() < 24:
             raise CalibrationError(f"{name}: too little of the ball's rim stands out from its background: give the "
@@ -461,9 +462,10 @@ def combine(results: list[BallResult], K, dist, model: str, radius_m: float | No
 RADIUS_TOL = 0.06     # fitted radius against the marker's prediction, relative
 SECTOR_TOL_PX = 0.25   # a sector's mean residual about the fitted outline ...
 SECTOR_SHARE = 0.08    # ... in a sector that carries this share of the fit's weight (1/8 is an even share)
-# the centre's standard error: on the hazard views (horizons 1-3 px and lights 1-3 px inside the rim) every
-# view whose centre or radius was off by over 0.15 / 0.1 px scored 0.026 or more, those within 0.015-0.031
-CENTRE_SIGMA_PX = 0.025
+# the centre's standard error: on the 35 simulated hazard views (horizons 1-3 px and lights 1-3 px inside the
+# rim) the views whose centre or radius was off by over 0.15 / 0.1 px scored 0.022-0.039, those within the
+# targets 0.009-0.031 (8 of 31 over 0.021); default-world views 0.010-0.018
+CENTRE_SIGMA_PX = 0.021
 _SIDES = ("right", "lower right", "lower", "lower left", "left", "upper left", "upper", "upper right")
 
 

@@ -55,6 +55,8 @@ SATURATED = 254       # codes at or above this are left out (8-bit scale)
 FLAT_TOL = 0.03       # the reflection's sqrt(depth) line must fit to this fraction of the background (RMS)
 RATIO_WINDOW = (2.3,)  # the reflectivity's levels start this many blur sigmas from the rim on each side
 RATIO_DEPTH = 2.5     # and reach this deep inside it, px
+LEVEL_SPAN = 0.3      # sectors whose backgrounds span this much in ln(level) fit the ratio's drift with level
+LEVEL_RANGE = 2.0     # over the sectors within this factor of the median background
 
 
 @dataclass
@@ -177,8 +179,25 @@ def _fit(value: np.ndarray, count: np.ndarray, A: np.ndarray) -> tuple[np.ndarra
     return np.maximum(rss, 0.0), coef
 
 
-def locate_silhouette(p: BinnedProfiles, sigma: float, rho: float, search: float = 1.0) -> SilhouetteEdges:
-    """Each bin's rim within +-``search`` px of the outline (see the module docstring)."""
+def locate_silhouette(p: BinnedProfiles, sigma: float, rho, search: float = 1.0) -> SilhouetteEdges:
+    """Each bin's rim within +-``search`` px of the outline (see the module docstring); ``rho`` the
+    reflectivity, one for all bins or one per bin (fitted in groups of equal values to 0.005)."""
+    rho = np.broadcast_to(np.asarray(rho, float), (len(p.value),))
+    q = np.round(rho / 0.005) * 0.005
+    parts = [(q == v, float(v)) for v in np.unique(q)]
+    if len(parts) == 1:
+        return _locate(p, sigma, parts[0][1], search)
+    out = SilhouetteEdges(np.zeros(len(q)), np.zeros(len(q)), np.zeros(len(q), bool), np.zeros(len(q), bool))
+    for m, v in parts:
+        sub = BinnedProfiles(p.phi[m], p.scale[m], p.s, p.value[m], p.count[m], p.usable[m])
+        got = _locate(sub, sigma, v, search, cap=False)
+        out.offset[m], out.weight[m], out.inner[m], out.ok[m] = got.offset, got.weight, got.inner, got.ok
+    if out.ok.any():
+        out.weight = np.where(out.ok, np.minimum(out.weight, 4.0 * np.median(out.weight[out.ok])), 0.0)
+    return out
+
+
+def _locate(p: BinnedProfiles, sigma: float, rho: float, search: float, cap: bool = True) -> SilhouetteEdges:
     e = np.arange(-search, search + 1e-9, GRID)
     gaps = np.arange(math.ceil(max(0.5, 1.25 * sigma) * 10.0) / 10.0, GAP_MAX, 0.1)
     K = len(p.value)
@@ -206,21 +225,48 @@ def locate_silhouette(p: BinnedProfiles, sigma: float, rho: float, search: float
     own = step ** 2 * np.sum(p.count * np.exp(-u * u), axis=1) / (2 * math.pi) / (sigma * sigma * noise)
     weight = np.where(ok, np.minimum(weight, own), 0.0)
     ok &= weight > 0
-    if ok.any():   # a noiseless bin would claim infinite precision
+    if cap and ok.any():   # a noiseless bin would claim infinite precision
         weight = np.minimum(weight, 4.0 * np.median(weight[ok]))
     return SilhouetteEdges(np.where(ok, pos, 0.0), np.where(ok, weight, 0.0), with_inner[rows, ii] < rss1[rows, ii], ok)
 
 
-def rim_reflectivity(p: BinnedProfiles, sigma: float) -> tuple[float, int]:
-    """The ball's reflectivity at its rim from one view, and how many sectors gave it; NaN when
-    no sector shows a rim darker inside.
+@dataclass
+class Reflectivity:
+    """The rim's reflectivity as one view measured it: the median over the sectors used, and a line
+    in the log of the background level through them, ratio = a + b ln(level). In light linearised
+    through a response that is off, the ratio of two levels depends on the level; the line follows
+    that (b is 0 when the sectors' levels span too little to say)."""
+
+    median: float
+    sectors: int
+    a: float
+    b: float
+    lo: float
+    hi: float
+
+    def at(self, level: np.ndarray) -> np.ndarray:
+        level = np.asarray(level, float)
+        r = self.a + self.b * np.log(np.where(level > 0, level, 1.0))
+        return np.clip(np.where(np.isfinite(r) & (level > 0), r, self.median), self.lo, self.hi)
+
+    def per_bin(self, p: BinnedProfiles, sigma: float) -> np.ndarray:
+        """Each bin's reflectivity at its own background level (just outside the rim's blur)."""
+        m = (p.s >= RATIO_WINDOW[0] * sigma) & (p.s <= RATIO_WINDOW[0] * sigma + 1.5)
+        n = p.count[:, m].sum(axis=1)
+        level = np.where(n > 0, (p.count[:, m] * p.value[:, m]).sum(axis=1) / np.maximum(n, 1e-9), -1.0)
+        return self.at(level)
+
+
+def rim_reflectivity(p: BinnedProfiles, sigma: float) -> Reflectivity:
+    """The ball's reflectivity at its rim from one view (``Reflectivity``; its median NaN when no
+    sector shows a rim darker inside).
 
     Per sector (``RATIO_SECTORS`` groups of bins), the reflection from ``RATIO_WINDOW[0]`` blur
     sigmas to ``RATIO_DEPTH`` px inside the rim (clear of the rim's blur) is fitted with a line in
     sqrt(depth), which is how a smooth environment drifts there (its direction turns as
     sqrt(depth)), and extrapolated to the rim; over the background level just outside the blur
     that is the reflectivity. Sectors where the line does not fit (an edge or a light in that
-    range) are left out while six or more others remain. The median over the sectors is returned."""
+    range) are left out while six or more others remain."""
     # on sectors of neighbouring bins: a bin alone holds too few pixels in these windows
     k = len(p.phi)
     g = max(1, k // RATIO_SECTORS)
@@ -245,8 +291,26 @@ def rim_reflectivity(p: BinnedProfiles, sigma: float) -> tuple[float, int]:
     smooth = base & (misfit < FLAT_TOL * outside)
     use = smooth if smooth.sum() >= 6 else base
     if not use.any():
-        return float("nan"), 0
-    return float(np.median(at_rim[use] / outside[use])), int(use.sum())
+        return Reflectivity(float("nan"), 0, float("nan"), 0.0, 0.0, 1.0)
+    ratio, lv = at_rim[use] / outside[use], np.log(outside[use])
+    med = float(np.median(ratio))
+    a, b = med, 0.0
+    # the line only over backgrounds within a factor LEVEL_RANGE of the median one: a light or a
+    # window beside the ball is no sample of the response's drift
+    near = np.abs(lv - np.median(lv)) <= math.log(LEVEL_RANGE)
+    ratio, lv = ratio[near], lv[near]
+    if len(ratio) >= 8 and np.ptp(lv) > LEVEL_SPAN:
+        # a robust line: least squares, then again without the sectors beyond 3 robust sigmas
+        keep = np.ones(len(ratio), bool)
+        for _ in range(2):
+            B, A0 = np.polyfit(lv[keep], ratio[keep], 1)
+            res = ratio - (A0 + B * lv)
+            mad = 1.4826 * float(np.median(np.abs(res[keep])))
+            keep = np.abs(res) <= max(3.0 * mad, 1e-6)
+            if keep.sum() < 6:
+                break
+        a, b = (float(A0), float(B)) if keep.sum() >= 6 else (med, 0.0)
+    return Reflectivity(med, int(use.sum()), a, b, float(min(ratio.min(), med)), float(max(ratio.max(), med)))
 
 
 def printed_edge_blur(lin: np.ndarray, usable_px: np.ndarray, corners_px: np.ndarray, half: float = 3.0) -> float:
