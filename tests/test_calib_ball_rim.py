@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from printed_square import printed_square
 from scipy.special import ndtr
 
 from rig.calibration import ball_rim
@@ -48,16 +49,7 @@ def test_the_blur_is_measured_on_printed_edges(blur):
     # a dark square on white, box-filtered over 4 x 4 sub-samples (the pixel: variance 1/12) and
     # blurred: its edges' sigma is sqrt(blur^2 + 1/12), plus what the bilinear sampling that reads
     # both these edges and the rim adds (most at the sharpest)
-    import cv2
-
-    ss, n = 4, 120
-    big = np.full((n * ss, n * ss), 200.0, np.float32)
-    big[30 * ss + 1:90 * ss - 2, 33 * ss + 3:87 * ss + 1] = 20.0
-    img = cv2.resize(big, (n, n), interpolation=cv2.INTER_AREA)
-    img = cv2.GaussianBlur(img, (0, 0), blur) + np.random.default_rng(1).normal(0, 0.5, img.shape).astype(np.float32)
-    x0, x1 = 33 + 3 / ss - 0.5, 87 + 1 / ss - 0.5
-    y0, y1 = 30 + 1 / ss - 0.5, 90 - 2 / ss - 0.5
-    c = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    img, c = printed_square(blur, 20.0, 200.0, 0.5)
     ends = np.stack([c, np.roll(c, -1, axis=0)], axis=1)
     out = np.array([[0, -1], [1, 0], [0, 1], [-1, 0]], float)
     true = np.hypot(blur, np.sqrt(1 / 12))

@@ -13,6 +13,7 @@ import math
 import cv2
 import numpy as np
 import pytest
+from printed_square import kernel_spread, printed_square
 
 from rig.calibration import ball_silhouette
 from rig.calibration.ball import _fit_outline_robust, _project, linear_table
@@ -22,7 +23,8 @@ K = np.array([[F, 0.0, 96.0], [0.0, F, 88.0], [0.0, 0.0, 1.0]])
 DIST = np.zeros(5)
 
 
-def _ball_image(rho: float, horizon: bool, blur: float = 0.45, seed: int = 0, n: int = 4):
+def _ball_image(rho: float, horizon: bool, blur: float = 0.45, seed: int = 0, n: int = 4, gradient: float | None = None,
+                distort=None):
     a = np.array([0.004, -0.003, 1.0])
     a /= np.linalg.norm(a)
     alpha = math.atan(41.3 / F)
@@ -35,7 +37,8 @@ def _ball_image(rho: float, horizon: bool, blur: float = 0.45, seed: int = 0, n:
     r /= np.linalg.norm(r, axis=-1, keepdims=True)
     th = np.arccos(np.clip(r @ a, -1, 1))
     radius_px = F * math.tan(alpha)
-    background = 0.45 + 0.08 * r[..., 0] * 10 + 0.05 * r[..., 1] * 10
+    background = 0.45 + 0.08 * r[..., 0] * 10 + 0.05 * r[..., 1] * 10 if gradient is None else \
+        0.45 * np.exp(gradient * 10 * r[..., 0])
     depth = np.maximum(alpha - th, 0.0) * F / math.cos(alpha) ** 2
     delta = 2.0 * np.sqrt(2.0 * depth / radius_px)
     env = background * (1.0 + 0.25 * delta)
@@ -45,6 +48,8 @@ def _ball_image(rho: float, horizon: bool, blur: float = 0.45, seed: int = 0, n:
     img = np.where(th < alpha, rho * env, background).mean(axis=(2, 3)).astype(np.float32)
     img = cv2.GaussianBlur(img, (0, 0), blur)
     img += np.random.default_rng(seed).normal(0.0, 0.003, img.shape).astype(np.float32)
+    if distort is not None:   # what a response that is off does to "linear" light
+        img = distort(img)
     codes = np.clip(np.round(img / 1.7 * 255.0), 0, 255).astype(np.uint8)
     return codes, a, alpha
 
@@ -95,19 +100,38 @@ def test_the_blur_of_pixel_sampled_printed_edges(blur):
     # a dark square on white, box-filtered over 4 x 4 sub-samples (a pixel's area: variance 1/12 across
     # any edge) and blurred by OpenCV's sampled Gaussian kernel; fitted as a blurred step, its sigma is
     # the whole spread's standard deviation to within 10% (the pixel's box is no Gaussian)
-    ss, n = 4, 120
-    big = np.full((n * ss, n * ss), 0.8, np.float32)
-    big[30 * ss + 1:90 * ss - 2, 33 * ss + 3:87 * ss + 1] = 0.05
-    img = cv2.resize(big, (n, n), interpolation=cv2.INTER_AREA)
-    img = cv2.GaussianBlur(img, (0, 0), blur) + np.random.default_rng(1).normal(0, 0.002, img.shape).astype(np.float32)
-    x0, x1 = 33 + 3 / ss - 0.5, 87 + 1 / ss - 0.5
-    y0, y1 = 30 + 1 / ss - 0.5, 90 - 2 / ss - 0.5
-    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    img, corners = printed_square(blur, 0.05, 0.8, 0.002)
     got = ball_silhouette.printed_edge_blur(img.astype(np.float64), np.ones(img.shape, bool), corners)
-    kernel = cv2.getGaussianKernel(int(round(blur * 8 + 1)) | 1, blur).ravel()
-    x = np.arange(len(kernel)) - len(kernel) // 2
-    spread = math.sqrt(float(np.sum(kernel * x * x)) + 1 / 12)
+    spread = kernel_spread(blur)
     assert abs(got / spread - 1.0) < 0.10
+
+
+def test_through_a_response_that_is_off_each_bin_takes_the_ratio_at_its_own_level():
+    # "linear" values with a shoulder the true response lacks: f(x) = x (1 + 0.6 x); the ratio at the
+    # rim, f(rho B) / f(B), then falls from 0.83 to 0.78 as the background B rises across the ball
+    rho = 0.75
+    shoulder = lambda x: x * (1.0 + 0.6 * x)    # noqa: E731
+    codes, a, alpha = _ball_image(rho, False, gradient=0.8, distort=lambda x: shoulder(x) / shoulder(1.7) * 1.7)
+    p = _profiles(codes, a, alpha)
+    sigma = math.sqrt(0.45 ** 2 + 1 / 12)
+    refl = ball_silhouette.rim_reflectivity(p, sigma)
+    per_bin = refl.per_bin(p, sigma)
+    m = (p.s >= 1.0) & (p.s <= 2.5)
+    level = (p.count[:, m] * p.value[:, m]).sum(axis=1) / np.maximum(p.count[:, m].sum(axis=1), 1e-9)
+    c = 1.7 / shoulder(1.7)
+    f_b = 1.7 * level                                          # f(B) c, the background through the shoulder
+    x = (-c + np.sqrt(c * c + 2.4 * c * np.maximum(f_b, 0.0))) / (1.2 * c)   # B itself
+    expected = shoulder(rho * x) / np.maximum(shoulder(x), 1e-9)
+    use = p.usable & (x > 0.05)
+    assert refl.b != 0.0
+    assert np.median(np.abs(per_bin[use] - expected[use])) < 0.015
+    # and with it every side's rim lies on the true outline, where one ratio for all would miss
+    edges = ball_silhouette.locate_silhouette(p, sigma, per_bin, 1.0)
+    single = ball_silhouette.locate_silhouette(p, sigma, refl.median, 1.0)
+    for half in (np.cos(p.phi) > 0.5, np.cos(p.phi) < -0.5):
+        assert abs(np.median(edges.offset[edges.ok & half])) < 0.06
+    assert max(abs(np.median(single.offset[single.ok & half])) for half in (np.cos(p.phi) > 0.5, np.cos(p.phi) < -0.5)) \
+        > max(abs(np.median(edges.offset[edges.ok & half])) for half in (np.cos(p.phi) > 0.5, np.cos(p.phi) < -0.5))
 
 
 def test_a_view_without_a_darker_rim_has_no_reflectivity():

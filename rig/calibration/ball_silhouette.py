@@ -294,6 +294,7 @@ def rim_reflectivity(p: BinnedProfiles, sigma: float) -> Reflectivity:
         return Reflectivity(float("nan"), 0, float("nan"), 0.0, 0.0, 1.0)
     ratio, lv = at_rim[use] / outside[use], np.log(outside[use])
     med = float(np.median(ratio))
+    lo, hi = float(ratio.min()), float(ratio.max())
     a, b = med, 0.0
     # the line only over backgrounds within a factor LEVEL_RANGE of the median one: a light or a
     # window beside the ball is no sample of the response's drift
@@ -310,7 +311,7 @@ def rim_reflectivity(p: BinnedProfiles, sigma: float) -> Reflectivity:
             if keep.sum() < 6:
                 break
         a, b = (float(A0), float(B)) if keep.sum() >= 6 else (med, 0.0)
-    return Reflectivity(med, int(use.sum()), a, b, float(min(ratio.min(), med)), float(max(ratio.max(), med)))
+    return Reflectivity(med, int(use.sum()), a, b, lo, hi)
 
 
 def printed_edge_blur(lin: np.ndarray, usable_px: np.ndarray, corners_px: np.ndarray, half: float = 3.0) -> float:
