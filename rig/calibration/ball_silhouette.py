@@ -57,6 +57,7 @@ RATIO_WINDOW = (2.3,)  # the reflectivity's levels start this many blur sigmas f
 RATIO_DEPTH = 2.5     # and reach this deep inside it, px
 LEVEL_SPAN = 0.3      # sectors whose backgrounds span this much in ln(level) fit the ratio's drift with level
 LEVEL_RANGE = 2.0     # over the sectors within this factor of the median background
+RHO_STEP = 0.01       # per-bin reflectivities are fitted in groups of values equal to this (about 0.01 px of radius)
 
 
 @dataclass
@@ -181,9 +182,9 @@ def _fit(value: np.ndarray, count: np.ndarray, A: np.ndarray) -> tuple[np.ndarra
 
 def locate_silhouette(p: BinnedProfiles, sigma: float, rho, search: float = 1.0) -> SilhouetteEdges:
     """Each bin's rim within +-``search`` px of the outline (see the module docstring); ``rho`` the
-    reflectivity, one for all bins or one per bin (fitted in groups of equal values to 0.005)."""
+    reflectivity, one for all bins or one per bin (fitted in groups of equal values to RHO_STEP)."""
     rho = np.broadcast_to(np.asarray(rho, float), (len(p.value),))
-    q = np.round(rho / 0.005) * 0.005
+    q = np.round(rho / RHO_STEP) * RHO_STEP
     parts = [(q == v, float(v)) for v in np.unique(q)]
     if len(parts) == 1:
         return _locate(p, sigma, parts[0][1], search)
@@ -300,6 +301,8 @@ def rim_reflectivity(p: BinnedProfiles, sigma: float) -> Reflectivity:
     # window beside the ball is no sample of the response's drift
     near = np.abs(lv - np.median(lv)) <= math.log(LEVEL_RANGE)
     ratio, lv = ratio[near], lv[near]
+    if len(ratio):   # and the bins' ratios kept within what those sectors measured
+        lo, hi = min(float(ratio.min()), med), max(float(ratio.max()), med)
     if len(ratio) >= 8 and np.ptp(lv) > LEVEL_SPAN:
         # a robust line: least squares, then again without the sectors beyond 3 robust sigmas
         keep = np.ones(len(ratio), bool)
@@ -347,12 +350,22 @@ def printed_edge_blur(lin: np.ndarray, usable_px: np.ndarray, corners_px: np.nda
         if m.sum() < 20:
             continue
         s, v = s[m], lin[q[m, 1].astype(int), q[m, 0].astype(int)]
-        u = (s[None, None, :] - pos[None, :, None]) / sigmas[:, None, None]
-        A = np.stack(np.broadcast_arrays(np.ones_like(u), (s / half)[None, None, :], ndtr(u)), axis=-1)
-        Q, _ = np.linalg.qr(A)
-        rss = np.sum(v * v) - np.sum(np.einsum("j,sejp->sep", v, Q) ** 2, axis=-1)
-        found.append(float(sigmas[np.unravel_index(np.argmin(rss), rss.shape)[0]]))
+        # coarse grid first, then the 0.01 px grid round its best
+        best_s, best_e = _best_step(s, v, half, sigmas[::5], pos[::5])
+        fine_s = sigmas[np.abs(sigmas - best_s) <= 0.055]
+        fine_e = pos[np.abs(pos - best_e) <= 0.11]
+        found.append(_best_step(s, v, half, fine_s, fine_e)[0])
     return float(np.median(found)) if found else float("nan")
+
+
+def _best_step(s: np.ndarray, v: np.ndarray, half: float, sigmas: np.ndarray, pos: np.ndarray) -> tuple[float, float]:
+    """The blur and position of the blurred step (with level and slope) that fits (s, v) best."""
+    u = (s[None, None, :] - pos[None, :, None]) / sigmas[:, None, None]
+    A = np.stack(np.broadcast_arrays(np.ones_like(u), (s / half)[None, None, :], ndtr(u)), axis=-1)
+    Q, _ = np.linalg.qr(A)
+    rss = np.sum(v * v) - np.sum(np.einsum("j,sejp->sep", v, Q) ** 2, axis=-1)
+    i, j = np.unravel_index(np.argmin(rss), rss.shape)
+    return float(sigmas[i]), float(pos[j])
 
 
 def edge_rays(p: BinnedProfiles, edges: SilhouetteEdges, axis: np.ndarray, alpha: float) -> np.ndarray:
