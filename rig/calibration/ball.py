@@ -464,7 +464,7 @@ SECTOR_TOL_PX = 0.25   # a sector's mean residual about the fitted outline ...
 SECTOR_SHARE = 0.08    # ... in a sector that carries this share of the fit's weight (1/8 is an even share)
 # the centre's standard error: on the 35 simulated hazard views (horizons 1-3 px and lights 1-3 px inside the
 # rim) the views whose centre or radius was off by over 0.15 / 0.1 px scored 0.022-0.039, those within the
-# targets 0.009-0.031 (8 of 31 over 0.021); default-world views 0.010-0.018
+# targets 0.009-0.031 (9 of 32 over 0.021); default-world views 0.010-0.018
 CENTRE_SIGMA_PX = 0.021
 _SIDES = ("right", "lower right", "lower", "lower left", "left", "upper left", "upper", "upper right")
 
