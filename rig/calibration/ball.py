@@ -327,7 +327,8 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     K = np.asarray(K, float)
     dist = np.asarray(dist, float)
     R, t, mk_rms = marker_pose(image, spec, K, dist, model, name)
-    gray = to_gray(image).astype(np.float32)
+    codes = to_gray(image)
+    gray = codes.astype(np.float32)
     blur = _marker_blur(gray, R, t, spec, K, dist, model)
     bm = spec.ball_marker
     c_pred = R @ np.asarray(bm.ball_offset_m, float) + t
@@ -369,7 +370,6 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
         rays = _rays(pts[ok], K, dist, model)
         a, alpha = _fit_or_fail(rays, f, rng, 1.0, rim.weight[ok], name, r_px0)[:2]
     # last, the silhouette in linear light with the rim's reflectivity (ball_silhouette), twice round that fit
-    codes = to_gray(image)
     lin = linear_table(inverse)[codes]
     usable_px = codes < ball_silhouette.SATURATED
     sigma = ball_silhouette.printed_edge_blur(lin, usable_px, _marker_corners(R, t, spec, K, dist, model))
@@ -407,8 +407,9 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     ctr = _project(a[None], K, dist, model)[0]
     pred = _project(a0[None], K, dist, model)[0]
     ellipse = None
-    ideal = normalised_points(_project(rays[inl_ok], K, dist, model), model, K, dist) * np.array([K[0, 0], K[1, 1]]) \
-        + np.array([K[0, 2], K[1, 2]])
+    # the rim rays' own undistorted normalised coordinates (x/z, y/z), through the camera matrix
+    used_rays = rays[inl_ok]
+    ideal = used_rays[:, :2] / used_rays[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
     if len(ideal) >= 6:
         (ex, ey), (ew, eh), ang = cv2.fitEllipseAMS(ideal.astype(np.float32))
         major, minor = max(ew, eh) / 2.0, min(ew, eh) / 2.0

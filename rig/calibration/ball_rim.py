@@ -61,18 +61,27 @@ def profiles(gray: np.ndarray, centre_px: np.ndarray, outline_px: np.ndarray) ->
     """Bilinear intensity profiles along the rays from ``centre_px`` through ``outline_px``:
     sample positions s (J,), profiles (K, J), unit outward directions (K, 2) and which rays lie
     wholly inside the image (K,)."""
-    import cv2
 
     n = outline_px - centre_px
     nn = np.linalg.norm(n, axis=1, keepdims=True)
     n = n / np.where(nn > 1e-9, nn, 1.0)
     s = np.arange(-INNER, OUTER + 1e-9, STEP)
-    q = outline_px[:, None, :] + s[None, :, None] * n[:, None, :]
+    prof, inside = _sample_lines(gray, outline_px, n, s)
+    return s, prof, n, inside
+
+
+def _sample_lines(gray: np.ndarray, origin_px: np.ndarray, direction: np.ndarray, s: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples (K, J) of ``gray`` at origin_px[k] + s[j] direction[k], and which lines lie
+    wholly inside the image (K,)."""
+    import cv2
+
+    q = origin_px[:, None, :] + s[None, :, None] * direction[:, None, :]
     prof = cv2.remap(gray.astype(np.float32), q[..., 0].astype(np.float32), q[..., 1].astype(np.float32),
                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
     h, w = gray.shape
     inside = ((q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)).all(axis=1)
-    return s, prof, n, inside
+    return prof, inside
 
 
 def _design(s: np.ndarray, sigma: float, e_rim: np.ndarray, gap: np.ndarray) -> np.ndarray:
@@ -230,17 +239,12 @@ def edge_blur(gray: np.ndarray, ends: np.ndarray, outward: np.ndarray) -> float:
     blurred step (level, slope, step) over a grid of positions and blurs; the median of the
     profiles' own best blurs is returned (robust to a crowded or damaged edge; NaN: none usable).
     """
-    import cv2
 
     t = np.linspace(0.2, 0.8, 16)
     pts = (ends[:, None, 0] * (1 - t)[None, :, None] + ends[:, None, 1] * t[None, :, None]).reshape(-1, 2)
     n = np.repeat(outward, len(t), axis=0)
     s = np.arange(-EDGE_HALF, EDGE_HALF + 1e-9, STEP)
-    q = pts[:, None, :] + s[None, :, None] * n[:, None, :]
-    prof = cv2.remap(gray.astype(np.float32), q[..., 0].astype(np.float32), q[..., 1].astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-    h, w = gray.shape
-    inside = ((q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)).all(axis=1)
+    prof, inside = _sample_lines(gray, pts, n, s)
     prof = prof[inside]
     if len(prof) < 8:
         return float("nan")

@@ -252,10 +252,16 @@ class Reflectivity:
 
     def per_bin(self, p: BinnedProfiles, sigma: float) -> np.ndarray:
         """Each bin's reflectivity at its own background level (just outside the rim's blur)."""
-        m = (p.s >= RATIO_WINDOW[0] * sigma) & (p.s <= RATIO_WINDOW[0] * sigma + 1.5)
-        n = p.count[:, m].sum(axis=1)
-        level = np.where(n > 0, (p.count[:, m] * p.value[:, m]).sum(axis=1) / np.maximum(n, 1e-9), -1.0)
-        return self.at(level)
+        level, n = _outside_level(p.s, p.count, p.value, sigma)
+        return self.at(np.where(n > 0, level, -1.0))
+
+
+def _outside_level(s: np.ndarray, count: np.ndarray, value: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, the mean background just outside the rim's blur (RATIO_WINDOW[0] sigma out, 1.5 px
+    wide) and the pixels it holds."""
+    m = (s >= RATIO_WINDOW[0] * sigma) & (s <= RATIO_WINDOW[0] * sigma + 1.5)
+    n = count[:, m].sum(axis=1)
+    return (count[:, m] * value[:, m]).sum(axis=1) / np.maximum(n, 1e-9), n
 
 
 def rim_reflectivity(p: BinnedProfiles, sigma: float) -> Reflectivity:
@@ -285,9 +291,7 @@ def rim_reflectivity(p: BinnedProfiles, sigma: float) -> Reflectivity:
     slope = (w * (x - mx[:, None]) * (y - my[:, None])).sum(axis=1) / np.maximum(sxx, 1e-12)
     at_rim = my - slope * mx
     misfit = np.sqrt((w * (y - at_rim[:, None] - slope[:, None] * x) ** 2).sum(axis=1) / np.maximum(n, 1e-9))
-    outer = (p.s >= RATIO_WINDOW[0] * sigma) & (p.s <= RATIO_WINDOW[0] * sigma + 1.5)
-    n_out = count[:, outer].sum(axis=1)
-    outside = (count[:, outer] * value[:, outer]).sum(axis=1) / np.maximum(n_out, 1e-9)
+    outside, n_out = _outside_level(p.s, count, value, sigma)
     base = usable & (n >= 6) & (n_out >= 3) & (sxx > 0) & (outside > 0) & (at_rim > 0) & (at_rim < outside)
     smooth = base & (misfit < FLAT_TOL * outside)
     use = smooth if smooth.sum() >= 6 else base
