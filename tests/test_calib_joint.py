@@ -63,3 +63,59 @@ def test_shared_views_fix_the_principal_points_and_the_rotation_together(noise):
     assert abs(res.K_scene[0, 0] / 700.0 - 1) < tol["f"] and abs(res.K_probe[0, 0] / 760.0 - 1) < tol["f"]
     assert np.linalg.norm(res.probe_position_m - c) < tol["c"]
     assert res.rms_after_px < 2 * noise + 1e-3 and res.rms_before_px > 1.0
+
+
+def _fisheye_view(name, K, D, R, t, rng, noise):
+    from rig.calibration import kannala_brandt
+
+    pts = kannala_brandt.project(OBJ @ R.T + t, K, D) + rng.normal(0, noise, (len(OBJ), 2))
+    return Detection(name, (512, 512), np.arange(len(OBJ)), pts, OBJ.copy(), 24)
+
+
+def _around(rng, off_axis_deg, dist_m=0.3):
+    """A board ``off_axis_deg`` from the fisheye's axis, in a random direction about it."""
+    R = rotation(rng.normal(size=3), rng.uniform(10, 40))
+    a, ph = np.radians(off_axis_deg), rng.uniform(0, 2 * np.pi)
+    centre = dist_m * np.array([np.sin(a) * np.cos(ph), np.sin(a) * np.sin(ph), np.cos(a)])
+    # face the board towards the lens, then turn it a little
+    z = -centre / np.linalg.norm(centre)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = R @ np.stack([x, np.cross(z, x), z], axis=1)
+    return R, centre - R @ OBJ.mean(axis=0)
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.1])
+def test_a_fisheye_probe_is_refined_with_the_scene_camera(noise):
+    rng = np.random.default_rng(7)
+    Ks = np.array([[700.0, 0, 401.3], [0, 700.8, 297.6], [0, 0, 1]])
+    ds = np.array([-0.12, 0.05, 2e-4, -3e-4, 0.0])
+    Kp = np.array([[150.5, 0, 255.4], [0, 150.1, 257.9], [0, 0, 1]])
+    dp = np.array([0.02, -0.011, 0.003, -0.0005])
+    Rr = rotation([0.2, 1.0, 0.1], 25.0)
+    c = np.array([0.12, -0.04, 0.02])
+    scene = [_view(f"s{k}", Ks, ds, *_pose(rng), rng, noise) for k in range(8)]
+    # the probe's own views all round its image circle, some of them past 80 degrees off the axis
+    probe = [_fisheye_view(f"p{k}", Kp, dp, *_around(rng, a), rng, noise) for k, a in enumerate(range(0, 100, 10))]
+    shared = []
+    for k in range(6):
+        R, t = _pose(rng, 0.6)
+        shared.append((_view(f"a{k}", Ks, ds, R, t, rng, noise),
+                       _fisheye_view(f"b{k}", Kp, dp, Rr.T @ R, Rr.T @ (t - c), rng, noise)))
+    Kp0 = Kp.copy()
+    Kp0[0, 2] -= 2.0
+    Kp0[1, 2] += 1.5
+    Kp0[0, 0] *= 1.003
+    R0 = rotation([1.0, 0.3, 0.0], 0.3) @ Rr
+    res = joint.refine(scene, probe, shared, Ks, ds, Kp0, dp * 0.8, R0, c + 0.005, models=("pinhole", "fisheye"))
+    tol = {"rot": 1e-3, "pp": 0.01, "f": 1e-5} if noise == 0 else {"rot": 0.15, "pp": 0.5, "f": 2e-3}
+    err = angle_deg(res.probe_to_scene, Rr)
+    assert err < tol["rot"]
+    assert np.abs(res.K_probe[:2, 2] - Kp[:2, 2]).max() < tol["pp"]
+    assert abs(res.K_probe[0, 0] / Kp[0, 0] - 1) < tol["f"]
+    assert res.dist_probe.shape == (4,)
+    if noise:
+        # the fit's own standard error accounts for the error it made
+        assert 0.2 * err < res.rotation_sigma_deg < 0.15 and err < 4 * res.rotation_sigma_deg
+    else:
+        assert np.abs(res.dist_probe - dp).max() < 1e-5

@@ -494,40 +494,71 @@ def normalised_points(points_px: np.ndarray, model: str, K: np.ndarray, dist: np
 
 
 
-def _pnp_inputs(det: Detection, model: str, K: np.ndarray, dist) -> tuple:
-    """Object points, image points and the camera matrix/distortion to hand to OpenCV's PnP.
+def within_lens(det: Detection, model: str, K: np.ndarray, dist) -> Detection:
+    """The view's corners the calibrated lens model covers: for a fisheye, those within
+    ``MAX_FISHEYE_DEG`` of the axis (a fisheye's calibration leaves out the corners beyond, so its
+    polynomial is not known there); a pinhole view unchanged."""
+    if model != "fisheye":
+        return det
+    from rig.calibration import kannala_brandt
 
-    cv2.fisheye has no pixel-space PnP, so fisheye views are solved on undistorted normalised
-    coordinates (identity camera matrix, no distortion).
-    """
+    k = kannala_brandt.angles(det.image_points, np.asarray(K, float), dist) < math.radians(MAX_FISHEYE_DEG)
+    if k.all():
+        return det
+    first = det.first_points[k] if det.first_points is not None else None
+    return Detection(det.name, det.size, det.ids[k], det.image_points[k], det.object_points[k], det.markers, first)
+
+
+def _pnp_inputs(det: Detection, model: str, K: np.ndarray, dist) -> tuple:
+    """Object points, image points and the camera matrix/distortion to hand to OpenCV's PnP."""
     if det.n < 4:
         raise CalibrationError(f"{det.name}: only {det.n} corners, cannot solve the board pose")
-    obj = det.object_points.astype(np.float64)
-    if model == "fisheye":
-        return obj, normalised_points(det.image_points, model, K, dist), np.eye(3), None
-    return obj, det.image_points.astype(np.float64), K, np.asarray(dist, float)
+    return det.object_points.astype(np.float64), det.image_points.astype(np.float64), K, np.asarray(dist, float)
+
+
+def _fisheye_view(det: Detection, K: np.ndarray, dist) -> Detection:
+    """A fisheye view's corners within the lens's calibrated range, enough of them for a pose."""
+    sub = within_lens(det, "fisheye", K, dist)
+    if sub.n < 4:
+        raise CalibrationError(f"{det.name}: only {sub.n} corners within {MAX_FISHEYE_DEG:.0f} degrees of the fisheye's "
+                               f"axis, cannot solve the board pose")
+    return sub
+
 
 def board_pose_candidates(det: Detection, model: str, K: np.ndarray, dist: np.ndarray, slack: float = 1.5
                           ) -> list[tuple[np.ndarray, np.ndarray, float]]:
     """Both IPPE solutions of a planar board's pose (each refined by Levenberg-Marquardt) whose
     reprojection RMS is within ``slack`` x the best (+0.05 px), best first. A small or distant
-    board is nearly ambiguous (Collins & Bartoli 2014): the wrong twin can fit the corners as well."""
+    board is nearly ambiguous (Collins & Bartoli 2014): the wrong twin can fit the corners as well.
+
+    A fisheye view is solved through ``kannala_brandt`` (valid at any angle off the axis) on its
+    corners within the calibrated range (``within_lens``); its RMS is over those corners."""
     import cv2
 
-    obj, pts, Kp, Dp = _pnp_inputs(det, model, K, dist)
-    try:
-        n, rvs, tvs, _ = cv2.solvePnPGeneric(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_IPPE)
-    except cv2.error:
-        n = 0
-    out = []
-    for rv, tv in zip(rvs[:n] if n else [], tvs[:n] if n else []):
-        rv, tv = cv2.solvePnPRefineLM(obj, pts, Kp, Dp, rv, tv)
-        R, _ = cv2.Rodrigues(rv)
-        e = _reprojection_rms(det, model, K, dist, obj, rv, tv)
-        if tv.reshape(3)[2] > 0:
-            out.append((R, tv.reshape(3), e))
-    if not out:
-        return [board_pose(det, model, K, dist)]
+    if model == "fisheye":
+        from rig.calibration import kannala_brandt
+
+        det = _fisheye_view(det, K, dist)
+        poses = kannala_brandt.board_poses(det.object_points, det.image_points, np.asarray(K, float), dist)
+        out = [(cv2.Rodrigues(rv)[0], tv, _reprojection_rms(det, model, K, dist, det.object_points, rv, tv))
+               for rv, tv in poses]
+        if not out:
+            raise CalibrationError(f"{det.name}: the board pose could not be solved")
+    else:
+        obj, pts, Kp, Dp = _pnp_inputs(det, model, K, dist)
+        try:
+            n, rvs, tvs, _ = cv2.solvePnPGeneric(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_IPPE)
+        except cv2.error:
+            n = 0
+        out = []
+        for rv, tv in zip(rvs[:n] if n else [], tvs[:n] if n else []):
+            rv, tv = cv2.solvePnPRefineLM(obj, pts, Kp, Dp, rv, tv)
+            R, _ = cv2.Rodrigues(rv)
+            e = _reprojection_rms(det, model, K, dist, obj, rv, tv)
+            if tv.reshape(3)[2] > 0:
+                out.append((R, tv.reshape(3), e))
+        if not out:
+            return [board_pose(det, model, K, dist)]
     out.sort(key=lambda c: c[2])
     return [c for c in out if c[2] <= slack * out[0][2] + 0.05]
 
@@ -535,11 +566,13 @@ def board_pose_candidates(det: Detection, model: str, K: np.ndarray, dist: np.nd
 def board_pose(det: Detection, model: str, K: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Board-to-camera rotation (3x3), translation (m) and reprojection RMS (px) for one view.
 
-    The pixels are first undistorted to normalised coordinates for either camera model, so the
-    same PnP serves a pinhole and a fisheye; the pose is refined by Levenberg-Marquardt.
+    A pinhole view: OpenCV's IPPE (iterative if that fails), refined by Levenberg-Marquardt. A
+    fisheye view: the best of ``board_pose_candidates``.
     """
     import cv2
 
+    if model == "fisheye":
+        return board_pose_candidates(det, model, K, dist)[0]
     obj, pts, Kp, Dp = _pnp_inputs(det, model, K, dist)
     ok, rv, tv = cv2.solvePnP(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_IPPE)
     if not ok:
@@ -556,7 +589,9 @@ def _reprojection_rms(det: Detection, model: str, K: np.ndarray, dist: np.ndarra
     import cv2
 
     if model == "fisheye":
-        proj, _ = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rv, tv, K, np.asarray(dist, float).reshape(-1, 1))
+        from rig.calibration import kannala_brandt
+
+        proj = kannala_brandt.reproject(obj, rv, tv, np.asarray(K, float), dist)
     else:
         proj, _ = cv2.projectPoints(obj, rv, tv, K, np.asarray(dist, float))
     e = proj.reshape(-1, 2) - det.image_points

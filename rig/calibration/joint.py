@@ -7,13 +7,14 @@ seen through both. Refining everything at once (Triggs, McLauchlan, Hartley & Fi
 what each camera's own views left loose -- chiefly the principal points, which turn the rotation
 between the cameras -- and fixes the rotation from all the corners, not from per-view averages.
 
-Parameters: per camera fx, fy, cx, cy and Brown-Conrady k1, k2, p1, p2, k3; the probe camera's
+Parameters: per camera fx, fy, cx, cy and its distortion (a pinhole's Brown-Conrady k1, k2, p1, p2,
+k3; a fisheye's Kannala-Brandt k1..k4, projected by ``kannala_brandt`` so that corners 90 degrees
+or more off the axis count too); the probe camera's
 pose in the scene frame (rotation vector, centre); the board's pose per view (in its camera for a
 one-camera view, in the scene camera for a shared one). Residuals: every corner's reprojection
 (px), under a soft-L1 loss of 1 px scale so that a stray corner cannot pull. Solved by
 ``scipy.optimize.least_squares`` (trust region reflective) with the Jacobian's sparsity given:
-a view's pose moves only that view's corners. Pinhole cameras only (a fisheye probe keeps its
-separate calibration).
+a view's pose moves only that view's corners.
 """
 from __future__ import annotations
 
@@ -21,12 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig.calibration.intrinsics import Detection
+from rig.calibration import kannala_brandt
+from rig.calibration.intrinsics import Detection, board_pose
 
 
 @dataclass
 class JointResult:
-    """Refined K (3x3) and distortion (5,) of both cameras, the probe-to-scene rotation (probe
+    """Refined K (3x3) and distortion (5 pinhole, 4 fisheye) of both cameras, the probe-to-scene rotation (probe
     vectors to scene vectors) and the probe's centre in the scene frame (m), the reprojection RMS
     before and after (px)."""
 
@@ -38,35 +40,60 @@ class JointResult:
     probe_position_m: np.ndarray
     rms_before_px: float
     rms_after_px: float
+    rotation_sigma_deg: float = float("nan")  # the rotation's standard error (RMS angle, from the fit's covariance)
 
 
-def _pose(det: Detection, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+N_DIST = {"pinhole": 5, "fisheye": 4}
+F_SCALE = 3.0  # the soft-L1 loss turns from squares to absolute values at 3 sigma
+
+
+def _pose(det: Detection, K: np.ndarray, dist: np.ndarray, model: str) -> np.ndarray:
     import cv2
 
-    ok, rv, tv = cv2.solvePnP(det.object_points.astype(np.float64), det.image_points.astype(np.float64), K, dist)
-    return np.concatenate([np.ravel(rv), np.ravel(tv)])
+    R, t, _ = board_pose(det, model, K, dist)
+    return np.concatenate([cv2.Rodrigues(R)[0].ravel(), np.ravel(t)])
 
 
 def _cam(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return np.array([[p[0], 0.0, p[2]], [0.0, p[1], p[3]], [0.0, 0.0, 1.0]]), p[4:9]
+    return np.array([[p[0], 0.0, p[2]], [0.0, p[1], p[3]], [0.0, 0.0, 1.0]]), p[4:]
+
+
+def _project(obj: np.ndarray, rv, tv, K: np.ndarray, dist: np.ndarray, model: str) -> np.ndarray:
+    import cv2
+
+    if model == "fisheye":
+        return kannala_brandt.reproject(obj, rv, tv, K, dist)
+    return cv2.projectPoints(obj, rv, tv, K, dist)[0].reshape(-1, 2)
 
 
 def refine(scene_views: list[Detection], probe_views: list[Detection], shared: list[tuple[Detection, Detection]],
-           K_scene, dist_scene, K_probe, dist_probe, probe_to_scene, probe_position_m) -> JointResult:
+           K_scene, dist_scene, K_probe, dist_probe, probe_to_scene, probe_position_m,
+           models: tuple[str, str] = ("pinhole", "pinhole"), sigma_px: tuple[float, float] = (1.0, 1.0)) -> JointResult:
     """Refine both cameras and the probe-to-scene pose from each camera's own board views and the
     shared pairs (scene detection, probe detection of one board at one moment), started from the
-    separate calibrations given (see the module docstring)."""
+    separate calibrations given (see the module docstring). ``models``: the scene and probe
+    cameras' models ("pinhole" or "fisheye"); ``sigma_px``: each camera's corner noise (its own
+    calibration's RMS), which weights its residuals, so that a coarse camera cannot pull a fine one."""
     import cv2
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
 
-    def flat(K, d):
-        return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], *np.ravel(d)[:5], *[0.0] * (5 - len(np.ravel(d)[:5]))])
+    for m in models:
+        if m not in N_DIST:
+            raise ValueError(f"unknown camera model {m!r}")
 
-    cs, cp = flat(np.asarray(K_scene, float), dist_scene), flat(np.asarray(K_probe, float), dist_probe)
+    def flat(K, d, model):
+        n = N_DIST[model]
+        d = list(np.ravel(d)[:n])
+        return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], *d, *[0.0] * (n - len(d))])
+
+    cs = flat(np.asarray(K_scene, float), dist_scene, models[0])
+    cp = flat(np.asarray(K_probe, float), dist_probe, models[1])
+    blocks = (slice(0, len(cs)), slice(len(cs), len(cs) + len(cp)))
+    nc = len(cs) + len(cp)
     rig = np.concatenate([cv2.Rodrigues(np.asarray(probe_to_scene, float))[0].ravel(), np.asarray(probe_position_m, float)])
-    poses = [_pose(d, *_cam(cs)) for d in scene_views] + [_pose(d, *_cam(cp)) for d in probe_views] + \
-        [_pose(ds, *_cam(cs)) for ds, _ in shared]
+    poses = [_pose(d, *_cam(cs), models[0]) for d in scene_views] + [_pose(d, *_cam(cp), models[1]) for d in probe_views] + \
+        [_pose(ds, *_cam(cs), models[0]) for ds, _ in shared]
     x0 = np.concatenate([cs, cp, rig, *poses])
     # (view index, camera 0 scene / 1 probe, through the rig?, detection)
     obs = [(i, 0, False, d) for i, d in enumerate(scene_views)] + \
@@ -74,39 +101,60 @@ def refine(scene_views: list[Detection], probe_views: list[Detection], shared: l
     base = len(scene_views) + len(probe_views)
     for i, (ds, dp) in enumerate(shared):
         obs += [(base + i, 0, False, ds), (base + i, 1, True, dp)]
+    objs = [d.object_points.astype(np.float64) for *_, d in obs]
+    weight = [1.0 / max(float(s), 0.02) for s in sigma_px]
+    p0 = nc + 6
 
     def residuals(x):
-        cams = (_cam(x[0:9]), _cam(x[9:18]))
-        Rr, _ = cv2.Rodrigues(x[18:21])
-        c = x[21:24]
+        cams = (_cam(x[blocks[0]]), _cam(x[blocks[1]]))
+        Rr, _ = cv2.Rodrigues(x[nc:nc + 3])
+        c = x[nc + 3:nc + 6]
         out = []
-        for v, which, through, d in obs:
-            p = x[24 + 6 * v: 30 + 6 * v]
+        for (v, which, through, d), obj in zip(obs, objs):
+            p = x[p0 + 6 * v: p0 + 6 * v + 6]
             rv, tv = p[:3], p[3:]
             if through:  # the board's scene pose seen from the probe: X_p = R^T (X_s - c)
                 Rs, _ = cv2.Rodrigues(rv)
                 rv = cv2.Rodrigues(Rr.T @ Rs)[0].ravel()
                 tv = Rr.T @ (tv - c)
-            uv, _ = cv2.projectPoints(d.object_points.astype(np.float64), rv, tv, *cams[which])
-            out.append((uv.reshape(-1, 2) - d.image_points).ravel())
+            uv = _project(obj, rv, tv, *cams[which], models[which])
+            out.append((uv - d.image_points).ravel() * weight[which])
         return np.concatenate(out)
 
     n_res = sum(2 * d.n for *_, d in obs)
     sparsity = lil_matrix((n_res, len(x0)), dtype=int)
     row = 0
+    w_rows = np.empty(n_res)
     for v, which, through, d in obs:
         rows = slice(row, row + 2 * d.n)
-        sparsity[rows, 9 * which: 9 * which + 9] = 1
+        w_rows[rows] = weight[which]
+        sparsity[rows, blocks[which]] = 1
         if through:
-            sparsity[rows, 18:24] = 1
-        sparsity[rows, 24 + 6 * v: 30 + 6 * v] = 1
+            sparsity[rows, nc:nc + 6] = 1
+        sparsity[rows, p0 + 6 * v: p0 + 6 * v + 6] = 1
         row += 2 * d.n
     r0 = residuals(x0)
-    sol = least_squares(residuals, x0, jac_sparsity=sparsity, loss="soft_l1", f_scale=1.0, x_scale="jac",
+    sol = least_squares(residuals, x0, jac_sparsity=sparsity, loss="soft_l1", f_scale=F_SCALE, x_scale="jac",
                         method="trf", max_nfev=60)
     x = sol.x
-    Ks, ds = _cam(x[0:9])
-    Kp, dp = _cam(x[9:18])
-    R = cv2.Rodrigues(x[18:21])[0]
-    rms = lambda r: float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2))  # noqa: E731
-    return JointResult(Ks, ds.copy(), Kp, dp.copy(), R, x[21:24].copy(), rms(r0), rms(sol.fun))
+    Ks, ds = _cam(x[blocks[0]])
+    Kp, dp = _cam(x[blocks[1]])
+    R = cv2.Rodrigues(x[nc:nc + 3])[0]
+    rms = lambda r: float(np.sqrt(np.mean((r / w_rows).reshape(-1, 2) ** 2) * 2))  # noqa: E731  (in pixels)
+    return JointResult(Ks, ds.copy(), Kp, dp.copy(), R, x[nc + 3:nc + 6].copy(), rms(r0), rms(sol.fun),
+                       _rotation_sigma_deg(sol, slice(nc, nc + 3)))
+
+
+def _rotation_sigma_deg(sol, rot: slice) -> float:
+    """The RMS angle (degrees) of the rotation's error from the Gauss-Newton covariance of the fit,
+    s^2 (J^T J)^-1 with s^2 the residual variance per degree of freedom."""
+    J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
+    dof = max(1, J.shape[0] - J.shape[1])
+    s2 = float(np.sum(sol.fun ** 2)) / dof
+    H = J.T @ J
+    try:
+        cov = np.linalg.inv(H)[rot, rot] * s2
+    except np.linalg.LinAlgError:
+        return float("nan")
+    tr = float(np.trace(cov))
+    return float(np.degrees(np.sqrt(tr))) if np.isfinite(tr) and tr >= 0 else float("nan")

@@ -338,21 +338,26 @@ def _extrinsics_step(cset, intr: dict, th: Thresholds, cal: dict, say, detect) -
         say(f"  FAIL {exc}")
         return StepResult("probe_to_scene", "error", str(exc), guidance=[str(exc)])
     m = res.summary()
-    if all(intr[r].model == "pinhole" for r in ("scene", "probe")):
-        _refine_jointly(cset, intr, res, cal, m, say, detect)
+    _refine_jointly(cset, intr, res, cal, m, say, detect)
     cal["probe_to_scene"] = res.probe_to_scene.tolist()
     cal["probe_position_in_scene_m"] = res.probe_position_m.tolist()
     guide = [f"{f}: {r}" for f, r in res.rejected] + res.warnings
     fails = []
-    sem = res.spread_deg / math.sqrt(max(1, len(res.used)))
+    # the joint fit's own standard error when it was taken (it uses every corner at once, where the
+    # per-view spread measures how well each view alone pins the rotation), else the spread's
+    sigma = (m.get("joint_refinement") or {}).get("rotation_sigma_deg")
+    from_joint = sigma is not None and math.isfinite(sigma)
+    sem = sigma if from_joint else res.spread_deg / math.sqrt(max(1, len(res.used)))
     m["rotation_uncertainty_deg"] = sem
+    m["rotation_uncertainty_from"] = "joint fit" if from_joint else "spread of the views"
     if not sem <= th.rotation_uncertainty_deg:
         fails.append(f"uncertainty {sem:.2f} deg > {th.rotation_uncertainty_deg} deg")
         guide.append("capture more shared views, with the board large in both images")
     status = "fail" if fails else "pass"
     ang = math.degrees(math.acos(np.clip((np.trace(res.probe_to_scene) - 1) / 2, -1, 1)))
     msg = (f"{len(res.used)} views, probe turned {ang:.2f} deg from the scene camera, spread "
-           f"{res.spread_deg:.3f} deg, uncertainty {sem:.3f} deg" + ("; " + "; ".join(fails) if fails else ""))
+           f"{res.spread_deg:.3f} deg, uncertainty {sem:.3f} deg ({m['rotation_uncertainty_from']})"
+           + ("; " + "; ".join(fails) if fails else ""))
     say(f"  {status.upper()} {msg}")
     return StepResult("probe_to_scene", status, msg, m, guide)
 
@@ -367,7 +372,9 @@ def _refine_jointly(cset, intr: dict, res, cal: dict, m: dict, say, detect) -> N
            for r in ("scene", "probe")}
     pairs = [(detect(p["scene"]), detect(p["probe"])) for p in cset.views.get("shared", []) if p["scene"] in res.used]
     j = joint.refine(own["scene"], own["probe"], pairs, intr["scene"].K, intr["scene"].dist, intr["probe"].K,
-                     intr["probe"].dist, res.probe_to_scene, res.probe_position_m)
+                     intr["probe"].dist, res.probe_to_scene, res.probe_position_m,
+                     models=(intr["scene"].model, intr["probe"].model),
+                     sigma_px=(intr["scene"].rms_px, intr["probe"].rms_px))
     worst = max(intr["scene"].rms_px, intr["probe"].rms_px)
     if not j.rms_after_px <= 1.5 * worst:
         res.warnings.append(f"the joint refinement fitted worse ({j.rms_after_px:.3f} px) than the cameras alone: "
@@ -381,7 +388,8 @@ def _refine_jointly(cset, intr: dict, res, cal: dict, m: dict, say, detect) -> N
         cal["cameras"][r] = {"intrinsics": intr[r].to_dict()}
     turn = extrinsics.angle_deg(j.probe_to_scene, res.probe_to_scene)
     res.probe_to_scene, res.probe_position_m = j.probe_to_scene, j.probe_position_m
-    m["joint_refinement"] = {"reprojection_px": j.rms_after_px, "intrinsics_change_px": moved, "rotation_change_deg": turn}
+    m["joint_refinement"] = {"reprojection_px": j.rms_after_px, "intrinsics_change_px": moved, "rotation_change_deg": turn,
+                             "rotation_sigma_deg": j.rotation_sigma_deg if math.isfinite(j.rotation_sigma_deg) else None}
     say(f"  both cameras and the pose refined together: reprojection {j.rms_after_px:.3f} px, principal points moved "
         + ", ".join(f"{r} ({v['cx']:+.2f}, {v['cy']:+.2f}) px" for r, v in moved.items()) + f", rotation {turn:.3f} deg")
 
