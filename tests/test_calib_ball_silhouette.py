@@ -16,7 +16,8 @@ import pytest
 from printed_square import kernel_spread, printed_square
 
 from rig.calibration import ball_silhouette
-from rig.calibration.ball import _fit_outline_robust, _project, linear_table
+from rig.calibration.ball import _fit_outline_robust, linear_table
+from rig.calibration.outline_cone import project
 
 F = 900.0
 K = np.array([[F, 0.0, 96.0], [0.0, F, 88.0], [0.0, 0.0, 1.0]])
@@ -87,7 +88,7 @@ def test_the_outline_is_recovered_from_a_start_half_a_pixel_off():
         edges = ball_silhouette.locate_silhouette(p, sigma, 0.85, search)
         rays = ball_silhouette.edge_rays(p, edges, ca, cal)[edges.ok]
         ca, cal, _ = _fit_outline_robust(rays, F, edges.weight[edges.ok], ca, cal)
-    centre, truth = _project(ca[None], K, DIST, "pinhole")[0], _project(a[None], K, DIST, "pinhole")[0]
+    centre, truth = project(ca[None], K, DIST, "pinhole")[0], project(a[None], K, DIST, "pinhole")[0]
     assert np.linalg.norm(centre - truth) < 0.05
     assert abs(F * math.tan(cal) - F * math.tan(alpha)) < 0.05
     # and the edge rays it used lie on the cone they came from

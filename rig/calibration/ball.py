@@ -35,6 +35,7 @@ from scipy.ndimage import convolve1d
 
 from processing.probe.geometry import MirrorBall
 from rig.calibration import ball_rim, ball_silhouette
+from rig.calibration import outline_cone as cone
 from rig.calibration.board import BoardSpec, CalibrationError
 from rig.calibration.intrinsics import normalised_points, to_gray
 
@@ -65,23 +66,6 @@ class BallResult:
     blur_px: float = float("nan")         # the blur sigma of pixel-sampled edges, from the ball marker
 
 
-def _project(dirs: np.ndarray, K: np.ndarray, dist: np.ndarray, model: str) -> np.ndarray:
-    import cv2
-
-    p = np.asarray(dirs, np.float64).reshape(-1, 1, 3)
-    if model == "fisheye":
-        uv, _ = cv2.fisheye.projectPoints(p, np.zeros(3), np.zeros(3), K, np.asarray(dist, float).reshape(-1, 1))
-    else:
-        uv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), K, np.asarray(dist, float))
-    return uv.reshape(-1, 2)
-
-
-def _rays(points_px: np.ndarray, K, dist, model) -> np.ndarray:
-    xy = normalised_points(points_px, model, K, dist)
-    d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
-
-
 def marker_pose(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinhole", name: str = ""):
     """Marker-to-camera (R, t) from the ball marker's corners, and the corners' reprojection RMS (px)."""
     import cv2
@@ -109,7 +93,7 @@ def marker_pose(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinho
         raise CalibrationError(f"{name}: the ball marker's pose could not be solved: show it less obliquely")
     R, _ = cv2.Rodrigues(rv)
     t = tv.reshape(3)
-    proj = _project(obj @ R.T + t, K, dist, model)
+    proj = cone.project(obj @ R.T + t, K, dist, model)
     return R, t, float(np.sqrt(np.mean(np.sum((proj - c) ** 2, axis=1))))
 
 
@@ -117,7 +101,7 @@ def _marker_corners(R: np.ndarray, t: np.ndarray, spec: BoardSpec, K, dist, mode
     """The ball marker's four outer corners (px) as its pose projects them."""
     half = spec.ball_marker.length_m / 2.0
     obj = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]], np.float64)
-    return _project(obj @ R.T + t, K, dist, model)
+    return cone.project(obj @ R.T + t, K, dist, model)
 
 
 def _marker_blur(gray: np.ndarray, R: np.ndarray, t: np.ndarray, spec: BoardSpec, K, dist, model: str) -> float:
@@ -129,18 +113,6 @@ def _marker_blur(gray: np.ndarray, R: np.ndarray, t: np.ndarray, spec: BoardSpec
     nrm = np.stack([d[:, 1], -d[:, 0]], axis=1) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
     nrm *= np.sign(np.sum((ends.mean(axis=1) - c.mean(axis=0)) * nrm, axis=1))[:, None]   # towards the margin
     return ball_rim.edge_blur(gray, ends, nrm)
-
-
-def _basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    h = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(a, h)
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(a, e1)
-
-
-def _outline_dirs(a: np.ndarray, alpha: float, phi: np.ndarray) -> np.ndarray:
-    e1, e2 = _basis(a)
-    return (math.cos(alpha) * a + math.sin(alpha) * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2))
 
 
 def _edge_search(gray: np.ndarray, centre_px: np.ndarray, outline_px: np.ndarray, half_width: float,
@@ -211,7 +183,7 @@ def _circle_gn(r: np.ndarray, a: np.ndarray, alpha: float, iters: int = 10, w: n
     weighted by ``w`` (None: equally)."""
     sw = np.ones(len(r)) if w is None else np.sqrt(w)
     for _ in range(iters):
-        e1, e2 = _basis(a)
+        e1, e2 = cone.basis(a)
         c = np.clip(r @ a, -1.0, 1.0)
         th = np.arccos(c)
         sn = np.sqrt(np.maximum(1 - c * c, 1e-18))
@@ -295,7 +267,7 @@ def _centre_sigma(r: np.ndarray, a: np.ndarray, alpha: float, w: np.ndarray, err
     """Standard error (px) of the outline's centre: the weighted Gauss-Newton normal matrix at the
     fit, scaled by the residuals' own weighted variance (so a rim seen along only part of the
     outline, whose centre the points hardly fix, shows here)."""
-    e1, e2 = _basis(a)
+    e1, e2 = cone.basis(a)
     c = np.clip(r @ a, -1.0, 1.0)
     sn = np.sqrt(np.maximum(1 - c * c, 1e-18))
     J = np.stack([-(r @ e1) / sn, -(r @ e2) / sn, -np.ones(len(r))], axis=1) * f  # px per radian
@@ -346,8 +318,8 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     warnings: list[str] = []
     # a wide search round the marker's prediction (the strongest edge per ray) finds the ball
     half_width = max(5.0, 0.15 * r_px0)
-    ctr = _project(a[None], K, dist, model)[0]
-    outline = _project(_outline_dirs(a, alpha, phi), K, dist, model)
+    ctr = cone.project(a[None], K, dist, model)[0]
+    outline = cone.project(cone.outline_dirs(a, alpha, phi), K, dist, model)
     pts, strength = _edge_search(gray, ctr, outline, half_width)
     ok = strength > 0
     if ok.sum() < 24:
@@ -355,11 +327,11 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
                                f"probe camera's view")
     # weak responses (flat regions) are not edges: keep those above a robust floor
     ok &= strength > 0.25 * np.median(strength[ok])
-    a, alpha = _fit_or_fail(_rays(pts[ok], K, dist, model), f, rng, 1.5, None, name, r_px0)[:2]
+    a, alpha = _fit_or_fail(cone.rays(pts[ok], K, dist, model), f, rng, 1.5, None, name, r_px0)[:2]
     # then the rim itself, twice, round the fit: the outermost darker-inside edge of each ray
     for _ in range(2):
-        ctr = _project(a[None], K, dist, model)[0]
-        outline = _project(_outline_dirs(a, alpha, phi), K, dist, model)
+        ctr = cone.project(a[None], K, dist, model)[0]
+        outline = cone.project(cone.outline_dirs(a, alpha, phi), K, dist, model)
         s, prof, nrm, valid = ball_rim.profiles(gray, ctr, outline)
         rim = ball_rim.locate_rim(s, prof, valid, blur)
         ok = rim.ok
@@ -367,7 +339,7 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
             raise CalibrationError(f"{name}: too little of the ball's rim stands out from its background: give the "
                                    f"ball a plain backdrop and keep its whole outline inside the image")
         pts = outline + rim.offset[:, None] * nrm
-        rays = _rays(pts[ok], K, dist, model)
+        rays = cone.rays(pts[ok], K, dist, model)
         a, alpha = _fit_or_fail(rays, f, rng, 1.0, rim.weight[ok], name, r_px0)[:2]
     # last, the silhouette in linear light with the rim's reflectivity (ball_silhouette), twice round that fit
     lin = linear_table(inverse)[codes]
@@ -404,8 +376,8 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     if used < searched // 3:
         warnings.append(f"{name}: only {used} of {searched} outline sectors agree: part of the rim has no contrast "
                         f"(a darker or lighter backdrop behind the ball helps)")
-    ctr = _project(a[None], K, dist, model)[0]
-    pred = _project(a0[None], K, dist, model)[0]
+    ctr = cone.project(a[None], K, dist, model)[0]
+    pred = cone.project(a0[None], K, dist, model)[0]
     ellipse = None
     # the rim rays' own undistorted normalised coordinates (x/z, y/z), through the camera matrix
     used_rays = rays[inl_ok]
@@ -444,7 +416,7 @@ def combine(results: list[BallResult], K, dist, model: str, radius_m: float | No
     a = np.median(axes, axis=0)
     a /= np.linalg.norm(a)
     alpha = float(np.median([r.alpha for r in results]))
-    ctr = _project(a[None], np.asarray(K, float), np.asarray(dist, float), model)[0]
+    ctr = cone.project(a[None], np.asarray(K, float), np.asarray(dist, float), model)[0]
     f = math.sqrt(K[0][0] * K[1][1])
     best = min(results, key=lambda r: r.edge_rms_px)
     ball = MirrorBall((float(ctr[0]), float(ctr[1])), float(f * math.tan(alpha)), float(1.0 / math.sin(alpha)),

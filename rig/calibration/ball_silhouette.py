@@ -41,6 +41,7 @@ import numpy as np
 from scipy.special import ndtr
 
 from rig.calibration import ball_rim
+from rig.calibration import outline_cone as cone
 
 STEP = 0.125          # distance bins, px
 INNER = 7.0           # profile window inside the outline, px
@@ -85,12 +86,6 @@ class SilhouetteEdges:
     ok: np.ndarray
 
 
-def _basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    from rig.calibration.ball import _basis as basis
-
-    return basis(a)
-
-
 def bin_count(radius_px: float) -> int:
     """How many angular bins an outline of this radius gets: about BIN_WIDTH_PX each, 36 to 180."""
     n = int(round(2 * math.pi * radius_px / BIN_WIDTH_PX)) if math.isfinite(radius_px) else 36
@@ -102,17 +97,15 @@ def binned_profiles(lin: np.ndarray, usable_px: np.ndarray, axis: np.ndarray, al
     """Profiles of the linear image ``lin`` round the outline cone (``axis``, half-angle ``alpha``),
     from the pixels where ``usable_px`` is true (see the module docstring); ``n_bins`` None: by
     ``bin_count`` of the outline's radius."""
-    from rig.calibration.ball import _outline_dirs, _project, _rays
-
     if n_bins is None:
         n_bins = bin_count(math.sqrt(K[0][0] * K[1][1]) * math.tan(alpha))
     h, w = lin.shape
     dphi = 2 * math.pi / n_bins
     phi = (np.arange(n_bins) + 0.5) * dphi
     eps = 1e-4
-    o = _project(_outline_dirs(axis, alpha, phi), K, dist, model)
-    o2 = _project(_outline_dirs(axis, alpha + eps, phi), K, dist, model)
-    ctr = _project(axis[None], K, dist, model)[0]
+    o = cone.project(cone.outline_dirs(axis, alpha, phi), K, dist, model)
+    o2 = cone.project(cone.outline_dirs(axis, alpha + eps, phi), K, dist, model)
+    ctr = cone.project(axis[None], K, dist, model)[0]
     t = np.roll(o, -1, axis=0) - np.roll(o, 1, axis=0)
     n = np.stack([t[:, 1], -t[:, 0]], axis=1)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -132,8 +125,8 @@ def binned_profiles(lin: np.ndarray, usable_px: np.ndarray, axis: np.ndarray, al
         m &= usable_px[p[:, 1].astype(int), p[:, 0].astype(int)]
         p = p[m]
         if len(p):
-            r = _rays(p, K, dist, model)
-            e1, e2 = _basis(axis)
+            r = cone.rays(p, K, dist, model)
+            e1, e2 = cone.basis(axis)
             th = np.arccos(np.clip(r @ axis, -1.0, 1.0))
             ph = np.arctan2(r @ e2, r @ e1) % (2 * math.pi)
             k = np.minimum((ph / dphi).astype(int), n_bins - 1)
@@ -375,6 +368,6 @@ def _best_step(s: np.ndarray, v: np.ndarray, half: float, sigmas: np.ndarray, po
 def edge_rays(p: BinnedProfiles, edges: SilhouetteEdges, axis: np.ndarray, alpha: float) -> np.ndarray:
     """Unit rays (K, 3) through each bin's rim: the outline cone widened by offset / scale."""
     th = alpha + edges.offset / p.scale
-    e1, e2 = _basis(axis)
+    e1, e2 = cone.basis(axis)
     return (np.cos(th)[:, None] * axis
             + np.sin(th)[:, None] * (np.cos(p.phi)[:, None] * e1 + np.sin(p.phi)[:, None] * e2))
