@@ -58,3 +58,54 @@ def test_views_seen_steeply_are_reported_with_their_angle():
     steep = steep_views(dets, rvecs, tvecs)
     assert list(steep) == ["v1"] and math.isclose(steep["v1"], 66.0, abs_tol=0.2)
     assert 30.0 < intrinsics.STEEP_DEG < 66.0
+
+
+def _rendered_view(tilt_deg: float, seed: int):
+    """The simulator's board (the packaged spec) rendered at ``tilt_deg`` off the line of sight, with
+    blur, noise and 8-bit codes, and its corners' true pixels."""
+    import cv2
+
+    from sim.calibration_cameras import PinholeCamera
+    from sim.calibration_views import _default_board, _expose, board_plane, default_sensor, render_radiance
+
+    spec = _default_board("mirror_ball")
+    cam = PinholeCamera(800.0, 800.0, 400.0, 300.0, 800, 600, (-0.08, 0.03, 0.0, 0.0, 0.0))
+    R = rotation([1.0, 0.35, 0.0], tilt_deg)
+    centre = np.array([*np.array(spec.size_m) / 2, 0.0])
+    t = np.array([0.0, 0.0, 0.42]) - R @ centre
+    rng = np.random.default_rng(seed)
+    codes, _ = _expose(default_sensor(), render_radiance(cam, [board_plane(spec, R, t, 3.0)], supersample=3), rng)
+    det = intrinsics.detect_charuco(codes, spec, "v")
+    truth, _ = cv2.projectPoints(det.object_points, cv2.Rodrigues(R)[0], t, cam.K, np.array(cam.distortion))
+    return spec, codes, det, truth.reshape(-1, 2)
+
+
+def test_corners_found_on_the_board_plane_hold_at_a_steep_view():
+    spec, codes, det, truth = _rendered_view(64.0, 1)
+    assert det.n >= 20
+    plane = intrinsics.rectified_corners(intrinsics.to_gray(codes), det.first_points, det.object_points, spec)
+    err = lambda p: np.linalg.norm(p - truth, axis=1)  # noqa: E731
+    # the square pixel window of the second pass reaches the markers along the compressed direction
+    assert np.median(err(plane)) < 0.7 * np.median(err(det.image_points))
+    assert np.median(err(plane)) < 0.1
+    # chosen per corner among the three estimates, with the corners the neighbours contradict left
+    # out: better than among the first two
+    pts, keep = choose_corners(det.first_points, det.image_points, det.object_points, plane)
+    two, keep2 = choose_corners(det.first_points, det.image_points, det.object_points)
+    rms = np.sqrt(np.mean(err(pts)[keep] ** 2))
+    assert rms < 0.15 and rms < 0.8 * np.sqrt(np.mean(err(two)[keep2] ** 2))
+    assert det.plane_points is not None and np.allclose(det.plane_points, plane)
+
+
+def test_corners_found_on_the_board_plane_match_the_window_pass_at_a_frontal_view():
+    spec, codes, det, truth = _rendered_view(20.0, 2)
+    plane = intrinsics.rectified_corners(intrinsics.to_gray(codes), det.first_points, det.object_points, spec)
+    err = lambda p: np.linalg.norm(p - truth, axis=1)  # noqa: E731
+    assert np.median(err(plane)) < 0.16 and np.median(err(plane)) < 1.3 * np.median(err(det.image_points))
+
+
+def test_a_corner_whose_plane_fit_fails_keeps_its_position():
+    spec, codes, det, truth = _rendered_view(30.0, 3)
+    flat = np.full(intrinsics.to_gray(codes).shape, 128, np.uint8)  # no gradients anywhere: singular
+    plane = intrinsics.rectified_corners(flat, det.first_points, det.object_points, spec)
+    assert np.array_equal(plane, det.first_points)

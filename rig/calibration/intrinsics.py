@@ -46,6 +46,7 @@ class Detection:
     object_points: np.ndarray
     markers: int
     first_points: np.ndarray | None = None  # the detector's own sub-pixel corners, before the second pass
+    plane_points: np.ndarray | None = None  # the corners found on the board's plane (``rectified_corners``)
 
     @property
     def n(self) -> int:
@@ -78,7 +79,8 @@ def detect_charuco(image: np.ndarray, spec: BoardSpec, name: str = "", detector=
     ids = ids.reshape(-1).astype(int)
     obj = spec.corner_points()[ids]
     first = corners.reshape(-1, 2).astype(np.float64)
-    return Detection(name, (w, h), ids, refine_corners(gray, first, ids, spec), obj, nm, first)
+    return Detection(name, (w, h), ids, refine_corners(gray, first, ids, spec), obj, nm, first,
+                     rectified_corners(gray, first, obj, spec))
 
 
 def local_prediction(pts: np.ndarray, obj: np.ndarray, reach: float) -> np.ndarray:
@@ -103,11 +105,12 @@ def local_prediction(pts: np.ndarray, obj: np.ndarray, reach: float) -> np.ndarr
     return out
 
 
-def choose_corners(first: np.ndarray, second: np.ndarray, obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per corner the better of two sub-pixel estimates (the detector's and ``refine_corners``'),
-    and which corners to keep.
+def choose_corners(first: np.ndarray, second: np.ndarray, obj: np.ndarray, *more: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Per corner the best of its sub-pixel estimates (the detector's, ``refine_corners``' and any
+    ``more``, such as ``rectified_corners``'), and which corners to keep.
 
-    "Better" is nearer to where the corner's neighbours (their second estimates) put it
+    "Best" is nearest to where the corner's neighbours (their second estimates) put it
     (``local_prediction``); a corner still farther from that than CORNER_TOL_PX, and than
     CORNER_TOL_MAD robust deviations of the view's others, is dropped: at steep views the
     detector interpolates corners next to a single marker, or the refinement slides along an
@@ -117,9 +120,10 @@ def choose_corners(first: np.ndarray, second: np.ndarray, obj: np.ndarray) -> tu
         return second, np.ones(len(second), bool)
     sq = float(np.median(np.diff(np.unique(np.round(obj[:, 0], 9))))) if len(np.unique(obj[:, 0])) > 1 else 1.0
     pred = local_prediction(second, obj, REACH * sq)
-    d1 = np.linalg.norm(first - pred, axis=1)
-    d2 = np.linalg.norm(second - pred, axis=1)
-    pts = np.where((d1 < d2)[:, None], first, second)
+    cands = np.stack([first, second, *more])
+    dist = np.linalg.norm(cands - pred[None], axis=2)
+    best = np.argmin(np.where(np.isfinite(dist), dist, np.inf), axis=0)
+    pts = cands[best, np.arange(len(first))]
     pts = np.where(np.isfinite(pred), pts, second)
     # judged again on the chosen corners' own neighbours
     pred = local_prediction(pts, obj, REACH * sq)
@@ -166,6 +170,65 @@ def refine_corners(gray: np.ndarray, pts: np.ndarray, ids: np.ndarray, spec: Boa
         moved = np.linalg.norm(c - pts[sel], axis=1) > hw
         c[moved] = pts[sel][moved]
         out[sel] = c
+    return out
+
+
+def rectified_corners(gray: np.ndarray, pts: np.ndarray, obj: np.ndarray, spec: BoardSpec, iters: int = 3,
+                      samples: int = 21) -> np.ndarray:
+    """Sub-pixel corners found on the board's own plane (after Datta, Kim & Kanade, "Accurate
+    camera calibration using iterative refinement of control points", ICCV Workshops 2009).
+
+    Each corner's neighbours (within REACH squares) give the local homography board -> image; the
+    image is sampled on a square grid of the board plane about the corner, as wide as the
+    margin between the corner and the markers' edges, and the corner is the point where the
+    sampled gradients are orthogonal to their offsets (Foerstner & Guelch 1987), weighted by a
+    Gaussian of half the margin. On the plane the window is the same clear square at any view
+    angle; in the image a steep view compresses it along one direction, where a square pixel
+    window either reaches the markers or holds too few pixels. A corner whose fit is singular or
+    leaves the margin keeps its given position."""
+    import cv2
+
+    g = np.asarray(gray, np.float32)
+    out = np.array(pts, np.float64, copy=True)
+    if len(pts) < 7:
+        return out
+    xy = np.asarray(obj, np.float64)[:, :2]
+    sq = spec.square_length_m
+    m = (spec.square_length_m - spec.marker_length_m) / 2.0
+    s = np.linspace(-0.9 * m, 0.9 * m, samples)
+    U, V = np.meshgrid(s, s)
+    w = np.exp(-(U ** 2 + V ** 2) / (2 * (m / 2) ** 2))
+    for k in range(len(pts)):
+        near = np.max(np.abs(xy - xy[k]), axis=1) <= REACH * sq
+        if near.sum() < 6:
+            continue
+        H, _ = cv2.findHomography(xy[near], pts[near], 0)
+        if H is None or not np.isfinite(H).all():
+            continue
+        q, moved = xy[k].copy(), False
+        for _ in range(iters):
+            P = H @ np.stack([q[0] + U.ravel(), q[1] + V.ravel(), np.ones(U.size)])
+            if not (np.abs(P[2]) > 1e-12).all():
+                break
+            mx = (P[0] / P[2]).reshape(U.shape).astype(np.float32)
+            my = (P[1] / P[2]).reshape(U.shape).astype(np.float32)
+            vals = cv2.remap(g, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+            gy, gx = np.gradient(vals, s, s)
+            gxx, gxy, gyy = (w * gx * gx), (w * gx * gy), (w * gy * gy)
+            M = np.array([[gxx.sum(), gxy.sum()], [gxy.sum(), gyy.sum()]])
+            tr = float(np.trace(M))
+            # no contrast (under a grey level across the margin) or a single edge: nothing to fit
+            if not (np.isfinite(M).all() and tr * m * m > w.sum() and np.linalg.det(M) > 1e-3 * (tr / 2) ** 2):
+                break
+            pu, pv = q[0] + U, q[1] + V
+            b = np.array([(gxx * pu + gxy * pv).sum(), (gxy * pu + gyy * pv).sum()])
+            qn = np.linalg.solve(M, b)
+            if not np.isfinite(qn).all() or np.max(np.abs(qn - xy[k])) > m:
+                break
+            q, moved = qn, True
+        r = H @ np.array([q[0], q[1], 1.0])
+        if moved and abs(r[2]) > 1e-12:
+            out[k] = r[:2] / r[2]
     return out
 
 
@@ -286,20 +349,20 @@ def calibrate_pinhole(detections: list[Detection], role: str = "scene", rational
     # the corners judged where lens distortion no longer bends the board's image (a homography there),
     # then the camera solved again on the corners kept
     K, dist = first[1], first[2]
-    good2 = [d if d.first_points is None else _choose_undistorted(d, K, dist) for d in first[0]]
+    good2 = [d if d.first_points is None else chosen_corners(d, K, dist) for d in first[0]]
     good2 = [d for d in good2 if d.n >= MIN_CORNERS] or first[0]
     return _pinhole_result(*_solve_pinhole(good2, list(bad), role, size, flags), size)
 
 
-def _choose_undistorted(d: Detection, K: np.ndarray, dist: np.ndarray) -> Detection:
-    """``d`` with per corner the better of its two estimates and the corners its neighbours
-    contradict dropped (``choose_corners``), judged on undistorted points in pixel units."""
+def chosen_corners(d: Detection, K: np.ndarray, dist: np.ndarray) -> Detection:
+    """``d`` with per corner the best of its estimates and the corners its neighbours contradict
+    dropped (``choose_corners``), judged on undistorted points in pixel units."""
     f = math.sqrt(K[0, 0] * K[1, 1])
-    a = normalised_points(d.first_points, "pinhole", K, dist) * f
-    b = normalised_points(d.image_points, "pinhole", K, dist) * f
-    pts, keep = choose_corners(a, b, d.object_points)
-    which_first = np.all(np.isclose(pts, a), axis=1)
-    img = np.where(which_first[:, None], d.first_points, d.image_points)
+    raw = [d.first_points, d.image_points] + ([d.plane_points] if d.plane_points is not None else [])
+    und = [normalised_points(p, "pinhole", K, dist) * f for p in raw]
+    pts, keep = choose_corners(und[0], und[1], d.object_points, *und[2:])
+    which = np.argmin(np.stack([np.linalg.norm(u - pts, axis=1) for u in und]), axis=0)
+    img = np.stack(raw)[which, np.arange(d.n)]
     return Detection(d.name, d.size, d.ids[keep], img[keep], d.object_points[keep], d.markers, None)
 
 
@@ -506,7 +569,9 @@ def within_lens(det: Detection, model: str, K: np.ndarray, dist) -> Detection:
     if k.all():
         return det
     first = det.first_points[k] if det.first_points is not None else None
-    return Detection(det.name, det.size, det.ids[k], det.image_points[k], det.object_points[k], det.markers, first)
+    plane = det.plane_points[k] if det.plane_points is not None else None
+    return Detection(det.name, det.size, det.ids[k], det.image_points[k], det.object_points[k], det.markers, first,
+                     plane)
 
 
 def _pnp_inputs(det: Detection, model: str, K: np.ndarray, dist) -> tuple:

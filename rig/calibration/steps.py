@@ -368,9 +368,16 @@ def _refine_jointly(cset, intr: dict, res, cal: dict, m: dict, say, detect) -> N
     result, which ``m`` (the step's metrics) describes. Kept separate if the joint fit is worse."""
     from rig.calibration import joint
 
-    own = {r: [detect(f) for f in intr[r].used if f not in {p[r] for p in cset.views.get("shared", [])}]
+    def corners(r, f):  # a pinhole's corners as its calibration chose them (intrinsics.chosen_corners)
+        d = detect(f)
+        if intr[r].model == "pinhole" and d.first_points is not None:
+            d = intrinsics.chosen_corners(d, intr[r].K, intr[r].dist)
+        return d
+
+    own = {r: [corners(r, f) for f in intr[r].used if f not in {p[r] for p in cset.views.get("shared", [])}]
            for r in ("scene", "probe")}
-    pairs = [(detect(p["scene"]), detect(p["probe"])) for p in cset.views.get("shared", []) if p["scene"] in res.used]
+    pairs = [(corners("scene", p["scene"]), corners("probe", p["probe"])) for p in cset.views.get("shared", [])
+             if p["scene"] in res.used]
     j = joint.refine(own["scene"], own["probe"], pairs, intr["scene"].K, intr["scene"].dist, intr["probe"].K,
                      intr["probe"].dist, res.probe_to_scene, res.probe_position_m,
                      models=(intr["scene"].model, intr["probe"].model),
