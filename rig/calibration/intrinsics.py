@@ -198,6 +198,63 @@ def rectified_corners(gray: np.ndarray, pts: np.ndarray, obj: np.ndarray, spec: 
     s = np.linspace(-0.9 * m, 0.9 * m, samples)
     U, V = np.meshgrid(s, s)
     w = np.exp(-(U ** 2 + V ** 2) / (2 * (m / 2) ** 2))
+    Hs, idx = [], []
+    for k in range(len(pts)):
+        near = np.max(np.abs(xy - xy[k]), axis=1) <= REACH * sq
+        if near.sum() < 6:
+            continue
+        H, _ = cv2.findHomography(xy[near], pts[near], 0)
+        if H is not None and np.isfinite(H).all():
+            Hs.append(H)
+            idx.append(k)
+    if not idx:
+        return out
+    H = np.stack(Hs)                                  # (n, 3, 3), all corners' charts at once
+    idx = np.array(idx)
+    q = xy[idx].copy()                                # each corner's estimate on its chart
+    live = np.ones(len(idx), bool)                    # still iterating
+    moved = np.zeros(len(idx), bool)
+    ones = np.ones(U.size)
+    for _ in range(iters):
+        if not live.any():
+            break
+        n = int(live.sum())
+        grid = np.stack([q[live, 0, None] + U.ravel(), q[live, 1, None] + V.ravel(), np.broadcast_to(ones, (n, U.size))], 1)
+        P = np.einsum("nij,njk->nik", H[live], grid)  # (n, 3, S*S)
+        bad = ~(np.abs(P[:, 2]) > 1e-12).all(axis=1)
+        P[:, 2] = np.where(np.abs(P[:, 2]) > 1e-12, P[:, 2], 1.0)
+        mx = (P[:, 0] / P[:, 2]).reshape(n * U.shape[0], U.shape[1]).astype(np.float32)
+        my = (P[:, 1] / P[:, 2]).reshape(n * U.shape[0], U.shape[1]).astype(np.float32)
+        vals = cv2.remap(g, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+        gy, gx = np.gradient(vals.reshape(n, *U.shape), s, s, axis=(1, 2))
+        gxx, gxy, gyy = w * gx * gx, w * gx * gy, w * gy * gy
+        M = np.stack([np.stack([gxx.sum((1, 2)), gxy.sum((1, 2))], -1), np.stack([gxy.sum((1, 2)), gyy.sum((1, 2))], -1)], -2)
+        tr = M[:, 0, 0] + M[:, 1, 1]
+        det = M[:, 0, 0] * M[:, 1, 1] - M[:, 0, 1] ** 2
+        # no contrast (under a grey level across the margin) or a single edge: nothing to fit
+        fit = ~bad & np.isfinite(M).all(axis=(1, 2)) & (tr * m * m > w.sum()) & (det > 1e-3 * (tr / 2) ** 2)
+        ql = q[live]
+        pu, pv = ql[:, 0, None, None] + U, ql[:, 1, None, None] + V
+        b = np.stack([(gxx * pu + gxy * pv).sum((1, 2)), (gxy * pu + gyy * pv).sum((1, 2))], -1)
+        safe = np.where(fit, det, 1.0)
+        # the 2 x 2 systems solved by Cramer's rule
+        qn = np.stack([M[:, 1, 1] * b[:, 0] - M[:, 0, 1] * b[:, 1],
+                       M[:, 0, 0] * b[:, 1] - M[:, 0, 1] * b[:, 0]], -1) / safe[:, None]
+        fit &= np.isfinite(qn).all(axis=1) & (np.max(np.abs(qn - xy[idx[live]]), axis=1) <= m)
+        at = np.flatnonzero(live)
+        q[at[fit]] = qn[fit]
+        moved[at[fit]] = True
+        live[at[~fit]] = False
+    r = np.einsum("nij,nj->ni", H, np.concatenate([q, np.ones((len(q), 1))], 1))
+    ok = moved & (np.abs(r[:, 2]) > 1e-12)
+    out[idx[ok]] = r[ok, :2] / r[ok, 2:]
+    return out
+    xy = np.asarray(obj, np.float64)[:, :2]
+    sq = spec.square_length_m
+    m = (spec.square_length_m - spec.marker_length_m) / 2.0
+    s = np.linspace(-0.9 * m, 0.9 * m, samples)
+    U, V = np.meshgrid(s, s)
+    w = np.exp(-(U ** 2 + V ** 2) / (2 * (m / 2) ** 2))
     for k in range(len(pts)):
         near = np.max(np.abs(xy - xy[k]), axis=1) <= REACH * sq
         if near.sum() < 6:
