@@ -109,3 +109,29 @@ def test_a_corner_whose_plane_fit_fails_keeps_its_position():
     flat = np.full(intrinsics.to_gray(codes).shape, 128, np.uint8)  # no gradients anywhere: singular
     plane = intrinsics.rectified_corners(flat, det.first_points, det.object_points, spec)
     assert np.array_equal(plane, det.first_points)
+
+
+def test_where_half_the_image_is_flat_those_corners_keep_their_place_and_the_others_are_fitted():
+    spec, codes, det, truth = _rendered_view(30.0, 3)
+    gray = intrinsics.to_gray(codes)
+    split = int(np.median(det.first_points[:, 0]))
+    half = gray.copy()
+    half[:, split:] = 128                                   # the right half: no contrast at all
+    whole = intrinsics.rectified_corners(gray, det.first_points, det.object_points, spec)
+    part = intrinsics.rectified_corners(half, det.first_points, det.object_points, spec)
+    margin_px = 12.0                                        # wider than a corner's sampled square here
+    flat = det.first_points[:, 0] > split + margin_px
+    lit = det.first_points[:, 0] < split - margin_px
+    assert flat.sum() >= 5 and lit.sum() >= 5
+    assert np.array_equal(part[flat], det.first_points[flat])
+    assert np.allclose(part[lit], whole[lit], atol=1e-9)
+    assert np.median(np.linalg.norm(part[lit] - truth[lit], axis=1)) < 0.16
+
+
+def test_corners_resampled_in_chunks_give_the_same_corners(monkeypatch):
+    spec, codes, det, truth = _rendered_view(45.0, 4)
+    gray = intrinsics.to_gray(codes)
+    whole = intrinsics.rectified_corners(gray, det.first_points, det.object_points, spec)
+    monkeypatch.setattr(intrinsics, "PLANE_CHUNK", 4)   # as a board of thousands of corners is split
+    assert np.allclose(intrinsics.rectified_corners(gray, det.first_points, det.object_points, spec), whole,
+                       atol=1e-9)

@@ -85,8 +85,8 @@ def _around(rng, off_axis_deg, dist_m=0.3):
     return R, centre - R @ OBJ.mean(axis=0)
 
 
-@pytest.mark.parametrize("noise", [0.0, 0.1])
-def test_a_fisheye_probe_is_refined_with_the_scene_camera(noise):
+def _fisheye_rig(noise):
+    """A pinhole scene camera and a fisheye probe, their own views, shared views and the truth."""
     rng = np.random.default_rng(7)
     Ks = np.array([[700.0, 0, 401.3], [0, 700.8, 297.6], [0, 0, 1]])
     ds = np.array([-0.12, 0.05, 2e-4, -3e-4, 0.0])
@@ -102,12 +102,25 @@ def test_a_fisheye_probe_is_refined_with_the_scene_camera(noise):
         R, t = _pose(rng, 0.6)
         shared.append((_view(f"a{k}", Ks, ds, R, t, rng, noise),
                        _fisheye_view(f"b{k}", Kp, dp, Rr.T @ R, Rr.T @ (t - c), rng, noise)))
+    return scene, probe, shared, (Ks, ds, Kp, dp, Rr, c)
+
+
+def _refine_from_off(scene, probe, shared, truth, sigma_px=(1.0, 1.0)):
+    Ks, ds, Kp, dp, Rr, c = truth
     Kp0 = Kp.copy()
     Kp0[0, 2] -= 2.0
     Kp0[1, 2] += 1.5
     Kp0[0, 0] *= 1.003
     R0 = rotation([1.0, 0.3, 0.0], 0.3) @ Rr
-    res = joint.refine(scene, probe, shared, Ks, ds, Kp0, dp * 0.8, R0, c + 0.005, models=("pinhole", "fisheye"))
+    return joint.refine(scene, probe, shared, Ks, ds, Kp0, dp * 0.8, R0, c + 0.005, models=("pinhole", "fisheye"),
+                        sigma_px=sigma_px)
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.1])
+def test_a_fisheye_probe_is_refined_with_the_scene_camera(noise):
+    scene, probe, shared, truth = _fisheye_rig(noise)
+    Ks, ds, Kp, dp, Rr, c = truth
+    res = _refine_from_off(scene, probe, shared, truth)
     tol = {"rot": 1e-3, "pp": 0.01, "f": 1e-5} if noise == 0 else {"rot": 0.15, "pp": 0.5, "f": 2e-3}
     err = angle_deg(res.probe_to_scene, Rr)
     assert err < tol["rot"]
@@ -119,3 +132,18 @@ def test_a_fisheye_probe_is_refined_with_the_scene_camera(noise):
         assert 0.2 * err < res.rotation_sigma_deg < 0.15 and err < 4 * res.rotation_sigma_deg
     else:
         assert np.abs(res.dist_probe - dp).max() < 1e-5
+
+
+def test_stray_corners_do_not_inflate_the_rotations_standard_error():
+    scene, probe, shared, truth = _fisheye_rig(0.1)
+    noise = (0.1, 0.1)  # each camera's corner noise, as the wizard passes its calibrations' RMS
+    clean = _refine_from_off(scene, probe, shared, truth, noise)
+    # three corners in each of four scene views misplaced by 15 px (a misdetection)
+    rng = np.random.default_rng(11)
+    for d in scene[:4]:
+        k = rng.choice(d.n, 3, replace=False)
+        d.image_points[k] += rng.normal(0, 1, (3, 2)) / np.sqrt(2) * 15.0
+    stray = _refine_from_off(scene, probe, shared, truth, noise)
+    # the robust loss keeps both the rotation and its error bar where the clean fit had them
+    assert angle_deg(stray.probe_to_scene, truth[4]) < 0.15
+    assert stray.rotation_sigma_deg < 1.5 * clean.rotation_sigma_deg

@@ -104,3 +104,46 @@ def test_a_board_wholly_beyond_the_calibrated_range_is_refused():
     R, t = _across_ninety(125.0)
     with pytest.raises(CalibrationError, match="degrees of the fisheye's axis"):
         board_pose(_view(R, t), "fisheye", K, D)
+
+
+def test_corners_on_one_line_are_refused_not_solved():
+    R, t = _across_ninety(30.0)
+    det = _view(R, t)
+    row = det.object_points[:, 1] == det.object_points[0, 1]   # one row of the board: a line
+    line = Detection("v", det.size, det.ids[row], det.image_points[row], det.object_points[row], 12)
+    with pytest.raises(CalibrationError, match="on one line"):
+        board_pose(line, "fisheye", K, D)
+
+
+def test_a_pixel_past_the_models_fold_gets_the_last_rising_angle():
+    t = np.radians(np.linspace(0.0, 180.0, 20001))
+    td = t * (1 + D[0] * t**2 + D[1] * t**4 + D[2] * t**6 + D[3] * t**8)
+    peak = int(np.argmax(td))                  # where this lens's theta_d stops rising (~127 deg)
+    assert 100.0 < math.degrees(t[peak]) < 170.0
+    r = 1.05 * td[peak] * K[0, 0]              # 5% past the image of that angle
+    th = kb.angles(np.array([[K[0, 2] + r, K[1, 2]]]), K, D)[0]
+    assert abs(math.degrees(th) - math.degrees(t[peak])) < 0.1
+
+
+def test_probe_to_scene_with_a_fisheye_board_reaching_past_ninety_degrees():
+    from rig.calibration.extrinsics import angle_deg, probe_to_scene
+
+    Ks = np.array([[700.0, 0, 400.0], [0, 700.0, 300.0], [0, 0, 1]])
+    Rr = rotation([0.1, 1.0, 0.0], 70.0)      # the probe looks 70 degrees aside of the scene camera
+    c = np.array([0.1, 0.0, 0.0])
+    rng = np.random.default_rng(9)
+    pairs = []
+    for k in range(5):
+        R = rotation(rng.normal(size=3), rng.uniform(10, 30))
+        t = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.45]) - R @ OBJ.mean(axis=0)
+        uv, _ = cv2.projectPoints(OBJ, cv2.Rodrigues(R)[0], t, Ks, np.zeros(5))
+        ds = Detection(f"s{k}", (800, 600), np.arange(len(OBJ)), uv.reshape(-1, 2) + rng.normal(0, 0.05, (len(OBJ), 2)),
+                       OBJ.copy(), 12)
+        Rp, tp = Rr.T @ R, Rr.T @ (t - c)
+        dp = Detection(f"p{k}", (512, 512), np.arange(len(OBJ)),
+                       kb.project(OBJ @ Rp.T + tp, K, D) + rng.normal(0, 0.1, (len(OBJ), 2)), OBJ.copy(), 12)
+        pairs.append((f"pair{k}", ds, dp))
+    assert max(np.degrees(kb.angles(p[2].image_points, K, D)).max() for p in pairs) > 90.0
+    res = probe_to_scene(pairs, ("pinhole", Ks, np.zeros(5)), ("fisheye", K, D), min_corners=6)
+    assert angle_deg(res.probe_to_scene, Rr) < 0.3
+    assert len(res.used) >= 4

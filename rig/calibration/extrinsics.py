@@ -19,8 +19,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rig.calibration import kannala_brandt
 from rig.calibration.board import CalibrationError
-from rig.calibration.intrinsics import Detection, board_pose_candidates
+from rig.calibration.intrinsics import Detection, board_pose_candidates, within_lens
 
 log = logging.getLogger(__name__)
 
@@ -120,10 +121,9 @@ def _rotation_information(det: Detection, model: str, K, dist, R, t, sigma_px: f
     def proj(Rm, tv):
         rv, _ = cv2.Rodrigues(Rm)
         obj = det.object_points.reshape(-1, 1, 3).astype(np.float64)
-        if model == "fisheye":
-            uv, _ = cv2.fisheye.projectPoints(obj, rv, tv.reshape(3, 1), K, np.asarray(dist, float).reshape(-1, 1))
-        else:
-            uv, _ = cv2.projectPoints(obj, rv, tv.reshape(3, 1), K, np.asarray(dist, float))
+        if model == "fisheye":  # valid at any angle off the axis, unlike cv2.fisheye's x/z
+            return kannala_brandt.reproject(obj.reshape(-1, 3), rv, tv, np.asarray(K, float), dist).reshape(-1)
+        uv, _ = cv2.projectPoints(obj, rv, tv.reshape(3, 1), K, np.asarray(dist, float))
         return uv.reshape(-1)
 
     h = 1e-6
@@ -172,6 +172,8 @@ def probe_to_scene(pairs: list[tuple[str, Detection, Detection]], scene_cal: tup
     """
     rel, pos, names, rejected, reproj, infos, cands, subs = [], [], [], [], {}, [], [], []
     for name, ds, dp in pairs:
+        # a fisheye's corners beyond its calibrated range are left out here as by its pose
+        ds, dp = within_lens(ds, *scene_cal), within_lens(dp, *probe_cal)
         common = np.intersect1d(ds.ids, dp.ids)
         if len(common) < min_corners:
             rejected.append((name, f"only {len(common)} corners seen by both cameras (need {min_corners}): "

@@ -33,6 +33,7 @@ CORNER_TOL_PX = 0.3      # a corner this far from where its neighbours put it ma
 CORNER_TOL_MAD = 5.0     # ... or this many robust deviations past the view's median
 STEEP_DEG = 60.0        # a board seen more than this off its normal is a steep view (reported)
 REACH = 2.01            # the neighbours that place a corner: within this many squares of it
+PLANE_CHUNK = 1000      # corners resampled together by rectified_corners (n x 21 map rows)
 
 
 @dataclass
@@ -184,8 +185,9 @@ def rectified_corners(gray: np.ndarray, pts: np.ndarray, obj: np.ndarray, spec: 
     sampled gradients are orthogonal to their offsets (Foerstner & Guelch 1987), weighted by a
     Gaussian of half the margin. On the plane the window is the same clear square at any view
     angle; in the image a steep view compresses it along one direction, where a square pixel
-    window either reaches the markers or holds too few pixels. A corner whose fit is singular or
-    leaves the margin keeps its given position."""
+    window either reaches the markers or holds too few pixels. A corner whose first fit is
+    singular (no contrast, a single edge) or leaves the margin keeps its given position; one whose
+    later fit does keeps its last good estimate."""
     import cv2
 
     g = np.asarray(gray, np.float32)
@@ -209,11 +211,28 @@ def rectified_corners(gray: np.ndarray, pts: np.ndarray, obj: np.ndarray, spec: 
             idx.append(k)
     if not idx:
         return out
-    H = np.stack(Hs)                                  # (n, 3, 3), all corners' charts at once
+    H = np.stack(Hs)                                  # (n, 3, 3), every corner's chart
     idx = np.array(idx)
-    q = xy[idx].copy()                                # each corner's estimate on its chart
-    live = np.ones(len(idx), bool)                    # still iterating
-    moved = np.zeros(len(idx), bool)
+    q, moved = np.empty((len(idx), 2)), np.zeros(len(idx), bool)
+    for c in range(0, len(idx), PLANE_CHUNK):  # cv2.remap's maps are limited to 32767 rows
+        sl = slice(c, c + PLANE_CHUNK)
+        q[sl], moved[sl] = _plane_fit(g, H[sl], xy[idx[sl]], U, V, s, w, m, iters)
+    r = np.einsum("nij,nj->ni", H, np.concatenate([q, np.ones((len(q), 1))], 1))
+    ok = moved & (np.abs(r[:, 2]) > 1e-12)
+    out[idx[ok]] = r[ok, :2] / r[ok, 2:]
+    return out
+
+
+def _plane_fit(g: np.ndarray, H: np.ndarray, xy0: np.ndarray, U, V, s, w, m: float, iters: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """``rectified_corners``' iterations for corners with charts ``H`` (n, 3, 3) starting at their
+    board points ``xy0`` (n, 2): the fitted points on the charts, and which moved (a corner stops
+    at its last good estimate when a fit is singular or leaves the margin)."""
+    import cv2
+
+    q = xy0.copy()                                    # each corner's estimate on its chart
+    live = np.ones(len(q), bool)                      # still iterating
+    moved = np.zeros(len(q), bool)
     ones = np.ones(U.size)
     for _ in range(iters):
         if not live.any():
@@ -240,53 +259,12 @@ def rectified_corners(gray: np.ndarray, pts: np.ndarray, obj: np.ndarray, spec: 
         # the 2 x 2 systems solved by Cramer's rule
         qn = np.stack([M[:, 1, 1] * b[:, 0] - M[:, 0, 1] * b[:, 1],
                        M[:, 0, 0] * b[:, 1] - M[:, 0, 1] * b[:, 0]], -1) / safe[:, None]
-        fit &= np.isfinite(qn).all(axis=1) & (np.max(np.abs(qn - xy[idx[live]]), axis=1) <= m)
+        fit &= np.isfinite(qn).all(axis=1) & (np.max(np.abs(qn - xy0[live]), axis=1) <= m)
         at = np.flatnonzero(live)
         q[at[fit]] = qn[fit]
         moved[at[fit]] = True
         live[at[~fit]] = False
-    r = np.einsum("nij,nj->ni", H, np.concatenate([q, np.ones((len(q), 1))], 1))
-    ok = moved & (np.abs(r[:, 2]) > 1e-12)
-    out[idx[ok]] = r[ok, :2] / r[ok, 2:]
-    return out
-    xy = np.asarray(obj, np.float64)[:, :2]
-    sq = spec.square_length_m
-    m = (spec.square_length_m - spec.marker_length_m) / 2.0
-    s = np.linspace(-0.9 * m, 0.9 * m, samples)
-    U, V = np.meshgrid(s, s)
-    w = np.exp(-(U ** 2 + V ** 2) / (2 * (m / 2) ** 2))
-    for k in range(len(pts)):
-        near = np.max(np.abs(xy - xy[k]), axis=1) <= REACH * sq
-        if near.sum() < 6:
-            continue
-        H, _ = cv2.findHomography(xy[near], pts[near], 0)
-        if H is None or not np.isfinite(H).all():
-            continue
-        q, moved = xy[k].copy(), False
-        for _ in range(iters):
-            P = H @ np.stack([q[0] + U.ravel(), q[1] + V.ravel(), np.ones(U.size)])
-            if not (np.abs(P[2]) > 1e-12).all():
-                break
-            mx = (P[0] / P[2]).reshape(U.shape).astype(np.float32)
-            my = (P[1] / P[2]).reshape(U.shape).astype(np.float32)
-            vals = cv2.remap(g, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-            gy, gx = np.gradient(vals, s, s)
-            gxx, gxy, gyy = (w * gx * gx), (w * gx * gy), (w * gy * gy)
-            M = np.array([[gxx.sum(), gxy.sum()], [gxy.sum(), gyy.sum()]])
-            tr = float(np.trace(M))
-            # no contrast (under a grey level across the margin) or a single edge: nothing to fit
-            if not (np.isfinite(M).all() and tr * m * m > w.sum() and np.linalg.det(M) > 1e-3 * (tr / 2) ** 2):
-                break
-            pu, pv = q[0] + U, q[1] + V
-            b = np.array([(gxx * pu + gxy * pv).sum(), (gxy * pu + gyy * pv).sum()])
-            qn = np.linalg.solve(M, b)
-            if not np.isfinite(qn).all() or np.max(np.abs(qn - xy[k])) > m:
-                break
-            q, moved = qn, True
-        r = H @ np.array([q[0], q[1], 1.0])
-        if moved and abs(r[2]) > 1e-12:
-            out[k] = r[:2] / r[2]
-    return out
+    return q, moved
 
 
 def coverage(detections: list[Detection], size: tuple[int, int], grid: tuple[int, int] = COVERAGE_GRID,
@@ -418,7 +396,8 @@ def chosen_corners(d: Detection, K: np.ndarray, dist: np.ndarray) -> Detection:
     raw = [d.first_points, d.image_points] + ([d.plane_points] if d.plane_points is not None else [])
     und = [normalised_points(p, "pinhole", K, dist) * f for p in raw]
     pts, keep = choose_corners(und[0], und[1], d.object_points, *und[2:])
-    which = np.argmin(np.stack([np.linalg.norm(u - pts, axis=1) for u in und]), axis=0)
+    gap = np.stack([np.linalg.norm(u - pts, axis=1) for u in und])
+    which = np.argmin(np.where(np.isfinite(gap), gap, np.inf), axis=0)
     img = np.stack(raw)[which, np.arange(d.n)]
     return Detection(d.name, d.size, d.ids[keep], img[keep], d.object_points[keep], d.markers, None)
 
@@ -644,6 +623,11 @@ def _fisheye_view(det: Detection, K: np.ndarray, dist) -> Detection:
     if sub.n < 4:
         raise CalibrationError(f"{det.name}: only {sub.n} corners within {MAX_FISHEYE_DEG:.0f} degrees of the fisheye's "
                                f"axis, cannot solve the board pose")
+    xy = sub.object_points[:, :2] - sub.object_points[:, :2].mean(axis=0)
+    sv = np.linalg.svd(xy, compute_uv=False)
+    if not sv[1] > 1e-6 * max(sv[0], 1e-12):
+        raise CalibrationError(f"{det.name}: the corners within {MAX_FISHEYE_DEG:.0f} degrees of the fisheye's axis lie "
+                               f"on one line, cannot solve the board pose")
     return sub
 
 

@@ -12,12 +12,15 @@ k3; a fisheye's Kannala-Brandt k1..k4, projected by ``kannala_brandt`` so that c
 or more off the axis count too); the probe camera's
 pose in the scene frame (rotation vector, centre); the board's pose per view (in its camera for a
 one-camera view, in the scene camera for a shared one). Residuals: every corner's reprojection
-(px), under a soft-L1 loss of 1 px scale so that a stray corner cannot pull. Solved by
+(px) divided by the camera's own corner noise, under a soft-L1 loss that turns at 3 of those
+sigmas so that a stray corner cannot pull. A fisheye's corners all count, beyond the 80 degrees
+its separate calibration keeps: here its k1..k4 are fitted over them, not extrapolated. Solved by
 ``scipy.optimize.least_squares`` (trust region reflective) with the Jacobian's sparsity given:
 a view's pose moves only that view's corners.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +48,7 @@ class JointResult:
 
 N_DIST = {"pinhole": 5, "fisheye": 4}
 F_SCALE = 3.0  # the soft-L1 loss turns from squares to absolute values at 3 sigma
+GROSS = 9.0    # residuals beyond 9 sigma are gross errors, left out of the rotation's variance
 
 
 def _pose(det: Detection, K: np.ndarray, dist: np.ndarray, model: str) -> np.ndarray:
@@ -102,7 +106,7 @@ def refine(scene_views: list[Detection], probe_views: list[Detection], shared: l
     for i, (ds, dp) in enumerate(shared):
         obs += [(base + i, 0, False, ds), (base + i, 1, True, dp)]
     objs = [d.object_points.astype(np.float64) for *_, d in obs]
-    weight = [1.0 / max(float(s), 0.02) for s in sigma_px]
+    weight = [1.0 / max(float(s), 0.02) if math.isfinite(float(s)) else 1.0 for s in sigma_px]
     p0 = nc + 6
 
     def residuals(x):
@@ -147,14 +151,31 @@ def refine(scene_views: list[Detection], probe_views: list[Detection], shared: l
 
 def _rotation_sigma_deg(sol, rot: slice) -> float:
     """The RMS angle (degrees) of the rotation's error from the Gauss-Newton covariance of the fit,
-    s^2 (J^T J)^-1 with s^2 the residual variance per degree of freedom."""
+    s^2 (J^T J)^-1 with s^2 the residual variance per degree of freedom, gross errors left out."""
     J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
-    dof = max(1, J.shape[0] - J.shape[1])
-    s2 = float(np.sum(sol.fun ** 2)) / dof
+    # the residuals' variance per degree of freedom without the gross errors (beyond GROSS of a
+    # camera's own RMS: misdetections, which the robust loss already keeps from pulling the fit);
+    # the rest counts in full, heavy tails and all, which a median-based scale would understate
+    r = np.abs(sol.fun)
+    kept = r <= GROSS
+    s2 = float(np.sum(r[kept] ** 2)) / max(1, int(kept.sum()) - J.shape[1])
     H = J.T @ J
     try:
         cov = np.linalg.inv(H)[rot, rot] * s2
     except np.linalg.LinAlgError:
         return float("nan")
-    tr = float(np.trace(cov))
+    # from the rotation vector's covariance to the rotation's own (its right Jacobian): the two
+    # differ by up to theta / (2 sin(theta / 2)) across the axis
+    Jr = _right_jacobian(sol.x[rot])
+    tr = float(np.trace(Jr @ cov @ Jr.T))
     return float(np.degrees(np.sqrt(tr))) if np.isfinite(tr) and tr >= 0 else float("nan")
+
+
+def _right_jacobian(w: np.ndarray) -> np.ndarray:
+    """SO(3)'s right Jacobian at rotation vector ``w``: a small change dw of the vector turns the
+    rotation by J_r(w) dw in its own frame."""
+    th = float(np.linalg.norm(w))
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-8:
+        return np.eye(3) - 0.5 * W
+    return np.eye(3) - (1 - np.cos(th)) / th ** 2 * W + (th - np.sin(th)) / th ** 3 * (W @ W)

@@ -43,23 +43,32 @@ def project(points: np.ndarray, K: np.ndarray, D) -> np.ndarray:
 
 
 def angles(pixels: np.ndarray, K: np.ndarray, D, iters: int = 30) -> np.ndarray:
-    """The angle off the axis (radians) of each pixel: theta_d inverted by Newton's method, kept
-    where the model is monotonic (the last theta at which it still rises, beyond)."""
+    """The angle off the axis (radians) of each pixel: theta_d inverted by Newton's method, where
+    the model still rises; a pixel beyond the image of that last rising angle gets that angle."""
     px = np.asarray(pixels, np.float64).reshape(-1, 2)
     y = (px[:, 1] - K[1, 2]) / K[1, 1]
     x = (px[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    td = np.hypot(x, y)
     k = (list(np.ravel(D)) + [0.0] * 4)[:4]
-    th = td.copy()
+    top = _last_rising(k)
+    td = np.minimum(np.hypot(x, y), theta_d(np.array(top), k))
+    th = np.minimum(td, top)
     for _ in range(iters):
         t2 = th * th
         f = theta_d(th, k) - td
         df = 1.0 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])))
         step = np.where(df > 1e-6, f / np.where(df > 1e-6, df, 1.0), 0.0)
-        th = np.clip(th - step, 0.0, math.pi * 1.5)
+        th = np.clip(th - step, 0.0, top)
         if np.max(np.abs(step)) < 1e-14:
             break
     return th
+
+
+def _last_rising(k, limit: float = math.pi * 1.5, n: int = 4097) -> float:
+    """The largest angle (radians, up to ``limit``) up to which theta_d still rises: past it the
+    model folds back, and a pixel beyond its image has no angle."""
+    t = np.linspace(0.0, limit, n)
+    rising = np.diff(theta_d(t, k)) > 0
+    return float(t[-1]) if rising.all() else float(t[int(np.argmin(rising))])
 
 
 def rays(pixels: np.ndarray, K: np.ndarray, D) -> np.ndarray:
@@ -117,6 +126,8 @@ def board_poses(obj: np.ndarray, pixels: np.ndarray, K: np.ndarray, D) -> list[t
         return []
     out = []
     for rv0, tv0 in zip(list(rvs)[:n], list(tvs)[:n]):
+        if not (np.isfinite(rv0).all() and np.isfinite(tv0).all()):  # a degenerate board: no start
+            continue
         Rv, _ = cv2.Rodrigues(rv0)
         R = V.T @ Rv
         t = V.T @ np.ravel(tv0)

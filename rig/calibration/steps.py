@@ -366,6 +366,8 @@ def _refine_jointly(cset, intr: dict, res, cal: dict, m: dict, say, detect) -> N
     """Both cameras' intrinsics and the probe-to-scene pose refined together from every board view
     (``rig.calibration.joint``); ``intr``, ``res`` and the calibration's camera records take the
     result, which ``m`` (the step's metrics) describes. Kept separate if the joint fit is worse."""
+    import cv2
+
     from rig.calibration import joint
 
     def corners(r, f):  # a pinhole's corners as its calibration chose them (intrinsics.chosen_corners)
@@ -378,10 +380,16 @@ def _refine_jointly(cset, intr: dict, res, cal: dict, m: dict, say, detect) -> N
            for r in ("scene", "probe")}
     pairs = [(corners("scene", p["scene"]), corners("probe", p["probe"])) for p in cset.views.get("shared", [])
              if p["scene"] in res.used]
-    j = joint.refine(own["scene"], own["probe"], pairs, intr["scene"].K, intr["scene"].dist, intr["probe"].K,
-                     intr["probe"].dist, res.probe_to_scene, res.probe_position_m,
-                     models=(intr["scene"].model, intr["probe"].model),
-                     sigma_px=(intr["scene"].rms_px, intr["probe"].rms_px))
+    try:
+        j = joint.refine(own["scene"], own["probe"], pairs, intr["scene"].K, intr["scene"].dist, intr["probe"].K,
+                         intr["probe"].dist, res.probe_to_scene, res.probe_position_m,
+                         models=(intr["scene"].model, intr["probe"].model),
+                         sigma_px=(intr["scene"].rms_px, intr["probe"].rms_px))
+    except (CalibrationError, ValueError, np.linalg.LinAlgError, cv2.error) as exc:
+        # a view the joint fit cannot start from (a board pose that does not solve): the separate
+        # calibrations stand, and the step goes on with them
+        res.warnings.append(f"the joint refinement could not run ({exc}): kept the cameras apart")
+        return
     worst = max(intr["scene"].rms_px, intr["probe"].rms_px)
     if not j.rms_after_px <= 1.5 * worst:
         res.warnings.append(f"the joint refinement fitted worse ({j.rms_after_px:.3f} px) than the cameras alone: "
