@@ -82,18 +82,11 @@ def rays(pixels: np.ndarray, K: np.ndarray, D) -> np.ndarray:
     return np.stack([x * s, y * s, np.cos(th)], axis=1)
 
 
-def _rodrigues(rv: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(rv))
-    if th < 1e-15:
-        return np.eye(3)
-    k = rv / th
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(th) * kx + (1 - math.cos(th)) * (kx @ kx)
-
-
 def reproject(obj: np.ndarray, rv, tv, K: np.ndarray, D) -> np.ndarray:
     """Pixels (N, 2) of board points ``obj`` (N, 3) with the board-to-camera pose (rv, tv)."""
-    R = _rodrigues(np.ravel(np.asarray(rv, np.float64)))
+    import cv2
+
+    R = cv2.Rodrigues(np.ravel(np.asarray(rv, np.float64)).reshape(3, 1))[0]
     return project(np.asarray(obj, np.float64).reshape(-1, 3) @ R.T + np.ravel(tv), K, D)
 
 
@@ -138,7 +131,7 @@ def board_poses(obj: np.ndarray, pixels: np.ndarray, K: np.ndarray, D) -> list[t
 
         sol = least_squares(residuals, x0, method="lm", xtol=1e-12, ftol=1e-12, max_nfev=200)
         rv, tv = sol.x[:3], sol.x[3:]
-        pts = obj @ _rodrigues(rv).T + tv
+        pts = obj @ cv2.Rodrigues(rv.reshape(3, 1))[0].T + tv
         if np.all(np.isfinite(sol.x)) and np.einsum("ij,ij->i", pts, m).min() > 0:  # every corner in front along its ray
             out.append((rv, tv))
     return out
