@@ -108,3 +108,17 @@ def test_probe_to_scene_with_different_camera_models():
     res = probe_to_scene(pairs, ("pinhole", scene.K, np.array(scene.distortion)), ("fisheye", kp, np.zeros(4)))
     assert angle_deg(res.probe_to_scene, R_ps) < 0.15
     assert np.linalg.norm(res.probe_position_m - t_ps) < 0.01
+
+
+def test_a_fisheyes_focal_std_matches_the_scatter_of_repeated_calibrations():
+    # the same small, distant views with fresh noise each time: the reported std of fx must be
+    # what the calibrations' own scatter shows (it trades with k1..k4 and the boards' distances)
+    cam = FisheyeCamera(150.0, 255.0, 257.0, 512, 512, 190.0)
+    poses = intrinsics_poses(cam, SPEC, np.random.default_rng(12), 10)
+    fx, std = [], []
+    for k in range(12):
+        res = calibrate_fisheye(_detections(cam, poses, np.random.default_rng(100 + k), noise=0.25), "probe")
+        fx.append(res.K[0, 0])
+        std.append(res.std_fx_px)
+    spread = float(np.std(fx, ddof=1))
+    assert 0.5 * spread < float(np.median(std)) < 2.0 * spread

@@ -520,8 +520,12 @@ def calibrate_fisheye(detections: list[Detection], role: str = "probe") -> Intri
         cnt += d.n
     rms_all = math.sqrt(tot / max(cnt, 1))
     cov, counts = coverage(good, size, circle=True)
-    std_f = _fisheye_focal_std(good, K, D, rms_all)
-    return IntrinsicsResult("fisheye", K, np.ravel(D), size, rms_all, per, std_f, std_f, cov, counts,
+    if len(rvecs) != len(good):  # the last round left views out after its solve: poses anew
+        poses = [board_pose(d, "fisheye", K, np.ravel(D)) for d in good]
+        rvecs = [cv2.Rodrigues(R)[0] for R, _, _ in poses]
+        tvecs = [t for _, t, _ in poses]
+    std_fx, std_fy = _fisheye_focal_std(good, K, D, rvecs, tvecs)
+    return IntrinsicsResult("fisheye", K, np.ravel(D), size, rms_all, per, std_fx, std_fy, cov, counts,
                             [d.name for d in good], rejected)
 
 
@@ -558,20 +562,50 @@ def _equidistant_guess(good: list[Detection], size: tuple[int, int]) -> np.ndarr
     return best
 
 
-def _fisheye_focal_std(good: list[Detection], K, D, sigma_px: float) -> float:
-    """A first-order standard deviation of f: sigma / sqrt(sum (d u / d f)^2) over all corners, with
-    the poses held (cv2.fisheye reports none of its own)."""
-    import cv2
+def _fisheye_focal_std(good: list[Detection], K, D, rvecs, tvecs) -> tuple[float, float]:
+    """The standard deviations (px) of fx and fy: the Gauss-Newton covariance of the whole fit
+    (fx, fy, cx, cy, k1..k4 and every view's pose, at the calibration's solution), s^2 (J^T J)^-1
+    with s^2 the residual variance per degree of freedom, marginalised over the rest. The focal
+    length trades with k1..k4 and with the boards' distances, the more so for a small board:
+    holding those fixed would understate it (cv2.fisheye reports no covariance of its own)."""
+    from rig.calibration import kannala_brandt
 
-    s = 0.0
-    for d in good:
-        ok, rv, tv = cv2.solvePnP(d.object_points, _fisheye_normalised(d.image_points, K, D), np.eye(3), None)
-        if not ok:
-            continue
-        proj, _ = cv2.fisheye.projectPoints(d.object_points.reshape(-1, 1, 3), rv, tv, K, D)
-        # u - cx = fx * (normalised distorted x): the derivative of u by fx is that normalised value
-        s += float(np.sum(((proj.reshape(-1, 2)[:, 0] - K[0, 2]) / K[0, 0]) ** 2))
-    return float(sigma_px / math.sqrt(s)) if s > 0 else float("inf")
+    K = np.asarray(K, float)
+    base = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], *np.ravel(D)[:4]])
+    poses = [np.concatenate([np.ravel(rv), np.ravel(tv)]) for rv, tv in zip(rvecs, tvecs)]
+    objs = [d.object_points.astype(np.float64) for d in good]
+
+    def project(intr, pose, obj):
+        k = np.array([[intr[0], 0.0, intr[2]], [0.0, intr[1], intr[3]], [0.0, 0.0, 1.0]])
+        return kannala_brandt.reproject(obj, pose[:3], pose[3:], k, intr[4:8]).ravel()
+
+    n_res = sum(2 * d.n for d in good)
+    n_par = 8 + 6 * len(good)
+    J = np.zeros((n_res, n_par))
+    res = np.empty(n_res)
+    row = 0
+    for v, (d, pose, obj) in enumerate(zip(good, poses, objs)):
+        rows = slice(row, row + 2 * d.n)
+        res[rows] = project(base, pose, obj) - d.image_points.ravel()
+        for c in range(8):  # central differences, steps relative to each parameter's scale
+            h = 1e-6 * max(abs(base[c]), 1.0) if c < 4 else 1e-6
+            e = np.zeros(8)
+            e[c] = h
+            J[rows, c] = (project(base + e, pose, obj) - project(base - e, pose, obj)) / (2 * h)
+        for c in range(6):
+            e = np.zeros(6)
+            e[c] = 1e-7
+            J[rows, 8 + 6 * v + c] = (project(base, pose + e, obj) - project(base, pose - e, obj)) / 2e-7
+        row += 2 * d.n
+    s2 = float(np.sum(res ** 2)) / max(1, n_res - n_par)
+    try:
+        cov = np.linalg.inv(J.T @ J) * s2
+    except np.linalg.LinAlgError:
+        return float("inf"), float("inf")
+    var = np.diag(cov)[:2]
+    if not (np.isfinite(var).all() and (var >= 0).all()):
+        return float("inf"), float("inf")
+    return float(math.sqrt(var[0])), float(math.sqrt(var[1]))
 
 
 def _fisheye_normalised(pts: np.ndarray, K, D) -> np.ndarray:
