@@ -61,7 +61,6 @@ def profiles(gray: np.ndarray, centre_px: np.ndarray, outline_px: np.ndarray) ->
     """Bilinear intensity profiles along the rays from ``centre_px`` through ``outline_px``:
     sample positions s (J,), profiles (K, J), unit outward directions (K, 2) and which rays lie
     wholly inside the image (K,)."""
-
     n = outline_px - centre_px
     nn = np.linalg.norm(n, axis=1, keepdims=True)
     n = n / np.where(nn > 1e-9, nn, 1.0)
@@ -239,7 +238,6 @@ def edge_blur(gray: np.ndarray, ends: np.ndarray, outward: np.ndarray) -> float:
     blurred step (level, slope, step) over a grid of positions and blurs; the median of the
     profiles' own best blurs is returned (robust to a crowded or damaged edge; NaN: none usable).
     """
-
     t = np.linspace(0.2, 0.8, 16)
     pts = (ends[:, None, 0] * (1 - t)[None, :, None] + ends[:, None, 1] * t[None, :, None]).reshape(-1, 2)
     n = np.repeat(outward, len(t), axis=0)

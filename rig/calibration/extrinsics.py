@@ -19,9 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rig.calibration import kannala_brandt
 from rig.calibration.board import CalibrationError
-from rig.calibration.intrinsics import Detection, board_pose_candidates, within_lens
+from rig.calibration.intrinsics import Detection, board_pose_candidates, project_board, within_lens
 
 log = logging.getLogger(__name__)
 
@@ -119,12 +118,7 @@ def _rotation_information(det: Detection, model: str, K, dist, R, t, sigma_px: f
     import cv2
 
     def proj(Rm, tv):
-        rv, _ = cv2.Rodrigues(Rm)
-        obj = det.object_points.reshape(-1, 1, 3).astype(np.float64)
-        if model == "fisheye":  # valid at any angle off the axis, unlike cv2.fisheye's x/z
-            return kannala_brandt.reproject(obj.reshape(-1, 3), rv, tv, np.asarray(K, float), dist).reshape(-1)
-        uv, _ = cv2.projectPoints(obj, rv, tv.reshape(3, 1), K, np.asarray(dist, float))
-        return uv.reshape(-1)
+        return project_board(det.object_points, cv2.Rodrigues(Rm)[0], tv, K, dist, model).reshape(-1)
 
     h = 1e-6
     cols = []

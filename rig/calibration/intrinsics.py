@@ -724,15 +724,23 @@ def board_pose(det: Detection, model: str, K: np.ndarray, dist: np.ndarray) -> t
     return R, tv.reshape(3), _reprojection_rms(det, model, K, dist, obj, rv, tv)
 
 
-def _reprojection_rms(det: Detection, model: str, K: np.ndarray, dist: np.ndarray, obj, rv, tv) -> float:
-    """RMS (px) between the detected corners and the board's points projected with pose (rv, tv)."""
+def project_board(obj: np.ndarray, rv, tv, K: np.ndarray, dist, model: str) -> np.ndarray:
+    """Pixels (N, 2) of board points ``obj`` (N, 3) with the board-to-camera pose (rotation vector
+    ``rv``, translation ``tv``), through either model (a fisheye through ``kannala_brandt``, valid
+    at any angle off the axis, unlike cv2.fisheye's x/z)."""
     import cv2
 
+    obj = np.asarray(obj, np.float64).reshape(-1, 3)
     if model == "fisheye":
         from rig.calibration import kannala_brandt
 
-        proj = kannala_brandt.reproject(obj, rv, tv, np.asarray(K, float), dist)
-    else:
-        proj, _ = cv2.projectPoints(obj, rv, tv, K, np.asarray(dist, float))
-    e = proj.reshape(-1, 2) - det.image_points
+        return kannala_brandt.reproject(obj, rv, tv, np.asarray(K, float), dist)
+    uv, _ = cv2.projectPoints(obj, np.asarray(rv, np.float64).reshape(3, 1), np.asarray(tv, np.float64).reshape(3, 1),
+                              np.asarray(K, float), np.asarray(dist, float))
+    return uv.reshape(-1, 2)
+
+
+def _reprojection_rms(det: Detection, model: str, K: np.ndarray, dist: np.ndarray, obj, rv, tv) -> float:
+    """RMS (px) between the detected corners and the board's points projected with pose (rv, tv)."""
+    e = project_board(obj, rv, tv, K, dist, model) - det.image_points
     return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))

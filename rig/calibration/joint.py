@@ -25,8 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig.calibration import kannala_brandt
-from rig.calibration.intrinsics import Detection, board_pose
+from rig.calibration.intrinsics import Detection, board_pose, project_board
 
 
 @dataclass
@@ -60,14 +59,6 @@ def _pose(det: Detection, K: np.ndarray, dist: np.ndarray, model: str) -> np.nda
 
 def _cam(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.array([[p[0], 0.0, p[2]], [0.0, p[1], p[3]], [0.0, 0.0, 1.0]]), p[4:]
-
-
-def _project(obj: np.ndarray, rv, tv, K: np.ndarray, dist: np.ndarray, model: str) -> np.ndarray:
-    import cv2
-
-    if model == "fisheye":
-        return kannala_brandt.reproject(obj, rv, tv, K, dist)
-    return cv2.projectPoints(obj, rv, tv, K, dist)[0].reshape(-1, 2)
 
 
 def refine(scene_views: list[Detection], probe_views: list[Detection], shared: list[tuple[Detection, Detection]],
@@ -121,7 +112,7 @@ def refine(scene_views: list[Detection], probe_views: list[Detection], shared: l
                 Rs, _ = cv2.Rodrigues(rv)
                 rv = cv2.Rodrigues(Rr.T @ Rs)[0].ravel()
                 tv = Rr.T @ (tv - c)
-            uv = _project(obj, rv, tv, *cams[which], models[which])
+            uv = project_board(obj, rv, tv, *cams[which], models[which])
             out.append((uv - d.image_points).ravel() * weight[which])
         return np.concatenate(out)
 

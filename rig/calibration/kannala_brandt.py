@@ -24,9 +24,21 @@ import math
 import numpy as np
 
 
+def _terms(D) -> list[float]:
+    """k1..k4 (missing ones 0)."""
+    return [float(v) for v in (list(np.ravel(D)) + [0.0] * 4)[:4]]
+
+
+def _normalised(pixels: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distorted normalised coordinates (x, y) of pixels: K undone, skew included."""
+    px = np.asarray(pixels, np.float64).reshape(-1, 2)
+    y = (px[:, 1] - K[1, 2]) / K[1, 1]
+    return (px[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0], y
+
+
 def theta_d(theta: np.ndarray, D) -> np.ndarray:
     """The distorted angle (radians) of angles ``theta`` off the axis."""
-    k1, k2, k3, k4 = (list(np.ravel(D)) + [0.0] * 4)[:4]
+    k1, k2, k3, k4 = _terms(D)
     t2 = theta * theta
     return theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
 
@@ -45,10 +57,8 @@ def project(points: np.ndarray, K: np.ndarray, D) -> np.ndarray:
 def angles(pixels: np.ndarray, K: np.ndarray, D, iters: int = 30) -> np.ndarray:
     """The angle off the axis (radians) of each pixel: theta_d inverted by Newton's method, where
     the model still rises; a pixel beyond the image of that last rising angle gets that angle."""
-    px = np.asarray(pixels, np.float64).reshape(-1, 2)
-    y = (px[:, 1] - K[1, 2]) / K[1, 1]
-    x = (px[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    k = (list(np.ravel(D)) + [0.0] * 4)[:4]
+    x, y = _normalised(pixels, K)
+    k = _terms(D)
     top = _last_rising(k)
     td = np.minimum(np.hypot(x, y), theta_d(np.array(top), k))
     th = np.minimum(td, top)
@@ -73,11 +83,9 @@ def _last_rising(k, limit: float = math.pi * 1.5, n: int = 4097) -> float:
 
 def rays(pixels: np.ndarray, K: np.ndarray, D) -> np.ndarray:
     """Unit camera-frame rays (N, 3) of pixels, at any angle off the axis."""
-    px = np.asarray(pixels, np.float64).reshape(-1, 2)
-    y = (px[:, 1] - K[1, 2]) / K[1, 1]
-    x = (px[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    x, y = _normalised(pixels, K)
     r = np.hypot(x, y)
-    th = angles(px, K, D)
+    th = angles(pixels, K, D)
     s = np.where(r > 1e-15, np.sin(th) / np.maximum(r, 1e-300), 1.0)
     return np.stack([x * s, y * s, np.cos(th)], axis=1)
 

@@ -117,16 +117,15 @@ def run_calibration(cset: CalibrationSet, thresholds: Thresholds = Thresholds(),
             _, res = timed(_intrinsics_step, cset, role, thresholds, cal, say, detect, use_shared, fix_k3)
             if res is not None:
                 intr[role] = res
-    # the probe-to-scene step refines both cameras with the pose (joint.py), so it runs before the
-    # ball is traced through the probe camera; the report keeps the steps' order
+    # the probe-to-scene step refines both cameras with the pose (joint.py), and the response
+    # linearises the ball's views, so both run before the ball is traced through the probe camera
     if "probe_to_scene" in steps:
         timed(_extrinsics_step, cset, intr, thresholds, cal, say, detect)
-    # the response before the ball, which is located in linear light; the report keeps the steps' order
     if "response" in steps:
         timed(_response_step, cset, cal, say)
     if "ball" in steps:
         timed(_ball_step, cset, intr.get("probe"), thresholds, cal, say)
-        results.insert(len(results) - 1 - ("response" in steps) - ("probe_to_scene" in steps), results.pop())
+    results.sort(key=lambda r: STEPS.index(r.name))  # the report keeps the steps' own order
 
     cal["steps"] = {s.name: s.status for s in results}
     cal["complete"] = all(s.status in ("pass", "skipped") for s in results)
