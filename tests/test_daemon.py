@@ -229,6 +229,34 @@ def test_publish_killed_before_latest_is_repaired(tmp_path, cfg_file, base):
     assert os.readlink(out / "latest") == "a"
 
 
+def test_an_outcome_renamed_into_place_but_not_journaled_is_recorded_once_on_restart(tmp_path, cfg_file, base):
+    kind = sorted(BREAKERS)[0]
+    copy_take(base, tmp_path / "in" / "a")
+    broken_take(base, tmp_path / "in" / "q", kind)
+    with make_daemon(tmp_path, cfg_file) as d:
+        d.run(until_idle=True)
+    out = tmp_path / "out"
+    journal = out / dm.STATE_DIR / "journal.jsonl"
+    # as if killed twice, each time between an outcome's rename into OUT and its journal line
+    lines = [ln for ln in journal.read_text().splitlines()
+             if json.loads(ln).get("event") not in ("published", "quarantined", "exit")]
+    journal.write_text("\n".join(lines) + "\n")
+    os.unlink(out / "latest")
+    maps_before = (out / "a" / "maps.json").read_bytes()
+    with make_daemon(tmp_path, cfg_file) as d2:
+        d2.run(until_idle=True)
+    events = [json.loads(ln) for ln in journal.read_text().splitlines()]
+    outcomes = [e for e in events if e["event"] in ("published", "quarantined")]
+    assert sorted(e["take"] for e in outcomes) == ["a", "q"]  # once each, and neither redone
+    pub = next(e for e in outcomes if e["take"] == "a")
+    assert pub["event"] == "published" and pub["outcome"] == "products" and pub["recovered"] is True
+    assert pub["run_id"] == json.loads(maps_before)["daemon"]["run_id"]
+    assert (out / "a" / "maps.json").read_bytes() == maps_before
+    quar = next(e for e in outcomes if e["take"] == "q")
+    assert quar["event"] == "quarantined" and quar["kind"] == kind and quar["recovered"] is True
+    assert os.readlink(out / "latest") == "a"
+
+
 def test_second_daemon_on_same_out_refused(tmp_path, cfg_file):
     d = make_daemon(tmp_path, cfg_file)
     with d:

@@ -93,6 +93,10 @@ class Journal:
     def last_published(self) -> str | None:
         return self._last_published
 
+    def unfinished(self) -> list[str]:
+        """The takes with events but no recorded outcome, in the order they were first seen."""
+        return list(self._open)
+
     def append(self, event: dict) -> None:
         event = {"time": round(time.time(), 6), "pid": os.getpid(), "boot": BOOT, **event}
         line = json.dumps(event, default=str) + "\n"

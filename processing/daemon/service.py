@@ -51,6 +51,7 @@ from processing.daemon.publish import (
     outcome_on_disk,
     point_latest,
     publish_unchanged,
+    recorded_snapshot,
     remove_stale_temporaries,
     unchanged_maps,
 )
@@ -134,6 +135,7 @@ class Daemon:
             raise LightrigError(f"another lightrig daemon is already running on {self.out}") from None
         self.journal = Journal(state / JOURNAL)
         remove_stale_temporaries((self.out, self.out / QUARANTINE))
+        self._journal_finished_outcomes()
         self._repair_latest()
         if self._watcher is None:
             from processing.daemon.watch import DirWatcher
@@ -161,6 +163,24 @@ class Daemon:
         if generated:  # said once, here; never written to status.json
             log.warning("operator page on %s?token=%s (an access token was generated: off loopback every "
                         "request must carry it)", url, token)
+
+    def _journal_finished_outcomes(self) -> None:
+        # A kill between an outcome's rename into OUT and its journal line leaves a finished take
+        # with no recorded outcome. The output says it is finished (the scan will not offer it
+        # again: ``outcome_on_disk``), so its outcome is recorded now, once, from the output.
+        for name in self.journal.unfinished():
+            source = self.watch / name if self.watch is not None else None
+            if source is None or not source.is_dir() or not outcome_on_disk(self.out, name, source):
+                continue  # redone, or not the take now in IN: its next outcome is journaled as usual
+            maps = self.out / name / "maps.json"
+            reason = self.out / QUARANTINE / name / "reason.txt"
+            if is_products_name(self.out, name):
+                unchanged = recorded_snapshot(maps, ("unchanged", "products_of")) is not None
+                self.journal.append({"event": "published", "take": name, "outcome": "unchanged" if unchanged else "products",
+                                     "run_id": recorded_snapshot(maps, ("daemon", "run_id")), "recovered": True})
+            elif reason.is_file() and not reason.parent.is_symlink():
+                self.journal.append({"event": "quarantined", "take": name, "kind": _recorded_kind(reason),
+                                     "recovered": True})
 
     def _repair_latest(self) -> None:
         # A kill between publishing and repointing leaves `latest` one take behind: finish the job.
@@ -557,3 +577,14 @@ def _occupied(dest: Path) -> OSError:
     return FileExistsError(errno.EEXIST, f"{dest} exists and was not published by this daemon")
 
 
+def _recorded_kind(reason_txt: Path) -> str | None:
+    """The ``kind:`` a quarantine's reason.txt recorded (None: unreadable or none)."""
+    try:
+        if reason_txt.stat().st_size > 1 << 20:
+            return None
+        for line in reason_txt.read_text(encoding="utf-8", errors="replace").splitlines():
+            if line.startswith("kind: "):
+                return line[len("kind: "):].strip()
+    except OSError:
+        return None
+    return None
