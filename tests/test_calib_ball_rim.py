@@ -147,13 +147,37 @@ def test_a_horizon_3px_inside_the_rim_is_not_taken_for_it():
     assert abs(res.reflectivity - _rng_hazards(17).reflectivity) < 0.04
 
 
-def test_a_rim_disturbed_all_round_is_caught_by_the_self_check():
-    # the horizon 3 px inside the right rim and a light 1.9 px inside the lower right: the radius comes
-    # out over 0.1 px small, with the residuals even round the outline; their scatter is what shows it
-    sc = default_scene(np.random.default_rng(18))
-    codes, truth = render_hazard_ball_view(sc, SPEC, _rng_hazards(18), 18)
+@pytest.mark.parametrize("seed,hz", [
+    (18, _rng_hazards(18)),
+    (31, BallHazards(reflectivity=0.89, horizon_inside_px=3.0, horizon_side_deg=180.0)),
+])
+def test_a_horizon_3px_inside_a_high_reflectivity_ball_does_not_pull_the_rim_in(seed, hz):
+    # chrome of reflectivity 0.87-0.89 (a rim step of 11-13% of the background) with the horizon 3 px inside
+    # (and on seed 18 a light 1.9 px inside the lower right): fitting the horizon's edge alongside the rim
+    # left the radius 0.111 and 0.148 px small; the rim fitted short of the edge is within the targets
+    sc = default_scene(np.random.default_rng(seed))
+    codes, truth = render_hazard_ball_view(sc, SPEC, hz, seed)
     res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
-    assert abs(res.radius_px - truth["radius_px"]) > 0.1   # the case is biased ...
+    assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
+    assert abs(res.radius_px - truth["radius_px"]) < 0.1
+
+
+@pytest.mark.parametrize("seed,hz", [
+    # reflectivity 0.93 (a rim step of 7% of the background), the horizon 0.75 px inside the lower left and a
+    # light 0.4 px inside the left: too near the rim to be told from it; the radius comes out 0.11 px small
+    (64, BallHazards(reflectivity=0.934, horizon_inside_px=0.75, horizon_side_deg=135.0, rim_light_inside_px=0.43,
+                     rim_light_side_deg=175.5)),
+    # the horizon 0.75 px inside the lower rim of a 0.925 ball, a light 1.2 px inside the lower right: the
+    # horizon's reflection deeper in is taken for the rim all round, 4 px inside
+    (62, BallHazards(reflectivity=0.925, horizon_inside_px=0.75, horizon_side_deg=90.0, rim_light_inside_px=1.2,
+                     rim_light_side_deg=45.0)),
+])
+def test_a_horizon_and_a_light_at_the_rim_of_a_brighter_ball_are_caught_by_the_self_check(seed, hz):
+    sc = default_scene(np.random.default_rng(seed))
+    codes, truth = render_hazard_ball_view(sc, SPEC, hz, seed)
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    # the case is off the targets ...
+    assert abs(res.radius_px - truth["radius_px"]) > 0.1 or np.linalg.norm(res.center_px - truth["center_px"]) > 0.15
     problems = ball_self_check([res])
     assert problems and "fix the centre only" in " ".join(problems)   # ... and the check says so
 

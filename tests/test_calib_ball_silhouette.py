@@ -17,7 +17,7 @@ from printed_square import kernel_spread, printed_square
 
 from rig.calibration import ball_silhouette
 from rig.calibration.ball import _fit_outline_robust, linear_table
-from rig.calibration.outline_cone import project
+from rig.calibration.outline_cone import outline_dirs, project
 
 F = 900.0
 K = np.array([[F, 0.0, 96.0], [0.0, F, 88.0], [0.0, 0.0, 1.0]])
@@ -25,7 +25,7 @@ DIST = np.zeros(5)
 
 
 def _ball_image(rho: float, horizon: bool, blur: float = 0.45, seed: int = 0, n: int = 4, gradient: float | None = None,
-                distort=None):
+                distort=None, noise: float = 0.003, horizon_px: float = 2.0):
     a = np.array([0.004, -0.003, 1.0])
     a /= np.linalg.norm(a)
     alpha = math.atan(41.3 / F)
@@ -45,10 +45,10 @@ def _ball_image(rho: float, horizon: bool, blur: float = 0.45, seed: int = 0, n:
     env = background * (1.0 + 0.25 * delta)
     if horizon:
         side = r[..., 1] > a[1]                                    # the lower half of the image
-        env = np.where(side & (delta > 2.0 * math.sqrt(2.0 * 2.0 / radius_px)), 1.6, env)
+        env = np.where(side & (delta > 2.0 * math.sqrt(2.0 * horizon_px / radius_px)), 1.6, env)
     img = np.where(th < alpha, rho * env, background).mean(axis=(2, 3)).astype(np.float32)
     img = cv2.GaussianBlur(img, (0, 0), blur)
-    img += np.random.default_rng(seed).normal(0.0, 0.003, img.shape).astype(np.float32)
+    img += np.random.default_rng(seed).normal(0.0, noise, img.shape).astype(np.float32)
     if distort is not None:   # what a response that is off does to "linear" light
         img = distort(img)
     codes = np.clip(np.round(img / 1.7 * 255.0), 0, 255).astype(np.uint8)
@@ -69,10 +69,16 @@ def test_the_rim_is_found_in_every_sector_and_its_reflectivity_measured(rho, hor
     est, n = refl.median, refl.sectors
     assert abs(est - rho) < 0.02 and n >= 10
     edges = ball_silhouette.locate_silhouette(p, sigma, est, 1.0)
-    assert edges.ok.mean() > 0.8
+    # the horizon lies 2 px inside the lower half's rim: with this blur (0.53 px) that leaves too little
+    # between the two to tell them apart there, and those bins may go unused; everywhere else the rim is found
+    ends = project(outline_dirs(a, alpha, p.phi), K, DIST, "pinhole")
+    centre = project(a[None], K, DIST, "pinhole")[0]
+    lower = ends[:, 1] > centre[1]
+    assert edges.ok[~lower].mean() > 0.8 and edges.ok.mean() > (0.4 if horizon else 0.8)
+    assert not horizon or edges.inner[lower].mean() > 0.8    # the horizon was seen where it is
     # the true outline is where the bins were taken: every sector's rim lies on it
     assert abs(np.median(edges.offset[edges.ok])) < 0.04
-    for half in (np.cos(p.phi) > 0, np.cos(p.phi) <= 0):
+    for half in (ends[:, 0] > centre[0], ends[:, 0] <= centre[0]):   # the image's right and left halves
         assert abs(np.median(edges.offset[edges.ok & half])) < 0.06
 
 

@@ -435,10 +435,11 @@ def combine(results: list[BallResult], K, dist, model: str, radius_m: float | No
 RADIUS_TOL = 0.06     # fitted radius against the marker's prediction, relative
 SECTOR_TOL_PX = 0.25   # a sector's mean residual about the fitted outline ...
 SECTOR_SHARE = 0.08    # ... in a sector that carries this share of the fit's weight (1/8 is an even share)
-# the centre's standard error: on the 35 simulated hazard views (horizons 1-3 px and lights 1-3 px inside the
-# rim) the views whose centre or radius was off by over 0.15 / 0.1 px scored 0.022-0.039, those within the
-# targets 0.009-0.031 (9 of 32 over 0.021); default-world views 0.010-0.018
-CENTRE_SIGMA_PX = 0.021
+# the centre's standard error: on 93 simulated hazard views (horizons 0.5-3 px and lights 0.4-3 px inside the
+# rim, reflectivity 0.7-0.94, with and without the camera's response) those within the targets scored 0.006-0.061
+# and their centre errors ran to 1.4 times it (median; 3.2 at the 90th percentile); the three over the targets
+# 0.076-0.189. 0.04 x 1.5 x 2.5 is the 0.15 px target
+CENTRE_SIGMA_PX = 0.04
 _SIDES = ("right", "lower right", "lower", "lower left", "left", "upper left", "upper", "upper right")
 
 

@@ -14,8 +14,21 @@ outward distance s from a rim at e::
 with B(s) = b0 + b1 s, Phi the normal CDF and sigma the image's blur. Tying the step at the rim to
 the background (the first line) is what holds the rim in place: with a free step height, the
 drift terms and an inner edge trade against the rim's position, and a horizon or a light a pixel
-or two inside pulls the fitted rim in by 0.1-0.3 px. The inner edge must pay for its two columns
-(``INNER_PENALTY`` noise variances) so that it is used only where the profile shows one.
+or two inside pulls the fitted rim in by 0.1-0.3 px.
+
+An edge inside the rim is found with the model above (it must pay for its two columns,
+``INNER_PENALTY`` noise variances, and step by at least the rim's own step, ``INNER_STEP_MIN``),
+but the rim is then fitted *without* it, over a window that stops ``INNER_CLEAR`` blur sigmas
+short of it. On three simulated chrome balls of reflectivity 0.87-0.89 with a horizon 2-3 px
+inside, given their true reflectivity, fitting the edge alongside the rim left the radius
+0.04-0.05 px small without noise and 0.08-0.11 px small with the sensor's (six noise draws);
+the window leaves it -0.023 to +0.012 and -0.031 to -0.008. On 1-D profiles whose inner edge is
+an exact blurred step both ways are unbiased, so it is what a ray-traced edge has besides (the
+reflected sky brightening into the horizon, sub-pixel sampling, a light beside it) that the
+edge's free gap and height take up, moving the rim with them. A bin whose edge is so near that the window
+would keep less than ``INNER_WINDOW_MIN`` px inside the rim is not used: nothing there tells the
+two apart (fitted together instead, a light 2 px inside a ball seen without its camera's
+response, through sRGB, left the radius 0.10 px large).
 
 Profiles are not interpolated. Every pixel near the outline is assigned to the angular bin that
 holds it and to its exact signed distance from the outline (0.125 px bins), and each bin's model
@@ -29,7 +42,7 @@ inside the blur extrapolated to the rim along its sqrt(depth) drift, over the ba
 outside; the median over the bins where that drift fits.
 
 The linear coefficients are eliminated by variable projection (Golub & Pereyra, SIAM J. Numer.
-Anal. 10, 1973) on a grid of rim positions and inner-edge gaps; each bin's weight is the Fisher
+Anal. 10, 1973) on a grid of rim positions (and inner-edge gaps); each bin's weight is the Fisher
 information of its rim position, capped by what the rim's own step can tell.
 """
 from __future__ import annotations
@@ -51,6 +64,9 @@ RATIO_SECTORS = 30    # the reflectivity is measured on this many sectors (group
 GRID = 0.05           # rim positions searched at this spacing, px
 GAP_MAX = 3.6         # an inner edge deeper than this is fitted by nothing (the window's inner part holds it)
 INNER_PENALTY = 10.0  # what an inner edge must take off a bin's residual, in noise variances
+INNER_STEP_MIN = 1.0  # and step by at least this times the rim's own step (the drift terms take smaller ones)
+INNER_CLEAR = 2.0     # a bin with an inner edge is fitted from this many blur sigmas outside it
+INNER_WINDOW_MIN = 1.5  # a bin whose window keeps less than this inside the rim (px) is not used
 MIN_PIXELS_SIDE = 8   # a bin needs this many pixels on each side of the rim
 SATURATED = 254       # codes at or above this are left out (8-bit scale)
 FLAT_TOL = 0.03       # the reflection's sqrt(depth) line must fit to this fraction of the background (RMS)
@@ -77,8 +93,8 @@ class BinnedProfiles:
 
 @dataclass
 class SilhouetteEdges:
-    """Per bin: the rim (px from the outline, outward), its weight (1/px^2), whether an inner
-    edge was fitted and whether the bin's rim is usable."""
+    """Per bin: the rim (px from the outline, outward), its weight (1/px^2), whether an edge was
+    found inside it (the module docstring) and whether the bin's rim is usable."""
 
     offset: np.ndarray
     weight: np.ndarray
@@ -197,13 +213,24 @@ def _locate(p: BinnedProfiles, sigma: float, rho: float, search: float, cap: boo
     K = len(p.value)
     rows = np.arange(K)
     n_obs = p.count.sum(axis=1)
-    rss1, c1 = _fit(p.value, p.count, _design(p.s, sigma, rho, e, None))                       # (K, E)
-    rss2, _ = _fit(p.value, p.count, _design(p.s, sigma, rho, e[:, None], gaps[None, :]))      # (K, E, G)
+    rss1, _ = _fit(p.value, p.count, _design(p.s, sigma, rho, e, None))                        # (K, E)
+    rss2, c2 = _fit(p.value, p.count, _design(p.s, sigma, rho, e[:, None], gaps[None, :]))     # (K, E, G)
     noise = np.maximum(rss2.reshape(K, -1).min(axis=1) / np.maximum(n_obs - 8, 1.0), 1e-9)
-    with_inner = rss2.min(axis=2) + INNER_PENALTY * noise[:, None]
-    curve = np.minimum(rss1, with_inner)
+    # is there an edge inside the rim, and where? (the best rim and gap of the two-edge model)
+    ie, ig = np.unravel_index(np.argmin(rss2.reshape(K, -1), axis=1), rss2.shape[1:])
+    inner = rss2[rows, ie, ig] + INNER_PENALTY * noise < rss1.min(axis=1)
+    c = c2[rows, ie, ig]
+    inner &= np.abs(c[:, 4]) >= INNER_STEP_MIN * (1.0 - rho) * np.abs(c[:, 0])
+    # the rim itself from the one-edge model, over a window that stops INNER_CLEAR sigmas short of
+    # that edge: fitting the edge alongside lets it trade against the rim (see the module docstring)
+    count = np.where(inner[:, None] & (p.s[None, :] < (e[ie] - gaps[ig] + INNER_CLEAR * sigma)[:, None]),
+                     0.0, p.count)
+    rss, coef = _fit(p.value, count, _design(p.s, sigma, rho, e, None))
+    # an edge so near the rim that the window keeps too little inside it: nothing there tells the two apart
+    near = inner & (gaps[ig] - INNER_CLEAR * sigma < INNER_WINDOW_MIN)
+    rss = np.where(near[:, None], np.inf, rss)
     # a rim needs a background there: the dimmed level must be positive
-    curve = np.where(c1[..., 0] > 0, curve, np.inf)
+    curve = np.where(coef[..., 0] > 0, rss, np.inf)
     i = np.argmin(curve, axis=1)
     ii = np.clip(i, 1, len(e) - 2)
     y0, y1, y2 = curve[rows, ii - 1], curve[rows, ii], curve[rows, ii + 1]
@@ -214,14 +241,14 @@ def _locate(p: BinnedProfiles, sigma: float, rho: float, search: float, cap: boo
     pos = e[ii] + np.clip(0.5 * (y0 - y2) / np.where(d2 > 0, d2, 1.0), -0.5, 0.5) * GRID
     weight = 0.5 * d2 / (GRID * GRID) / noise
     # never more than the rim's own step can tell: ((1 - rho) B)^2 sum(count phi^2) / sigma^2 / noise
-    step = (1.0 - rho) * np.abs(c1[rows, ii, 0])
+    step = (1.0 - rho) * np.abs(coef[rows, ii, 0])
     u = (pos[:, None] - p.s[None, :]) / sigma
-    own = step ** 2 * np.sum(p.count * np.exp(-u * u), axis=1) / (2 * math.pi) / (sigma * sigma * noise)
+    own = step ** 2 * np.sum(count * np.exp(-u * u), axis=1) / (2 * math.pi) / (sigma * sigma * noise)
     weight = np.where(ok, np.minimum(weight, own), 0.0)
     ok &= weight > 0
     if cap and ok.any():   # a noiseless bin would claim infinite precision
         weight = np.minimum(weight, 4.0 * np.median(weight[ok]))
-    return SilhouetteEdges(np.where(ok, pos, 0.0), np.where(ok, weight, 0.0), with_inner[rows, ii] < rss1[rows, ii], ok)
+    return SilhouetteEdges(np.where(ok, pos, 0.0), np.where(ok, weight, 0.0), inner, ok)
 
 
 @dataclass
