@@ -182,6 +182,19 @@ def test_a_horizon_and_a_light_at_the_rim_of_a_brighter_ball_are_caught_by_the_s
     assert problems and "fix the centre only" in " ".join(problems)   # ... and the check says so
 
 
+def test_a_horizon_hugging_the_rim_all_round_does_not_hide_the_rim():
+    # the horizon 0.5 px inside the right rim of a 0.897 ball: its reflection runs a few pixels inside the rim
+    # all round, the strongest edges there, and the first outline lands 4 px inside, out of the rim search's
+    # reach (from there alone the radius came out 2.6 px small); from the radius the marker predicts the rim
+    # is found
+    sc = default_scene(np.random.default_rng(70))
+    hz = BallHazards(reflectivity=0.897, horizon_inside_px=0.5, horizon_side_deg=0.0)
+    codes, truth = render_hazard_ball_view(sc, SPEC, hz, 70)
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
+    assert abs(res.radius_px - truth["radius_px"]) < 0.1
+
+
 def test_a_wrong_ball_size_is_caught_by_the_radius_check(hazard_views):
     from dataclasses import replace
 

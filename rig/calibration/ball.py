@@ -12,6 +12,10 @@
    by how well it fixes the rim, its blur bounded by the one measured on the marker's edges);
    last, round that, the silhouette is fitted to the pixels in linear light with the step at the
    rim tied to the background by the ball's reflectivity (``rig.calibration.ball_silhouette``).
+   When the first fit lies over ``WIDE_SHORTFALL`` (3%) inside the radius the marker predicts (a
+   reflected horizon hugging the rim all round can be the strongest edge everywhere, a few pixels
+   in), those two stages also run from the predicted radius, and the outline whose centre has the
+   smaller standard error is kept.
 3. Fit: the outline of a sphere seen by a calibrated camera is a cone of viewing rays, i.e. a small
    circle on the sphere of directions: unit rays r with r . a = cos(alpha). The edge points are
    undistorted to rays and that circle is fitted robustly (RANSAC, then weighted least squares on
@@ -289,6 +293,51 @@ def _fit_or_fail(rays, f, rng, tol, w, name, r_px0):
                                f"check ball_radius_m and ball_offset_m, and give the ball a contrasting backdrop") from None
 
 
+WIDE_SHORTFALL = 0.03  # a first outline this much (relative) inside the marker's prediction is searched from both
+
+
+def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma, rng, name, r_px0, phi):
+    """From a first outline (axis ``a``, half-angle ``alpha``): the rim located twice by ``ball_rim``,
+    then the silhouette twice by ``ball_silhouette``, each round the last fit. Returns the outline
+    (a, alpha), its rim rays, the silhouette's edges, the inliers, the bins, the reflectivity and
+    the centre's standard error."""
+    for _ in range(2):
+        ctr = cone.project(a[None], K, dist, model)[0]
+        outline = cone.project(cone.outline_dirs(a, alpha, phi), K, dist, model)
+        s, prof, nrm, valid = ball_rim.profiles(gray, ctr, outline)
+        rim = ball_rim.locate_rim(s, prof, valid, blur)
+        ok = rim.ok
+        if ok.sum() < 24:
+            raise CalibrationError(f"{name}: too little of the ball's rim stands out from its background: give the "
+                                   f"ball a plain backdrop and keep its whole outline inside the image")
+        pts = outline + rim.offset[:, None] * nrm
+        rays = cone.rays(pts[ok], K, dist, model)
+        a, alpha = _fit_or_fail(rays, f, rng, 1.0, rim.weight[ok], name, r_px0)[:2]
+    bins = ball_silhouette.binned_profiles(lin, usable_px, a, alpha, K, dist, model)
+    refl = ball_silhouette.rim_reflectivity(bins, sigma)
+    rho = refl.median
+    if not (math.isfinite(rho) and 0.05 < rho < 1.0):
+        raise CalibrationError(f"{name}: the ball's rim is nowhere darker than the background beside it: give the ball "
+                               f"a plain, evenly lit backdrop")
+    for search in (1.0, 0.6):
+        edges = ball_silhouette.locate_silhouette(bins, sigma, refl.per_bin(bins, sigma), search)
+        ok = edges.ok
+        if ok.sum() < 24:
+            raise CalibrationError(f"{name}: too little of the ball's rim stands out from its background: give the "
+                                   f"ball a plain backdrop and keep its whole outline inside the image")
+        rays = ball_silhouette.edge_rays(bins, edges, a, alpha)[ok]
+        try:
+            a, alpha, inl_ok = _fit_outline_robust(rays, f, edges.weight[ok], a, alpha)
+        except (ValueError, np.linalg.LinAlgError):
+            raise CalibrationError(f"{name}: the ball's rim does not fit one outline: give the ball a plain backdrop "
+                                   f"and keep bright reflections off its rim") from None
+        if search > 0.6:
+            bins = ball_silhouette.binned_profiles(lin, usable_px, a, alpha, K, dist, model)
+    err = (np.arccos(np.clip(rays @ a, -1, 1)) - alpha) * f
+    csig = _centre_sigma(rays[inl_ok], a, alpha, edges.weight[edges.ok][inl_ok], err[inl_ok], f)
+    return a, alpha, rays, edges, inl_ok, bins, float(rho), csig
+
+
 def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndarray, model: str = "pinhole",
                 name: str = "", n_rays: int = 360, seed: int = 0, inverse: np.ndarray | None = None) -> BallResult:
     """Find the ball in one probe view (see the module docstring). ``inverse``: the probe camera's
@@ -328,46 +377,29 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     # weak responses (flat regions) are not edges: keep those above a robust floor
     ok &= strength > 0.25 * np.median(strength[ok])
     a, alpha = _fit_or_fail(cone.rays(pts[ok], K, dist, model), f, rng, 1.5, None, name, r_px0)[:2]
-    # then the rim itself, twice, round the fit: the outermost darker-inside edge of each ray
-    for _ in range(2):
-        ctr = cone.project(a[None], K, dist, model)[0]
-        outline = cone.project(cone.outline_dirs(a, alpha, phi), K, dist, model)
-        s, prof, nrm, valid = ball_rim.profiles(gray, ctr, outline)
-        rim = ball_rim.locate_rim(s, prof, valid, blur)
-        ok = rim.ok
-        if ok.sum() < 24:
-            raise CalibrationError(f"{name}: too little of the ball's rim stands out from its background: give the "
-                                   f"ball a plain backdrop and keep its whole outline inside the image")
-        pts = outline + rim.offset[:, None] * nrm
-        rays = cone.rays(pts[ok], K, dist, model)
-        a, alpha = _fit_or_fail(rays, f, rng, 1.0, rim.weight[ok], name, r_px0)[:2]
-    # last, the silhouette in linear light with the rim's reflectivity (ball_silhouette), twice round that fit
     lin = linear_table(inverse)[codes]
     usable_px = codes < ball_silhouette.SATURATED
     sigma = ball_silhouette.printed_edge_blur(lin, usable_px, _marker_corners(R, t, spec, K, dist, model))
     if not math.isfinite(sigma):
         sigma = blur if math.isfinite(blur) else 0.5
         warnings.append(f"{name}: the ball marker's edges gave no blur measurement; {sigma:.2f} px assumed")
-    bins = ball_silhouette.binned_profiles(lin, usable_px, a, alpha, K, dist, model)
-    refl = ball_silhouette.rim_reflectivity(bins, sigma)
-    rho = refl.median
-    if not (math.isfinite(rho) and 0.05 < rho < 1.0):
-        raise CalibrationError(f"{name}: the ball's rim is nowhere darker than the background beside it: give the ball "
-                               f"a plain, evenly lit backdrop")
-    for search in (1.0, 0.6):
-        edges = ball_silhouette.locate_silhouette(bins, sigma, refl.per_bin(bins, sigma), search)
-        ok = edges.ok
-        if ok.sum() < 24:
-            raise CalibrationError(f"{name}: too little of the ball's rim stands out from its background: give the "
-                                   f"ball a plain backdrop and keep its whole outline inside the image")
-        rays = ball_silhouette.edge_rays(bins, edges, a, alpha)[ok]
+    starts = [(a, alpha)]
+    # the strongest edges can be a reflection all round a few pixels inside the rim (a horizon hugging it
+    # on a bright ball), out of the rim search's reach: then the rim is also looked for from the radius
+    # the marker predicts, and the outline whose centre is better fixed kept
+    if f * math.tan(alpha) < (1.0 - WIDE_SHORTFALL) * r_px0:
+        starts.append((a, math.atan(r_px0 / f)))
+    found, failure = [], None
+    for a_s, alpha_s in starts:
         try:
-            a, alpha, inl_ok = _fit_outline_robust(rays, f, edges.weight[ok], a, alpha)
-        except (ValueError, np.linalg.LinAlgError):
-            raise CalibrationError(f"{name}: the ball's rim does not fit one outline: give the ball a plain backdrop "
-                                   f"and keep bright reflections off its rim") from None
-        if search > 0.6:
-            bins = ball_silhouette.binned_profiles(lin, usable_px, a, alpha, K, dist, model)
+            found.append(_rim_outline(gray, lin, usable_px, a_s, alpha_s, K, dist, model, f, blur, sigma, rng, name,
+                                      r_px0, phi))
+        except CalibrationError as exc:
+            failure = failure or exc
+    if not found:
+        raise failure
+    a, alpha, rays, edges, inl_ok, bins, rho, csig = min(found, key=lambda r: r[-1])
+    ok = edges.ok
     err = (np.arccos(np.clip(rays @ a, -1, 1)) - alpha) * f
     # weighted as in the fit: the bins whose rim is sharp say how well the outline fits
     wi = edges.weight[ok][inl_ok]
@@ -389,7 +421,6 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
         ellipse = {"center_px": [float(ex), float(ey)], "semi_axes_px": [float(major), float(minor)],
                    "angle_deg": float(ang % 180.0), "coordinates": "undistorted"}
     bias, share = ball_rim.sector_bias(bins.phi[ok][inl_ok], err[inl_ok], wi)
-    csig = _centre_sigma(rays[inl_ok], a, alpha, wi, err[inl_ok], f)
     return BallResult(name, a, float(alpha), ctr, float(f * math.tan(alpha)), float(1.0 / math.sin(alpha)), pred,
                       float(np.linalg.norm(pred - ctr)), edge_rms, used, searched, ellipse, mk_rms, warnings,
                       float(r_px0), bias.tolist(), share.tolist(), csig, float(rho), float(sigma))
