@@ -468,8 +468,8 @@ SECTOR_TOL_PX = 0.25   # a sector's mean residual about the fitted outline ...
 SECTOR_SHARE = 0.08    # ... in a sector that carries this share of the fit's weight (1/8 is an even share)
 # the centre's standard error: on 93 simulated hazard views (horizons 0.5-3 px and lights 0.4-3 px inside the
 # rim, reflectivity 0.7-0.94, with and without the camera's response) those within the targets scored 0.006-0.061
-# and their centre errors ran to 1.4 times it (median; 3.2 at the 90th percentile); the three over the targets
-# 0.076-0.189. 0.04 x 1.5 x 2.5 is the 0.15 px target
+# and their centre errors ran to 1.4 times it (median; 3.2 at the 90th percentile: the error is mostly bias the
+# residuals do not show); the three over the targets 0.076-0.189. At 0.04, 3.2 times is 0.13 px, within the target
 CENTRE_SIGMA_PX = 0.04
 _SIDES = ("right", "lower right", "lower", "lower left", "left", "upper left", "upper", "upper right")
 
