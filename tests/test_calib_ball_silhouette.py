@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 from printed_square import kernel_spread, printed_square
+from scipy.special import ndtr
 
 from rig.calibration import ball_silhouette
 from rig.calibration.ball import _fit_outline_robust, linear_table
@@ -80,6 +81,26 @@ def test_the_rim_is_found_in_every_sector_and_its_reflectivity_measured(rho, hor
     assert abs(np.median(edges.offset[edges.ok])) < 0.04
     for half in (ends[:, 0] > centre[0], ends[:, 0] <= centre[0]):   # the image's right and left halves
         assert abs(np.median(edges.offset[edges.ok & half])) < 0.06
+
+
+@pytest.mark.parametrize("ratio", [0.8, 1.5, 4.0, 14.0])
+@pytest.mark.parametrize("gap", [2.6, 3.0, 3.4])
+def test_an_edge_inside_the_rim_leaves_the_rim_where_it_is(ratio, gap):
+    # 1-D profiles (truth: their definition): a silhouette step at 0.1 px, blur 0.53 px, reflectivity 0.85,
+    # and an edge `gap` px inside stepping by `ratio` times the rim's own step. Fitted over a window 2 sigmas
+    # short of the edge with nothing taken off, its blurred tail pulled the rim in by up to 0.085 px (14x)
+    # and an edge under the rim's step went unwindowed, 0.04-0.08 px
+    s = np.arange(-ball_silhouette.INNER, ball_silhouette.OUTER + 1e-9, ball_silhouette.STEP)
+    sigma, rho, level, rim = 0.53, 0.85, 0.45, 0.1
+    v = level * (1 - (1 - rho) * ndtr((rim - s) / sigma)) + ratio * (1 - rho) * level * ndtr((rim - gap - s) / sigma)
+    k = 8
+    p = ball_silhouette.BinnedProfiles(np.linspace(0, 2 * np.pi, k, endpoint=False), np.ones(k), s,
+                                       np.repeat(v[None], k, 0) + np.random.default_rng(0).normal(0, 1e-5, (k, len(s))),
+                                       np.full((k, len(s)), 4.0), np.ones(k, bool))
+    edges = ball_silhouette.locate_silhouette(p, sigma, rho, 1.0)
+    assert edges.ok.all() and edges.inner.all()
+    assert np.all(np.abs(edges.offset - rim) < 0.01)
+    assert np.allclose(edges.gap, gap, atol=0.15)
 
 
 def test_the_outline_is_recovered_from_a_start_half_a_pixel_off():

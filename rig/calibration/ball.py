@@ -398,7 +398,7 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
             failure = failure or exc
     if not found:
         raise failure
-    a, alpha, rays, edges, inl_ok, bins, rho, csig = min(found, key=lambda r: r[-1])
+    a, alpha, rays, edges, inl_ok, bins, rho, csig = min(found, key=lambda r: r[-1] if math.isfinite(r[-1]) else math.inf)
     ok = edges.ok
     err = (np.arccos(np.clip(rays @ a, -1, 1)) - alpha) * f
     # weighted as in the fit: the bins whose rim is sharp say how well the outline fits

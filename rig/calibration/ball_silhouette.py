@@ -17,18 +17,24 @@ drift terms and an inner edge trade against the rim's position, and a horizon or
 or two inside pulls the fitted rim in by 0.1-0.3 px.
 
 An edge inside the rim is found with the model above (it must pay for its two columns,
-``INNER_PENALTY`` noise variances, and step by at least the rim's own step, ``INNER_STEP_MIN``),
-but the rim is then fitted *without* it, over a window that stops ``INNER_CLEAR`` blur sigmas
-short of it. On three simulated chrome balls of reflectivity 0.87-0.89 with a horizon 2-3 px
-inside, given their true reflectivity, fitting the edge alongside the rim left the radius
-0.04-0.05 px small without noise and 0.08-0.11 px small with the sensor's (six noise draws);
-the window leaves it -0.023 to +0.012 and -0.031 to -0.008. On 1-D profiles whose inner edge is
-an exact blurred step both ways are unbiased, so it is what a ray-traced edge has besides (the
-reflected sky brightening into the horizon, sub-pixel sampling, a light beside it) that the
-edge's free gap and height take up, moving the rim with them. A bin whose edge is so near that the window
-would keep less than ``INNER_WINDOW_MIN`` px inside the rim is not used: nothing there tells the
-two apart (fitted together instead, a light 2 px inside a ball seen without its camera's
-response, through sRGB, left the radius 0.10 px large).
+``INNER_PENALTY`` noise variances, and step by at least ``INNER_STEP_MIN`` of the rim's own
+step), but the rim is then fitted *without* it: the edge, as the two-edge model fitted it, is
+held and taken off the profile, and the one-edge model is fitted over a window that stops
+``INNER_CLEAR`` blur sigmas short of it. On three simulated chrome balls of reflectivity
+0.87-0.89 with a horizon 2-3 px inside, given their true reflectivity, fitting the edge alongside
+the rim left the radius 0.04-0.05 px small without noise and 0.08-0.11 px small with the
+sensor's (six noise draws); the window left it -0.022 to +0.012 and -0.032 to -0.007. On 1-D
+profiles whose inner edge is an exact blurred step the joint fit is unbiased, so it is what a
+ray-traced edge has besides (the reflected sky brightening into the horizon, sub-pixel sampling,
+a light beside it) that the edge's free gap and height take up, moving the rim with them. The
+held edge taken off the profile keeps its blurred tail out of the window: without it a step
+14 times the rim's, 2.6-3.4 px inside at 0.53 px blur, left the rim 0.05-0.09 px inside.
+
+An edge so near that the window would keep less than ``INNER_WINDOW_MIN`` px inside the rim
+leaves nothing there to tell the two apart: if it steps by ``INNER_NEAR_STEP`` of the rim's step
+or more the bin is not used (fitted together instead, a light 2 px inside a ball seen without
+its camera's response, through sRGB, left the radius 0.10 px large); a smaller one is left to
+the one-edge model.
 
 Profiles are not interpolated. Every pixel near the outline is assigned to the angular bin that
 holds it and to its exact signed distance from the outline (0.125 px bins), and each bin's model
@@ -64,9 +70,10 @@ RATIO_SECTORS = 30    # the reflectivity is measured on this many sectors (group
 GRID = 0.05           # rim positions searched at this spacing, px
 GAP_MAX = 3.6         # an inner edge deeper than this is fitted by nothing (the window's inner part holds it)
 INNER_PENALTY = 10.0  # what an inner edge must take off a bin's residual, in noise variances
-INNER_STEP_MIN = 1.0  # and step by at least this times the rim's own step (the drift terms take smaller ones)
+INNER_STEP_MIN = 0.5  # and step by at least this times the rim's own step (the drift terms take smaller ones)
 INNER_CLEAR = 2.0     # a bin with an inner edge is fitted from this many blur sigmas outside it
-INNER_WINDOW_MIN = 1.5  # a bin whose window keeps less than this inside the rim (px) is not used
+INNER_WINDOW_MIN = 1.5  # a bin whose window keeps less than this inside the rim (px) is not used ...
+INNER_NEAR_STEP = 1.0   # ... unless its edge steps by less than this times the rim's (then it is not windowed)
 MIN_PIXELS_SIDE = 8   # a bin needs this many pixels on each side of the rim
 SATURATED = 254       # codes at or above this are left out (8-bit scale)
 FLAT_TOL = 0.03       # the reflection's sqrt(depth) line must fit to this fraction of the background (RMS)
@@ -100,6 +107,7 @@ class SilhouetteEdges:
     weight: np.ndarray
     inner: np.ndarray
     ok: np.ndarray
+    gap: np.ndarray | None = None   # the inner edge's depth inside the rim (px; NaN where none was found)
 
 
 def bin_count(radius_px: float) -> int:
@@ -197,11 +205,13 @@ def locate_silhouette(p: BinnedProfiles, sigma: float, rho, search: float = 1.0)
     parts = [(q == v, float(v)) for v in np.unique(q)]
     if len(parts) == 1:
         return _locate(p, sigma, parts[0][1], search)
-    out = SilhouetteEdges(np.zeros(len(q)), np.zeros(len(q)), np.zeros(len(q), bool), np.zeros(len(q), bool))
+    out = SilhouetteEdges(np.zeros(len(q)), np.zeros(len(q)), np.zeros(len(q), bool), np.zeros(len(q), bool),
+                          np.full(len(q), np.nan))
     for m, v in parts:
         sub = BinnedProfiles(p.phi[m], p.scale[m], p.s, p.value[m], p.count[m], p.usable[m])
         got = _locate(sub, sigma, v, search, cap=False)
         out.offset[m], out.weight[m], out.inner[m], out.ok[m] = got.offset, got.weight, got.inner, got.ok
+        out.gap[m] = got.gap
     if out.ok.any():
         out.weight = np.where(out.ok, np.minimum(out.weight, 4.0 * np.median(out.weight[out.ok])), 0.0)
     return out
@@ -213,22 +223,32 @@ def _locate(p: BinnedProfiles, sigma: float, rho: float, search: float, cap: boo
     K = len(p.value)
     rows = np.arange(K)
     n_obs = p.count.sum(axis=1)
-    rss1, _ = _fit(p.value, p.count, _design(p.s, sigma, rho, e, None))                        # (K, E)
+    rss1, c1 = _fit(p.value, p.count, _design(p.s, sigma, rho, e, None))                       # (K, E)
     rss2, c2 = _fit(p.value, p.count, _design(p.s, sigma, rho, e[:, None], gaps[None, :]))     # (K, E, G)
     noise = np.maximum(rss2.reshape(K, -1).min(axis=1) / np.maximum(n_obs - 8, 1.0), 1e-9)
     # is there an edge inside the rim, and where? (the best rim and gap of the two-edge model)
     ie, ig = np.unravel_index(np.argmin(rss2.reshape(K, -1), axis=1), rss2.shape[1:])
     inner = rss2[rows, ie, ig] + INNER_PENALTY * noise < rss1.min(axis=1)
     c = c2[rows, ie, ig]
-    inner &= np.abs(c[:, 4]) >= INNER_STEP_MIN * (1.0 - rho) * np.abs(c[:, 0])
-    # the rim itself from the one-edge model, over a window that stops INNER_CLEAR sigmas short of
-    # that edge: fitting the edge alongside lets it trade against the rim (see the module docstring)
-    count = np.where(inner[:, None] & (p.s[None, :] < (e[ie] - gaps[ig] + INNER_CLEAR * sigma)[:, None]),
-                     0.0, p.count)
-    rss, coef = _fit(p.value, count, _design(p.s, sigma, rho, e, None))
-    # an edge so near the rim that the window keeps too little inside it: nothing there tells the two apart
+    ratio = np.abs(c[:, 4]) / np.maximum((1.0 - rho) * np.abs(c[:, 0]), 1e-12)   # its step over the rim's
+    inner &= ratio >= INNER_STEP_MIN
+    # the rim itself from the one-edge model, with that edge (as the two-edge model fitted it, held) taken
+    # off the profile and over a window that stops INNER_CLEAR sigmas short of it: fitting the edge
+    # alongside lets it trade against the rim (see the module docstring)
+    q = e[ie] - gaps[ig]
+    u_in = (q[:, None] - p.s[None, :]) / sigma
+    edge = c[:, 4:5] * ndtr(u_in) + c[:, 5:6] * np.exp(-0.5 * u_in * u_in)
+    value = np.where(inner[:, None], p.value - edge, p.value)
+    count = np.where(inner[:, None] & (p.s[None, :] < (q + INNER_CLEAR * sigma)[:, None]), 0.0, p.count)
+    rss, coef = _fit(value, count, _design(p.s, sigma, rho, e, None))
+    # an edge so near the rim that the window keeps too little inside it: nothing there tells the two
+    # apart. One that steps by less than the rim's own is left to the one-edge model; a larger one leaves
+    # the bin unused
     near = inner & (gaps[ig] - INNER_CLEAR * sigma < INNER_WINDOW_MIN)
-    rss = np.where(near[:, None], np.inf, rss)
+    small = near & (ratio < INNER_NEAR_STEP)
+    rss = np.where(small[:, None], rss1, np.where(near[:, None], np.inf, rss))
+    coef = np.where(small[:, None, None], c1, coef)
+    count = np.where(small[:, None], p.count, count)
     # a rim needs a background there: the dimmed level must be positive
     curve = np.where(coef[..., 0] > 0, rss, np.inf)
     i = np.argmin(curve, axis=1)
@@ -248,7 +268,7 @@ def _locate(p: BinnedProfiles, sigma: float, rho: float, search: float, cap: boo
     ok &= weight > 0
     if cap and ok.any():   # a noiseless bin would claim infinite precision
         weight = np.minimum(weight, 4.0 * np.median(weight[ok]))
-    return SilhouetteEdges(np.where(ok, pos, 0.0), np.where(ok, weight, 0.0), inner, ok)
+    return SilhouetteEdges(np.where(ok, pos, 0.0), np.where(ok, weight, 0.0), inner, ok, np.where(inner, gaps[ig], np.nan))
 
 
 @dataclass
