@@ -341,6 +341,14 @@ class _KFisheye(Fisheye):
         return replace(self, cx=self.cx - x0, cy=self.cy - y0)
 
 
+def kannala_brandt_theta_d(theta, D):
+    """The Kannala-Brandt distorted angle theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8),
+    radians, for ``D`` = (k1, k2, k3, k4) (Kannala & Brandt, IEEE TPAMI 2006; ``cv2.fisheye``'s model)."""
+    k1, k2, k3, k4 = D
+    t2 = theta * theta
+    return theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+
+
 @dataclass(frozen=True)
 class OpenCVFisheye(_KFisheye):
     """The Kannala-Brandt model of ``cv2.fisheye``: theta_d = theta (1 + k1 theta^2 + ... + k4 theta^8),
@@ -365,9 +373,7 @@ class OpenCVFisheye(_KFisheye):
         return self.focal  # d theta_d / d theta = 1 on the axis
 
     def _theta_d(self, theta):
-        k1, k2, k3, k4 = self.D
-        t2 = theta * theta
-        return theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+        return kannala_brandt_theta_d(theta, self.D)
 
     def _project(self, d, theta, cphi, sphi):
         td = self._theta_d(theta)

@@ -23,6 +23,8 @@ import math
 
 import numpy as np
 
+from processing.probe.geometry import kannala_brandt_theta_d
+
 
 def _terms(D) -> list[float]:
     """k1..k4 (missing ones 0)."""
@@ -37,10 +39,8 @@ def _normalised(pixels: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 def theta_d(theta: np.ndarray, D) -> np.ndarray:
-    """The distorted angle (radians) of angles ``theta`` off the axis."""
-    k1, k2, k3, k4 = _terms(D)
-    t2 = theta * theta
-    return theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+    """The distorted angle (radians) of angles ``theta`` off the axis (D: k1..k4, shorter padded)."""
+    return kannala_brandt_theta_d(theta, _terms(D))
 
 
 def project(points: np.ndarray, K: np.ndarray, D) -> np.ndarray:
