@@ -299,8 +299,8 @@ WIDE_SHORTFALL = 0.03  # a first outline this much (relative) inside the marker'
 def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma, rng, name, r_px0, phi):
     """From a first outline (axis ``a``, half-angle ``alpha``): the rim located twice by ``ball_rim``,
     then the silhouette twice by ``ball_silhouette``, each round the last fit. Returns the outline
-    (a, alpha), its rim rays, the silhouette's edges, the inliers, the bins, the reflectivity and
-    the centre's standard error."""
+    (a, alpha), its rim rays and their residuals (px, outward), the silhouette's edges, the inliers,
+    the bins, the reflectivity and the centre's standard error."""
     for _ in range(2):
         ctr = cone.project(a[None], K, dist, model)[0]
         outline = cone.project(cone.outline_dirs(a, alpha, phi), K, dist, model)
@@ -335,7 +335,7 @@ def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma,
             bins = ball_silhouette.binned_profiles(lin, usable_px, a, alpha, K, dist, model)
     err = (np.arccos(np.clip(rays @ a, -1, 1)) - alpha) * f
     csig = _centre_sigma(rays[inl_ok], a, alpha, edges.weight[edges.ok][inl_ok], err[inl_ok], f)
-    return a, alpha, rays, edges, inl_ok, bins, float(rho), csig
+    return a, alpha, rays, err, edges, inl_ok, bins, float(rho), csig
 
 
 def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndarray, model: str = "pinhole",
@@ -398,9 +398,9 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
             failure = failure or exc
     if not found:
         raise failure
-    a, alpha, rays, edges, inl_ok, bins, rho, csig = min(found, key=lambda r: r[-1] if math.isfinite(r[-1]) else math.inf)
+    a, alpha, rays, err, edges, inl_ok, bins, rho, csig = min(found, key=lambda r: r[-1] if math.isfinite(r[-1])
+                                                               else math.inf)
     ok = edges.ok
-    err = (np.arccos(np.clip(rays @ a, -1, 1)) - alpha) * f
     # weighted as in the fit: the bins whose rim is sharp say how well the outline fits
     wi = edges.weight[ok][inl_ok]
     edge_rms = float(np.sqrt(np.sum(wi * err[inl_ok] ** 2) / np.sum(wi)))

@@ -414,7 +414,4 @@ def _best_step(s: np.ndarray, v: np.ndarray, half: float, sigmas: np.ndarray, po
 
 def edge_rays(p: BinnedProfiles, edges: SilhouetteEdges, axis: np.ndarray, alpha: float) -> np.ndarray:
     """Unit rays (K, 3) through each bin's rim: the outline cone widened by offset / scale."""
-    th = alpha + edges.offset / p.scale
-    e1, e2 = cone.basis(axis)
-    return (np.cos(th)[:, None] * axis
-            + np.sin(th)[:, None] * (np.cos(p.phi)[:, None] * e1 + np.sin(p.phi)[:, None] * e2))
+    return cone.outline_dirs(axis, alpha + edges.offset / p.scale, p.phi)

@@ -4,27 +4,23 @@ distance), and the projections between those rays and pixels for either camera m
 the outline's fit (``ball``) and the rim's locator (``ball_silhouette``)."""
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from rig.calibration.intrinsics import normalised_points
+from rig.calibration import kannala_brandt
+from rig.calibration.intrinsics import normalised_points, project_board
 
 
 def project(dirs: np.ndarray, K: np.ndarray, dist: np.ndarray, model: str) -> np.ndarray:
-    """Pixels (N, 2) of camera-frame directions or points (N, 3)."""
-    import cv2
-
-    p = np.asarray(dirs, np.float64).reshape(-1, 1, 3)
-    if model == "fisheye":
-        uv, _ = cv2.fisheye.projectPoints(p, np.zeros(3), np.zeros(3), K, np.asarray(dist, float).reshape(-1, 1))
-    else:
-        uv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), K, np.asarray(dist, float))
-    return uv.reshape(-1, 2)
+    """Pixels (N, 2) of camera-frame directions or points (N, 3) (``intrinsics.project_board`` with
+    the camera's own frame)."""
+    return project_board(dirs, np.zeros(3), np.zeros(3), K, dist, model)
 
 
 def rays(points_px: np.ndarray, K, dist, model) -> np.ndarray:
-    """Unit camera-frame rays (N, 3) of pixels (lens distortion removed)."""
+    """Unit camera-frame rays (N, 3) of pixels (lens distortion removed; a fisheye's through
+    ``kannala_brandt``, as ``project`` projects them)."""
+    if model == "fisheye":
+        return kannala_brandt.rays(points_px, np.asarray(K, float), dist)
     xy = normalised_points(points_px, model, K, dist)
     d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
     return d / np.linalg.norm(d, axis=1, keepdims=True)
@@ -38,7 +34,9 @@ def basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(a, e1)
 
 
-def outline_dirs(a: np.ndarray, alpha: float, phi: np.ndarray) -> np.ndarray:
-    """The cone's rays (N, 3) at angles ``phi`` about its axis ``a``."""
+def outline_dirs(a: np.ndarray, alpha, phi: np.ndarray) -> np.ndarray:
+    """The cone's rays (N, 3) at angles ``phi`` about its axis ``a``, at half-angle ``alpha`` (one
+    for all, or one per angle)."""
     e1, e2 = basis(a)
-    return (math.cos(alpha) * a + math.sin(alpha) * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2))
+    alpha = np.asarray(alpha, np.float64)[..., None]
+    return np.cos(alpha) * a + np.sin(alpha) * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
