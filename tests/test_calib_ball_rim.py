@@ -195,6 +195,23 @@ def test_a_horizon_hugging_the_rim_all_round_does_not_hide_the_rim():
     assert abs(res.radius_px - truth["radius_px"]) < 0.1
 
 
+@pytest.mark.parametrize("scene,seed,rho", [(108, 1082, 0.8054385037680178), (105, 1051, 0.9205968860711318)])
+def test_sky_behind_one_side_of_the_ball_and_ground_behind_the_other_leave_the_rim_in_place(scene, seed, rho):
+    # the world upright behind the ball (no hazard placed): the backgrounds beside its rim come at two
+    # levels (sky and ground), and one or two sectors between them (beside a window's reflection)
+    # measure a low ratio. Only those and one level's sectors lie within a factor 2 of the median
+    # level; the line of the ratio against the level, drawn through them, took its slope from those
+    # few and gave the other level's bins the lowest ratio measured (0.49 on a 0.805 ball, 0.43 on a
+    # 0.921 one): the radius came out 0.14-0.15 px small, the centre 0.16-0.21 px off, and the
+    # self-check passed both
+    sc = default_scene(np.random.default_rng(scene))
+    codes, truth = render_hazard_ball_view(sc, SPEC, BallHazards(reflectivity=rho), seed)
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
+    assert abs(res.radius_px - truth["radius_px"]) < 0.1
+    assert abs(res.reflectivity - rho) < 0.03
+
+
 def test_a_wrong_ball_size_is_caught_by_the_radius_check(hazard_views):
     from dataclasses import replace
 

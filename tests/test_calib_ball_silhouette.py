@@ -162,6 +162,37 @@ def test_through_a_response_that_is_off_each_bin_takes_the_ratio_at_its_own_leve
         > max(abs(np.median(edges.offset[edges.ok & half])) for half in (np.cos(p.phi) > 0.5, np.cos(p.phi) < -0.5))
 
 
+def _sector_profiles(levels: np.ndarray, ratios: np.ndarray, per_sector: int = 3) -> ball_silhouette.BinnedProfiles:
+    """Profiles with a sharp rim at s = 0 and a flat reflection: per sector of bins, the background
+    ``levels[k]`` outside and ``ratios[k]`` times it inside (so each sector's measured ratio is exact)."""
+    s = np.arange(-ball_silhouette.INNER, ball_silhouette.OUTER + 1e-9, ball_silhouette.STEP)
+    lv = np.repeat(levels, per_sector)[:, None]
+    value = np.where(s[None, :] > 0, lv, np.repeat(ratios, per_sector)[:, None] * lv)
+    n = len(lv)
+    return ball_silhouette.BinnedProfiles((np.arange(n) + 0.5) * 2 * math.pi / n, np.full(n, F), s, value,
+                                          np.full(value.shape, 4.0), np.ones(n, bool))
+
+
+def test_one_odd_sector_at_another_level_does_not_set_the_ratio_s_level_line():
+    # the hazard set's view 108/2: sky behind the top of the ball, ground behind the bottom, a ratio of
+    # 0.82 on both, and one sector between (a light beside the rim) at 0.51. Only the ground's sectors
+    # and that one lie within a factor 2 of the median level; a line through them took its slope from
+    # that sector alone, gave the sky's bins 0.49 (the lowest ratio measured) and the radius 0.14 px small
+    levels = np.exp(np.r_[np.full(10, -1.21), np.full(19, -0.39), -0.70])
+    ratios = np.r_[np.full(29, 0.82), 0.51]
+    p = _sector_profiles(levels, ratios)
+    refl = ball_silhouette.rim_reflectivity(p, 0.4)
+    assert refl.median == pytest.approx(0.82, abs=1e-6)
+    assert np.allclose(refl.per_bin(p, 0.4)[:87], 0.82, atol=1e-6)
+    # where many sectors carry the spread of levels, a drift with the level is still followed
+    levels = np.exp(np.r_[np.full(10, -1.2), np.full(20, -0.54)])
+    ratios = 0.95 + 0.15 * np.log(levels)
+    p = _sector_profiles(levels, ratios)
+    refl = ball_silhouette.rim_reflectivity(p, 0.4)
+    assert refl.b == pytest.approx(0.15, abs=1e-6)
+    assert np.allclose(refl.per_bin(p, 0.4), np.repeat(ratios, 3), atol=1e-6)
+
+
 def test_a_view_without_a_darker_rim_has_no_reflectivity():
     codes, a, alpha = _ball_image(1.0, False)    # a "ball" as bright as its background: no rim step
     p = _profiles(codes, a, alpha)

@@ -79,7 +79,8 @@ SATURATED = 254       # codes at or above this are left out (8-bit scale)
 FLAT_TOL = 0.03       # the reflection's sqrt(depth) line must fit to this fraction of the background (RMS)
 RATIO_WINDOW = (2.3,)  # the reflectivity's levels start this many blur sigmas from the rim on each side
 RATIO_DEPTH = 2.5     # and reach this deep inside it, px
-LEVEL_SPAN = 0.3      # sectors whose backgrounds span this much in ln(level) fit the ratio's drift with level
+LEVEL_SPAN = 0.3      # sectors whose backgrounds span this much in ln(level), 20th to 80th percentile, fit the
+                      # ratio's drift with level
 LEVEL_RANGE = 2.0     # over the sectors within this factor of the median background
 RHO_STEP = 0.01       # per-bin reflectivities are fitted in groups of values equal to this (about 0.01 px of radius)
 
@@ -347,7 +348,9 @@ def rim_reflectivity(p: BinnedProfiles, sigma: float) -> Reflectivity:
     ratio, lv = ratio[near], lv[near]
     if len(ratio):   # and the bins' ratios kept within what those sectors measured
         lo, hi = min(float(ratio.min()), med), max(float(ratio.max()), med)
-    if len(ratio) >= 8 and np.ptp(lv) > LEVEL_SPAN:
+    # and only when many sectors carry the levels' spread: between a few odd sectors at another level
+    # (beside a light's or a window's reflection) and the rest, a line takes its slope from those few
+    if len(ratio) >= 8 and float(np.subtract(*np.percentile(lv, [80, 20]))) > LEVEL_SPAN:
         # a robust line: least squares, then again without the sectors beyond 3 robust sigmas
         keep = np.ones(len(ratio), bool)
         for _ in range(2):

@@ -1,0 +1,148 @@
+"""The ball locator on simulated chrome balls that show what real ones do near their rim (issue #17).
+
+Each set is one rig (``sim.calibration_rig.default_scene`` of its seed) and one ball, of a
+reflectivity drawn from ``--reflectivity`` (0.7-0.95); each of its views turns the world anew and
+places, drawn per view, a reflected horizon 0.5-3 px inside the rim (85% of views) and a small
+bright light 0.4-3 px inside it (50%), each on a side drawn at random
+(``sim.calibration_views.render_hazard_ball_view``; a view without a horizon has the world upright
+behind the ball, sky behind its top, ground behind its bottom). Every view is located on its own
+(``rig.calibration.ball.locate_ball``, through the sensor's own inverse response or, with
+``--srgb``, the sRGB curve) and checked (``self_check``); the views of a set are combined as the
+calibration step combines them (``combine``, the median). Truth is the projection of the true sphere.
+
+Targets: centre within 0.15 px and radius within 0.1 px, per view and per set; a view off them that
+the self-check passes is *missed*, a view within them that it fails a *false alarm*.
+
+    python -m benchmarks.ball_hazards [--sets 18] [--views 5] [--first 100] [--reflectivity LO HI]
+                                      [--srgb] [--json FILE]
+
+Prints a line per view and the summary; ``--json`` writes the rows and the summary.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+CENTRE_TARGET_PX = 0.15
+RADIUS_TARGET_PX = 0.1
+
+
+def set_views(seed: int, n_views: int, reflectivity: tuple[float, float] = (0.7, 0.95)):
+    """The rig of set ``seed`` and its views: (scene, [(hazards, codes, truth), ...])."""
+    from sim.calibration_rig import default_scene
+    from sim.calibration_views import BallHazards, _default_board, render_hazard_ball_view
+
+    spec = _default_board("mirror_ball")
+    rng = np.random.default_rng(7000 + seed)
+    rho = float(rng.uniform(*reflectivity))
+    sc = default_scene(np.random.default_rng(seed))
+    views = []
+    for v in range(n_views):
+        horizon = float(rng.uniform(0.5, 3.0)) if rng.uniform() < 0.85 else None
+        side = float(rng.uniform(0, 360))
+        light = float(rng.uniform(0.4, 3.0)) if rng.uniform() < 0.5 else None
+        hz = BallHazards(reflectivity=rho, horizon_inside_px=horizon, horizon_side_deg=side,
+                         rim_light_inside_px=light, rim_light_side_deg=side + float(rng.uniform(-120, 120)))
+        codes, truth = render_hazard_ball_view(sc, spec, hz, seed * 10 + v)
+        views.append((hz, codes, truth))
+    return sc, views
+
+
+def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
+        reflectivity: tuple[float, float] = (0.7, 0.95), say=print) -> dict:
+    """Locate the ball in every view of ``sets`` sets; returns {"views": [...], "sets": [...], "summary": {...}}."""
+    from rig.calibration import ball
+    from sim.calibration_views import _default_board, default_sensor
+
+    spec = _default_board("mirror_ball")
+    inverse = None if srgb else default_sensor().response.inverse(np.arange(256) / 255.0)
+    rows, set_rows, times = [], [], []
+    for seed in range(first, first + sets):
+        sc, views = set_views(seed, n_views, reflectivity)
+        K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
+        found = []
+        for v, (hz, codes, truth) in enumerate(views):
+            row = {"set": seed, "view": v, "reflectivity": hz.reflectivity, "horizon_inside_px": hz.horizon_inside_px,
+                   "light_inside_px": hz.rim_light_inside_px}
+            t0 = time.perf_counter()
+            try:
+                r = ball.locate_ball(codes, spec, K, dist, name=f"{seed}/{v}", inverse=inverse)
+            except ball.CalibrationError as exc:
+                rows.append({**row, "refused": str(exc)})
+                say(f"{seed}/{v}: refused: {exc}")
+                continue
+            times.append(time.perf_counter() - t0)
+            found.append(r)
+            dc = float(np.linalg.norm(r.center_px - np.asarray(truth["center_px"])))
+            dr = float(r.radius_px - truth["radius_px"])
+            problems = ball.self_check([r])
+            off = dc > CENTRE_TARGET_PX or abs(dr) > RADIUS_TARGET_PX
+            rows.append({**row, "centre_error_px": dc, "radius_error_px": dr, "reflectivity_found": r.reflectivity,
+                         "centre_sigma_px": r.center_sigma_px, "off_target": off, "flagged": bool(problems)})
+            say(f"{seed}/{v}: centre {dc:.3f} px, radius {dr:+.3f} px, reflectivity {r.reflectivity:.3f} "
+                f"(true {hz.reflectivity:.3f}), check {'FAIL' if problems else 'pass'}"
+                + (" <- off the targets" + ("" if problems else ", MISSED") if off else ""))
+        if found:
+            fitted, _ = ball.combine(found, K, dist, "pinhole", None)
+            truth = views[0][2]
+            set_rows.append({"set": seed, "views": len(found),
+                             "centre_error_px": float(np.linalg.norm(np.asarray(fitted.center_px) - truth["center_px"])),
+                             "radius_error_px": float(fitted.radius_px - truth["radius_px"])})
+    located = [r for r in rows if "refused" not in r]
+    summary = {
+        "views": len(rows), "refused": len(rows) - len(located),
+        "off_target": sum(r["off_target"] for r in located),
+        "missed": sum(r["off_target"] and not r["flagged"] for r in located),
+        "false_alarms": sum(r["flagged"] and not r["off_target"] for r in located),
+        "worst_centre_px": max((r["centre_error_px"] for r in located), default=math.nan),
+        "worst_radius_px": max((abs(r["radius_error_px"]) for r in located), default=math.nan),
+        "sets": len(set_rows),
+        "sets_off_target": sum(s["centre_error_px"] > CENTRE_TARGET_PX or abs(s["radius_error_px"]) > RADIUS_TARGET_PX
+                               for s in set_rows),
+        "worst_set_centre_px": max((s["centre_error_px"] for s in set_rows), default=math.nan),
+        "worst_set_radius_px": max((abs(s["radius_error_px"]) for s in set_rows), default=math.nan),
+        "median_seconds_per_view": float(np.median(times)) if times else math.nan,
+        "linearised_through": "sRGB" if srgb else "the sensor's inverse response",
+    }
+    return {"views": rows, "sets": set_rows, "summary": summary}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.ball_hazards", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sets", type=int, default=18)
+    ap.add_argument("--views", type=int, default=5)
+    ap.add_argument("--first", type=int, default=100, help="the first set's seed")
+    ap.add_argument("--reflectivity", type=float, nargs=2, default=(0.7, 0.95), metavar=("LO", "HI"),
+                    help="each set's ball reflectivity is drawn from this range")
+    ap.add_argument("--srgb", action="store_true", help="linearise through sRGB (no calibrated response)")
+    ap.add_argument("--json", type=Path, help="write the rows and the summary here")
+    a = ap.parse_args(argv)
+    if a.sets < 1 or a.views < 1:
+        print("error: --sets and --views must be at least 1", file=sys.stderr)
+        return 2
+    lo, hi = a.reflectivity
+    if not 0.05 < lo <= hi < 1.0:
+        print("error: --reflectivity needs 0.05 < LO <= HI < 1", file=sys.stderr)
+        return 2
+    out = run(a.sets, a.views, a.first, a.srgb, (lo, hi))
+    s = out["summary"]
+    print(f"{s['views']} views ({s['refused']} refused): {s['off_target']} off the targets, {s['missed']} of them "
+          f"missed by the self-check, {s['false_alarms']} false alarms; worst centre {s['worst_centre_px']:.3f} px, "
+          f"radius {s['worst_radius_px']:.3f} px. {s['sets']} sets combined: {s['sets_off_target']} off, worst centre "
+          f"{s['worst_set_centre_px']:.3f} px, radius {s['worst_set_radius_px']:.3f} px. "
+          f"{s['median_seconds_per_view']:.2f} s per view (median)")
+    if a.json:
+        tmp = a.json.with_name(a.json.name + ".tmp")
+        tmp.write_text(json.dumps(out, indent=1))
+        tmp.replace(a.json)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,27 @@
+"""The ball-hazard benchmark (benchmarks/ball_hazards.py): its views meet the targets against the
+simulator's truth, its summary counts them, and a bad argument is one line and exit 2."""
+import json
+import math
+
+from rig.benchmarks import ball_hazards
+
+
+def test_a_set_with_sky_and_ground_behind_the_ball_meets_the_targets(tmp_path, capsys):
+    # set 108: its views 1 and 2 have the world upright behind the ball (sky behind its top, ground behind
+    # its bottom); view 2 was 0.16 px off in the centre and 0.14 px in the radius, passed by the self-check
+    out = tmp_path / "hazards.json"
+    assert ball_hazards.main(["--sets", "1", "--views", "3", "--first", "108", "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    s = got["summary"]
+    assert s["views"] == 3 and s["refused"] == 0 and s["off_target"] == 0 and s["missed"] == 0
+    assert s["worst_centre_px"] < 0.15 and s["worst_radius_px"] < 0.1
+    assert s["sets"] == 1 and s["sets_off_target"] == 0 and math.isfinite(s["median_seconds_per_view"])
+    assert [v["view"] for v in got["views"]] == [0, 1, 2] and got["views"][2]["horizon_inside_px"] is None
+    assert "3 views (0 refused): 0 off the targets" in capsys.readouterr().out
+
+
+def test_bad_arguments_are_one_line_and_exit_2(capsys):
+    assert ball_hazards.main(["--sets", "0"]) == 2
+    assert ball_hazards.main(["--reflectivity", "0.9", "0.8"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("error: ") for line in err)
