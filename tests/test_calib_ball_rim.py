@@ -212,6 +212,21 @@ def test_sky_behind_one_side_of_the_ball_and_ground_behind_the_other_leave_the_r
     assert abs(res.reflectivity - rho) < 0.03
 
 
+def test_a_horizon_hugging_half_the_rim_inside_the_ratio_s_window_is_caught_by_the_self_check():
+    # benchmark set 217, view 1: a 0.78 ball, the horizon 0.8 px inside its rim along the side where the
+    # sky is behind it; there the reflection 1-2.5 px inside is the ground beyond the horizon, and those
+    # sectors read a reflectivity of 0.10-0.22 against the sky (0.74-0.83 elsewhere). The median, 0.22,
+    # took the horizon for the rim: radius 0.21 px small, centre 0.17 px off, and the other checks passed
+    from rig.benchmarks.ball_hazards import set_views
+
+    sc, views = set_views(217, 2)
+    hz, codes, truth = views[1]
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    assert abs(res.radius_px - truth["radius_px"]) > 0.1 or np.linalg.norm(res.center_px - truth["center_px"]) > 0.15
+    assert res.reflectivity_spread > 0.3
+    assert "reflectivity reads differently round the ball" in " ".join(ball_self_check([res]))
+
+
 def test_a_wrong_ball_size_is_caught_by_the_radius_check(hazard_views):
     from dataclasses import replace
 

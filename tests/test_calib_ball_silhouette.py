@@ -193,6 +193,22 @@ def test_one_odd_sector_at_another_level_does_not_set_the_ratio_s_level_line():
     assert np.allclose(refl.per_bin(p, 0.4), np.repeat(ratios, 3), atol=1e-6)
 
 
+def test_the_sectors_disagreement_is_the_interquartile_range_about_the_median_or_the_line():
+    levels = np.exp(np.full(30, -0.4))
+    rng = np.random.default_rng(3)
+    agree = 0.8 + rng.uniform(-0.01, 0.01, 30)
+    refl = ball_silhouette.rim_reflectivity(_sector_profiles(levels, agree), 0.4)
+    assert refl.spread == pytest.approx(np.subtract(*np.percentile(agree, [75, 25])), abs=1e-9)
+    # half the rim sees the ground beyond a horizon hugging it in the ratio's window
+    split = np.r_[np.full(15, 0.78), np.full(15, 0.15)]
+    refl = ball_silhouette.rim_reflectivity(_sector_profiles(levels, split), 0.4)
+    assert refl.spread == pytest.approx(0.63, abs=1e-6)
+    # a drift with the level is no disagreement: measured about the line
+    levels = np.exp(np.r_[np.full(10, -1.2), np.full(20, -0.54)])
+    refl = ball_silhouette.rim_reflectivity(_sector_profiles(levels, 0.95 + 0.15 * np.log(levels)), 0.4)
+    assert refl.spread == pytest.approx(0.0, abs=1e-9)
+
+
 def test_a_view_without_a_darker_rim_has_no_reflectivity():
     codes, a, alpha = _ball_image(1.0, False)    # a "ball" as bright as its background: no rim step
     p = _profiles(codes, a, alpha)

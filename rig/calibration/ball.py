@@ -68,6 +68,7 @@ class BallResult:
     center_sigma_px: float = float("nan")  # the fitted centre's standard error (from the weighted fit)
     reflectivity: float = float("nan")    # the ball's reflectivity at its rim, as this view measured it
     blur_px: float = float("nan")         # the blur sigma of pixel-sampled edges, from the ball marker
+    reflectivity_spread: float = float("nan")  # how far its sectors' reflectivities disagree (interquartile range)
 
 
 def marker_pose(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinhole", name: str = ""):
@@ -300,7 +301,7 @@ def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma,
     """From a first outline (axis ``a``, half-angle ``alpha``): the rim located twice by ``ball_rim``,
     then the silhouette twice by ``ball_silhouette``, each round the last fit. Returns the outline
     (a, alpha), its rim rays and their residuals (px, outward), the silhouette's edges, the inliers,
-    the bins, the reflectivity and the centre's standard error."""
+    the bins, the reflectivity (``ball_silhouette.Reflectivity``) and the centre's standard error."""
     for _ in range(2):
         ctr = cone.project(a[None], K, dist, model)[0]
         outline = cone.project(cone.outline_dirs(a, alpha, phi), K, dist, model)
@@ -335,7 +336,7 @@ def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma,
             bins = ball_silhouette.binned_profiles(lin, usable_px, a, alpha, K, dist, model)
     err = (np.arccos(np.clip(rays @ a, -1, 1)) - alpha) * f
     csig = _centre_sigma(rays[inl_ok], a, alpha, edges.weight[edges.ok][inl_ok], err[inl_ok], f)
-    return a, alpha, rays, err, edges, inl_ok, bins, float(rho), csig
+    return a, alpha, rays, err, edges, inl_ok, bins, refl, csig
 
 
 def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndarray, model: str = "pinhole",
@@ -398,7 +399,7 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
             failure = failure or exc
     if not found:
         raise failure
-    a, alpha, rays, err, edges, inl_ok, bins, rho, csig = min(found, key=lambda r: r[-1] if math.isfinite(r[-1])
+    a, alpha, rays, err, edges, inl_ok, bins, refl, csig = min(found, key=lambda r: r[-1] if math.isfinite(r[-1])
                                                                else math.inf)
     ok = edges.ok
     # weighted as in the fit: the bins whose rim is sharp say how well the outline fits
@@ -423,7 +424,8 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     bias, share = ball_rim.sector_bias(bins.phi[ok][inl_ok], err[inl_ok], wi)
     return BallResult(name, a, float(alpha), ctr, float(f * math.tan(alpha)), float(1.0 / math.sin(alpha)), pred,
                       float(np.linalg.norm(pred - ctr)), edge_rms, used, searched, ellipse, mk_rms, warnings,
-                      float(r_px0), bias.tolist(), share.tolist(), csig, float(rho), float(sigma))
+                      float(r_px0), bias.tolist(), share.tolist(), csig, float(refl.median), float(sigma),
+                      float(refl.spread))
 
 
 def linear_table(inverse: np.ndarray | None) -> np.ndarray:
@@ -471,6 +473,10 @@ SECTOR_SHARE = 0.08    # ... in a sector that carries this share of the fit's we
 # and their centre errors ran to 1.4 times it (median; 3.2 at the 90th percentile: the error is mostly bias the
 # residuals do not show); the three over the targets 0.076-0.189. At 0.04, 3.2 times is 0.13 px, within the target
 CENTRE_SIGMA_PX = 0.04
+# the sectors' reflectivities, interquartile range: 0.009-0.057 on 140 simulated hazard views within the
+# targets; 0.6 where the reflection of a horizon 0.8 px inside the rim, the ground beyond it, sat in the
+# ratio's window along half the rim (the median then read 0.22 on a 0.78 ball)
+REFLECTIVITY_SPREAD = 0.15
 _SIDES = ("right", "lower right", "lower", "lower left", "left", "upper left", "upper", "upper right")
 
 
@@ -485,7 +491,10 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
       side (a reflection taken for it) cannot be fitted there and leaves that sector inside it;
     - the centre's standard error from the weighted fit, which the rim's residuals scale: a rim
       sharp along too little of the outline, or disturbed by reflections just inside it (a horizon,
-      a light) that the model could not separate from it, fixes the centre and radius poorly.
+      a light) that the model could not separate from it, fixes the centre and radius poorly;
+    - how far the reflectivities measured on the outline's sectors disagree: the rim has one, so
+      sectors that read another saw an edge between the rim and their window (a horizon hugging
+      the rim), and the median of the two groups may be neither.
     """
     out = []
     for r in results:
@@ -499,6 +508,10 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
             worst = max(bad, key=lambda x: abs(x[0]))
             out.append(f"{r.name}: the rim does not fit one outline: the {worst[1]} sector lies {abs(worst[0]):.2f} px "
                        f"{'inside' if worst[0] < 0 else 'outside'} it (a reflection near the rim taken for it)")
+        if r.reflectivity_spread > REFLECTIVITY_SPREAD:
+            out.append(f"{r.name}: the rim's reflectivity reads differently round the ball (its sectors' middle half "
+                       f"spans {r.reflectivity_spread:.2f}): an edge just inside the rim on some sides (a horizon "
+                       f"hugging it) was taken for the ball's own reflection")
         if not r.center_sigma_px <= CENTRE_SIGMA_PX:
             out.append(f"{r.name}: the rim's points fix the centre only to {r.center_sigma_px:.3f} px: reflections just "
                        f"inside the rim (a horizon, a light) or a backdrop matching the ball disturb too much of it")

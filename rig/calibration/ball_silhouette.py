@@ -277,7 +277,9 @@ class Reflectivity:
     """The rim's reflectivity as one view measured it: the median over the sectors used, and a line
     in the log of the background level through them, ratio = a + b ln(level). In light linearised
     through a response that is off, the ratio of two levels depends on the level; the line follows
-    that (b is 0 when the sectors' levels span too little to say)."""
+    that (b is 0 when the sectors' levels span too little to say). ``spread``: the interquartile
+    range of the sectors' ratios about that (a ball's rim has one reflectivity; sectors that
+    disagree saw an edge inside the rim between it and their window)."""
 
     median: float
     sectors: int
@@ -285,6 +287,7 @@ class Reflectivity:
     b: float
     lo: float
     hi: float
+    spread: float = 0.0
 
     def at(self, level: np.ndarray) -> np.ndarray:
         level = np.asarray(level, float)
@@ -361,7 +364,10 @@ def rim_reflectivity(p: BinnedProfiles, sigma: float) -> Reflectivity:
             if keep.sum() < 6:
                 break
         a, b = (float(A0), float(B)) if keep.sum() >= 6 else (med, 0.0)
-    return Reflectivity(med, int(use.sum()), a, b, lo, hi)
+    # how far the sectors disagree: about the line over the sectors it was fitted to, else about the median
+    about = ratio - (a + b * lv) if b != 0.0 else at_rim[use] / outside[use]
+    spread = float(np.subtract(*np.percentile(about, [75, 25])))
+    return Reflectivity(med, int(use.sum()), a, b, lo, hi, spread)
 
 
 def printed_edge_blur(lin: np.ndarray, usable_px: np.ndarray, corners_px: np.ndarray, half: float = 3.0) -> float:

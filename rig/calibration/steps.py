@@ -264,6 +264,7 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
     m["radius_vs_marker_rel"] = [r.radius_px / r.predicted_radius_px - 1.0 for r in found]
     m["sector_bias_px"] = [r.sector_bias_px for r in found]
     m["reflectivity"] = [r.reflectivity for r in found]
+    m["reflectivity_spread"] = [r.reflectivity_spread for r in found]
     m["blur_px"] = [r.blur_px for r in found]
     m["center_sigma_px"] = [r.center_sigma_px for r in found]
     if bias:
