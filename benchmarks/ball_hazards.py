@@ -113,6 +113,48 @@ def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
     return {"views": rows, "sets": set_rows, "summary": summary}
 
 
+def bench_rows(quick: bool = False) -> list[dict]:
+    """``lightrig bench`` stage ``ball``: the locator against the marker's prediction alone (the seed
+    paper's method: the ball's centre from the ArUco marker's pose and the ball's known offset), on
+    hazard sets' views (quick: set 108's first three; else sets 100-105, five views each). Error:
+    the median centre error (px) against the true sphere; time: the median per view."""
+    from rig.calibration import ball
+    from sim.calibration_views import _default_board, default_sensor
+
+    from .common import row
+
+    spec = _default_board("mirror_ball")
+    inverse = default_sensor().response.inverse(np.arange(256) / 255.0)
+    sets = [(108, 3)] if quick else [(s, 5) for s in range(100, 106)]
+    ours, marker, t_ours, t_marker, radius = [], [], [], [], []
+    for seed, n in sets:
+        sc, views = set_views(seed, n)
+        K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
+        for _, codes, truth in views:
+            t0 = time.perf_counter()
+            try:
+                r = ball.locate_ball(codes, spec, K, dist, inverse=inverse)
+            except ball.CalibrationError:
+                continue
+            t_ours.append(time.perf_counter() - t0)
+            ours.append(float(np.linalg.norm(r.center_px - np.asarray(truth["center_px"]))))
+            radius.append(abs(r.radius_px - truth["radius_px"]))
+            t0 = time.perf_counter()
+            R, t, _ = ball.marker_pose(codes, spec, K, dist)
+            c = R @ np.asarray(spec.ball_marker.ball_offset_m, float) + t
+            pred = ball.cone.project((c / np.linalg.norm(c))[None], K, dist, "pinhole")[0]
+            t_marker.append(time.perf_counter() - t0)
+            marker.append(float(np.linalg.norm(pred - np.asarray(truth["center_px"]))))
+    if not ours:
+        return []
+    params = {"views": len(ours), "sets": [s for s, _ in sets]}
+    metric = "ball centre error px (median over views, against the true sphere)"
+    return [row("ball", "lightrig ball locator (rim, silhouette in linear light)", params, float(np.median(t_ours)),
+                float(np.median(ours)), metric, worst_centre_px=max(ours), worst_radius_px=max(radius)),
+            row("ball", "marker prediction alone (ArUco pose + ball offset)", params, float(np.median(t_marker)),
+                float(np.median(marker)), metric, peer="seed paper's method", worst_centre_px=max(marker))]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.ball_hazards", description=__doc__.split("\n\n")[0])
     ap.add_argument("--sets", type=int, default=18)

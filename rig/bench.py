@@ -37,6 +37,7 @@ STAGE_MODULES = {
     "render": ("rig.benchmarks.render_bench", "run"),
     "end_to_end": ("rig.benchmarks.processing_bench", "bench_end_to_end"),
     "scaling": ("rig.benchmarks.processing_bench", "bench_scaling"),
+    "ball": ("rig.benchmarks.ball_hazards", "bench_rows"),
 }
 
 COLUMNS = ("stage", "method", "params", "time", "error", "metric")

@@ -25,3 +25,15 @@ def test_bad_arguments_are_one_line_and_exit_2(capsys):
     assert ball_hazards.main(["--reflectivity", "0.9", "0.8"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("error: ") for line in err)
+
+
+def test_the_bench_stage_puts_the_locator_beside_the_marker_prediction():
+    from rig.bench import STAGE_MODULES
+
+    assert STAGE_MODULES["ball"] == ("rig.benchmarks.ball_hazards", "bench_rows")
+    rows = ball_hazards.bench_rows(quick=True)
+    assert [r["stage"] for r in rows] == ["ball", "ball"] and rows[1]["peer"]
+    assert all(math.isfinite(r["seconds"]) and r["seconds"] > 0 and math.isfinite(r["error"]) for r in rows)
+    ours, marker = rows[0], rows[1]
+    # the rim fit against the marker's prediction alone, both against the true sphere
+    assert ours["error"] < 0.15 and ours["worst_centre_px"] < 0.15 and ours["error"] < marker["error"]
