@@ -77,14 +77,22 @@ def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
                 rows.append({**row, "refused": str(exc)})
                 say(f"{seed}/{v}: refused: {exc}")
                 continue
-            times.append(time.perf_counter() - t0)
+            seconds = time.perf_counter() - t0
+            times.append(seconds)
+            # the peer: the marker's prediction alone, which locate_ball starts from (its time: the marker's pose)
+            t0 = time.perf_counter()
+            ball.marker_pose(codes, spec, K, dist)
+            marker_seconds = time.perf_counter() - t0
             found.append(r)
             dc = float(np.linalg.norm(r.center_px - np.asarray(truth["center_px"])))
             dr = float(r.radius_px - truth["radius_px"])
             problems = ball.self_check([r])
             off = dc > CENTRE_TARGET_PX or abs(dr) > RADIUS_TARGET_PX
             rows.append({**row, "centre_error_px": dc, "radius_error_px": dr, "reflectivity_found": r.reflectivity,
-                         "centre_sigma_px": r.center_sigma_px, "off_target": off, "flagged": bool(problems)})
+                         "centre_sigma_px": r.center_sigma_px, "off_target": off, "flagged": bool(problems),
+                         "seconds": seconds, "marker_centre_error_px":
+                             float(np.linalg.norm(r.predicted_center_px - np.asarray(truth["center_px"]))),
+                         "marker_seconds": marker_seconds})
             say(f"{seed}/{v}: centre {dc:.3f} px, radius {dr:+.3f} px, reflectivity {r.reflectivity:.3f} "
                 f"(true {hz.reflectivity:.3f}), check {'FAIL' if problems else 'pass'}"
                 + (" <- off the targets" + ("" if problems else ", MISSED") if off else ""))
@@ -118,41 +126,22 @@ def bench_rows(quick: bool = False) -> list[dict]:
     paper's method: the ball's centre from the ArUco marker's pose and the ball's known offset), on
     hazard sets' views (quick: set 108's first three; else sets 100-105, five views each). Error:
     the median centre error (px) against the true sphere; time: the median per view."""
-    from rig.calibration import ball
-    from sim.calibration_views import _default_board, default_sensor
-
     from .common import row
 
-    spec = _default_board("mirror_ball")
-    inverse = default_sensor().response.inverse(np.arange(256) / 255.0)
-    sets = [(108, 3)] if quick else [(s, 5) for s in range(100, 106)]
-    ours, marker, t_ours, t_marker, radius = [], [], [], [], []
-    for seed, n in sets:
-        sc, views = set_views(seed, n)
-        K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
-        for _, codes, truth in views:
-            t0 = time.perf_counter()
-            try:
-                r = ball.locate_ball(codes, spec, K, dist, inverse=inverse)
-            except ball.CalibrationError:
-                continue
-            t_ours.append(time.perf_counter() - t0)
-            ours.append(float(np.linalg.norm(r.center_px - np.asarray(truth["center_px"]))))
-            radius.append(abs(r.radius_px - truth["radius_px"]))
-            t0 = time.perf_counter()
-            R, t, _ = ball.marker_pose(codes, spec, K, dist)
-            c = R @ np.asarray(spec.ball_marker.ball_offset_m, float) + t
-            pred = ball.cone.project((c / np.linalg.norm(c))[None], K, dist, "pinhole")[0]
-            t_marker.append(time.perf_counter() - t0)
-            marker.append(float(np.linalg.norm(pred - np.asarray(truth["center_px"]))))
-    if not ours:
+    first, sets, n_views = (108, 1, 3) if quick else (100, 6, 5)
+    views = [v for v in run(sets, n_views, first, say=lambda _line: None)["views"] if "refused" not in v]
+    if not views:
         return []
-    params = {"views": len(ours), "sets": [s for s, _ in sets]}
+    params = {"views": len(views), "sets": list(range(first, first + sets))}
     metric = "ball centre error px (median over views, against the true sphere)"
-    return [row("ball", "lightrig ball locator (rim, silhouette in linear light)", params, float(np.median(t_ours)),
-                float(np.median(ours)), metric, worst_centre_px=max(ours), worst_radius_px=max(radius)),
-            row("ball", "marker prediction alone (ArUco pose + ball offset)", params, float(np.median(t_marker)),
-                float(np.median(marker)), metric, peer="seed paper's method", worst_centre_px=max(marker))]
+    ours = [v["centre_error_px"] for v in views]
+    marker = [v["marker_centre_error_px"] for v in views]
+    return [row("ball", "lightrig ball locator (rim, silhouette in linear light)", params,
+                float(np.median([v["seconds"] for v in views])), float(np.median(ours)), metric,
+                worst_centre_px=max(ours), worst_radius_px=max(abs(v["radius_error_px"]) for v in views)),
+            row("ball", "marker prediction alone (ArUco pose + ball offset)", params,
+                float(np.median([v["marker_seconds"] for v in views])), float(np.median(marker)), metric,
+                peer="seed paper's method", worst_centre_px=max(marker))]
 
 
 def main(argv: list[str] | None = None) -> int:

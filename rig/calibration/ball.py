@@ -294,6 +294,13 @@ def _fit_or_fail(rays, f, rng, tol, w, name, r_px0):
                                f"check ball_radius_m and ball_offset_m, and give the ball a contrasting backdrop") from None
 
 
+def _require_rim(ok: np.ndarray, name: str) -> None:
+    """The rim must stand out along 24 rays or bins at least."""
+    if ok.sum() < 24:
+        raise CalibrationError(f"{name}: too little of the ball's rim stands out from its background: give the "
+                               f"ball a plain backdrop and keep its whole outline inside the image")
+
+
 WIDE_SHORTFALL = 0.03  # a first outline this much (relative) inside the marker's prediction is searched from both
 
 
@@ -308,9 +315,7 @@ def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma,
         s, prof, nrm, valid = ball_rim.profiles(gray, ctr, outline)
         rim = ball_rim.locate_rim(s, prof, valid, blur)
         ok = rim.ok
-        if ok.sum() < 24:
-            raise CalibrationError(f"{name}: too little of the ball's rim stands out from its background: give the "
-                                   f"ball a plain backdrop and keep its whole outline inside the image")
+        _require_rim(ok, name)
         pts = outline + rim.offset[:, None] * nrm
         rays = cone.rays(pts[ok], K, dist, model)
         a, alpha = _fit_or_fail(rays, f, rng, 1.0, rim.weight[ok], name, r_px0)[:2]
@@ -323,9 +328,7 @@ def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma,
     for search in (1.0, 0.6):
         edges = ball_silhouette.locate_silhouette(bins, sigma, refl.per_bin(bins, sigma), search)
         ok = edges.ok
-        if ok.sum() < 24:
-            raise CalibrationError(f"{name}: too little of the ball's rim stands out from its background: give the "
-                                   f"ball a plain backdrop and keep its whole outline inside the image")
+        _require_rim(ok, name)
         rays = ball_silhouette.edge_rays(bins, edges, a, alpha)[ok]
         try:
             a, alpha, inl_ok = _fit_outline_robust(rays, f, edges.weight[ok], a, alpha)

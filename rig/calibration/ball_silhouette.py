@@ -341,14 +341,14 @@ def rim_reflectivity(p: BinnedProfiles, sigma: float) -> Reflectivity:
     use = smooth if smooth.sum() >= 6 else base
     if not use.any():
         return Reflectivity(float("nan"), 0, float("nan"), 0.0, 0.0, 1.0)
-    ratio, lv = at_rim[use] / outside[use], np.log(outside[use])
-    med = float(np.median(ratio))
-    lo, hi = float(ratio.min()), float(ratio.max())
-    a, b = med, 0.0
+    measured, lv = at_rim[use] / outside[use], np.log(outside[use])
+    med = float(np.median(measured))
+    lo, hi = float(measured.min()), float(measured.max())
+    a, b, fitted = med, 0.0, False
     # the line only over backgrounds within a factor LEVEL_RANGE of the median one: a light or a
     # window beside the ball is no sample of the response's drift
     near = np.abs(lv - np.median(lv)) <= math.log(LEVEL_RANGE)
-    ratio, lv = ratio[near], lv[near]
+    ratio, lv = measured[near], lv[near]
     if len(ratio):   # and the bins' ratios kept within what those sectors measured
         lo, hi = min(float(ratio.min()), med), max(float(ratio.max()), med)
     # and only when many sectors carry the levels' spread: between a few odd sectors at another level
@@ -363,9 +363,10 @@ def rim_reflectivity(p: BinnedProfiles, sigma: float) -> Reflectivity:
             keep = np.abs(res) <= max(3.0 * mad, 1e-6)
             if keep.sum() < 6:
                 break
-        a, b = (float(A0), float(B)) if keep.sum() >= 6 else (med, 0.0)
+        fitted = bool(keep.sum() >= 6)
+        a, b = (float(A0), float(B)) if fitted else (med, 0.0)
     # how far the sectors disagree: about the line over the sectors it was fitted to, else about the median
-    about = ratio - (a + b * lv) if b != 0.0 else at_rim[use] / outside[use]
+    about = ratio - (a + b * lv) if fitted else measured
     spread = float(np.subtract(*np.percentile(about, [75, 25])))
     return Reflectivity(med, int(use.sum()), a, b, lo, hi, spread)
 
