@@ -33,8 +33,9 @@ CENTRE_TARGET_PX = 0.15
 RADIUS_TARGET_PX = 0.1
 
 
-def set_views(seed: int, n_views: int, reflectivity: tuple[float, float] = (0.7, 0.95)):
-    """The rig of set ``seed`` and its views: (scene, [(hazards, codes, truth), ...])."""
+def set_views(seed: int, n_views: int, reflectivity: tuple[float, float] = (0.7, 0.95), only: int | None = None):
+    """The rig of set ``seed`` and its views: (scene, [(hazards, codes, truth), ...]); ``only``: render
+    that view alone (the others' hazards are still drawn, so it is the same view)."""
     from sim.calibration_rig import default_scene
     from sim.calibration_views import BallHazards, _default_board, render_hazard_ball_view
 
@@ -43,14 +44,15 @@ def set_views(seed: int, n_views: int, reflectivity: tuple[float, float] = (0.7,
     rho = float(rng.uniform(*reflectivity))
     sc = default_scene(np.random.default_rng(seed))
     views = []
-    for v in range(n_views):
+    for v in range(n_views if only is None else only + 1):
         horizon = float(rng.uniform(0.5, 3.0)) if rng.uniform() < 0.85 else None
         side = float(rng.uniform(0, 360))
         light = float(rng.uniform(0.4, 3.0)) if rng.uniform() < 0.5 else None
         hz = BallHazards(reflectivity=rho, horizon_inside_px=horizon, horizon_side_deg=side,
                          rim_light_inside_px=light, rim_light_side_deg=side + float(rng.uniform(-120, 120)))
-        codes, truth = render_hazard_ball_view(sc, spec, hz, seed * 10 + v)
-        views.append((hz, codes, truth))
+        if only is None or v == only:
+            codes, truth = render_hazard_ball_view(sc, spec, hz, seed * 10 + v)
+            views.append((hz, codes, truth))
     return sc, views
 
 

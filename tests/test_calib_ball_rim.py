@@ -219,12 +219,30 @@ def test_a_horizon_hugging_half_the_rim_inside_the_ratio_s_window_is_caught_by_t
     # took the horizon for the rim: radius 0.21 px small, centre 0.17 px off, and the other checks passed
     from rig.benchmarks.ball_hazards import set_views
 
-    sc, views = set_views(217, 2)
-    hz, codes, truth = views[1]
+    sc, views = set_views(217, 2, only=1)
+    hz, codes, truth = views[0]
     res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
     assert abs(res.radius_px - truth["radius_px"]) > 0.1 or np.linalg.norm(res.center_px - truth["center_px"]) > 0.15
     assert res.reflectivity_spread > 0.3
     assert "reflectivity reads differently round the ball" in " ".join(ball_self_check([res]))
+
+
+@pytest.mark.parametrize("scene,view", [(107, 0), (105, 0)])
+def test_the_reflectivity_is_measured_near_the_rim_round_the_refined_outline(scene, view):
+    # benchmark views 107/0 (a 0.82 ball, the horizon 2.6 px and a light 0.7 px inside) and 105/0 (a 0.92
+    # ball, the horizon 1.2 px inside). The ratio's line, extrapolated from 2.5 px inside the rim, where
+    # the sky brightening towards the horizon curves it, and measured round ball_rim's first outline,
+    # read the reflectivity 0.040 and 0.026 low, and the radius came out 0.06 px small; from 2.1 px (1.3 px
+    # past the blur), measured again round the silhouette's first fit: 0.005 high and 0.001 low, radius
+    # within 0.01 px
+    from rig.benchmarks.ball_hazards import set_views
+
+    sc, views = set_views(scene, view + 1, only=view)
+    hz, codes, truth = views[0]
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    assert abs(res.reflectivity - hz.reflectivity) < 0.015
+    assert abs(res.radius_px - truth["radius_px"]) < 0.03
+    assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.06
 
 
 def test_a_wrong_ball_size_is_caught_by_the_radius_check(hazard_views):

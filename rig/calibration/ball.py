@@ -306,9 +306,11 @@ WIDE_SHORTFALL = 0.03  # a first outline this much (relative) inside the marker'
 
 def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma, rng, name, r_px0, phi):
     """From a first outline (axis ``a``, half-angle ``alpha``): the rim located twice by ``ball_rim``,
-    then the silhouette twice by ``ball_silhouette``, each round the last fit. Returns the outline
-    (a, alpha), its rim rays and their residuals (px, outward), the silhouette's edges, the inliers,
-    the bins, the reflectivity (``ball_silhouette.Reflectivity``) and the centre's standard error."""
+    then the silhouette twice by ``ball_silhouette``, each round the last fit (the reflectivity
+    measured round the first outline, then again round the second). Returns the outline (a, alpha),
+    its rim rays and their residuals (px, outward), the silhouette's edges, the inliers, the bins,
+    the reflectivity (``ball_silhouette.Reflectivity``, as measured round the second outline) and
+    the centre's standard error."""
     for _ in range(2):
         ctr = cone.project(a[None], K, dist, model)[0]
         outline = cone.project(cone.outline_dirs(a, alpha, phi), K, dist, model)
@@ -337,6 +339,11 @@ def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma,
                                    f"and keep bright reflections off its rim") from None
         if search > 0.6:
             bins = ball_silhouette.binned_profiles(lin, usable_px, a, alpha, K, dist, model)
+            # and the reflectivity measured again round it: the first outline (ball_rim's) can lie a few
+            # tenths of a pixel inside the rim, which moves the ratio's window towards the rim's blur
+            again = ball_silhouette.rim_reflectivity(bins, sigma)
+            if math.isfinite(again.median) and 0.05 < again.median < 1.0:
+                refl = again
     err = (np.arccos(np.clip(rays @ a, -1, 1)) - alpha) * f
     csig = _centre_sigma(rays[inl_ok], a, alpha, edges.weight[edges.ok][inl_ok], err[inl_ok], f)
     return a, alpha, rays, err, edges, inl_ok, bins, refl, csig
@@ -476,9 +483,10 @@ SECTOR_SHARE = 0.08    # ... in a sector that carries this share of the fit's we
 # and their centre errors ran to 1.4 times it (median; 3.2 at the 90th percentile: the error is mostly bias the
 # residuals do not show); the three over the targets 0.076-0.189. At 0.04, 3.2 times is 0.13 px, within the target
 CENTRE_SIGMA_PX = 0.04
-# the sectors' reflectivities, interquartile range: 0.009-0.057 on 140 simulated hazard views within the
-# targets; 0.6 where the reflection of a horizon 0.8 px inside the rim, the ground beyond it, sat in the
-# ratio's window along half the rim (the median then read 0.22 on a 0.78 ball)
+# the sectors' reflectivities, interquartile range: 0.013-0.092 on 186 simulated hazard views within the
+# targets (the benchmark's sets 100-117 and 200-219; 0.40 on one more, where a horizon hugs part of the rim);
+# 0.65 where the reflection of a horizon 0.8 px inside the rim, the ground beyond it, sat in the ratio's
+# window along half the rim (the median then read 0.18 on a 0.78 ball)
 REFLECTIVITY_SPREAD = 0.15
 _SIDES = ("right", "lower right", "lower", "lower left", "left", "upper left", "upper", "upper right")
 
