@@ -9,12 +9,15 @@ behind the ball, sky behind its top, ground behind its bottom). Every view is lo
 (``rig.calibration.ball.locate_ball``, through the sensor's own inverse response or, with
 ``--srgb``, the sRGB curve) and checked (``self_check``); the views of a set are combined as the
 calibration step combines them (``combine``, the median). Truth is the projection of the true sphere.
+With ``--lens`` the optical blur acts before the pixel's area, a lens's continuous PSF
+(``render_radiance``'s ``lens``), instead of the few-tap kernel on the pixel grid that the
+project's rendered sets have.
 
 Targets: centre within 0.15 px and radius within 0.1 px, per view and per set; a view off them that
 the self-check passes is *missed*, a view within them that it fails a *false alarm*.
 
     python -m benchmarks.ball_hazards [--sets 18] [--views 5] [--first 100] [--reflectivity LO HI]
-                                      [--srgb] [--json FILE]
+                                      [--srgb] [--lens] [--json FILE]
 
 Prints a line per view and the summary; ``--json`` writes the rows and the summary.
 """
@@ -33,9 +36,11 @@ CENTRE_TARGET_PX = 0.15
 RADIUS_TARGET_PX = 0.1
 
 
-def set_views(seed: int, n_views: int, reflectivity: tuple[float, float] = (0.7, 0.95), only: int | None = None):
+def set_views(seed: int, n_views: int, reflectivity: tuple[float, float] = (0.7, 0.95), only: int | None = None,
+              lens: bool = False):
     """The rig of set ``seed`` and its views: (scene, [(hazards, codes, truth), ...]); ``only``: render
-    that view alone (the others' hazards are still drawn, so it is the same view)."""
+    that view alone (the others' hazards are still drawn, so it is the same view); ``lens``: the blur
+    before the pixel's area."""
     from sim.calibration_rig import default_scene
     from sim.calibration_views import BallHazards, _default_board, render_hazard_ball_view
 
@@ -51,13 +56,13 @@ def set_views(seed: int, n_views: int, reflectivity: tuple[float, float] = (0.7,
         hz = BallHazards(reflectivity=rho, horizon_inside_px=horizon, horizon_side_deg=side,
                          rim_light_inside_px=light, rim_light_side_deg=side + float(rng.uniform(-120, 120)))
         if only is None or v == only:
-            codes, truth = render_hazard_ball_view(sc, spec, hz, seed * 10 + v)
+            codes, truth = render_hazard_ball_view(sc, spec, hz, seed * 10 + v, lens=lens)
             views.append((hz, codes, truth))
     return sc, views
 
 
 def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
-        reflectivity: tuple[float, float] = (0.7, 0.95), say=print) -> dict:
+        reflectivity: tuple[float, float] = (0.7, 0.95), say=print, lens: bool = False) -> dict:
     """Locate the ball in every view of ``sets`` sets; returns {"views": [...], "sets": [...], "summary": {...}}."""
     from rig.calibration import ball
     from sim.calibration_views import _default_board, default_sensor
@@ -66,7 +71,7 @@ def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
     inverse = None if srgb else default_sensor().response.inverse(np.arange(256) / 255.0)
     rows, set_rows, times = [], [], []
     for seed in range(first, first + sets):
-        sc, views = set_views(seed, n_views, reflectivity)
+        sc, views = set_views(seed, n_views, reflectivity, lens=lens)
         K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
         found = []
         for v, (hz, codes, truth) in enumerate(views):
@@ -119,6 +124,7 @@ def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
         "worst_set_radius_px": max((abs(s["radius_error_px"]) for s in set_rows), default=math.nan),
         "median_seconds_per_view": float(np.median(times)) if times else math.nan,
         "linearised_through": "sRGB" if srgb else "the sensor's inverse response",
+        "blur": "a lens's, before the pixel" if lens else "on the pixel grid",
     }
     return {"views": rows, "sets": set_rows, "summary": summary}
 
@@ -154,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reflectivity", type=float, nargs=2, default=(0.7, 0.95), metavar=("LO", "HI"),
                     help="each set's ball reflectivity is drawn from this range")
     ap.add_argument("--srgb", action="store_true", help="linearise through sRGB (no calibrated response)")
+    ap.add_argument("--lens", action="store_true", help="render the blur before the pixel's area (a lens's PSF)")
     ap.add_argument("--json", type=Path, help="write the rows and the summary here")
     a = ap.parse_args(argv)
     if a.sets < 1 or a.views < 1:
@@ -163,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     if not 0.05 < lo <= hi < 1.0:
         print("error: --reflectivity needs 0.05 < LO <= HI < 1", file=sys.stderr)
         return 2
-    out = run(a.sets, a.views, a.first, a.srgb, (lo, hi))
+    out = run(a.sets, a.views, a.first, a.srgb, (lo, hi), lens=a.lens)
     s = out["summary"]
     print(f"{s['views']} views ({s['refused']} refused): {s['off_target']} off the targets, {s['missed']} of them "
           f"missed by the self-check, {s['false_alarms']} false alarms; worst centre {s['worst_centre_px']:.3f} px, "

@@ -136,9 +136,18 @@ def _background(d: np.ndarray) -> np.ndarray:
 
 
 def render_radiance(cam, planes: list[Plane], ball: Ball | None = None, world: World | None = None,
-                    env_rotation: np.ndarray | None = None, supersample: int = 3, blur_px: float = 0.4) -> np.ndarray:
+                    env_rotation: np.ndarray | None = None, supersample: int = 3, blur_px: float = 0.4,
+                    lens: bool = False) -> np.ndarray:
     """Radiance image (H, W, 3) float32 of planes and an optional mirror ball, box-filtered over
-    S x S sub-samples, then a Gaussian optical blur of ``blur_px`` (sigma, pixels)."""
+    S x S sub-samples, then a Gaussian optical blur of ``blur_px`` (sigma, pixels).
+
+    lens: blur first, as a lens does before the pixel integrates: the sub-samples, on their own
+    S-times finer grid, are blurred by ``blur_px`` (S times as many of their spacings, so the
+    kernel is sampled finely enough to be the Gaussian it names), then averaged per pixel. The
+    default blurs the pixel grid itself, as every set rendered so far was: below about 0.5 px the
+    kernel is then a few taps, not a Gaussian (at 0.4 px: a variance of 0.08 px^2, half a
+    Gaussian's, with 4% side taps a pixel out).
+    """
     import cv2
 
     rays = _camera_rays(cam, supersample)
@@ -147,6 +156,8 @@ def render_radiance(cam, planes: list[Plane], ball: Ball | None = None, world: W
     def env(d):
         return world.radiance(d @ rot.T) if world is not None else _background(d)
 
+    S = supersample
+    fine = np.empty((cam.height, S, cam.width, S, 3), np.float32) if lens and blur_px > 0 else None
     out = np.empty((cam.height, cam.width, 3), np.float32)
     rows_per = max(1, (1 << 19) // (cam.width * supersample * supersample))
     origin = np.zeros(3)
@@ -187,7 +198,14 @@ def render_radiance(cam, planes: list[Plane], ball: Ball | None = None, world: W
             L[miss] = env(d[miss])
         if isinstance(cam, FisheyeCamera):
             L = np.where(cam.in_fov(d)[..., None], L, 0.0)
-        out[r0:r0 + rows_per] = L.mean(axis=2)
+        if fine is not None:   # sub-samples in row-major cells (u fastest): (rows, W, S_v, S_u) -> rows, S_v, W, S_u
+            n = L.shape[0]
+            fine[r0:r0 + n] = L.reshape(n, cam.width, S, S, 3).transpose(0, 2, 1, 3, 4)
+        else:
+            out[r0:r0 + rows_per] = L.mean(axis=2)
+    if fine is not None:
+        hi = cv2.GaussianBlur(fine.reshape(cam.height * S, cam.width * S, 3), (0, 0), blur_px * S)
+        return np.ascontiguousarray(hi.reshape(cam.height, S, cam.width, S, 3).mean(axis=(1, 3)), np.float32)
     if blur_px > 0:
         out = cv2.GaussianBlur(out, (0, 0), blur_px)
     return out
@@ -272,9 +290,11 @@ def _in_view(cam, d: np.ndarray, margin_rad: float) -> bool:
 
 
 def render_hazard_ball_view(sc: CalibrationScene, spec: BoardSpec, hz: BallHazards, seed: int,
-                            world: World | None = None, sensor: SensorModel | None = None) -> tuple[np.ndarray, dict]:
+                            world: World | None = None, sensor: SensorModel | None = None,
+                            lens: bool = False) -> tuple[np.ndarray, dict]:
     """One probe-camera view of the ball and its marker with the hazards ``hz``: 8-bit codes and
-    the truth (the ball's ``center_px`` and ``radius_px``, as ``truth.json`` records them)."""
+    the truth (the ball's ``center_px`` and ``radius_px``, as ``truth.json`` records them);
+    ``lens``: the optical blur before the pixel's area (``render_radiance``)."""
     from dataclasses import replace
 
     rng = np.random.default_rng(seed)
@@ -291,7 +311,8 @@ def render_hazard_ball_view(sc: CalibrationScene, spec: BoardSpec, hz: BallHazar
         if not any(_in_view(cam, rot.T @ sun.direction, 4.0 * sun.angular_radius) for sun in world.suns):
             break
     world = hw
-    rad = render_radiance(cam, [marker_plane(spec, Rm, tm, 2.5)], ball, world, rot, supersample=sc.supersample)
+    rad = render_radiance(cam, [marker_plane(spec, Rm, tm, 2.5)], ball, world, rot, supersample=sc.supersample,
+                          lens=lens)
     codes, _ = _expose(sensor or default_sensor(), rad, rng)
     dist = float(np.linalg.norm(ball.center))
     truth = {"center_px": cam.project(ball.center).tolist(),
