@@ -146,7 +146,8 @@ def render_radiance(cam, planes: list[Plane], ball: Ball | None = None, world: W
     kernel is sampled finely enough to be the Gaussian it names), then averaged per pixel. The
     default blurs the pixel grid itself, as every set rendered so far was: below about 0.5 px the
     kernel is then a few taps, not a Gaussian (at 0.4 px: a variance of 0.08 px^2, half a
-    Gaussian's, with 4% side taps a pixel out).
+    Gaussian's, with 4% side taps a pixel out). With ``supersample`` 1 there is no finer grid, and
+    ``lens`` blurs as the default does.
     """
     import cv2
 
