@@ -67,14 +67,13 @@ def test_the_ball_is_located_within_the_targets_under_a_lens_s_blur():
     # benchmark view 107/0 (a 0.82 ball, the horizon 2.6 px and a light 0.7 px inside) rendered with the
     # lens's blur: the marker's edges measure 0.485 px and the ratio's window starts 1.1 px in
     from rig.benchmarks.ball_hazards import set_views
-    from rig.calibration.ball import locate_ball, self_check
 
     sc, views = set_views(107, 1, only=0, lens=True)
     hz, codes, truth = views[0]
     inverse = default_sensor().response.inverse(np.arange(256) / 255.0)
-    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=inverse)
+    res = ball_module.locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=inverse)
     assert res.blur_px == pytest.approx(math.sqrt(0.4 ** 2 + 8 / 108), rel=0.05)
     assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
     assert abs(res.radius_px - truth["radius_px"]) < 0.1
     assert abs(res.reflectivity - hz.reflectivity) < 0.05
-    assert self_check([res]) == []
+    assert ball_module.self_check([res]) == []

@@ -323,8 +323,7 @@ def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma,
         a, alpha = _fit_or_fail(rays, f, rng, 1.0, rim.weight[ok], name, r_px0)[:2]
     bins = ball_silhouette.binned_profiles(lin, usable_px, a, alpha, K, dist, model)
     refl = ball_silhouette.rim_reflectivity(bins, sigma)
-    rho = refl.median
-    if not (math.isfinite(rho) and 0.05 < rho < 1.0):
+    if not refl.found:
         raise CalibrationError(f"{name}: the ball's rim is nowhere darker than the background beside it: give the ball "
                                f"a plain, evenly lit backdrop")
     for search in (1.0, 0.6):
@@ -342,7 +341,7 @@ def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma,
             # and the reflectivity measured again round it: the first outline (ball_rim's) can lie a few
             # tenths of a pixel inside the rim, which moves the ratio's window towards the rim's blur
             again = ball_silhouette.rim_reflectivity(bins, sigma)
-            if math.isfinite(again.median) and 0.05 < again.median < 1.0:
+            if again.found:
                 refl = again
     err = (np.arccos(np.clip(rays @ a, -1, 1)) - alpha) * f
     csig = _centre_sigma(rays[inl_ok], a, alpha, edges.weight[edges.ok][inl_ok], err[inl_ok], f)

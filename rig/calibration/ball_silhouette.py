@@ -289,6 +289,12 @@ class Reflectivity:
     hi: float
     spread: float = 0.0
 
+    @property
+    def found(self) -> bool:
+        """Whether the view gave a reflectivity: a median strictly between 0.05 and 1 (a rim darker
+        inside than the background beside it)."""
+        return math.isfinite(self.median) and 0.05 < self.median < 1.0
+
     def at(self, level: np.ndarray) -> np.ndarray:
         level = np.asarray(level, float)
         r = self.a + self.b * np.log(np.where(level > 0, level, 1.0))
