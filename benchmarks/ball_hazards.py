@@ -11,13 +11,14 @@ behind the ball, sky behind its top, ground behind its bottom). Every view is lo
 calibration step combines them (``combine``, the median). Truth is the projection of the true sphere.
 With ``--lens`` the optical blur acts before the pixel's area, a lens's continuous PSF
 (``render_radiance``'s ``lens``), instead of the few-tap kernel on the pixel grid that the
-project's rendered sets have.
+project's rendered sets have. ``--ball-distance K`` moves the ball and its marker K times as far from
+the camera (the ball's image radius, about 60 px, over K).
 
 Targets: centre within 0.15 px and radius within 0.1 px, per view and per set; a view off them that
 the self-check passes is *missed*, a view within them that it fails a *false alarm*.
 
     python -m benchmarks.ball_hazards [--sets 18] [--views 5] [--first 100] [--reflectivity LO HI]
-                                      [--srgb] [--lens] [--json FILE]
+                                      [--srgb] [--lens] [--ball-distance K] [--json FILE]
 
 Prints a line per view and the summary; ``--json`` writes the rows and the summary.
 """
@@ -37,10 +38,13 @@ RADIUS_TARGET_PX = 0.1
 
 
 def set_views(seed: int, n_views: int, reflectivity: tuple[float, float] = (0.7, 0.95), only: int | None = None,
-              lens: bool = False):
+              lens: bool = False, distance: float = 1.0):
     """The rig of set ``seed`` and its views: (scene, [(hazards, codes, truth), ...]); ``only``: render
     that view alone (the others' hazards are still drawn, so it is the same view); ``lens``: the blur
-    before the pixel's area."""
+    before the pixel's area; ``distance``: the ball (and its marker) that many times as far from the
+    probe camera as the rig draws it, so its image radius (about 60 px) scales by about 1 / distance."""
+    from dataclasses import replace
+
     from sim.calibration_rig import default_scene
     from sim.calibration_views import BallHazards, _default_board, render_hazard_ball_view
 
@@ -48,6 +52,8 @@ def set_views(seed: int, n_views: int, reflectivity: tuple[float, float] = (0.7,
     rng = np.random.default_rng(7000 + seed)
     rho = float(rng.uniform(*reflectivity))
     sc = default_scene(np.random.default_rng(seed))
+    if distance != 1.0:
+        sc = replace(sc, ball=replace(sc.ball, center=sc.ball.center * float(distance)))
     views = []
     for v in range(n_views if only is None else only + 1):
         horizon = float(rng.uniform(0.5, 3.0)) if rng.uniform() < 0.85 else None
@@ -62,7 +68,7 @@ def set_views(seed: int, n_views: int, reflectivity: tuple[float, float] = (0.7,
 
 
 def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
-        reflectivity: tuple[float, float] = (0.7, 0.95), say=print, lens: bool = False) -> dict:
+        reflectivity: tuple[float, float] = (0.7, 0.95), say=print, lens: bool = False, distance: float = 1.0) -> dict:
     """Locate the ball in every view of ``sets`` sets; returns {"views": [...], "sets": [...], "summary": {...}}."""
     from rig.calibration import ball
     from sim.calibration_views import _default_board, default_sensor
@@ -71,12 +77,12 @@ def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
     inverse = None if srgb else default_sensor().response.inverse(np.arange(256) / 255.0)
     rows, set_rows, times = [], [], []
     for seed in range(first, first + sets):
-        sc, views = set_views(seed, n_views, reflectivity, lens=lens)
+        sc, views = set_views(seed, n_views, reflectivity, lens=lens, distance=distance)
         K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
         found = []
         for v, (hz, codes, truth) in enumerate(views):
             row = {"set": seed, "view": v, "reflectivity": hz.reflectivity, "horizon_inside_px": hz.horizon_inside_px,
-                   "light_inside_px": hz.rim_light_inside_px}
+                   "light_inside_px": hz.rim_light_inside_px, "true_radius_px": float(truth["radius_px"])}
             t0 = time.perf_counter()
             try:
                 r = ball.locate_ball(codes, spec, K, dist, name=f"{seed}/{v}", inverse=inverse)
@@ -125,6 +131,8 @@ def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
         "median_seconds_per_view": float(np.median(times)) if times else math.nan,
         "linearised_through": "sRGB" if srgb else "the sensor's inverse response",
         "blur": "a lens's, before the pixel" if lens else "on the pixel grid",
+        "ball_distance_scale": distance,
+        "median_radius_px": float(np.median([r["true_radius_px"] for r in located])) if located else math.nan,
     }
     return {"views": rows, "sets": set_rows, "summary": summary}
 
@@ -161,22 +169,27 @@ def main(argv: list[str] | None = None) -> int:
                     help="each set's ball reflectivity is drawn from this range")
     ap.add_argument("--srgb", action="store_true", help="linearise through sRGB (no calibrated response)")
     ap.add_argument("--lens", action="store_true", help="render the blur before the pixel's area (a lens's PSF)")
+    ap.add_argument("--ball-distance", type=float, default=1.0, metavar="K",
+                    help="the ball K times as far as the rig draws it (its image radius, about 60 px, over K)")
     ap.add_argument("--json", type=Path, help="write the rows and the summary here")
     a = ap.parse_args(argv)
     if a.sets < 1 or a.views < 1:
         print("error: --sets and --views must be at least 1", file=sys.stderr)
         return 2
+    if not 0.5 <= a.ball_distance <= 2.5:
+        print("error: --ball-distance must be between 0.5 and 2.5 (the ball must stay in view and resolved)", file=sys.stderr)
+        return 2
     lo, hi = a.reflectivity
     if not 0.05 < lo <= hi < 1.0:
         print("error: --reflectivity needs 0.05 < LO <= HI < 1", file=sys.stderr)
         return 2
-    out = run(a.sets, a.views, a.first, a.srgb, (lo, hi), lens=a.lens)
+    out = run(a.sets, a.views, a.first, a.srgb, (lo, hi), lens=a.lens, distance=a.ball_distance)
     s = out["summary"]
     print(f"{s['views']} views ({s['refused']} refused): {s['off_target']} off the targets, {s['missed']} of them "
           f"missed by the self-check, {s['false_alarms']} false alarms; worst centre {s['worst_centre_px']:.3f} px, "
           f"radius {s['worst_radius_px']:.3f} px. {s['sets']} sets combined: {s['sets_off_target']} off, worst centre "
           f"{s['worst_set_centre_px']:.3f} px, radius {s['worst_set_radius_px']:.3f} px. "
-          f"{s['median_seconds_per_view']:.2f} s per view (median)")
+          f"{s['median_seconds_per_view']:.2f} s per view (median); ball radius {s['median_radius_px']:.0f} px (median)")
     if a.json:
         tmp = a.json.with_name(a.json.name + ".tmp")
         tmp.write_text(json.dumps(out, indent=1))
@@ -185,4 +198,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from .common import run_main
+
+    sys.exit(run_main(main))

@@ -1,6 +1,8 @@
 """Shared pieces of the benchmarks: timing (median of repeats), rows, test scenes."""
 from __future__ import annotations
 
+import os
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -8,6 +10,19 @@ from pathlib import Path
 import numpy as np
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def run_main(main: Callable[[], int | None]) -> int:
+    """A benchmark's command line: its exit status, and a reader that stops early (``| head``) ends it
+    quietly (status 141, as a shell reports SIGPIPE) instead of with a traceback."""
+    try:
+        status = main()
+        sys.stdout.flush()
+    except BrokenPipeError:
+        # the interpreter flushes stdout again at exit: point it at nothing so that flush cannot fail too
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+    return int(status or 0)
 
 
 def timed(fn: Callable[[], object], repeats: int = 5, warmup: int = 1) -> tuple[float, object]:

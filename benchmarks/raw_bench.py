@@ -162,4 +162,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from .common import run_main
+
+    sys.exit(run_main(main))

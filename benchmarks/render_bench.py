@@ -119,4 +119,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from .common import run_main
+
+    sys.exit(run_main(main))

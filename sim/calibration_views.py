@@ -159,7 +159,7 @@ def render_radiance(cam, planes: list[Plane], ball: Ball | None = None, world: W
 
     S = supersample
     fine = np.empty((cam.height, S, cam.width, S, 3), np.float32) if lens and blur_px > 0 else None
-    out = np.empty((cam.height, cam.width, 3), np.float32)
+    out = np.empty((cam.height, cam.width, 3), np.float32) if fine is None else None
     rows_per = max(1, (1 << 19) // (cam.width * supersample * supersample))
     origin = np.zeros(3)
     for r0 in range(0, cam.height, rows_per):

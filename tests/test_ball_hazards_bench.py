@@ -3,6 +3,8 @@ simulator's truth, its summary counts them, and a bad argument is one line and e
 import json
 import math
 
+import pytest
+
 from rig.benchmarks import ball_hazards
 
 
@@ -23,8 +25,21 @@ def test_a_set_with_sky_and_ground_behind_the_ball_meets_the_targets(tmp_path, c
 def test_bad_arguments_are_one_line_and_exit_2(capsys):
     assert ball_hazards.main(["--sets", "0"]) == 2
     assert ball_hazards.main(["--reflectivity", "0.9", "0.8"]) == 2
+    assert ball_hazards.main(["--ball-distance", "4"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and all(line.startswith("error: ") for line in err)
+    assert len(err) == 3 and all(line.startswith("error: ") for line in err)
+
+
+def test_a_smaller_ball_farther_away_meets_the_targets(tmp_path):
+    # set 303 with its ball 1.6 times as far: a 44 px radius instead of 70, the hazards as many pixels inside
+    out = tmp_path / "far.json"
+    assert ball_hazards.main(["--sets", "1", "--views", "2", "--first", "303", "--ball-distance", "1.6",
+                              "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    s, views = got["summary"], got["views"]
+    near = ball_hazards.set_views(303, 1)[1][0][2]["radius_px"]
+    assert all(v["true_radius_px"] == pytest.approx(near / 1.6, rel=0.02) for v in views)
+    assert s["views"] == 2 and s["refused"] == 0 and s["off_target"] == 0 and s["ball_distance_scale"] == 1.6
 
 
 def test_the_bench_stage_puts_the_locator_beside_the_marker_prediction():

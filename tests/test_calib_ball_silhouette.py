@@ -65,13 +65,14 @@ def _profiles(codes, a, alpha):
 def test_the_rim_is_found_in_every_sector_and_its_reflectivity_measured(rho, horizon):
     codes, a, alpha = _ball_image(rho, horizon)
     p = _profiles(codes, a, alpha)
-    sigma = math.sqrt(0.45 ** 2 + 1 / 12)
+    sigma = kernel_spread(0.45)   # the whole spread, as the marker's printed edges measure it for locate_ball
     refl = ball_silhouette.rim_reflectivity(p, sigma)
     est, n = refl.median, refl.sectors
     assert abs(est - rho) < 0.02 and n >= 10
     edges = ball_silhouette.locate_silhouette(p, sigma, est, 1.0)
-    # the horizon lies 2 px inside the lower half's rim: with this blur (0.53 px) that leaves too little
-    # between the two to tell them apart there, and those bins may go unused; everywhere else the rim is found
+    # the horizon lies 2 px inside the lower half's rim: with this blur (0.48 px, OpenCV's 5-tap kernel for 0.45
+    # and the pixel's box) that leaves too little between the two to tell them apart there, and those bins may go
+    # unused; everywhere else the rim is found
     ends = project(outline_dirs(a, alpha, p.phi), K, DIST, "pinhole")
     centre = project(a[None], K, DIST, "pinhole")[0]
     lower = ends[:, 1] > centre[1]
@@ -105,7 +106,7 @@ def test_an_edge_inside_the_rim_leaves_the_rim_where_it_is(ratio, gap):
 
 def test_the_outline_is_recovered_from_a_start_half_a_pixel_off():
     codes, a, alpha = _ball_image(0.85, True, seed=3)
-    sigma = math.sqrt(0.45 ** 2 + 1 / 12)
+    sigma = kernel_spread(0.45)
     start_a = a + np.array([0.4 / F, -0.3 / F, 0.0])
     start_a /= np.linalg.norm(start_a)
     start_alpha = alpha - 0.5 / F
@@ -141,7 +142,7 @@ def test_through_a_response_that_is_off_each_bin_takes_the_ratio_at_its_own_leve
     shoulder = lambda x: x * (1.0 + 0.6 * x)    # noqa: E731
     codes, a, alpha = _ball_image(rho, False, gradient=0.8, distort=lambda x: shoulder(x) / shoulder(1.7) * 1.7)
     p = _profiles(codes, a, alpha)
-    sigma = math.sqrt(0.45 ** 2 + 1 / 12)
+    sigma = kernel_spread(0.45)
     refl = ball_silhouette.rim_reflectivity(p, sigma)
     per_bin = refl.per_bin(p, sigma)
     m = (p.s >= 1.0) & (p.s <= 2.5)

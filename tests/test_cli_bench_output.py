@@ -176,3 +176,17 @@ def test_unknown_stage_is_refused_in_one_line_before_any_runs():
     with pytest.raises(InputError, match=r"unknown bench stage\(s\) nope \(known: merge, ") as exc:
         run_bench(True, ["sh", "nope"], out=out, err=err)
     assert "\n" not in str(exc.value) and out.getvalue() == err.getvalue() == ""
+
+
+def test_a_benchmark_piped_to_a_reader_that_stops_early_ends_quietly():
+    # `python -m benchmarks.X | head -1`: the reader closes the pipe after a line; the benchmark must not
+    # end with a BrokenPipeError traceback (nor the interpreter's own at exit), and reports SIGPIPE's 141
+    code = ("import sys\nfrom rig.benchmarks.common import run_main\n"
+            "def main():\n    for i in range(200000):\n        print('row', i)\n    return 0\n"
+            "sys.exit(run_main(main))\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout.readline() == b"row 0\n"
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 141
+    assert err == ""
