@@ -162,24 +162,34 @@ def test_a_horizon_3px_inside_a_high_reflectivity_ball_does_not_pull_the_rim_in(
     assert abs(res.radius_px - truth["radius_px"]) < 0.1
 
 
-@pytest.mark.parametrize("seed,hz", [
+def test_a_horizon_and_a_light_at_the_rim_of_a_brighter_ball_are_caught_by_the_self_check():
     # reflectivity 0.93 (a rim step of 7% of the background), the horizon 0.75 px inside the lower left and a
     # light 0.4 px inside the left: too near the rim to be told from it; the radius comes out 0.11 px small
-    (64, BallHazards(reflectivity=0.934, horizon_inside_px=0.75, horizon_side_deg=135.0, rim_light_inside_px=0.43,
-                     rim_light_side_deg=175.5)),
-    # the horizon 0.75 px inside the lower rim of a 0.925 ball, a light 1.2 px inside the lower right: the
-    # horizon's reflection deeper in is taken for the rim all round, 4 px inside
-    (62, BallHazards(reflectivity=0.925, horizon_inside_px=0.75, horizon_side_deg=90.0, rim_light_inside_px=1.2,
-                     rim_light_side_deg=45.0)),
-])
-def test_a_horizon_and_a_light_at_the_rim_of_a_brighter_ball_are_caught_by_the_self_check(seed, hz):
-    sc = default_scene(np.random.default_rng(seed))
-    codes, truth = render_hazard_ball_view(sc, SPEC, hz, seed)
+    sc = default_scene(np.random.default_rng(64))
+    hz = BallHazards(reflectivity=0.934, horizon_inside_px=0.75, horizon_side_deg=135.0, rim_light_inside_px=0.43,
+                     rim_light_side_deg=175.5)
+    codes, truth = render_hazard_ball_view(sc, SPEC, hz, 64)
     res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
     # the case is off the targets ...
     assert abs(res.radius_px - truth["radius_px"]) > 0.1 or np.linalg.norm(res.center_px - truth["center_px"]) > 0.15
     problems = ball_self_check([res])
     assert problems and "fix the centre only" in " ".join(problems)   # ... and the check says so
+
+
+def test_a_first_outline_drawn_inside_and_sideways_is_searched_again_from_the_marker_s_prediction():
+    # the horizon 0.75 px inside the lower rim of a 0.925 ball, a light 1.2 px inside the lower right: the
+    # horizon's reflection deeper in is the strongest edge all round, and the wide search's outline lands
+    # 4.3 px small and 2.9 px sideways (4.6 px from the marker's prediction); from it, and from the radius
+    # the marker predicts round its centre, the outline stayed 2.9 and 1.0 px off. From the prediction the
+    # rim is found, and the check still says the centre is less well fixed than it should be
+    sc = default_scene(np.random.default_rng(62))
+    hz = BallHazards(reflectivity=0.925, horizon_inside_px=0.75, horizon_side_deg=90.0, rim_light_inside_px=1.2,
+                     rim_light_side_deg=45.0)
+    codes, truth = render_hazard_ball_view(sc, SPEC, hz, 62)
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
+    assert abs(res.radius_px - truth["radius_px"]) < 0.1
+    assert "fix the centre only" in " ".join(ball_self_check([res]))
 
 
 def test_a_horizon_hugging_the_rim_all_round_does_not_hide_the_rim():
@@ -243,6 +253,21 @@ def test_the_reflectivity_is_measured_near_the_rim_round_the_refined_outline(sce
     assert abs(res.reflectivity - hz.reflectivity) < 0.015
     assert abs(res.radius_px - truth["radius_px"]) < 0.03
     assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.06
+
+
+def test_a_wide_search_drawn_sideways_is_searched_again_from_the_marker_s_prediction():
+    # benchmark view 307/2 with the ball 0.6 times as far (a 96 px radius): its bright sky reflected 1.6 px
+    # inside the lower left of a rim whose own step is 8% of the background (a 0.92 ball) was the strongest
+    # edge there, and the wide search's outline came out 10 px sideways of the marker's prediction (1.7 px
+    # from the truth); the rim and silhouette fits from it stayed 10.5 px off (flagged by the self-check)
+    from rig.benchmarks.ball_hazards import set_views
+
+    sc, views = set_views(307, 3, only=2, distance=0.6)
+    hz, codes, truth = views[0]
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
+    assert abs(res.radius_px - truth["radius_px"]) < 0.1
+    assert not ball_self_check([res])
 
 
 def test_a_wrong_ball_size_is_caught_by_the_radius_check(hazard_views):

@@ -14,8 +14,11 @@
    rim tied to the background by the ball's reflectivity (``rig.calibration.ball_silhouette``).
    When the first fit lies over ``WIDE_SHORTFALL`` (3%) inside the radius the marker predicts (a
    reflected horizon hugging the rim all round can be the strongest edge everywhere, a few pixels
-   in), those two stages also run from the predicted radius, and the outline whose centre has the
-   smaller standard error is kept.
+   in), those two stages also run from the predicted radius; when its centre lies over
+   ``PREDICTION_OFF`` (max(3 px, 5% of the radius)) from the predicted centre (a bright reflection
+   hugging one side of a faint rim can draw the wide search sideways), they also run from the
+   prediction itself, and that outline is kept if its centre's standard error is under half the
+   others' (``PREDICTION_GAIN``). Otherwise the one whose centre has the smaller standard error is kept.
 3. Fit: the outline of a sphere seen by a calibrated camera is a cone of viewing rays, i.e. a small
    circle on the sphere of directions: unit rays r with r . a = cos(alpha). The edge points are
    undistorted to rays and that circle is fitted robustly (RANSAC, then weighted least squares on
@@ -302,6 +305,9 @@ def _require_rim(ok: np.ndarray, name: str) -> None:
 
 
 WIDE_SHORTFALL = 0.03  # a first outline this much (relative) inside the marker's prediction is searched from both
+PREDICTION_OFF = (3.0, 0.05)  # a first outline whose centre lies over max(3 px, 5% of the radius) from the marker's
+                              # prediction is searched from the prediction too ...
+PREDICTION_GAIN = 2.0         # ... and that outline kept if its centre's standard error is under half the others'
 
 
 def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma, rng, name, r_px0, phi):
@@ -393,23 +399,31 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     if not math.isfinite(sigma):
         sigma = blur if math.isfinite(blur) else 0.5
         warnings.append(f"{name}: the ball marker's edges gave no blur measurement; {sigma:.2f} px assumed")
-    starts = [(a, alpha)]
+    # (start, and how many times better its centre's standard error must be to be kept over the others)
+    starts = [(a, alpha, 1.0)]
     # the strongest edges can be a reflection all round a few pixels inside the rim (a horizon hugging it
     # on a bright ball), out of the rim search's reach: then the rim is also looked for from the radius
     # the marker predicts, and the outline whose centre is better fixed kept
     if f * math.tan(alpha) < (1.0 - WIDE_SHORTFALL) * r_px0:
-        starts.append((a, math.atan(r_px0 / f)))
+        starts.append((a, math.atan(r_px0 / f), 1.0))
+    # and a bright reflection hugging part of the rim, where the rim's own step is faint, can draw the
+    # first outline sideways, several pixels from the marker's prediction (whose worst error was 4.9 px
+    # on 30 views of a 60 px ball): then the rim is looked for from the prediction as well, kept only
+    # when it fixes the centre clearly better (between outlines about as good the choice is noise)
+    first_off = np.linalg.norm(cone.project(a[None], K, dist, model)[0] - cone.project(a0[None], K, dist, model)[0])
+    if first_off > max(PREDICTION_OFF[0], PREDICTION_OFF[1] * r_px0):
+        starts.append((a0, alpha0, PREDICTION_GAIN))
     found, failure = [], None
-    for a_s, alpha_s in starts:
+    for a_s, alpha_s, gain in starts:
         try:
-            found.append(_rim_outline(gray, lin, usable_px, a_s, alpha_s, K, dist, model, f, blur, sigma, rng, name,
-                                      r_px0, phi))
+            found.append((gain, _rim_outline(gray, lin, usable_px, a_s, alpha_s, K, dist, model, f, blur, sigma, rng,
+                                             name, r_px0, phi)))
         except CalibrationError as exc:
             failure = failure or exc
     if not found:
         raise failure
-    a, alpha, rays, err, edges, inl_ok, bins, refl, csig = min(found, key=lambda r: r[-1] if math.isfinite(r[-1])
-                                                               else math.inf)
+    a, alpha, rays, err, edges, inl_ok, bins, refl, csig = min(
+        found, key=lambda g_r: g_r[0] * g_r[1][-1] if math.isfinite(g_r[1][-1]) else math.inf)[1]
     ok = edges.ok
     # weighted as in the fit: the bins whose rim is sharp say how well the outline fits
     wi = edges.weight[ok][inl_ok]
