@@ -162,14 +162,18 @@ def test_a_horizon_3px_inside_a_high_reflectivity_ball_does_not_pull_the_rim_in(
     assert abs(res.radius_px - truth["radius_px"]) < 0.1
 
 
+def _located_hazard_view(seed: int, hz: BallHazards):
+    """The rig of ``seed`` and one view of its ball with the hazards ``hz``, located: (result, truth)."""
+    sc = default_scene(np.random.default_rng(seed))
+    codes, truth = render_hazard_ball_view(sc, SPEC, hz, seed)
+    return locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV), truth
+
+
 def test_a_horizon_and_a_light_at_the_rim_of_a_brighter_ball_are_caught_by_the_self_check():
     # reflectivity 0.93 (a rim step of 7% of the background), the horizon 0.75 px inside the lower left and a
     # light 0.4 px inside the left: too near the rim to be told from it; the radius comes out 0.11 px small
-    sc = default_scene(np.random.default_rng(64))
-    hz = BallHazards(reflectivity=0.934, horizon_inside_px=0.75, horizon_side_deg=135.0, rim_light_inside_px=0.43,
-                     rim_light_side_deg=175.5)
-    codes, truth = render_hazard_ball_view(sc, SPEC, hz, 64)
-    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    res, truth = _located_hazard_view(64, BallHazards(reflectivity=0.934, horizon_inside_px=0.75, horizon_side_deg=135.0,
+                                                      rim_light_inside_px=0.43, rim_light_side_deg=175.5))
     # the case is off the targets ...
     assert abs(res.radius_px - truth["radius_px"]) > 0.1 or np.linalg.norm(res.center_px - truth["center_px"]) > 0.15
     problems = ball_self_check([res])
@@ -182,11 +186,8 @@ def test_a_first_outline_drawn_inside_and_sideways_is_searched_again_from_the_ma
     # 4.3 px small and 2.9 px sideways (4.6 px from the marker's prediction); from it, and from the radius
     # the marker predicts round its centre, the outline stayed 2.9 and 1.0 px off. From the prediction the
     # rim is found, and the check still says the centre is less well fixed than it should be
-    sc = default_scene(np.random.default_rng(62))
-    hz = BallHazards(reflectivity=0.925, horizon_inside_px=0.75, horizon_side_deg=90.0, rim_light_inside_px=1.2,
-                     rim_light_side_deg=45.0)
-    codes, truth = render_hazard_ball_view(sc, SPEC, hz, 62)
-    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    res, truth = _located_hazard_view(62, BallHazards(reflectivity=0.925, horizon_inside_px=0.75, horizon_side_deg=90.0,
+                                                      rim_light_inside_px=1.2, rim_light_side_deg=45.0))
     assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
     assert abs(res.radius_px - truth["radius_px"]) < 0.1
     assert "fix the centre only" in " ".join(ball_self_check([res]))
@@ -197,10 +198,7 @@ def test_a_horizon_hugging_the_rim_all_round_does_not_hide_the_rim():
     # all round, the strongest edges there, and the first outline lands 4 px inside, out of the rim search's
     # reach (from there alone the radius came out 2.6 px small); from the radius the marker predicts the rim
     # is found
-    sc = default_scene(np.random.default_rng(70))
-    hz = BallHazards(reflectivity=0.897, horizon_inside_px=0.5, horizon_side_deg=0.0)
-    codes, truth = render_hazard_ball_view(sc, SPEC, hz, 70)
-    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    res, truth = _located_hazard_view(70, BallHazards(reflectivity=0.897, horizon_inside_px=0.5, horizon_side_deg=0.0))
     assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
     assert abs(res.radius_px - truth["radius_px"]) < 0.1
 
