@@ -266,6 +266,7 @@ def test_a_wide_search_drawn_sideways_is_searched_again_from_the_marker_s_predic
     assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
     assert abs(res.radius_px - truth["radius_px"]) < 0.1
     assert not ball_self_check([res])
+    assert any("found from the prediction" in w for w in res.warnings)   # the operator is told what happened
 
 
 def test_a_wrong_ball_size_is_caught_by_the_radius_check(hazard_views):

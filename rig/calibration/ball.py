@@ -422,8 +422,11 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
             failure = failure or exc
     if not found:
         raise failure
-    a, alpha, rays, err, edges, inl_ok, bins, refl, csig = min(
-        found, key=lambda g_r: g_r[0] * g_r[1][-1] if math.isfinite(g_r[1][-1]) else math.inf)[1]
+    gain, kept = min(found, key=lambda g_r: g_r[0] * g_r[1][-1] if math.isfinite(g_r[1][-1]) else math.inf)
+    a, alpha, rays, err, edges, inl_ok, bins, refl, csig = kept
+    if gain != 1.0:
+        warnings.append(f"{name}: the strongest edges drew the first outline {first_off:.1f} px from the marker's "
+                        f"prediction (a bright reflection along part of the rim); the rim was found from the prediction")
     ok = edges.ok
     # weighted as in the fit: the bins whose rim is sharp say how well the outline fits
     wi = edges.weight[ok][inl_ok]
