@@ -180,6 +180,22 @@ def test_a_horizon_and_a_light_at_the_rim_of_a_brighter_ball_are_caught_by_the_s
     assert problems and "fix the centre only" in " ".join(problems)   # ... and the check says so
 
 
+def test_a_small_far_marker_s_poorer_prediction_is_searched_again_wider():
+    # benchmark view 306/0 with its ball 1.6 times as far (a 40 px radius, a metre away): the small marker's
+    # pose puts the ball's centre 8.1 px off, beyond the wide search's +-5.9 px along half the outline, and no
+    # rim was found round its outline (refused: "too little of the ball's rim stands out"); searched twice as
+    # wide, the ball is found
+    from rig.benchmarks.ball_hazards import set_views
+
+    sc, views = set_views(306, 1, only=0, distance=1.6)
+    hz, codes, truth = views[0]
+    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
+    assert abs(res.radius_px - truth["radius_px"]) < 0.1
+    assert np.linalg.norm(res.predicted_center_px - truth["center_px"]) > 6.0   # the prediction was that far off
+    assert any("search 12 px wide" in w for w in res.warnings)                    # and the operator is told
+
+
 def test_a_first_outline_drawn_inside_and_sideways_is_searched_again_from_the_marker_s_prediction():
     # the horizon 0.75 px inside the lower rim of a 0.925 ball, a light 1.2 px inside the lower right: the
     # horizon's reflection deeper in is the strongest edge all round, and the wide search's outline lands

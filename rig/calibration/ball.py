@@ -6,7 +6,9 @@
    bottom-left of a marker frame with x right, y up, z out of the face) times the ball's known offset
    in the marker frame gives the ball centre; with the ball radius that predicts its outline.
 2. Radial edge search: along rays from the predicted centre through the predicted outline, the
-   strongest derivative-of-Gaussian response is found to a fraction of a pixel; round that first
+   strongest derivative-of-Gaussian response is found to a fraction of a pixel (within
+   max(5 px, 15% of the radius) of the predicted outline; when no rim is found round what that
+   gives, twice as wide, for a small marker far off whose prediction is poorer); round that first
    fit the rim itself is then located twice by ``rig.calibration.ball_rim`` (the outermost
    darker-inside edge of each ray, told apart from reflections just inside it, each ray weighted
    by how well it fixes the rim, its blur bounded by the one measured on the marker's edges);
@@ -354,6 +356,21 @@ def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma,
     return a, alpha, rays, err, edges, inl_ok, bins, refl, csig
 
 
+def _wide_search(gray, a0, alpha0, K, dist, model, f, rng, name, r_px0, phi, half_width):
+    """The first outline (axis, half-angle): the strongest edge per ray within +-``half_width`` px of
+    the marker's predicted outline, fitted robustly."""
+    ctr = cone.project(a0[None], K, dist, model)[0]
+    outline = cone.project(cone.outline_dirs(a0, alpha0, phi), K, dist, model)
+    pts, strength = _edge_search(gray, ctr, outline, half_width)
+    ok = strength > 0
+    if ok.sum() < 24:
+        raise CalibrationError(f"{name}: the ball's outline is mostly outside the image: centre the ball in the "
+                               f"probe camera's view")
+    # weak responses (flat regions) are not edges: keep those above a robust floor
+    ok &= strength > 0.25 * np.median(strength[ok])
+    return _fit_or_fail(cone.rays(pts[ok], K, dist, model), f, rng, 1.5, None, name, r_px0)[:2]
+
+
 def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndarray, model: str = "pinhole",
                 name: str = "", n_rays: int = 360, seed: int = 0, inverse: np.ndarray | None = None) -> BallResult:
     """Find the ball in one probe view (see the module docstring). ``inverse``: the probe camera's
@@ -379,47 +396,49 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     r_px0 = f * math.tan(alpha0)
     phi = np.arange(n_rays) * (2 * math.pi / n_rays)
     rng = np.random.default_rng(seed)
-    a, alpha = a0, alpha0
     warnings: list[str] = []
-    # a wide search round the marker's prediction (the strongest edge per ray) finds the ball
-    half_width = max(5.0, 0.15 * r_px0)
-    ctr = cone.project(a[None], K, dist, model)[0]
-    outline = cone.project(cone.outline_dirs(a, alpha, phi), K, dist, model)
-    pts, strength = _edge_search(gray, ctr, outline, half_width)
-    ok = strength > 0
-    if ok.sum() < 24:
-        raise CalibrationError(f"{name}: the ball's outline is mostly outside the image: centre the ball in the "
-                               f"probe camera's view")
-    # weak responses (flat regions) are not edges: keep those above a robust floor
-    ok &= strength > 0.25 * np.median(strength[ok])
-    a, alpha = _fit_or_fail(cone.rays(pts[ok], K, dist, model), f, rng, 1.5, None, name, r_px0)[:2]
     lin = linear_table(inverse)[codes]
     usable_px = codes < ball_silhouette.SATURATED
     sigma = ball_silhouette.printed_edge_blur(lin, usable_px, _marker_corners(R, t, spec, K, dist, model))
     if not math.isfinite(sigma):
         sigma = blur if math.isfinite(blur) else 0.5
         warnings.append(f"{name}: the ball marker's edges gave no blur measurement; {sigma:.2f} px assumed")
-    # (start, and how many times better its centre's standard error must be to be kept over the others)
-    starts = [(a, alpha, 1.0)]
-    # the strongest edges can be a reflection all round a few pixels inside the rim (a horizon hugging it
-    # on a bright ball), out of the rim search's reach: then the rim is also looked for from the radius
-    # the marker predicts, and the outline whose centre is better fixed kept
-    if f * math.tan(alpha) < (1.0 - WIDE_SHORTFALL) * r_px0:
-        starts.append((a, math.atan(r_px0 / f), 1.0))
-    # and a bright reflection hugging part of the rim, where the rim's own step is faint, can draw the
-    # first outline sideways, several pixels from the marker's prediction (whose worst error was 4.9 px
-    # on 30 views of a 60 px ball): then the rim is looked for from the prediction as well, kept only
-    # when it fixes the centre clearly better (between outlines about as good the choice is noise)
-    first_off = np.linalg.norm(cone.project(a[None], K, dist, model)[0] - cone.project(a0[None], K, dist, model)[0])
-    if first_off > max(PREDICTION_OFF[0], PREDICTION_OFF[1] * r_px0):
-        starts.append((a0, alpha0, PREDICTION_GAIN))
+    # a wide search round the marker's prediction (the strongest edge per ray) finds the ball. A small
+    # marker far off predicts the centre less well (up to 8-13 px on a 40 px ball a metre away): when no
+    # rim is found round that search's outline, it runs again twice as wide
     found, failure = [], None
-    for a_s, alpha_s, gain in starts:
+    for half_width in (max(5.0, 0.15 * r_px0), max(10.0, 0.3 * r_px0)):   # px
         try:
-            found.append((gain, _rim_outline(gray, lin, usable_px, a_s, alpha_s, K, dist, model, f, blur, sigma, rng,
-                                             name, r_px0, phi)))
+            a, alpha = _wide_search(gray, a0, alpha0, K, dist, model, f, rng, name, r_px0, phi, half_width)
         except CalibrationError as exc:
             failure = failure or exc
+            continue
+        # (start, and how many times better its centre's standard error must be to be kept over the others)
+        starts = [(a, alpha, 1.0)]
+        # the strongest edges can be a reflection all round a few pixels inside the rim (a horizon hugging
+        # it on a bright ball), out of the rim search's reach: then the rim is also looked for from the
+        # radius the marker predicts, and the outline whose centre is better fixed kept
+        if f * math.tan(alpha) < (1.0 - WIDE_SHORTFALL) * r_px0:
+            starts.append((a, math.atan(r_px0 / f), 1.0))
+        # and a bright reflection hugging part of the rim, where the rim's own step is faint, can draw the
+        # first outline sideways, several pixels from the marker's prediction (whose worst error was 4.9 px
+        # on 30 views of a 60 px ball): then the rim is looked for from the prediction as well, kept only
+        # when it fixes the centre clearly better (between outlines about as good the choice is noise)
+        first_off = np.linalg.norm(cone.project(a[None], K, dist, model)[0] - cone.project(a0[None], K, dist, model)[0])
+        if first_off > max(PREDICTION_OFF[0], PREDICTION_OFF[1] * r_px0):
+            starts.append((a0, alpha0, PREDICTION_GAIN))
+        for a_s, alpha_s, gain in starts:
+            try:
+                found.append((gain, _rim_outline(gray, lin, usable_px, a_s, alpha_s, K, dist, model, f, blur, sigma,
+                                                 rng, name, r_px0, phi)))
+            except CalibrationError as exc:
+                failure = failure or exc
+        if found:
+            if half_width > max(5.0, 0.15 * r_px0):
+                warnings.append(f"{name}: the marker's prediction lay so far from the ball that it was found only by a "
+                                f"search {half_width:.0f} px wide: check ball_offset_m, or show the marker larger "
+                                f"(nearer the camera)")
+            break
     if not found:
         raise failure
     gain, kept = min(found, key=lambda g_r: g_r[0] * g_r[1][-1] if math.isfinite(g_r[1][-1]) else math.inf)
