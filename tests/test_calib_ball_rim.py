@@ -180,16 +180,22 @@ def test_a_horizon_and_a_light_at_the_rim_of_a_brighter_ball_are_caught_by_the_s
     assert problems and "fix the centre only" in " ".join(problems)   # ... and the check says so
 
 
+def _located_benchmark_view(scene: int, view: int, distance: float = 1.0):
+    """View ``view`` of the ball-hazard benchmark's set ``scene`` (its ball ``distance`` times as far),
+    located: (result, hazards, truth)."""
+    from rig.benchmarks.ball_hazards import set_views
+
+    sc, views = set_views(scene, view + 1, only=view, distance=distance)
+    hz, codes, truth = views[0]
+    return locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV), hz, truth
+
+
 def test_a_small_far_marker_s_poorer_prediction_is_searched_again_wider():
     # benchmark view 306/0 with its ball 1.6 times as far (a 40 px radius, a metre away): the small marker's
     # pose puts the ball's centre 8.1 px off, beyond the wide search's +-5.9 px along half the outline, and no
     # rim was found round its outline (refused: "too little of the ball's rim stands out"); searched twice as
     # wide, the ball is found
-    from rig.benchmarks.ball_hazards import set_views
-
-    sc, views = set_views(306, 1, only=0, distance=1.6)
-    hz, codes, truth = views[0]
-    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    res, _, truth = _located_benchmark_view(306, 0, 1.6)
     assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
     assert abs(res.radius_px - truth["radius_px"]) < 0.1
     assert np.linalg.norm(res.predicted_center_px - truth["center_px"]) > 6.0   # the prediction was that far off
@@ -259,11 +265,7 @@ def test_the_reflectivity_is_measured_near_the_rim_round_the_refined_outline(sce
     # read the reflectivity 0.040 and 0.026 low, and the radius came out 0.06 px small; from 2.1 px (1.3 px
     # past the blur), measured again round the silhouette's first fit: 0.005 high and 0.001 low, radius
     # within 0.01 px
-    from rig.benchmarks.ball_hazards import set_views
-
-    sc, views = set_views(scene, view + 1, only=view)
-    hz, codes, truth = views[0]
-    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    res, hz, truth = _located_benchmark_view(scene, view)
     assert abs(res.reflectivity - hz.reflectivity) < 0.015
     assert abs(res.radius_px - truth["radius_px"]) < 0.03
     assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.06
@@ -274,11 +276,7 @@ def test_a_wide_search_drawn_sideways_is_searched_again_from_the_marker_s_predic
     # inside the lower left of a rim whose own step is 8% of the background (a 0.92 ball) was the strongest
     # edge there, and the wide search's outline came out 10 px sideways of the marker's prediction (1.7 px
     # from the truth); the rim and silhouette fits from it stayed 10.5 px off (flagged by the self-check)
-    from rig.benchmarks.ball_hazards import set_views
-
-    sc, views = set_views(307, 3, only=2, distance=0.6)
-    hz, codes, truth = views[0]
-    res = locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+    res, _, truth = _located_benchmark_view(307, 2, 0.6)
     assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
     assert abs(res.radius_px - truth["radius_px"]) < 0.1
     assert not ball_self_check([res])
