@@ -356,12 +356,11 @@ def _rim_outline(gray, lin, usable_px, a, alpha, K, dist, model, f, blur, sigma,
     return a, alpha, rays, err, edges, inl_ok, bins, refl, csig
 
 
-def _wide_search(gray, a0, alpha0, K, dist, model, f, rng, name, r_px0, phi, half_width):
+def _wide_search(gray, a0, alpha0, pred_px, K, dist, model, f, rng, name, r_px0, phi, half_width):
     """The first outline (axis, half-angle): the strongest edge per ray within +-``half_width`` px of
-    the marker's predicted outline, fitted robustly."""
-    ctr = cone.project(a0[None], K, dist, model)[0]
+    the marker's predicted outline (its centre projected at ``pred_px``), fitted robustly."""
     outline = cone.project(cone.outline_dirs(a0, alpha0, phi), K, dist, model)
-    pts, strength = _edge_search(gray, ctr, outline, half_width)
+    pts, strength = _edge_search(gray, pred_px, outline, half_width)
     ok = strength > 0
     if ok.sum() < 24:
         raise CalibrationError(f"{name}: the ball's outline is mostly outside the image: centre the ball in the "
@@ -406,10 +405,11 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     # a wide search round the marker's prediction (the strongest edge per ray) finds the ball. A small
     # marker far off predicts the centre less well (up to 8-13 px on a 40 px ball a metre away): when no
     # rim is found round that search's outline, it runs again twice as wide
+    pred = cone.project(a0[None], K, dist, model)[0]
     found, failure = [], None
-    for half_width in (max(5.0, 0.15 * r_px0), max(10.0, 0.3 * r_px0)):   # px
+    for wider, half_width in enumerate((max(5.0, 0.15 * r_px0), max(10.0, 0.3 * r_px0))):   # px
         try:
-            a, alpha = _wide_search(gray, a0, alpha0, K, dist, model, f, rng, name, r_px0, phi, half_width)
+            a, alpha = _wide_search(gray, a0, alpha0, pred, K, dist, model, f, rng, name, r_px0, phi, half_width)
         except CalibrationError as exc:
             failure = failure or exc
             continue
@@ -424,7 +424,7 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
         # first outline sideways, several pixels from the marker's prediction (whose worst error was 4.9 px
         # on 30 views of a 60 px ball): then the rim is looked for from the prediction as well, kept only
         # when it fixes the centre clearly better (between outlines about as good the choice is noise)
-        first_off = np.linalg.norm(cone.project(a[None], K, dist, model)[0] - cone.project(a0[None], K, dist, model)[0])
+        first_off = np.linalg.norm(cone.project(a[None], K, dist, model)[0] - pred)
         if first_off > max(PREDICTION_OFF[0], PREDICTION_OFF[1] * r_px0):
             starts.append((a0, alpha0, PREDICTION_GAIN))
         for a_s, alpha_s, gain in starts:
@@ -434,7 +434,7 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
             except CalibrationError as exc:
                 failure = failure or exc
         if found:
-            if half_width > max(5.0, 0.15 * r_px0):
+            if wider:
                 warnings.append(f"{name}: the marker's prediction lay so far from the ball that it was found only by a "
                                 f"search {half_width:.0f} px wide: check ball_offset_m, or show the marker larger "
                                 f"(nearer the camera)")
@@ -455,7 +455,6 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
         warnings.append(f"{name}: only {used} of {searched} outline sectors agree: part of the rim has no contrast "
                         f"(a darker or lighter backdrop behind the ball helps)")
     ctr = cone.project(a[None], K, dist, model)[0]
-    pred = cone.project(a0[None], K, dist, model)[0]
     ellipse = None
     # the rim rays' own undistorted normalised coordinates (x/z, y/z), through the camera matrix
     used_rays = rays[inl_ok]

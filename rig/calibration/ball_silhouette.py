@@ -336,7 +336,8 @@ def rim_reflectivity(p: BinnedProfiles, sigma: float) -> Reflectivity:
     count = p.count[:m].reshape(-1, g, len(p.s)).sum(axis=1)
     value = (p.count[:m] * p.value[:m]).reshape(-1, g, len(p.s)).sum(axis=1) / np.maximum(count, 1e-9)
     usable = p.usable[:m].reshape(-1, g).all(axis=1)
-    inner = (p.s <= -RATIO_WINDOW[0] * sigma) & (p.s >= -(RATIO_WINDOW[0] * sigma + RATIO_LENGTH))
+    start = RATIO_WINDOW[0] * sigma
+    inner = (p.s <= -start) & (p.s >= -(start + RATIO_LENGTH))
     x = np.sqrt(-p.s[inner])[None, :]
     w, y = count[:, inner], value[:, inner]
     n = w.sum(axis=1)
