@@ -180,26 +180,76 @@ def test_a_horizon_and_a_light_at_the_rim_of_a_brighter_ball_are_caught_by_the_s
     assert problems and "fix the centre only" in " ".join(problems)   # ... and the check says so
 
 
-def _located_benchmark_view(scene: int, view: int, distance: float = 1.0):
+def _located_benchmark_view(scene: int, view: int, distance: float = 1.0, spec=SPEC):
     """View ``view`` of the ball-hazard benchmark's set ``scene`` (its ball ``distance`` times as far),
-    located: (result, hazards, truth)."""
+    located with the board ``spec``: (result, hazards, truth)."""
     from rig.benchmarks.ball_hazards import set_views
 
     sc, views = set_views(scene, view + 1, only=view, distance=distance)
     hz, codes, truth = views[0]
-    return locate_ball(codes, SPEC, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV), hz, truth
+    return locate_ball(codes, spec, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV), hz, truth
 
 
-def test_a_small_far_marker_s_poorer_prediction_is_searched_again_wider():
-    # benchmark view 306/0 with its ball 1.6 times as far (a 40 px radius, a metre away): the small marker's
-    # pose puts the ball's centre 8.1 px off, beyond the wide search's +-5.9 px along half the outline, and no
-    # rim was found round its outline (refused: "too little of the ball's rim stands out"); searched twice as
-    # wide, the ball is found
-    res, _, truth = _located_benchmark_view(306, 0, 1.6)
+def _twin_predictions(scene: int, view: int, distance: float) -> list[np.ndarray]:
+    """The ball centres (px) the ball marker's two poses predict in that benchmark view."""
+    from rig.benchmarks.ball_hazards import set_views
+    from rig.calibration.ball import marker_poses
+    from rig.calibration.outline_cone import project
+
+    sc, views = set_views(scene, view + 1, only=view, distance=distance)
+    K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
+    out = []
+    for R, t, _ in marker_poses(views[0][1], SPEC, K, dist):
+        c = R @ np.asarray(SPEC.ball_marker.ball_offset_m) + t
+        out.append(project((c / np.linalg.norm(c))[None], K, dist, "pinhole")[0])
+    return out
+
+
+def test_the_marker_pose_that_places_the_ball_where_it_is_found_is_the_one_checked():
+    # benchmark view 300/0 with its ball 1.6 times as far (a 36 px radius, a metre away): the small marker's
+    # two poses reproject its corners to 0.03 and 0.13 px, and the better-fitting one puts the ball 12.6 px
+    # off and at a distance that predicts a 33.7 px radius, which the radius check (6%) took for an outline
+    # inside the rim. The ball, located from it, lies in the other pose's direction: that one is checked
+    res, _, truth = _located_benchmark_view(300, 0, 1.6)
+    first, other = (np.linalg.norm(p - truth["center_px"]) for p in _twin_predictions(300, 0, 1.6))
+    assert first > 10.0 and other < 3.0                                            # the ambiguity, in truth
+    assert np.linalg.norm(res.predicted_center_px - truth["center_px"]) < 3.0
     assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
     assert abs(res.radius_px - truth["radius_px"]) < 0.1
-    assert np.linalg.norm(res.predicted_center_px - truth["center_px"]) > 6.0   # the prediction was that far off
-    assert any("search 12 px wide" in w for w in res.warnings)                    # and the operator is told
+    assert ball_self_check([res]) == []
+
+
+def test_where_no_rim_is_found_round_one_marker_pose_the_other_is_searched():
+    # view 306/2 at 1.6 times the distance: the better-fitting pose puts the centre 22 px off, beyond the
+    # wide search, and the view was refused ("too little of the ball's rim stands out"); the other pose's
+    # prediction (3 px off) finds the ball
+    res, _, truth = _located_benchmark_view(306, 2, 1.6)
+    assert np.linalg.norm(_twin_predictions(306, 2, 1.6)[0] - truth["center_px"]) > 15.0
+    assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
+    assert abs(res.radius_px - truth["radius_px"]) < 0.1
+    assert not any("search" in w for w in res.warnings)
+
+
+@pytest.mark.parametrize("scene,view", [(306, 0), (302, 2)])
+def test_a_ball_offset_3cm_wrong_is_caught_by_the_self_check(scene, view):
+    # the ball's offset from the marker 3 cm too long along the marker's x (0.13 m for 0.10): the prediction
+    # lands about 20 px off a 40 px ball. View 306/0 is found all the same by the search twice as wide (the
+    # operator is told of it) and the self-check names the offset, 20 px from the ball; in view 302/2 another
+    # round edge near the prediction was taken for the rim, 21 px off the ball, and the rim's fit shows it
+    from dataclasses import replace
+
+    wrong = replace(SPEC, ball_marker=replace(SPEC.ball_marker, ball_offset_m=(0.13, 0.0, -0.02)))
+    res, _, truth = _located_benchmark_view(scene, view, 1.6, wrong)
+    assert np.linalg.norm(res.predicted_center_px - truth["center_px"]) > 15.0
+    found = ball_self_check([res])
+    if scene == 306:
+        assert np.linalg.norm(res.center_px - truth["center_px"]) < 0.15
+        assert abs(res.radius_px - truth["radius_px"]) < 0.1
+        assert any("search 12 px wide" in w for w in res.warnings)
+        assert "check ball_offset_m" in " ".join(found)
+    else:
+        assert np.linalg.norm(res.center_px - truth["center_px"]) > 15.0
+        assert found
 
 
 def test_a_first_outline_drawn_inside_and_sideways_is_searched_again_from_the_marker_s_prediction():

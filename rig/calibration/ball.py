@@ -5,10 +5,13 @@
    pose estimation", IJCV 2014; corners in OpenCV's order: top-left, top-right, bottom-right,
    bottom-left of a marker frame with x right, y up, z out of the face) times the ball's known offset
    in the marker frame gives the ball centre; with the ball radius that predicts its outline.
+   A small marker, or one far off, has two IPPE poses that reproject its corners about equally
+   well (``marker_poses``); where they place the ball apart, both are used (below), and the one
+   reported is the one that places the ball in the direction it was found.
 2. Radial edge search: along rays from the predicted centre through the predicted outline, the
    strongest derivative-of-Gaussian response is found to a fraction of a pixel (within
    max(5 px, 15% of the radius) of the predicted outline; when no rim is found round what that
-   gives, twice as wide, for a small marker far off whose prediction is poorer); round that first
+   gives, from the marker's other pose, then twice as wide from each); round that first
    fit the rim itself is then located twice by ``rig.calibration.ball_rim`` (the outermost
    darker-inside edge of each ray, told apart from reflections just inside it, each ray weighted
    by how well it fixes the rim, its blur bounded by the one measured on the marker's edges);
@@ -76,8 +79,12 @@ class BallResult:
     reflectivity_spread: float = float("nan")  # how far its sectors' reflectivities disagree (interquartile range)
 
 
-def marker_pose(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinhole", name: str = ""):
-    """Marker-to-camera (R, t) from the ball marker's corners, and the corners' reprojection RMS (px)."""
+def marker_poses(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinhole", name: str = ""
+                 ) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """Both marker-to-camera poses (R, t, corners' reprojection RMS in px) that IPPE finds for the ball
+    marker's corners, the better-fitting first. A small marker, or one far off, is nearly ambiguous:
+    its two poses reproject its corners about equally well yet tilt it differently, and the ball's
+    offset from the marker turns with that tilt (up to 10-22 px apart on a 40 px ball a metre off)."""
     import cv2
 
     gray = to_gray(image)
@@ -98,13 +105,38 @@ def marker_pose(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinho
         pts, Kp, Dp = normalised_points(c, model, K, dist), np.eye(3), None
     else:
         pts, Kp, Dp = c, K, np.asarray(dist, float)
-    ok, rv, tv = cv2.solvePnP(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_IPPE_SQUARE)
-    if not ok:
+    try:
+        n, rvs, tvs, _ = cv2.solvePnPGeneric(obj, pts, Kp, Dp, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    except cv2.error:
+        n = 0
+    poses = []
+    for rv, tv in zip(rvs, tvs) if n else ():
+        R, _ = cv2.Rodrigues(rv)
+        t = np.asarray(tv, np.float64).reshape(3)
+        proj = cone.project(obj @ R.T + t, K, dist, model)
+        rms = float(np.sqrt(np.mean(np.sum((proj - c) ** 2, axis=1))))
+        if np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and math.isfinite(rms):
+            poses.append((R, t, rms))
+    if not poses:
         raise CalibrationError(f"{name}: the ball marker's pose could not be solved: show it less obliquely")
-    R, _ = cv2.Rodrigues(rv)
-    t = tv.reshape(3)
-    proj = cone.project(obj @ R.T + t, K, dist, model)
-    return R, t, float(np.sqrt(np.mean(np.sum((proj - c) ** 2, axis=1))))
+    return sorted(poses, key=lambda p: p[2])
+
+
+def marker_pose(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinhole", name: str = ""):
+    """Marker-to-camera (R, t) from the ball marker's corners, and the corners' reprojection RMS (px):
+    the better-fitting of the two IPPE poses (``marker_poses``)."""
+    return marker_poses(image, spec, K, dist, model, name)[0]
+
+
+def _predicted_ball(R: np.ndarray, t: np.ndarray, bm, K, dist, model: str, f: float):
+    """The ball a marker pose predicts: its centre's direction (unit, camera frame), its outline's
+    half-angle, its centre projected (px) and its radius (px); None when it falls behind the camera."""
+    c = R @ np.asarray(bm.ball_offset_m, float) + t
+    d = float(np.linalg.norm(c))
+    if not (c[2] > 0 and d > bm.ball_radius_m):
+        return None
+    a0, alpha0 = c / d, math.asin(bm.ball_radius_m / d)
+    return a0, alpha0, cone.project(a0[None], K, dist, model)[0], f * math.tan(alpha0)
 
 
 def _marker_corners(R: np.ndarray, t: np.ndarray, spec: BoardSpec, K, dist, model: str) -> np.ndarray:
@@ -379,20 +411,25 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
 
     K = np.asarray(K, float)
     dist = np.asarray(dist, float)
-    R, t, mk_rms = marker_pose(image, spec, K, dist, model, name)
+    twins = marker_poses(image, spec, K, dist, model, name)
+    R, t, _ = twins[0]
     codes = to_gray(image)
     gray = codes.astype(np.float32)
     blur = _marker_blur(gray, R, t, spec, K, dist, model)
     bm = spec.ball_marker
-    c_pred = R @ np.asarray(bm.ball_offset_m, float) + t
-    dc = float(np.linalg.norm(c_pred))
-    if not (c_pred[2] > 0 and dc > bm.ball_radius_m):
+    f = math.sqrt(K[0, 0] * K[1, 1])
+    # (the ball's predicted direction, half-angle, centre (px) and radius (px), and the corners' RMS) per pose
+    preds = []
+    for Rk, tk, rms in twins:
+        p = _predicted_ball(Rk, tk, bm, K, dist, model, f)
+        if p is not None:
+            preds.append((*p, rms))
+    if not preds:
         raise CalibrationError(f"{name}: the marker places the ball behind the camera: check [ball_marker] "
                                f"ball_offset_m (marker frame: x right, y up, z out of the face)")
-    a0 = c_pred / dc
-    alpha0 = math.asin(bm.ball_radius_m / dc)
-    f = math.sqrt(K[0, 0] * K[1, 1])
-    r_px0 = f * math.tan(alpha0)
+    # the second pose counts only where it places the ball apart from the first
+    apart = max(PREDICTION_OFF[0], PREDICTION_OFF[1] * preds[0][3])
+    preds = preds[:2 if len(preds) == 2 and np.linalg.norm(preds[1][2] - preds[0][2]) > apart else 1]
     phi = np.arange(n_rays) * (2 * math.pi / n_rays)
     rng = np.random.default_rng(seed)
     warnings: list[str] = []
@@ -402,37 +439,46 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     if not math.isfinite(sigma):
         sigma = blur if math.isfinite(blur) else 0.5
         warnings.append(f"{name}: the ball marker's edges gave no blur measurement; {sigma:.2f} px assumed")
-    # a wide search round the marker's prediction (the strongest edge per ray) finds the ball. A small
-    # marker far off predicts the centre less well (up to 8-13 px on a 40 px ball a metre away): when no
-    # rim is found round that search's outline, it runs again twice as wide
-    pred = cone.project(a0[None], K, dist, model)[0]
+    # a wide search round the marker's prediction (the strongest edge per ray) finds the ball. Where it
+    # finds no rim, the search runs from the marker's other pose (a small marker, or one far off, has two
+    # that reproject its corners about equally well, and the better-fitting one placed a 40 px ball's
+    # centre 8-22 px off in 7 of 50 views a metre away), then again twice as wide from each: the marker's
+    # corners, found to a few tenths of a pixel, predict the centre less well from afar
     found, failure = [], None
-    for wider, half_width in enumerate((max(5.0, 0.15 * r_px0), max(10.0, 0.3 * r_px0))):   # px
-        try:
-            a, alpha = _wide_search(gray, a0, alpha0, pred, K, dist, model, f, rng, name, r_px0, phi, half_width)
-        except CalibrationError as exc:
-            failure = failure or exc
-            continue
-        # (start, and how many times better its centre's standard error must be to be kept over the others)
-        starts = [(a, alpha, 1.0)]
-        # the strongest edges can be a reflection all round a few pixels inside the rim (a horizon hugging
-        # it on a bright ball), out of the rim search's reach: then the rim is also looked for from the
-        # radius the marker predicts, and the outline whose centre is better fixed kept
-        if f * math.tan(alpha) < (1.0 - WIDE_SHORTFALL) * r_px0:
-            starts.append((a, math.atan(r_px0 / f), 1.0))
-        # and a bright reflection hugging part of the rim, where the rim's own step is faint, can draw the
-        # first outline sideways, several pixels from the marker's prediction (whose worst error was 4.9 px
-        # on 30 views of a 60 px ball): then the rim is looked for from the prediction as well, kept only
-        # when it fixes the centre clearly better (between outlines about as good the choice is noise)
-        first_off = np.linalg.norm(cone.project(a[None], K, dist, model)[0] - pred)
-        if first_off > max(PREDICTION_OFF[0], PREDICTION_OFF[1] * r_px0):
-            starts.append((a0, alpha0, PREDICTION_GAIN))
-        for a_s, alpha_s, gain in starts:
+    for wider in range(2):
+        for k_search in range(len(preds)):
+            a0, alpha0, pred, r_px0, _ = preds[k_search]
+            half_width = (max(5.0, 0.15 * r_px0), max(10.0, 0.3 * r_px0))[wider]   # px
             try:
-                found.append((gain, _rim_outline(gray, lin, usable_px, a_s, alpha_s, K, dist, model, f, blur, sigma,
-                                                 rng, name, r_px0, phi)))
+                a, alpha = _wide_search(gray, a0, alpha0, pred, K, dist, model, f, rng, name, r_px0, phi, half_width)
             except CalibrationError as exc:
                 failure = failure or exc
+                continue
+            # what follows starts from the pose whose prediction lies nearest that first outline
+            first = cone.project(a[None], K, dist, model)[0]
+            first_off, k = min((float(np.linalg.norm(first - p[2])), j) for j, p in enumerate(preds))
+            a0, alpha0, pred, r_px0, _ = preds[k]
+            # (start, and how many times better its centre's standard error must be to be kept over the others)
+            starts = [(a, alpha, 1.0)]
+            # the strongest edges can be a reflection all round a few pixels inside the rim (a horizon hugging
+            # it on a bright ball), out of the rim search's reach: then the rim is also looked for from the
+            # radius the marker predicts, and the outline whose centre is better fixed kept
+            if f * math.tan(alpha) < (1.0 - WIDE_SHORTFALL) * r_px0:
+                starts.append((a, math.atan(r_px0 / f), 1.0))
+            # and a bright reflection hugging part of the rim, where the rim's own step is faint, can draw the
+            # first outline sideways, several pixels from the marker's prediction (whose worst error was 4.9 px
+            # on 30 views of a 60 px ball): then the rim is looked for from the prediction as well, kept only
+            # when it fixes the centre clearly better (between outlines about as good the choice is noise)
+            if first_off > max(PREDICTION_OFF[0], PREDICTION_OFF[1] * r_px0):
+                starts.append((a0, alpha0, PREDICTION_GAIN))
+            for a_s, alpha_s, gain in starts:
+                try:
+                    found.append((gain, _rim_outline(gray, lin, usable_px, a_s, alpha_s, K, dist, model, f, blur,
+                                                     sigma, rng, name, r_px0, phi)))
+                except CalibrationError as exc:
+                    failure = failure or exc
+            if found:
+                break
         if found:
             if wider:
                 warnings.append(f"{name}: the marker's prediction lay so far from the ball that it was found only by a "
@@ -466,6 +512,9 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
         ellipse = {"center_px": [float(ex), float(ey)], "semi_axes_px": [float(major), float(minor)],
                    "angle_deg": float(ang % 180.0), "coordinates": "undistorted"}
     bias, share = ball_rim.sector_bias(bins.phi[ok][inl_ok], err[inl_ok], wi)
+    # the marker's pose is the one that places the ball in the direction it was found (the two poses
+    # differ chiefly in that direction): its prediction is the one reported and checked against
+    a0, alpha0, pred, r_px0, mk_rms = max(preds, key=lambda p: float(p[0] @ a))
     return BallResult(name, a, float(alpha), ctr, float(f * math.tan(alpha)), float(1.0 / math.sin(alpha)), pred,
                       float(np.linalg.norm(pred - ctr)), edge_rms, used, searched, ellipse, mk_rms, warnings,
                       float(r_px0), bias.tolist(), share.tolist(), csig, float(refl.median), float(sigma),
@@ -510,6 +559,12 @@ def combine(results: list[BallResult], K, dist, model: str, radius_m: float | No
 
 
 RADIUS_TOL = 0.06     # fitted radius against the marker's prediction, relative
+# the fitted centre against the marker's prediction: max(8 px, a quarter of the radius). With the
+# marker's pose that places the ball in the direction it was found, the prediction was at worst 4.9 px
+# off on 30 views of a 60 px ball and 4.8 px on 50 views of a 40 px ball a metre off; a ball_offset_m
+# 3 cm wrong put it 9-30 px off in 13 of 15 views (7 of which took another round edge near the
+# prediction for the rim: this line cannot see those, the others caught them)
+PREDICTION_TOL = (8.0, 0.25)
 SECTOR_TOL_PX = 0.25   # a sector's mean residual about the fitted outline ...
 SECTOR_SHARE = 0.08    # ... in a sector that carries this share of the fit's weight (1/8 is an even share)
 # the centre's standard error: on 93 simulated hazard views (horizons 0.5-3 px and lights 0.4-3 px inside the
@@ -529,6 +584,8 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
                ) -> list[str]:
     """What in the ball views says the outline is biased, one line each (empty: nothing).
 
+    - the fitted centre against the one the marker predicts (a wrong ``ball_offset_m``, or another
+      round edge taken for the rim);
     - the fitted radius against the one the marker predicts from its distance and ``ball_radius_m``
       (an outline taken inside the rim, a wrong ball size or offset);
     - per 45-degree sector of the outline that carries weight in the fit, the mean residual of the
@@ -543,6 +600,11 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
     """
     out = []
     for r in results:
+        tol = max(PREDICTION_TOL[0], PREDICTION_TOL[1] * r.radius_px)
+        if not r.prediction_error_px <= tol:
+            out.append(f"{r.name}: the ball was found {r.prediction_error_px:.1f} px from where the marker places it "
+                       f"(over {tol:.0f} px): check ball_offset_m and the marker's id; if they are right, another "
+                       f"round edge near the ball was taken for its rim")
         if math.isfinite(r.predicted_radius_px) and abs(r.radius_px / r.predicted_radius_px - 1.0) > radius_tol:
             out.append(f"{r.name}: the marker predicts a {r.predicted_radius_px:.1f} px radius, the rim fits "
                        f"{r.radius_px:.1f} px: check ball_radius_m and ball_offset_m; if they are right, an edge inside "

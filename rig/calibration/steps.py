@@ -273,9 +273,6 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
         guide.append("move the ball (or tilt the camera) so that the horizon's reflection lies well inside the rim, "
                      "not within a few pixels of it; light the background behind the ball evenly; keep bright lights "
                      "from grazing its rim; add views from other positions")
-    pe = max(r.prediction_error_px for r in found)
-    if pe > 0.25 * fitted.radius_px:
-        guide.append(f"the marker predicted the ball {pe:.1f} px away from its outline: re-measure ball_offset_m")
     status = "fail" if fails else "pass"
     msg = (f"centre ({fitted.center_px[0]:.2f}, {fitted.center_px[1]:.2f}) px, radius {fitted.radius_px:.2f} px, "
            f"distance {fitted.distance:.2f} ball radii" + ("; " + "; ".join(fails) if fails else ""))
