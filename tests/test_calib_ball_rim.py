@@ -357,3 +357,23 @@ def test_a_top_level_ball_marker_or_unknown_key_in_the_set_is_refused(tmp_path):
         with pytest.raises(InputError, match=msg) as ei:
             load_set(tmp_path)
         assert "\n" not in str(ei.value)
+
+
+def test_the_centre_s_limit_tightens_for_an_outline_of_fewer_bins():
+    from rig.calibration.ball import CENTRE_SIGMA_PX, centre_sigma_limit
+
+    assert centre_sigma_limit(90) == CENTRE_SIGMA_PX == centre_sigma_limit(180)
+    assert centre_sigma_limit(60) == pytest.approx(CENTRE_SIGMA_PX * (2 / 3) ** 0.5)
+    assert 0 < centre_sigma_limit(0) < centre_sigma_limit(36)
+
+
+@pytest.mark.parametrize("scene,view", [(301, 0), (307, 4)])
+def test_a_small_bright_ball_off_the_targets_is_caught(scene, view):
+    # views of a 0.944 and a 0.92 ball at 1.6 times the distance (40 and 36 px; outlines of 60 bins) with a
+    # horizon 2-3 px inside the rim: the centre came out 0.24 and 0.15 px off with standard errors of 0.034,
+    # under the 0.04 px limit, and passed. With the limit tightened for fewer bins, a view off the targets
+    # is flagged
+    res, _, truth = _located_benchmark_view(scene, view, 1.6)
+    off = np.linalg.norm(res.center_px - truth["center_px"]) > 0.15 or abs(res.radius_px - truth["radius_px"]) > 0.1
+    assert res.edges_searched == 60
+    assert not off or ball_self_check([res])

@@ -570,14 +570,27 @@ SECTOR_SHARE = 0.08    # ... in a sector that carries this share of the fit's we
 # the centre's standard error: on 93 simulated hazard views (horizons 0.5-3 px and lights 0.4-3 px inside the
 # rim, reflectivity 0.7-0.94, with and without the camera's response) those within the targets scored 0.006-0.061
 # and their centre errors ran to 1.4 times it (median; 3.2 at the 90th percentile: the error is mostly bias the
-# residuals do not show); the three over the targets 0.076-0.189. At 0.04, 3.2 times is 0.13 px, within the target
+# residuals do not show); the three over the targets 0.076-0.189. At 0.04, 3.2 times is 0.13 px, within the target.
+# That bias is correlated round the rim, so fewer bins do not average it down as they do the noise: on 490 views
+# of sets 100-117, 200-219 (with and without the lens's blur) and 300-309 (0.6, 1 and 1.6 times as far) the
+# centre error of those within the targets ran to 1.22 / 1.35 / 1.72 times its standard error (median; 1.82 /
+# 2.82 / 3.36 at the 90th percentile) with 180 / 90 / 60 bins, and at 0.04 px three of the 60-bin views off
+# the targets passed. Below CENTRE_SIGMA_BINS bins the limit is therefore on the standard error the view's
+# scatter would give with that many: CENTRE_SIGMA_PX times sqrt(bins / CENTRE_SIGMA_BINS)
 CENTRE_SIGMA_PX = 0.04
+CENTRE_SIGMA_BINS = 90
 # the sectors' reflectivities, interquartile range: 0.013-0.092 on 186 simulated hazard views within the
 # targets (the benchmark's sets 100-117 and 200-219; 0.40 on one more, where a horizon hugs part of the rim);
 # 0.65 where the reflection of a horizon 0.8 px inside the rim, the ground beyond it, sat in the ratio's
 # window along half the rim (the median then read 0.18 on a 0.78 ball)
 REFLECTIVITY_SPREAD = 0.15
 _SIDES = ("right", "lower right", "lower", "lower left", "left", "upper left", "upper", "upper right")
+
+
+def centre_sigma_limit(bins: int) -> float:
+    """The self-check's limit on the centre's standard error (px) for an outline of ``bins`` angular
+    bins: CENTRE_SIGMA_PX, tightened as sqrt(bins / CENTRE_SIGMA_BINS) below CENTRE_SIGMA_BINS."""
+    return CENTRE_SIGMA_PX * math.sqrt(min(1.0, max(int(bins), 1) / CENTRE_SIGMA_BINS))
 
 
 def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector_tol_px: float = SECTOR_TOL_PX
@@ -619,7 +632,9 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
             out.append(f"{r.name}: the rim's reflectivity reads differently round the ball (its sectors' middle half "
                        f"spans {r.reflectivity_spread:.2f}): an edge just inside the rim on some sides (a horizon "
                        f"hugging it) was taken for the ball's own reflection")
-        if not r.center_sigma_px <= CENTRE_SIGMA_PX:
-            out.append(f"{r.name}: the rim's points fix the centre only to {r.center_sigma_px:.3f} px: reflections just "
-                       f"inside the rim (a horizon, a light) or a backdrop matching the ball disturb too much of it")
+        limit = centre_sigma_limit(r.edges_searched)
+        if not r.center_sigma_px <= limit:
+            out.append(f"{r.name}: the rim's points fix the centre only to {r.center_sigma_px:.3f} px (limit {limit:.3f} "
+                       f"px): reflections just inside the rim (a horizon, a light) or a backdrop matching the ball "
+                       f"disturb too much of it")
     return out
