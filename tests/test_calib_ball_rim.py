@@ -377,3 +377,75 @@ def test_a_small_bright_ball_off_the_targets_is_caught(scene, view):
     off = np.linalg.norm(res.center_px - truth["center_px"]) > 0.15 or abs(res.radius_px - truth["radius_px"]) > 0.1
     assert res.edges_searched == 60
     assert not off or ball_self_check([res])
+
+
+def test_an_offset_that_puts_the_ball_behind_the_camera_is_one_line_of_guidance():
+    # 5 m out of the marker's face, towards the camera and past it, under either of the marker's poses
+    from dataclasses import replace
+
+    from rig.calibration.board import CalibrationError
+
+    wrong = replace(SPEC, ball_marker=replace(SPEC.ball_marker, ball_offset_m=(0.1, 0.0, 5.0)))
+    with pytest.raises(CalibrationError, match="places the ball behind the camera: check .*ball_offset_m"):
+        _located_benchmark_view(300, 0, 1.0, wrong)
+
+
+def _printed_quad(corners: np.ndarray, blur: float = 0.45, ss: int = 8, n: int = 120) -> np.ndarray:
+    """A dark convex quadrilateral (corners (4, 2) clockwise on screen, pixel-centre coordinates) printed on
+    white, in linear light: each pixel the mean over ss x ss sub-samples of whether they lie inside (all
+    four half-planes), then blurred, with a little noise."""
+    import cv2
+
+    sub = (np.arange(n * ss) + 0.5) / ss - 0.5          # sub-sample centres, pixel-centre coordinates
+    x, y = np.meshgrid(sub, sub)
+    inside = np.ones(x.shape, bool)
+    for i in range(4):
+        (x0, y0), (x1, y1) = corners[i], corners[(i + 1) % 4]
+        inside &= (x1 - x0) * (y - y0) - (y1 - y0) * (x - x0) >= 0
+    big = np.where(inside, 0.04, 0.8).astype(np.float32)
+    img = big.reshape(n, ss, n, ss).mean(axis=(1, 3))
+    return cv2.GaussianBlur(img, (0, 0), blur) + np.random.default_rng(3).normal(0, 0.002, img.shape).astype(np.float32)
+
+
+def test_the_marker_s_corners_are_where_its_edges_meet_in_linear_light():
+    # a tilted, foreshortened square, and corners to start from that lie 0.4 px inside it and askew (as OpenCV's,
+    # refined on codes a response curve has bent, read a dark square smaller): the refined corners are the true ones
+    from rig.calibration.ball import refined_marker_corners
+
+    true = np.array([[31.3, 28.6], [86.1, 35.2], [80.7, 91.9], [27.4, 84.05]])
+    lin = _printed_quad(true)
+    centre = true.mean(axis=0)
+    start = true + 0.4 * (centre - true) / np.linalg.norm(centre - true, axis=1, keepdims=True)
+    start += np.array([[0.15, -0.1], [-0.2, 0.05], [0.1, 0.2], [-0.05, -0.15]])
+    got = refined_marker_corners(lin, np.ones(lin.shape, bool), start)
+    assert np.max(np.linalg.norm(got - true, axis=1)) < 0.03
+    assert np.max(np.linalg.norm(start - true, axis=1)) > 0.4
+
+
+def test_a_marker_edge_that_cannot_be_fitted_leaves_opencv_s_corners():
+    from rig.calibration.ball import refined_marker_corners
+
+    true = np.array([[31.3, 28.6], [86.1, 35.2], [80.7, 91.9], [27.4, 84.05]])
+    lin = _printed_quad(true)
+    usable = np.ones(lin.shape, bool)
+    usable[:, 75:] = False   # the right-hand edge saturated
+    start = true + 0.2
+    assert np.array_equal(refined_marker_corners(lin, usable, start), start)
+
+
+@pytest.mark.parametrize("configured", [(0.1, 0.0, -0.02), (0.11, 0.005, -0.02)])
+def test_the_views_measure_the_ball_s_offset_from_its_marker(configured):
+    # benchmark set 202 (a 60 px ball): its five views place the ball where the simulator put it beside the
+    # marker (ball_offset_m of the default board), whether the board says so or says 1.1 cm otherwise
+    from dataclasses import replace
+
+    from rig.benchmarks.ball_hazards import set_views
+    from rig.calibration.ball import measured_offset
+
+    spec = replace(SPEC, ball_marker=replace(SPEC.ball_marker, ball_offset_m=configured))
+    sc, views = set_views(202, 5)
+    found = [locate_ball(codes, spec, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
+             for _, codes, _ in views]
+    offset, spread = measured_offset(found)
+    assert np.linalg.norm(offset - np.asarray(SPEC.ball_marker.ball_offset_m)) < 0.002
+    assert spread < 0.003

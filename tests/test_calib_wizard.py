@@ -43,6 +43,10 @@ def test_wizard_meets_the_targets_on_simulated_views(small_set, tmp_path, capsys
     assert rep["focal_error_rel"] <= 0.005
     assert rep["ball_center_error_px"] <= 0.3
     assert rep["probe_to_scene_rotation_error_deg"] <= 0.5  # few, small views here; the full-size set meets 0.3
+    # the ball's offset from its marker, as the views measure it, against where the simulator put it
+    m = rep["steps"]["ball"]["metrics"]
+    board = json.loads((small_set / "calibration_set.json").read_text())["board"]
+    assert np.linalg.norm(np.subtract(m["ball_offset_measured_m"], board["ball_marker"]["ball_offset_m"])) < 0.004
     cal = wiz.load_calibration(tmp_path / "cal")
     truth = json.loads((small_set / "truth.json").read_text())
     # manifest-shaped records
@@ -165,3 +169,17 @@ def test_interactive_wizard_keeps_views_and_abandons_cleanly(small_set, tmp_path
     kept = [p for p in tmp_path.iterdir() if p.name.startswith("cal-views-")]
     assert len(kept) == 1 and len(list((kept[0] / "scene_intrinsics").glob("*.png"))) == 2
     assert any("corners" in s for s in said) and any("removed the last view" in s for s in said)
+
+
+def test_a_wrong_ball_offset_is_answered_with_the_one_the_views_measure(small_set, tmp_path, capsys):
+    bad = tmp_path / "set"
+    shutil.copytree(small_set, bad)
+    m = json.loads((bad / "calibration_set.json").read_text())
+    true = list(m["board"]["ball_marker"]["ball_offset_m"])
+    m["board"]["ball_marker"]["ball_offset_m"] = [true[0] + 0.012, true[1], true[2]]
+    (bad / "calibration_set.json").write_text(json.dumps(m))
+    _run(capsys, "calibrate", "--non-interactive", str(bad), "--out", str(tmp_path / "cal"))
+    step = json.loads((tmp_path / "cal" / "report.json").read_text())["steps"]["ball"]
+    assert np.linalg.norm(np.subtract(step["metrics"]["ball_offset_measured_m"], true)) < 0.004
+    said = [g for g in step["guidance"] if "the views place the ball at" in g]
+    assert said and "set ball_offset_m to that" in said[0]

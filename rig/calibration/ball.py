@@ -77,14 +77,19 @@ class BallResult:
     reflectivity: float = float("nan")    # the ball's reflectivity at its rim, as this view measured it
     blur_px: float = float("nan")         # the blur sigma of pixel-sampled edges, from the ball marker
     reflectivity_spread: float = float("nan")  # how far its sectors' reflectivities disagree (interquartile range)
+    offset_m: list[np.ndarray] = field(default_factory=list)  # the ball's centre in the marker's frame (m) by
+                                                              # each of its poses, nearest ball_offset_m first
 
 
-def marker_poses(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinhole", name: str = ""
-                 ) -> list[tuple[np.ndarray, np.ndarray, float]]:
+def marker_poses(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinhole", name: str = "",
+                 inverse: np.ndarray | None = None, refine: bool = False) -> list[tuple[np.ndarray, np.ndarray, float]]:
     """Both marker-to-camera poses (R, t, corners' reprojection RMS in px) that IPPE finds for the ball
     marker's corners, the better-fitting first. A small marker, or one far off, is nearly ambiguous:
     its two poses reproject its corners about equally well yet tilt it differently, and the ball's
-    offset from the marker turns with that tilt (up to 10-22 px apart on a 40 px ball a metre off)."""
+    offset from the marker turns with that tilt (up to 10-22 px apart on a 40 px ball a metre off).
+
+    refine: the corners as the square's four edges meet in linear light (``refined_marker_corners``;
+    ``inverse`` the camera's inverse response, None: sRGB) instead of OpenCV's sub-pixel corners."""
     import cv2
 
     gray = to_gray(image)
@@ -99,6 +104,8 @@ def marker_poses(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinh
         raise CalibrationError(f"{name}: ball marker id {mid} ({spec.dictionary}) not seen{others}: keep the marker beside "
                                f"the ball in view, flat, sharp and evenly lit, with its white margin visible")
     c = np.asarray(corners[seen.index(mid)], np.float64).reshape(4, 2)
+    if refine:
+        c = refined_marker_corners(linear_table(inverse)[gray], gray < ball_silhouette.SATURATED, c)
     half = spec.ball_marker.length_m / 2.0
     obj = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]], np.float64)
     if model == "fisheye":
@@ -120,6 +127,44 @@ def marker_poses(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinh
     if not poses:
         raise CalibrationError(f"{name}: the ball marker's pose could not be solved: show it less obliquely")
     return sorted(poses, key=lambda p: p[2])
+
+
+REFINE_MAX_PX = 1.5   # a refined marker corner further than this from OpenCV's is not trusted
+
+
+def refined_marker_corners(lin: np.ndarray, usable_px: np.ndarray, corners_px: np.ndarray) -> np.ndarray:
+    """The ball marker's four outer corners (px, OpenCV's order) where its edges, each located as a
+    blurred step in linear light (``ball_silhouette.printed_edge_fit``), meet.
+
+    OpenCV refines corners on the codes, and a blurred edge in codes that a response curve has
+    bent does not cross half-way where the light does: there the black square reads smaller. On
+    the simulated sensor that made the marker's distance about 2% long (its ball radius 0.6-0.7 px
+    small on 60 and 40 px balls) and the predicted centre 1.4-1.9 px off (median); from corners
+    where the edges fitted in linear light meet (each through the steps fitted on its two halves),
+    0.02-0.03 px large and 0.6-0.9 px off. Returns
+    ``corners_px`` unchanged when an edge cannot be fitted or a corner would move over
+    REFINE_MAX_PX."""
+    c = np.asarray(corners_px, np.float64).reshape(4, 2)
+    lines = []   # per edge, a point on it and its direction: through where its two halves' steps lie
+    for i in range(4):
+        ends = []
+        for span, at in (((0.15, 0.5), 0.325), ((0.5, 0.85), 0.675)):
+            fit = ball_silhouette.printed_edge_fit(lin, usable_px, c, i, span=span)
+            if fit is None:
+                return c
+            ends.append(c[i] + at * (c[(i + 1) % 4] - c[i]) + fit[1] * fit[2])
+        lines.append((ends[0], ends[1] - ends[0]))
+    out = np.empty_like(c)
+    for j in range(4):
+        (a1, d1), (a2, d2) = lines[(j - 1) % 4], lines[j]
+        A = np.array([d1, -d2]).T
+        if abs(np.linalg.det(A)) < 1e-6 * float(np.linalg.norm(d1) * np.linalg.norm(d2)):
+            return c
+        u = np.linalg.solve(A, a2 - a1)[0]
+        out[j] = a1 + u * d1
+    if not (np.all(np.isfinite(out)) and np.max(np.linalg.norm(out - c, axis=1)) <= REFINE_MAX_PX):
+        return c
+    return out
 
 
 def marker_pose(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinhole", name: str = ""):
@@ -447,7 +492,7 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     found, failure = [], None
     for wider in range(2):
         for k_search in range(len(preds)):
-            a0, alpha0, pred, r_px0, _ = preds[k_search]
+            a0, alpha0, pred, r_px0 = preds[k_search][:4]
             half_width = (max(5.0, 0.15 * r_px0), max(10.0, 0.3 * r_px0))[wider]   # px
             try:
                 a, alpha = _wide_search(gray, a0, alpha0, pred, K, dist, model, f, rng, name, r_px0, phi, half_width)
@@ -457,7 +502,7 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
             # what follows starts from the pose whose prediction lies nearest that first outline
             first = cone.project(a[None], K, dist, model)[0]
             first_off, k = min((float(np.linalg.norm(first - p[2])), j) for j, p in enumerate(preds))
-            a0, alpha0, pred, r_px0, _ = preds[k]
+            a0, alpha0, pred, r_px0 = preds[k][:4]
             # (start, and how many times better its centre's standard error must be to be kept over the others)
             starts = [(a, alpha, 1.0)]
             # the strongest edges can be a reflection all round a few pixels inside the rim (a horizon hugging
@@ -515,10 +560,23 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     # the marker's pose is the one that places the ball in the direction it was found (the two poses
     # differ chiefly in that direction): its prediction is the one reported and checked against
     a0, alpha0, pred, r_px0, mk_rms = max(preds, key=lambda p: float(p[0] @ a))
+    # where the ball lies in the marker's frame by each pose and the ball's size (``ball_offset_m`` measured;
+    # that pose first)
+    centre_m = a * (bm.ball_radius_m / math.sin(alpha))
+    # by the poses from the corners refined in linear light, which place the marker's distance right (see
+    # refined_marker_corners). The search above still starts from OpenCV's corners: started from these, every
+    # view's outline moved at the level of its noise, and on 490 simulated views those off the targets that the
+    # self-check passed went from 3 to 6 (views at its limits, flipping either way)
+    try:
+        refined = marker_poses(image, spec, K, dist, model, name, inverse=inverse, refine=True)
+    except CalibrationError:
+        refined = [(Rk, tk, rms) for Rk, tk, rms in twins]
+    offset_m = sorted((Rk.T @ (centre_m - tk) for Rk, tk, _ in refined),
+                      key=lambda o: float(np.linalg.norm(o - np.asarray(bm.ball_offset_m, float))))
     return BallResult(name, a, float(alpha), ctr, float(f * math.tan(alpha)), float(1.0 / math.sin(alpha)), pred,
                       float(np.linalg.norm(pred - ctr)), edge_rms, used, searched, ellipse, mk_rms, warnings,
                       float(r_px0), bias.tolist(), share.tolist(), csig, float(refl.median), float(sigma),
-                      float(refl.spread))
+                      float(refl.spread), offset_m)
 
 
 def linear_table(inverse: np.ndarray | None) -> np.ndarray:
@@ -533,6 +591,30 @@ def linear_table(inverse: np.ndarray | None) -> np.ndarray:
     if table.shape != (256,) or not np.all(np.isfinite(table)):
         raise CalibrationError("the probe camera's response must map the 256 codes of an 8-bit view to finite values")
     return table
+
+
+def measured_offset(results: list[BallResult], support_m: float = 0.005) -> tuple[np.ndarray, float] | None:
+    """Where the views place the ball's centre in the marker's frame (m; ``ball_offset_m`` as
+    measured), and the median distance of the views' from it; None when no view has one.
+
+    Each view places it by each of its marker's two poses (its fitted outline and ``ball_radius_m``
+    give the centre; the pose, from the marker's corners refined in linear light, the frame). Which
+    pose is the marker's cannot be told from ``ball_offset_m`` when that is what is wrong, so the
+    poses are chosen by the views' agreement: from the candidate that most others
+    lie within ``support_m`` of, each view takes its nearest, and the median of those is taken,
+    twice. On the simulated sets 200-209 (5 views each, a 60 px ball) that lay within 1.2 mm of
+    the true offset, on sets 300-309 at 1.6 times the distance within 3.3 mm."""
+    cands = [[np.asarray(o, float) for o in r.offset_m if np.all(np.isfinite(o))] for r in results]
+    cands = [c for c in cands if c]
+    if not cands:
+        return None
+    every = np.array([o for c in cands for o in c])
+    near = np.linalg.norm(every[:, None] - every[None], axis=2) <= support_m
+    med = every[int(np.argmax(near.sum(axis=1)))]
+    for _ in range(2):
+        chosen = np.array([min(c, key=lambda o: float(np.linalg.norm(o - med))) for c in cands])
+        med = np.median(chosen, axis=0)
+    return med, float(np.median(np.linalg.norm(chosen - med, axis=1)))
 
 
 def combine(results: list[BallResult], K, dist, model: str, radius_m: float | None) -> tuple[MirrorBall, dict]:

@@ -388,40 +388,51 @@ def printed_edge_blur(lin: np.ndarray, usable_px: np.ndarray, corners_px: np.nda
     outer edges (black border on white margin): per edge, the blurred step (level, slope, step)
     that fits its middle 60% best over a grid of positions and blurs; the median over the edges
     (NaN: none usable)."""
+    c = np.asarray(corners_px, float)
+    found = [e[0] for e in (printed_edge_fit(lin, usable_px, c, i, half) for i in range(4)) if e is not None]
+    return float(np.median(found)) if found else float("nan")
+
+
+def printed_edge_fit(lin: np.ndarray, usable_px: np.ndarray, corners_px: np.ndarray, i: int, half: float = 3.0,
+                     span: tuple[float, float] = (0.2, 0.8)) -> tuple[float, float, np.ndarray] | None:
+    """Edge ``i`` of a printed square (from corner i to corner i + 1 of ``corners_px``, (4, 2)) in
+    the linear image: the blurred step that fits the part of it within ``span`` (fractions of its
+    length from corner i; the middle 60% by default) best, within ``half`` px of the line through
+    the two corners. Returns (blur sigma px, the step's offset from that line px,
+    outward, to 0.005 px, and the outward unit normal), or None when the edge is too short or too
+    little of it is usable."""
     h, w = lin.shape
     c = np.asarray(corners_px, float)
-    centre = c.mean(axis=0)
+    p0, p1 = c[i], c[(i + 1) % 4]
+    t = p1 - p0
+    length = float(np.linalg.norm(t))
+    if not length > 4.0:
+        return None
+    t /= length
+    n = np.array([t[1], -t[0]])
+    if n @ ((p0 + p1) / 2 - c.mean(axis=0)) < 0:
+        n = -n
+    x0, x1 = max(0, math.floor(min(p0[0], p1[0]) - half - 2)), min(w - 1, math.ceil(max(p0[0], p1[0]) + half + 2))
+    y0, y1 = max(0, math.floor(min(p0[1], p1[1]) - half - 2)), min(h - 1, math.ceil(max(p0[1], p1[1]) + half + 2))
+    if x1 <= x0 or y1 <= y0:
+        return None
+    yy, xx = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+    q = np.stack([xx.ravel(), yy.ravel()], axis=1).astype(np.float64)
+    along, s = (q - p0) @ t, (q - p0) @ n
+    m = (along > span[0] * length) & (along < span[1] * length) & (np.abs(s) <= half)
+    m &= usable_px[q[:, 1].astype(int), q[:, 0].astype(int)]
+    if m.sum() < 20:
+        return None
+    s, v = s[m], lin[q[m, 1].astype(int), q[m, 0].astype(int)]
     sigmas = np.arange(0.25, 1.5 + 1e-9, 0.01)
     pos = np.arange(-1.0, 1.0 + 1e-9, 0.02)
-    found = []
-    for i in range(4):
-        p0, p1 = c[i], c[(i + 1) % 4]
-        t = p1 - p0
-        length = float(np.linalg.norm(t))
-        if not length > 4.0:
-            continue
-        t /= length
-        n = np.array([t[1], -t[0]])
-        if n @ ((p0 + p1) / 2 - centre) < 0:
-            n = -n
-        x0, x1 = max(0, math.floor(min(p0[0], p1[0]) - half - 2)), min(w - 1, math.ceil(max(p0[0], p1[0]) + half + 2))
-        y0, y1 = max(0, math.floor(min(p0[1], p1[1]) - half - 2)), min(h - 1, math.ceil(max(p0[1], p1[1]) + half + 2))
-        if x1 <= x0 or y1 <= y0:
-            continue
-        yy, xx = np.mgrid[y0:y1 + 1, x0:x1 + 1]
-        q = np.stack([xx.ravel(), yy.ravel()], axis=1).astype(np.float64)
-        along, s = (q - p0) @ t, (q - p0) @ n
-        m = (along > 0.2 * length) & (along < 0.8 * length) & (np.abs(s) <= half)
-        m &= usable_px[q[:, 1].astype(int), q[:, 0].astype(int)]
-        if m.sum() < 20:
-            continue
-        s, v = s[m], lin[q[m, 1].astype(int), q[m, 0].astype(int)]
-        # coarse grid first, then the 0.01 px grid round its best
-        best_s, best_e = _best_step(s, v, half, sigmas[::5], pos[::5])
-        fine_s = sigmas[np.abs(sigmas - best_s) <= 0.055]
-        fine_e = pos[np.abs(pos - best_e) <= 0.11]
-        found.append(_best_step(s, v, half, fine_s, fine_e)[0])
-    return float(np.median(found)) if found else float("nan")
+    # coarse grid first, then the 0.01 px grid of blurs round its best, then the position to 0.005 px
+    best_s, best_e = _best_step(s, v, half, sigmas[::5], pos[::5])
+    fine_s = sigmas[np.abs(sigmas - best_s) <= 0.055]
+    fine_e = pos[np.abs(pos - best_e) <= 0.11]
+    sigma, edge = _best_step(s, v, half, fine_s, fine_e)
+    edge = _best_step(s, v, half, np.array([sigma]), edge + np.arange(-0.02, 0.02 + 1e-9, 0.005))[1]
+    return sigma, edge, n
 
 
 def _best_step(s: np.ndarray, v: np.ndarray, half: float, sigmas: np.ndarray, pos: np.ndarray) -> tuple[float, float]:

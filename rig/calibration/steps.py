@@ -29,6 +29,9 @@ from rig.calibration.board import CalibrationError, make_charuco_detector
 from rig.calibration.calibration_set import STEPS, CalibrationSet
 from rig.calibration.records import FORMAT, compare_with_truth
 
+# the ball step tells the operator the offset its views measure when it lies this far (m) from
+# ball_offset_m, and three times further than the views' own scatter
+OFFSET_TOL_M = 0.003
 
 @dataclass(frozen=True)
 class Thresholds:
@@ -250,6 +253,10 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
          "marker_reprojection_px": [r.marker_reprojection_px for r in found], "center_px": list(fitted.center_px),
          "radius_px": fitted.radius_px, "distance": fitted.distance}
     m["views_set_aside"] = {r.name: own[r.name] for r in aside}
+    offset = ball.measured_offset(found)
+    configured = np.asarray(cset.board.ball_marker.ball_offset_m, float)
+    if offset is not None:
+        m["ball_offset_measured_m"], m["ball_offset_spread_m"] = offset[0].tolist(), offset[1]
     guide = errors + [w for r in found for w in r.warnings] + [
         f"{r.name} was left out of the ball's fit: {own[r.name][0]}" for r in aside]
     fails = []
@@ -259,6 +266,11 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
     if spread > th.ball_views_px:
         fails.append(f"views disagree by {spread:.2f} px")
         guide.append("the ball or the camera moved between views: fix both and capture again")
+    if offset is not None and np.linalg.norm(offset[0] - configured) > max(OFFSET_TOL_M, 3.0 * offset[1]):
+        x, y, z = offset[0]
+        guide.append(f"the views place the ball at ({x:.4f}, {y:.4f}, {z:.4f}) m in the marker's frame, "
+                     f"{1000 * np.linalg.norm(offset[0] - configured):.0f} mm from ball_offset_m "
+                     f"({', '.join(f'{v:g}' for v in configured)}): if neither was moved, set ball_offset_m to that")
     bias = ball.self_check(found)
     m["self_check"] = bias
     m["radius_vs_marker_rel"] = [r.radius_px / r.predicted_radius_px - 1.0 for r in found]
