@@ -7,7 +7,10 @@
    in the marker frame gives the ball centre; with the ball radius that predicts its outline.
    A small marker, or one far off, has two IPPE poses that reproject its corners about equally
    well (``marker_poses``); where they place the ball apart, both are used (below), and the one
-   reported is the one that places the ball in the direction it was found.
+   reported is the one that places the ball in the direction it was found. The search starts from
+   OpenCV's sub-pixel corners; the ball's offset in the marker's frame (``offset_m``,
+   ``measured_offset``) is measured from the corners where the marker's edges meet in linear
+   light (``refined_marker_corners``), which put its distance right where OpenCV's put it 1-2% long.
 2. Radial edge search: along rays from the predicted centre through the predicted outline, the
    strongest derivative-of-Gaussian response is found to a fraction of a pixel (within
    max(5 px, 15% of the radius) of the predicted outline; when no rim is found round what that
