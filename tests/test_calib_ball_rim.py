@@ -7,9 +7,11 @@ the reflected horizon lies 1-2 px inside the lower rim, and a bright light at gr
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
-from printed_square import printed_square
+from printed_square import printed_quad, printed_square
 from scipy.special import ndtr
 
 from rig.calibration import ball_rim
@@ -180,26 +182,38 @@ def test_a_horizon_and_a_light_at_the_rim_of_a_brighter_ball_are_caught_by_the_s
     assert problems and "fix the centre only" in " ".join(problems)   # ... and the check says so
 
 
-def _located_benchmark_view(scene: int, view: int, distance: float = 1.0, spec=SPEC):
+@functools.lru_cache(maxsize=16)
+def _benchmark_view(scene: int, view: int, distance: float = 1.0):
     """View ``view`` of the ball-hazard benchmark's set ``scene`` (its ball ``distance`` times as far),
-    located with the board ``spec``: (result, hazards, truth)."""
+    rendered once: (scene, hazards, codes, truth)."""
     from rig.benchmarks.ball_hazards import set_views
 
     sc, views = set_views(scene, view + 1, only=view, distance=distance)
-    hz, codes, truth = views[0]
+    return (sc, *views[0])
+
+
+def _located_benchmark_view(scene: int, view: int, distance: float = 1.0, spec=SPEC):
+    """That view located with the board ``spec``: (result, hazards, truth)."""
+    sc, hz, codes, truth = _benchmark_view(scene, view, distance)
     return locate_ball(codes, spec, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV), hz, truth
+
+
+def _with_ball_offset(offset):
+    """The default board with the ball's offset from its marker (m) set to ``offset``."""
+    from dataclasses import replace
+
+    return replace(SPEC, ball_marker=replace(SPEC.ball_marker, ball_offset_m=tuple(offset)))
 
 
 def _twin_predictions(scene: int, view: int, distance: float) -> list[np.ndarray]:
     """The ball centres (px) the ball marker's two poses predict in that benchmark view."""
-    from rig.benchmarks.ball_hazards import set_views
     from rig.calibration.ball import marker_poses
     from rig.calibration.outline_cone import project
 
-    sc, views = set_views(scene, view + 1, only=view, distance=distance)
+    sc, _, codes, _ = _benchmark_view(scene, view, distance)
     K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
     out = []
-    for R, t, _ in marker_poses(views[0][1], SPEC, K, dist):
+    for R, t, _ in marker_poses(codes, SPEC, K, dist):
         c = R @ np.asarray(SPEC.ball_marker.ball_offset_m) + t
         out.append(project((c / np.linalg.norm(c))[None], K, dist, "pinhole")[0])
     return out
@@ -236,10 +250,7 @@ def test_a_ball_offset_3cm_wrong_is_caught_by_the_self_check(scene, view):
     # lands about 20 px off a 40 px ball. View 306/0 is found all the same by the search twice as wide (the
     # operator is told of it) and the self-check names the offset, 20 px from the ball; in view 302/2 another
     # round edge near the prediction was taken for the rim, 21 px off the ball, and the rim's fit shows it
-    from dataclasses import replace
-
-    wrong = replace(SPEC, ball_marker=replace(SPEC.ball_marker, ball_offset_m=(0.13, 0.0, -0.02)))
-    res, _, truth = _located_benchmark_view(scene, view, 1.6, wrong)
+    res, _, truth = _located_benchmark_view(scene, view, 1.6, _with_ball_offset((0.13, 0.0, -0.02)))
     assert np.linalg.norm(res.predicted_center_px - truth["center_px"]) > 15.0
     found = ball_self_check([res])
     if scene == 306:
@@ -381,30 +392,10 @@ def test_a_small_bright_ball_off_the_targets_is_caught(scene, view):
 
 def test_an_offset_that_puts_the_ball_behind_the_camera_is_one_line_of_guidance():
     # 5 m out of the marker's face, towards the camera and past it, under either of the marker's poses
-    from dataclasses import replace
-
     from rig.calibration.board import CalibrationError
 
-    wrong = replace(SPEC, ball_marker=replace(SPEC.ball_marker, ball_offset_m=(0.1, 0.0, 5.0)))
     with pytest.raises(CalibrationError, match="places the ball behind the camera: check .*ball_offset_m"):
-        _located_benchmark_view(300, 0, 1.0, wrong)
-
-
-def _printed_quad(corners: np.ndarray, blur: float = 0.45, ss: int = 8, n: int = 120) -> np.ndarray:
-    """A dark convex quadrilateral (corners (4, 2) clockwise on screen, pixel-centre coordinates) printed on
-    white, in linear light: each pixel the mean over ss x ss sub-samples of whether they lie inside (all
-    four half-planes), then blurred, with a little noise."""
-    import cv2
-
-    sub = (np.arange(n * ss) + 0.5) / ss - 0.5          # sub-sample centres, pixel-centre coordinates
-    x, y = np.meshgrid(sub, sub)
-    inside = np.ones(x.shape, bool)
-    for i in range(4):
-        (x0, y0), (x1, y1) = corners[i], corners[(i + 1) % 4]
-        inside &= (x1 - x0) * (y - y0) - (y1 - y0) * (x - x0) >= 0
-    big = np.where(inside, 0.04, 0.8).astype(np.float32)
-    img = big.reshape(n, ss, n, ss).mean(axis=(1, 3))
-    return cv2.GaussianBlur(img, (0, 0), blur) + np.random.default_rng(3).normal(0, 0.002, img.shape).astype(np.float32)
+        _located_benchmark_view(300, 0, 1.0, _with_ball_offset((0.1, 0.0, 5.0)))
 
 
 def test_the_marker_s_corners_are_where_its_edges_meet_in_linear_light():
@@ -413,7 +404,7 @@ def test_the_marker_s_corners_are_where_its_edges_meet_in_linear_light():
     from rig.calibration.ball import refined_marker_corners
 
     true = np.array([[31.3, 28.6], [86.1, 35.2], [80.7, 91.9], [27.4, 84.05]])
-    lin = _printed_quad(true)
+    lin = printed_quad(true)
     centre = true.mean(axis=0)
     start = true + 0.4 * (centre - true) / np.linalg.norm(centre - true, axis=1, keepdims=True)
     start += np.array([[0.15, -0.1], [-0.2, 0.05], [0.1, 0.2], [-0.05, -0.15]])
@@ -426,7 +417,7 @@ def test_a_marker_edge_that_cannot_be_fitted_leaves_opencv_s_corners():
     from rig.calibration.ball import refined_marker_corners
 
     true = np.array([[31.3, 28.6], [86.1, 35.2], [80.7, 91.9], [27.4, 84.05]])
-    lin = _printed_quad(true)
+    lin = printed_quad(true)
     usable = np.ones(lin.shape, bool)
     usable[:, 75:] = False   # the right-hand edge saturated
     start = true + 0.2
@@ -437,15 +428,9 @@ def test_a_marker_edge_that_cannot_be_fitted_leaves_opencv_s_corners():
 def test_the_views_measure_the_ball_s_offset_from_its_marker(configured):
     # benchmark set 202 (a 60 px ball): its five views place the ball where the simulator put it beside the
     # marker (ball_offset_m of the default board), whether the board says so or says 1.1 cm otherwise
-    from dataclasses import replace
-
-    from rig.benchmarks.ball_hazards import set_views
     from rig.calibration.ball import measured_offset
 
-    spec = replace(SPEC, ball_marker=replace(SPEC.ball_marker, ball_offset_m=configured))
-    sc, views = set_views(202, 5)
-    found = [locate_ball(codes, spec, sc.probe_cam.K, np.array(sc.probe_cam.distortion), inverse=INV)
-             for _, codes, _ in views]
+    found = [_located_benchmark_view(202, v, 1.0, _with_ball_offset(configured))[0] for v in range(5)]
     offset, spread = measured_offset(found)
     assert np.linalg.norm(offset - np.asarray(SPEC.ball_marker.ball_offset_m)) < 0.002
     assert spread < 0.003

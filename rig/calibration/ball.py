@@ -93,22 +93,36 @@ def marker_poses(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinh
 
     refine: the corners as the square's four edges meet in linear light (``refined_marker_corners``;
     ``inverse`` the camera's inverse response, None: sRGB) instead of OpenCV's sub-pixel corners."""
+    codes = to_gray(image)
+    c = _detect_marker(codes, spec, name)
+    if refine:
+        c = refined_marker_corners(linear_table(inverse)[codes], codes < ball_silhouette.SATURATED, c)
+    return _poses_from_corners(c, spec, K, dist, model, name)
+
+
+def _detect_marker(codes: np.ndarray, spec: BoardSpec, name: str) -> np.ndarray:
+    """The ball marker's four corners (px, OpenCV's order) as OpenCV's ArUco detector finds and refines
+    them on the grey codes."""
     import cv2
 
-    gray = to_gray(image)
     dp = cv2.aruco.DetectorParameters()
     dp.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     det = cv2.aruco.ArucoDetector(spec.aruco_dictionary(), dp)
-    corners, ids, _ = det.detectMarkers(gray)
+    corners, ids, _ = det.detectMarkers(codes)
     mid = spec.ball_marker.id
     seen = [] if ids is None else [int(i) for i in np.ravel(ids)]
     if mid not in seen:
         others = f" (saw ids {', '.join(map(str, sorted(seen)[:8]))})" if seen else ""
         raise CalibrationError(f"{name}: ball marker id {mid} ({spec.dictionary}) not seen{others}: keep the marker beside "
                                f"the ball in view, flat, sharp and evenly lit, with its white margin visible")
-    c = np.asarray(corners[seen.index(mid)], np.float64).reshape(4, 2)
-    if refine:
-        c = refined_marker_corners(linear_table(inverse)[gray], gray < ball_silhouette.SATURATED, c)
+    return np.asarray(corners[seen.index(mid)], np.float64).reshape(4, 2)
+
+
+def _poses_from_corners(c: np.ndarray, spec: BoardSpec, K, dist, model: str, name: str
+                        ) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """``marker_poses`` from the marker's corners ``c`` (px)."""
+    import cv2
+
     half = spec.ball_marker.length_m / 2.0
     obj = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]], np.float64)
     if model == "fisheye":
@@ -141,12 +155,11 @@ def refined_marker_corners(lin: np.ndarray, usable_px: np.ndarray, corners_px: n
 
     OpenCV refines corners on the codes, and a blurred edge in codes that a response curve has
     bent does not cross half-way where the light does: there the black square reads smaller. On
-    the simulated sensor that made the marker's distance about 2% long (its ball radius 0.6-0.7 px
-    small on 60 and 40 px balls) and the predicted centre 1.4-1.9 px off (median); from corners
-    where the edges fitted in linear light meet (each through the steps fitted on its two halves),
-    0.02-0.03 px large and 0.6-0.9 px off. Returns
-    ``corners_px`` unchanged when an edge cannot be fitted or a corner would move over
-    REFINE_MAX_PX."""
+    290 views of the simulated sensor that made the marker's distance 0.6-1.9% long and the ball's
+    predicted centre 1.25-1.89 px off (medians per set); from corners where the edges fitted in
+    linear light meet (each through the steps fitted on its two halves), 0.00-0.02% and
+    0.06-0.19 px. Returns ``corners_px`` unchanged when an edge cannot be fitted or a corner would
+    move over REFINE_MAX_PX."""
     c = np.asarray(corners_px, np.float64).reshape(4, 2)
     lines = []   # per edge, a point on it and its direction: through where its two halves' steps lie
     for i in range(4):
@@ -459,9 +472,10 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
 
     K = np.asarray(K, float)
     dist = np.asarray(dist, float)
-    twins = marker_poses(image, spec, K, dist, model, name)
-    R, t, _ = twins[0]
     codes = to_gray(image)
+    corners = _detect_marker(codes, spec, name)
+    twins = _poses_from_corners(corners, spec, K, dist, model, name)
+    R, t, _ = twins[0]
     gray = codes.astype(np.float32)
     blur = _marker_blur(gray, R, t, spec, K, dist, model)
     bm = spec.ball_marker
@@ -490,7 +504,7 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     # a wide search round the marker's prediction (the strongest edge per ray) finds the ball. Where it
     # finds no rim, the search runs from the marker's other pose (a small marker, or one far off, has two
     # that reproject its corners about equally well, and the better-fitting one placed a 40 px ball's
-    # centre 8-22 px off in 7 of 50 views a metre away), then again twice as wide from each: the marker's
+    # centre 8-22 px off in 9 of 50 views a metre away), then again twice as wide from each: the marker's
     # corners, found to a few tenths of a pixel, predict the centre less well from afar
     found, failure = [], None
     for wider in range(2):
@@ -563,17 +577,16 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     # the marker's pose is the one that places the ball in the direction it was found (the two poses
     # differ chiefly in that direction): its prediction is the one reported and checked against
     a0, alpha0, pred, r_px0, mk_rms = max(preds, key=lambda p: float(p[0] @ a))
-    # where the ball lies in the marker's frame by each pose and the ball's size (``ball_offset_m`` measured;
-    # that pose first)
-    centre_m = a * (bm.ball_radius_m / math.sin(alpha))
-    # by the poses from the corners refined in linear light, which place the marker's distance right (see
-    # refined_marker_corners). The search above still starts from OpenCV's corners: started from these, every
+    # where the ball lies in the marker's frame (``ball_offset_m`` measured) by each pose from the corners
+    # refined in linear light, which place the marker's distance right (see refined_marker_corners), nearest
+    # ball_offset_m first. The search above still starts from OpenCV's corners: started from these, every
     # view's outline moved at the level of its noise, and on 490 simulated views those off the targets that the
     # self-check passed went from 3 to 6 (views at its limits, flipping either way)
+    centre_m = a * (bm.ball_radius_m / math.sin(alpha))
     try:
-        refined = marker_poses(image, spec, K, dist, model, name, inverse=inverse, refine=True)
+        refined = _poses_from_corners(refined_marker_corners(lin, usable_px, corners), spec, K, dist, model, name)
     except CalibrationError:
-        refined = [(Rk, tk, rms) for Rk, tk, rms in twins]
+        refined = twins
     offset_m = sorted((Rk.T @ (centre_m - tk) for Rk, tk, _ in refined),
                       key=lambda o: float(np.linalg.norm(o - np.asarray(bm.ball_offset_m, float))))
     return BallResult(name, a, float(alpha), ctr, float(f * math.tan(alpha)), float(1.0 / math.sin(alpha)), pred,

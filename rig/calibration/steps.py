@@ -33,6 +33,7 @@ from rig.calibration.records import FORMAT, compare_with_truth
 # ball_offset_m, and three times further than the views' own scatter
 OFFSET_TOL_M = 0.003
 
+
 @dataclass(frozen=True)
 class Thresholds:
     """Pass/fail limits shown to the operator.
