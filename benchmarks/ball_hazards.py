@@ -12,13 +12,17 @@ calibration step combines them (``combine``, the median). Truth is the projectio
 With ``--lens`` the optical blur acts before the pixel's area, a lens's continuous PSF
 (``render_radiance``'s ``lens``), instead of the few-tap kernel on the pixel grid that the
 project's rendered sets have. ``--ball-distance K`` moves the ball and its marker K times as far from
-the camera (the ball's image radius, about 60 px, over K).
+the camera (the ball's image radius, about 60 px, over K). ``--jpeg Q`` passes every view through
+JPEG at quality Q (OpenCV's libjpeg, 4:2:0) before it is located, as a webcam's MJPG or a camera's
+JPEG would deliver it; ``--bayer`` through an RGGB mosaic demosaiced by OpenCV's bilinear filter
+(on the codes: a camera demosaics before its tone curve, so this is the harsher order).
 
 Targets: centre within 0.15 px and radius within 0.1 px, per view and per set; a view off them that
 the self-check passes is *missed*, a view within them that it fails a *false alarm*.
 
     python -m benchmarks.ball_hazards [--sets 18] [--views 5] [--first 100] [--reflectivity LO HI]
-                                      [--srgb] [--lens] [--ball-distance K] [--json FILE]
+                                      [--srgb] [--lens] [--ball-distance K] [--jpeg Q] [--bayer]
+                                      [--json FILE]
 
 Prints a line per view and the summary; ``--json`` writes the rows and the summary.
 """
@@ -67,8 +71,32 @@ def set_views(seed: int, n_views: int, reflectivity: tuple[float, float] = (0.7,
     return sc, views
 
 
+def degrade(codes: np.ndarray, jpeg: int | None = None, bayer: bool = False) -> np.ndarray:
+    """8-bit RGB (or, without ``bayer``, grey) codes as a camera's pipeline might hand them over:
+    through an RGGB mosaic and OpenCV's bilinear demosaic (``bayer``), then JPEG at quality ``jpeg``
+    (None: none)."""
+    import cv2
+
+    out = np.ascontiguousarray(codes)
+    if bayer:
+        raw = np.empty(out.shape[:2], out.dtype)
+        raw[0::2, 0::2], raw[0::2, 1::2] = out[0::2, 0::2, 0], out[0::2, 1::2, 1]
+        raw[1::2, 0::2], raw[1::2, 1::2] = out[1::2, 0::2, 1], out[1::2, 1::2, 2]
+        out = cv2.cvtColor(raw, cv2.COLOR_BayerBG2RGB)   # OpenCV names an RGGB mosaic BG (from its second row)
+    if jpeg is not None:
+        grey = out.ndim == 2
+        ok, buf = cv2.imencode(".jpg", out if grey else np.ascontiguousarray(out[..., ::-1]),
+                               [cv2.IMWRITE_JPEG_QUALITY, int(jpeg)])
+        if not ok:
+            raise RuntimeError("OpenCV could not encode a JPEG")
+        dec = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR)
+        out = dec if grey else np.ascontiguousarray(dec[..., ::-1])
+    return out
+
+
 def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
-        reflectivity: tuple[float, float] = (0.7, 0.95), say=print, lens: bool = False, distance: float = 1.0) -> dict:
+        reflectivity: tuple[float, float] = (0.7, 0.95), say=print, lens: bool = False, distance: float = 1.0,
+        jpeg: int | None = None, bayer: bool = False) -> dict:
     """Locate the ball in every view of ``sets`` sets; returns {"views": [...], "sets": [...], "summary": {...}}."""
     from rig.calibration import ball
     from sim.calibration_views import _default_board, default_sensor
@@ -81,6 +109,7 @@ def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
         K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
         found = []
         for v, (hz, codes, truth) in enumerate(views):
+            codes = degrade(codes, jpeg, bayer)
             row = {"set": seed, "view": v, "reflectivity": hz.reflectivity, "horizon_inside_px": hz.horizon_inside_px,
                    "light_inside_px": hz.rim_light_inside_px, "true_radius_px": float(truth["radius_px"])}
             t0 = time.perf_counter()
@@ -132,6 +161,7 @@ def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
         "linearised_through": "sRGB" if srgb else "the sensor's inverse response",
         "blur": "a lens's, before the pixel" if lens else "on the pixel grid",
         "ball_distance_scale": distance,
+        "jpeg_quality": jpeg, "bayer": bayer,
         "median_radius_px": float(np.median([r["true_radius_px"] for r in located])) if located else math.nan,
     }
     return {"views": rows, "sets": set_rows, "summary": summary}
@@ -171,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lens", action="store_true", help="render the blur before the pixel's area (a lens's PSF)")
     ap.add_argument("--ball-distance", type=float, default=1.0, metavar="K",
                     help="the ball K times as far as the rig draws it (its image radius, about 60 px, over K)")
+    ap.add_argument("--jpeg", type=int, metavar="Q", help="pass every view through JPEG at quality Q (1-100)")
+    ap.add_argument("--bayer", action="store_true", help="pass every view through an RGGB mosaic and a bilinear demosaic")
     ap.add_argument("--json", type=Path, help="write the rows and the summary here")
     a = ap.parse_args(argv)
     if a.sets < 1 or a.views < 1:
@@ -179,11 +211,15 @@ def main(argv: list[str] | None = None) -> int:
     if not 0.5 <= a.ball_distance <= 2.5:
         print("error: --ball-distance must be between 0.5 and 2.5 (the ball must stay in view and resolved)", file=sys.stderr)
         return 2
+    if a.jpeg is not None and not 1 <= a.jpeg <= 100:
+        print("error: --jpeg must be a quality from 1 to 100", file=sys.stderr)
+        return 2
     lo, hi = a.reflectivity
     if not 0.05 < lo <= hi < 1.0:
         print("error: --reflectivity needs 0.05 < LO <= HI < 1", file=sys.stderr)
         return 2
-    out = run(a.sets, a.views, a.first, a.srgb, (lo, hi), lens=a.lens, distance=a.ball_distance)
+    out = run(a.sets, a.views, a.first, a.srgb, (lo, hi), lens=a.lens, distance=a.ball_distance,
+              jpeg=a.jpeg, bayer=a.bayer)
     s = out["summary"]
     print(f"{s['views']} views ({s['refused']} refused): {s['off_target']} off the targets, {s['missed']} of them "
           f"missed by the self-check, {s['false_alarms']} false alarms; worst centre {s['worst_centre_px']:.3f} px, "

@@ -434,3 +434,18 @@ def test_the_views_measure_the_ball_s_offset_from_its_marker(configured):
     offset, spread = measured_offset(found)
     assert np.linalg.norm(offset - np.asarray(SPEC.ball_marker.ball_offset_m)) < 0.002
     assert spread < 0.003
+
+
+def test_a_ball_view_that_went_through_jpeg_fails_the_self_check_with_what_to_do():
+    # q90 put 18 of 50 views at 1x off the targets (radius up to +0.33 px), 7 of them past every other
+    # line of the check; the same view saved losslessly carries no such line
+    from benchmarks.ball_hazards import degrade
+
+    sc, _, codes, _ = _benchmark_view(202, 0)
+    K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
+    kept = locate_ball(codes, SPEC, K, dist, inverse=INV, name="kept")
+    lossy = locate_ball(degrade(codes, jpeg=90), SPEC, K, dist, inverse=INV, name="lossy")
+    assert kept.jpeg_ratio > 0.9 and not any("JPEG" in p for p in ball_self_check([kept]))
+    assert lossy.jpeg_ratio < 0.8
+    lines = [p for p in ball_self_check([lossy]) if "JPEG" in p]
+    assert len(lines) == 1 and "losslessly" in lines[0] and lines[0].startswith("lossy:")

@@ -183,3 +183,21 @@ def test_a_wrong_ball_offset_is_answered_with_the_one_the_views_measure(small_se
     assert np.linalg.norm(np.subtract(step["metrics"]["ball_offset_measured_m"], true)) < 0.004
     said = [g for g in step["guidance"] if "the views place the ball at" in g]
     assert said and "set ball_offset_m to that" in said[0]
+
+
+def test_ball_views_that_went_through_jpeg_fail_the_ball_step_with_what_to_do(small_set, tmp_path, capsys):
+    # the frames a webcam sends as MJPG, saved as PNG: the file is lossless, its pixels are not
+    from benchmarks.ball_hazards import degrade
+    from processing.formats.image_files import read_ldr_image, write_png
+
+    bad = tmp_path / "set"
+    shutil.copytree(small_set, bad)
+    views = json.loads((bad / "calibration_set.json").read_text())["views"]["ball"]
+    for rel in views:
+        write_png(bad / rel, degrade(read_ldr_image(bad / rel), jpeg=90))
+    rc, out, err = _run(capsys, "calibrate", "--non-interactive", str(bad), "--out", str(tmp_path / "cal"))
+    step = json.loads((tmp_path / "cal" / "report.json").read_text())["steps"]["ball"]
+    assert rc != 0 and step["status"] == "fail"
+    said = [g for g in step["guidance"] if "JPEG" in g and "losslessly" in g]
+    assert len(said) == len(views)
+    assert all(r < 0.8 for r in step["metrics"]["jpeg_ratio"])

@@ -48,6 +48,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.ndimage import convolve1d
 
+from processing.formats.jpeg_trace import THRESHOLD as JPEG_THRESHOLD
+from processing.formats.jpeg_trace import jpeg_trace
 from processing.probe.geometry import MirrorBall
 from rig.calibration import ball_rim, ball_silhouette
 from rig.calibration import outline_cone as cone
@@ -82,6 +84,7 @@ class BallResult:
     reflectivity_spread: float = float("nan")  # how far its sectors' reflectivities disagree (interquartile range)
     offset_m: list[np.ndarray] = field(default_factory=list)  # the ball's centre in the marker's frame (m) by
                                                               # each of its poses, nearest ball_offset_m first
+    jpeg_ratio: float = float("nan")  # processing.formats.jpeg_trace: under its THRESHOLD the pixels went through JPEG
 
 
 def marker_poses(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinhole", name: str = "",
@@ -592,7 +595,7 @@ def locate_ball(image: np.ndarray, spec: BoardSpec, K: np.ndarray, dist: np.ndar
     return BallResult(name, a, float(alpha), ctr, float(f * math.tan(alpha)), float(1.0 / math.sin(alpha)), pred,
                       float(np.linalg.norm(pred - ctr)), edge_rms, used, searched, ellipse, mk_rms, warnings,
                       float(r_px0), bias.tolist(), share.tolist(), csig, float(refl.median), float(sigma),
-                      float(refl.spread), offset_m)
+                      float(refl.spread), offset_m, jpeg_trace(image).ratio)
 
 
 def linear_table(inverse: np.ndarray | None) -> np.ndarray:
@@ -707,10 +710,19 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
       a light) that the model could not separate from it, fixes the centre and radius poorly;
     - how far the reflectivities measured on the outline's sectors disagree: the rim has one, so
       sectors that read another saw an edge between the rim and their window (a horizon hugging
-      the rim), and the median of the two groups may be neither.
+      the rim), and the median of the two groups may be neither;
+    - whether the view's pixels went through JPEG (``processing.formats.jpeg_trace``): its 8 x 8
+      blocks quantise the rim's faint step, which moved it by up to 0.33 px at quality 90, and
+      the other lines miss much of that.
     """
     out = []
     for r in results:
+        if r.jpeg_ratio < JPEG_THRESHOLD:
+            out.append(f"{r.name}: the view's pixels went through JPEG or another 8x8 block codec (MJPG, a video "
+                       f"stream; the grid shows: "
+                       f"{r.jpeg_ratio:.2f} of the usual fine detail on it): the blocks move the rim by tenths of a "
+                       f"pixel; save the ball views losslessly (PNG or TIFF, a camera's RAW; a webcam's YUYV, not "
+                       f"MJPG)")
         tol = max(PREDICTION_TOL[0], PREDICTION_TOL[1] * r.radius_px)
         if not r.prediction_error_px <= tol:
             out.append(f"{r.name}: the ball was found {r.prediction_error_px:.1f} px from where the marker places it "
