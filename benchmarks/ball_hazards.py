@@ -15,14 +15,15 @@ project's rendered sets have. ``--ball-distance K`` moves the ball and its marke
 the camera (the ball's image radius, about 60 px, over K). ``--jpeg Q`` passes every view through
 JPEG at quality Q (OpenCV's libjpeg, 4:2:0) before it is located, as a webcam's MJPG or a camera's
 JPEG would deliver it; ``--bayer`` through an RGGB mosaic demosaiced by OpenCV's bilinear filter
-(on the codes: a camera demosaics before its tone curve, so this is the harsher order).
+(on the codes: a camera demosaics before its tone curve, so this is the harsher order);
+``--defocus R`` blurs every view by a defocused lens's disk of radius R px, in linear light.
 
 Targets: centre within 0.15 px and radius within 0.1 px, per view and per set; a view off them that
 the self-check passes is *missed*, a view within them that it fails a *false alarm*.
 
     python -m benchmarks.ball_hazards [--sets 18] [--views 5] [--first 100] [--reflectivity LO HI]
                                       [--srgb] [--lens] [--ball-distance K] [--jpeg Q] [--bayer]
-                                      [--json FILE]
+                                      [--defocus R] [--json FILE]
 
 Prints a line per view and the summary; ``--json`` writes the rows and the summary.
 """
@@ -71,13 +72,31 @@ def set_views(seed: int, n_views: int, reflectivity: tuple[float, float] = (0.7,
     return sc, views
 
 
-def degrade(codes: np.ndarray, jpeg: int | None = None, bayer: bool = False) -> np.ndarray:
+def defocus_kernel(radius_px: float) -> np.ndarray:
+    """A defocused lens's PSF: a uniform disk of ``radius_px``, each pixel's share of it by 8 x 8
+    sub-samples, normalised to sum 1."""
+    n = int(math.ceil(radius_px)) + 1
+    yy, xx = np.mgrid[-n:n + 1, -n:n + 1].astype(float)
+    sub = (np.arange(8) + 0.5) / 8 - 0.5
+    k = sum(((yy + a) ** 2 + (xx + b) ** 2 <= radius_px * radius_px).astype(float) for a in sub for b in sub)
+    return k / k.sum()
+
+
+def degrade(codes: np.ndarray, jpeg: int | None = None, bayer: bool = False, defocus_px: float = 0.0) -> np.ndarray:
     """8-bit RGB (or, without ``bayer``, grey) codes as a camera's pipeline might hand them over:
-    through an RGGB mosaic and OpenCV's bilinear demosaic (``bayer``), then JPEG at quality ``jpeg``
-    (None: none)."""
+    defocused by a disk of ``defocus_px`` in linear light (through the simulated sensor's response
+    and back; its noise is blurred with it), through an RGGB mosaic and OpenCV's bilinear demosaic
+    (``bayer``), then JPEG at quality ``jpeg`` (None: none)."""
     import cv2
 
     out = np.ascontiguousarray(codes)
+    if defocus_px > 0:
+        from sim.calibration_views import default_sensor
+
+        table = np.asarray(default_sensor().response.inverse(np.arange(256) / 255.0), float)
+        lin = cv2.filter2D(table[out].astype(np.float32), -1, defocus_kernel(defocus_px).astype(np.float32),
+                           borderType=cv2.BORDER_REFLECT)
+        out = np.clip(np.round(np.interp(lin, table, np.arange(256))), 0, 255).astype(np.uint8)
     if bayer:
         raw = np.empty(out.shape[:2], out.dtype)
         raw[0::2, 0::2], raw[0::2, 1::2] = out[0::2, 0::2, 0], out[0::2, 1::2, 1]
@@ -96,7 +115,7 @@ def degrade(codes: np.ndarray, jpeg: int | None = None, bayer: bool = False) -> 
 
 def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
         reflectivity: tuple[float, float] = (0.7, 0.95), say=print, lens: bool = False, distance: float = 1.0,
-        jpeg: int | None = None, bayer: bool = False) -> dict:
+        jpeg: int | None = None, bayer: bool = False, defocus_px: float = 0.0) -> dict:
     """Locate the ball in every view of ``sets`` sets; returns {"views": [...], "sets": [...], "summary": {...}}."""
     from rig.calibration import ball
     from sim.calibration_views import _default_board, default_sensor
@@ -109,7 +128,7 @@ def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
         K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
         found = []
         for v, (hz, codes, truth) in enumerate(views):
-            codes = degrade(codes, jpeg, bayer)
+            codes = degrade(codes, jpeg, bayer, defocus_px)
             row = {"set": seed, "view": v, "reflectivity": hz.reflectivity, "horizon_inside_px": hz.horizon_inside_px,
                    "light_inside_px": hz.rim_light_inside_px, "true_radius_px": float(truth["radius_px"])}
             t0 = time.perf_counter()
@@ -161,7 +180,7 @@ def run(sets: int = 18, n_views: int = 5, first: int = 100, srgb: bool = False,
         "linearised_through": "sRGB" if srgb else "the sensor's inverse response",
         "blur": "a lens's, before the pixel" if lens else "on the pixel grid",
         "ball_distance_scale": distance,
-        "jpeg_quality": jpeg, "bayer": bayer,
+        "jpeg_quality": jpeg, "bayer": bayer, "defocus_px": defocus_px,
         "median_radius_px": float(np.median([r["true_radius_px"] for r in located])) if located else math.nan,
     }
     return {"views": rows, "sets": set_rows, "summary": summary}
@@ -203,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the ball K times as far as the rig draws it (its image radius, about 60 px, over K)")
     ap.add_argument("--jpeg", type=int, metavar="Q", help="pass every view through JPEG at quality Q (1-100)")
     ap.add_argument("--bayer", action="store_true", help="pass every view through an RGGB mosaic and a bilinear demosaic")
+    ap.add_argument("--defocus", type=float, default=0.0, metavar="R",
+                    help="defocus every view by a disk of R px (0-4) in linear light")
     ap.add_argument("--json", type=Path, help="write the rows and the summary here")
     a = ap.parse_args(argv)
     if a.sets < 1 or a.views < 1:
@@ -214,12 +235,15 @@ def main(argv: list[str] | None = None) -> int:
     if a.jpeg is not None and not 1 <= a.jpeg <= 100:
         print("error: --jpeg must be a quality from 1 to 100", file=sys.stderr)
         return 2
+    if not 0.0 <= a.defocus <= 4.0:
+        print("error: --defocus must be a disk radius from 0 to 4 px", file=sys.stderr)
+        return 2
     lo, hi = a.reflectivity
     if not 0.05 < lo <= hi < 1.0:
         print("error: --reflectivity needs 0.05 < LO <= HI < 1", file=sys.stderr)
         return 2
     out = run(a.sets, a.views, a.first, a.srgb, (lo, hi), lens=a.lens, distance=a.ball_distance,
-              jpeg=a.jpeg, bayer=a.bayer)
+              jpeg=a.jpeg, bayer=a.bayer, defocus_px=a.defocus)
     s = out["summary"]
     print(f"{s['views']} views ({s['refused']} refused): {s['off_target']} off the targets, {s['missed']} of them "
           f"missed by the self-check, {s['false_alarms']} false alarms; worst centre {s['worst_centre_px']:.3f} px, "

@@ -449,3 +449,18 @@ def test_a_ball_view_that_went_through_jpeg_fails_the_self_check_with_what_to_do
     assert lossy.jpeg_ratio < 0.8
     lines = [p for p in ball_self_check([lossy]) if "JPEG" in p]
     assert len(lines) == 1 and "losslessly" in lines[0] and lines[0].startswith("lossy:")
+
+
+def test_a_soft_ball_view_fails_the_self_check_with_what_to_do():
+    # a defocused lens's 1.5 px disk (in linear light) on top of the view's own blur: the marker's
+    # edges then measure about 1.06 px against 0.35 as rendered
+    from benchmarks.ball_hazards import degrade
+
+    sc, _, codes, _ = _benchmark_view(202, 0)
+    K, dist = sc.probe_cam.K, np.array(sc.probe_cam.distortion)
+    sharp = locate_ball(codes, SPEC, K, dist, inverse=INV, name="sharp")
+    soft = locate_ball(degrade(codes, defocus_px=1.5), SPEC, K, dist, inverse=INV, name="soft")
+    assert sharp.blur_px < 0.5 and not any("soft" in p for p in ball_self_check([sharp]))
+    assert 0.95 < soft.blur_px < 1.2
+    lines = [p for p in ball_self_check([soft]) if "soft" in p]
+    assert len(lines) == 1 and "focus" in lines[0]

@@ -685,6 +685,11 @@ CENTRE_SIGMA_BINS = 90
 # 0.65 where the reflection of a horizon 0.8 px inside the rim, the ground beyond it, sat in the ratio's
 # window along half the rim (the median then read 0.18 on a 0.78 ball)
 REFLECTIVITY_SPREAD = 0.15
+# the blur sigma on the marker's printed edges: 0.34-0.36 px on the project's rendered views, 0.48-0.50 through
+# a lens's PSF. On sets 300-309 (50 views, 62 px ball) blurred further in linear light, 6 views were off the
+# targets at 0.67 px (a Gaussian) and 8 at 0.73 px (a 1 px defocus disk), 1-2 of them missed, against 1 and
+# none as rendered; at 1.06 px (a 1.5 px disk) 12, 3 missed: a horizon a few pixels inside merges with the rim
+BLUR_LIMIT_PX = 0.9
 _SIDES = ("right", "lower right", "lower", "lower left", "left", "upper left", "upper", "upper right")
 
 
@@ -711,12 +716,18 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
     - how far the reflectivities measured on the outline's sectors disagree: the rim has one, so
       sectors that read another saw an edge between the rim and their window (a horizon hugging
       the rim), and the median of the two groups may be neither;
+    - the blur measured on the marker's edges over ``BLUR_LIMIT_PX``: the view is too soft for the
+      rim to be told from reflections a few pixels inside it;
     - whether the view's pixels went through JPEG (``processing.formats.jpeg_trace``): its 8 x 8
       blocks quantise the rim's faint step, which moved it by up to 0.33 px at quality 90, and
       the other lines miss much of that.
     """
     out = []
     for r in results:
+        if r.blur_px > BLUR_LIMIT_PX:
+            out.append(f"{r.name}: the view is soft (the marker's edges blur by {r.blur_px:.2f} px, over "
+                       f"{BLUR_LIMIT_PX} px; sharp views measure 0.3-0.5): reflections a few pixels inside the rim "
+                       f"merge with it; focus on the ball's rim (or stop the lens down) and hold the camera still")
         if r.jpeg_ratio < JPEG_THRESHOLD:
             out.append(f"{r.name}: the view's pixels went through JPEG or another 8x8 block codec (MJPG, a video "
                        f"stream; the grid shows: "

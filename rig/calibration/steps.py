@@ -281,11 +281,12 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
     m["blur_px"] = [r.blur_px for r in found]
     m["center_sigma_px"] = [r.center_sigma_px for r in found]
     m["jpeg_ratio"] = [r.jpeg_ratio for r in found]
-    lossy = sum(r.jpeg_ratio < ball.JPEG_THRESHOLD for r in found)   # one finding each
+    # findings that say what to do themselves (one line per view): JPEG's pixels, a soft view
+    self_told = sum((r.jpeg_ratio < ball.JPEG_THRESHOLD) + (r.blur_px > ball.BLUR_LIMIT_PX) for r in found)
     if bias:
         fails.append(f"the outline looks biased ({len(bias)} finding{'s' if len(bias) > 1 else ''})")
         guide += bias
-    if len(bias) > lossy:
+    if len(bias) > self_told:
         guide.append("move the ball (or tilt the camera) so that the horizon's reflection lies well inside the rim, "
                      "not within a few pixels of it; light the background behind the ball evenly; keep bright lights "
                      "from grazing its rim; add views from other positions")
