@@ -201,3 +201,29 @@ def test_ball_views_that_went_through_jpeg_fail_the_ball_step_with_what_to_do(sm
     said = [g for g in step["guidance"] if "JPEG" in g and "losslessly" in g]
     assert len(said) == len(views)
     assert all(r < 0.8 for r in step["metrics"]["jpeg_ratio"])
+
+
+def test_the_interactive_wizard_says_at_once_that_a_ball_view_went_through_jpeg(small_set, tmp_path):
+    # the probe's true intrinsics stand in for the wizard's running calibration
+    from types import SimpleNamespace
+
+    from benchmarks.ball_hazards import degrade
+    from processing.formats.image_files import read_ldr_image, write_png
+    from rig.calibration.interactive import _live_feedback
+
+    truth = json.loads((small_set / "truth.json").read_text())["probe"]["intrinsics"]
+    K = np.array([[truth["fx"], 0, truth["cx"]], [0, truth["fy"], truth["cy"]], [0, 0, 1.0]])
+    probe = SimpleNamespace(K=K, dist=np.array(truth["distortion"]), model="pinhole")
+    rel = json.loads((small_set / "calibration_set.json").read_text())["views"]["ball"][0]
+    (tmp_path / "ball").mkdir()
+    said = {}
+    for name, codes in (("kept", read_ldr_image(small_set / rel)), ("mjpg", None)):
+        if codes is None:
+            codes = degrade(read_ldr_image(small_set / rel), jpeg=85)
+        write_png(tmp_path / "ball" / f"{name}.png", codes)
+        out = []
+        assert _live_feedback("ball", [f"ball/{name}.png"], tmp_path, SPEC, "mirror_ball", {"probe_result": probe},
+                              out.append)
+        said[name] = out
+    assert any("ball at" in s for s in said["kept"]) and not any("JPEG" in s for s in said["kept"])
+    assert any("JPEG" in s and "losslessly" in s for s in said["mjpg"])

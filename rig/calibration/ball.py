@@ -699,6 +699,23 @@ def centre_sigma_limit(bins: int) -> float:
     return CENTRE_SIGMA_PX * math.sqrt(min(1.0, max(int(bins), 1) / CENTRE_SIGMA_BINS))
 
 
+def capture_findings(r: BallResult) -> list[str]:
+    """The self-check's lines about how the view was captured, not where the ball is: a soft view
+    (blur over ``BLUR_LIMIT_PX``) and pixels that went through JPEG. They need no calibrated
+    response, so the interactive wizard says them at once, after each capture."""
+    out = []
+    if r.blur_px > BLUR_LIMIT_PX:
+        out.append(f"{r.name}: the view is soft (the marker's edges blur by {r.blur_px:.2f} px, over "
+                   f"{BLUR_LIMIT_PX} px; sharp views measure 0.3-0.5): reflections a few pixels inside the rim "
+                   f"merge with it; focus on the ball's rim (or stop the lens down) and hold the camera still")
+    if r.jpeg_ratio < JPEG_THRESHOLD:
+        out.append(f"{r.name}: the view's pixels went through JPEG or another 8x8 block codec (MJPG, a video "
+                   f"stream): on its block grid they keep {r.jpeg_ratio:.2f} of the fine detail they have "
+                   f"elsewhere, and its blocks move the rim by tenths of a pixel; save the ball views losslessly "
+                   f"(PNG or TIFF, a camera's RAW; a webcam's YUYV, not MJPG)")
+    return out
+
+
 def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector_tol_px: float = SECTOR_TOL_PX
                ) -> list[str]:
     """What in the ball views says the outline is biased, one line each (empty: nothing).
@@ -724,16 +741,7 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
     """
     out = []
     for r in results:
-        if r.blur_px > BLUR_LIMIT_PX:
-            out.append(f"{r.name}: the view is soft (the marker's edges blur by {r.blur_px:.2f} px, over "
-                       f"{BLUR_LIMIT_PX} px; sharp views measure 0.3-0.5): reflections a few pixels inside the rim "
-                       f"merge with it; focus on the ball's rim (or stop the lens down) and hold the camera still")
-        if r.jpeg_ratio < JPEG_THRESHOLD:
-            out.append(f"{r.name}: the view's pixels went through JPEG or another 8x8 block codec (MJPG, a video "
-                       f"stream; the grid shows: "
-                       f"{r.jpeg_ratio:.2f} of the usual fine detail on it): the blocks move the rim by tenths of a "
-                       f"pixel; save the ball views losslessly (PNG or TIFF, a camera's RAW; a webcam's YUYV, not "
-                       f"MJPG)")
+        out += capture_findings(r)
         tol = max(PREDICTION_TOL[0], PREDICTION_TOL[1] * r.radius_px)
         if not r.prediction_error_px <= tol:
             out.append(f"{r.name}: the ball was found {r.prediction_error_px:.1f} px from where the marker places it "

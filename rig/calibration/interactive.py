@@ -81,6 +81,8 @@ def _live_feedback(step: str, rel: list[str], vdir: Path, spec: BoardSpec, probe
             r = ball.locate_ball(image_files.read_ldr_image(vdir / rel[0]), spec, res.K, res.dist, res.model, rel[0])
             say(f"  ball at ({r.center_px[0]:.2f}, {r.center_px[1]:.2f}) px, radius {r.radius_px:.2f} px, "
                 f"edge RMS {r.edge_rms_px:.3f} px")
+            for line in ball.capture_findings(r):   # what the operator can mend before the next capture
+                say(f"  {line}")
         except CalibrationError as exc:
             say(f"  {exc}")
     elif step == "probe_to_scene":

@@ -281,8 +281,8 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
     m["blur_px"] = [r.blur_px for r in found]
     m["center_sigma_px"] = [r.center_sigma_px for r in found]
     m["jpeg_ratio"] = [r.jpeg_ratio for r in found]
-    # findings that say what to do themselves (one line per view): JPEG's pixels, a soft view
-    self_told = sum((r.jpeg_ratio < ball.JPEG_THRESHOLD) + (r.blur_px > ball.BLUR_LIMIT_PX) for r in found)
+    # findings about the capture (a soft view, JPEG's pixels) say what to do themselves
+    self_told = sum(len(ball.capture_findings(r)) for r in found)
     if bias:
         fails.append(f"the outline looks biased ({len(bias)} finding{'s' if len(bias) > 1 else ''})")
         guide += bias
