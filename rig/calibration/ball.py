@@ -685,8 +685,8 @@ CENTRE_SIGMA_BINS = 90
 # 0.65 where the reflection of a horizon 0.8 px inside the rim, the ground beyond it, sat in the ratio's
 # window along half the rim (the median then read 0.18 on a 0.78 ball)
 REFLECTIVITY_SPREAD = 0.15
-# the blur sigma on the marker's printed edges: 0.34-0.36 px on the project's rendered views, 0.48-0.50 through
-# a lens's PSF. On sets 300-309 (50 views, 62 px ball) blurred further in linear light, 6 views were off the
+# the blur sigma on the marker's printed edges: 0.25-0.46 px on the 390 benchmark views as rendered, 0.43-0.51
+# on the 100 through a lens's PSF. On sets 300-309 (50 views, 62 px ball) blurred further in linear light, 6 views were off the
 # targets at 0.67 px (a Gaussian) and 8 at 0.73 px (a 1 px defocus disk), 1-2 of them missed, against 1 and
 # none as rendered; at 1.06 px (a 1.5 px disk) 12, 3 missed: a horizon a few pixels inside merges with the rim
 BLUR_LIMIT_PX = 0.9
@@ -706,7 +706,7 @@ def capture_findings(r: BallResult) -> list[str]:
     out = []
     if r.blur_px > BLUR_LIMIT_PX:
         out.append(f"{r.name}: the view is soft (the marker's edges blur by {r.blur_px:.2f} px, over "
-                   f"{BLUR_LIMIT_PX} px; sharp views measure 0.3-0.5): reflections a few pixels inside the rim "
+                   f"{BLUR_LIMIT_PX} px; sharp views measure 0.25-0.5): reflections a few pixels inside the rim "
                    f"merge with it; focus on the ball's rim (or stop the lens down) and hold the camera still")
     if r.jpeg_ratio < JPEG_THRESHOLD:
         out.append(f"{r.name}: the view's pixels went through JPEG or another 8x8 block codec (MJPG, a video "
