@@ -227,3 +227,20 @@ def test_the_interactive_wizard_says_at_once_that_a_ball_view_went_through_jpeg(
         said[name] = out
     assert any("ball at" in s for s in said["kept"]) and not any("JPEG" in s for s in said["kept"])
     assert any("JPEG" in s and "losslessly" in s for s in said["mjpg"])
+
+
+def test_allow_jpeg_lets_jpeg_ball_views_pass_with_a_warning(small_set, tmp_path, capsys):
+    from benchmarks.ball_hazards import degrade
+    from processing.formats.image_files import read_ldr_image, write_png
+
+    bad = tmp_path / "set"
+    shutil.copytree(small_set, bad)
+    views = json.loads((bad / "calibration_set.json").read_text())["views"]["ball"]
+    for rel in views:
+        write_png(bad / rel, degrade(read_ldr_image(bad / rel), jpeg=95))
+    _run(capsys, "calibrate", "--non-interactive", str(bad), "--out", str(tmp_path / "cal"), "--allow-jpeg")
+    step = json.loads((tmp_path / "cal" / "report.json").read_text())["steps"]["ball"]
+    assert all(r < 0.8 for r in step["metrics"]["jpeg_ratio"])   # seen, and allowed
+    assert not any("losslessly" in g for g in step["guidance"])
+    assert any("allowed by --allow-jpeg" in g for g in step["guidance"])
+    assert not any("JPEG" in f for f in step["metrics"]["self_check"])

@@ -699,16 +699,16 @@ def centre_sigma_limit(bins: int) -> float:
     return CENTRE_SIGMA_PX * math.sqrt(min(1.0, max(int(bins), 1) / CENTRE_SIGMA_BINS))
 
 
-def capture_findings(r: BallResult) -> list[str]:
+def capture_findings(r: BallResult, allow_jpeg: bool = False) -> list[str]:
     """The self-check's lines about how the view was captured, not where the ball is: a soft view
-    (blur over ``BLUR_LIMIT_PX``) and pixels that went through JPEG. They need no calibrated
-    response, so the interactive wizard says them at once, after each capture."""
+    (blur over ``BLUR_LIMIT_PX``) and pixels that went through JPEG (unless ``allow_jpeg``). They
+    need no calibrated response, so the interactive wizard says them at once, after each capture."""
     out = []
     if r.blur_px > BLUR_LIMIT_PX:
         out.append(f"{r.name}: the view is soft (the marker's edges blur by {r.blur_px:.2f} px, over "
                    f"{BLUR_LIMIT_PX} px; sharp views measure 0.25-0.5): reflections a few pixels inside the rim "
                    f"merge with it; focus on the ball's rim (or stop the lens down) and hold the camera still")
-    if r.jpeg_ratio < JPEG_THRESHOLD:
+    if r.jpeg_ratio < JPEG_THRESHOLD and not allow_jpeg:
         out.append(f"{r.name}: the view's pixels went through JPEG or another 8x8 block codec (MJPG, a video "
                    f"stream): on its block grid they keep {r.jpeg_ratio:.2f} of the fine detail they have "
                    f"elsewhere, and its blocks move the rim by tenths of a pixel; save the ball views losslessly "
@@ -716,8 +716,8 @@ def capture_findings(r: BallResult) -> list[str]:
     return out
 
 
-def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector_tol_px: float = SECTOR_TOL_PX
-               ) -> list[str]:
+def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector_tol_px: float = SECTOR_TOL_PX,
+               allow_jpeg: bool = False) -> list[str]:
     """What in the ball views says the outline is biased, one line each (empty: nothing).
 
     - the fitted centre against the one the marker predicts (a wrong ``ball_offset_m``, or another
@@ -737,11 +737,11 @@ def self_check(results: list[BallResult], radius_tol: float = RADIUS_TOL, sector
       rim to be told from reflections a few pixels inside it;
     - whether the view's pixels went through JPEG (``processing.formats.jpeg_trace``): its 8 x 8
       blocks quantise the rim's faint step, which moved it by up to 0.33 px at quality 90, and
-      the other lines miss much of that.
+      the other lines miss much of that (not checked with ``allow_jpeg``).
     """
     out = []
     for r in results:
-        out += capture_findings(r)
+        out += capture_findings(r, allow_jpeg)
         tol = max(PREDICTION_TOL[0], PREDICTION_TOL[1] * r.radius_px)
         if not r.prediction_error_px <= tol:
             out.append(f"{r.name}: the ball was found {r.prediction_error_px:.1f} px from where the marker places it "

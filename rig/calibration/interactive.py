@@ -81,7 +81,8 @@ def _live_feedback(step: str, rel: list[str], vdir: Path, spec: BoardSpec, probe
             r = ball.locate_ball(image_files.read_ldr_image(vdir / rel[0]), spec, res.K, res.dist, res.model, rel[0])
             say(f"  ball at ({r.center_px[0]:.2f}, {r.center_px[1]:.2f}) px, radius {r.radius_px:.2f} px, "
                 f"edge RMS {r.edge_rms_px:.3f} px")
-            for line in ball.capture_findings(r):   # what the operator can mend before the next capture
+            # what the operator can mend before the next capture
+            for line in ball.capture_findings(r, state.get("allow_jpeg_ball", False)):
                 say(f"  {line}")
         except CalibrationError as exc:
             say(f"  {exc}")
@@ -231,6 +232,7 @@ def interactive(out: str | Path, spec: BoardSpec, cameras: dict, probe_type: str
     out = check_output(out, overwrite)
     # not atomic_dir: on failure the views are kept, not removed (``keep_views``)
     session = _Session(temp_dir_beside(out.with_name(out.name + "-views")), spec, cameras, probe_type, say)
+    session.state["allow_jpeg_ball"] = thresholds.allow_jpeg_ball
     try:
         for step in STEPS:
             if step == "ball" and probe_type == "fisheye":

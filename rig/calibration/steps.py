@@ -43,7 +43,8 @@ class Thresholds:
     relative to it. ball_edge_px: RMS distance of the ball's edge points from the fitted outline.
     ball_views_px: largest disagreement between the ball views' centres. rotation_uncertainty_deg:
     standard error of the averaged rotation (the views' RMS deviation over the square root of
-    their number).
+    their number). allow_jpeg_ball: ball views whose pixels went through JPEG may pass (that
+    finding becomes a warning in the guidance; ``ball.capture_findings``).
     """
 
     reprojection_px: float = 0.5
@@ -52,6 +53,7 @@ class Thresholds:
     ball_edge_px: float = 0.5
     ball_views_px: float = 0.5
     rotation_uncertainty_deg: float = 0.3
+    allow_jpeg_ball: bool = False
 
 
 @dataclass
@@ -236,7 +238,7 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
         return StepResult("ball", "error", errors[0] if errors else "ball not found", guidance=errors)
     # a view its own self-check finds suspect is set aside while two or more views pass it (as a board
     # view whose corners do not fit is); with fewer, the step fails on the findings below
-    own = {r.name: ball.self_check([r]) for r in found}
+    own = {r.name: ball.self_check([r], allow_jpeg=th.allow_jpeg_ball) for r in found}
     passing = [r for r in found if not own[r.name]]
     aside = [r for r in found if own[r.name]] if len(passing) >= 2 else []
     if aside:
@@ -272,7 +274,7 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
         guide.append(f"the views place the ball at ({x:.4f}, {y:.4f}, {z:.4f}) m in the marker's frame, "
                      f"{1000 * np.linalg.norm(offset[0] - configured):.0f} mm from ball_offset_m "
                      f"({', '.join(f'{v:g}' for v in configured)}): if neither was moved, set ball_offset_m to that")
-    bias = ball.self_check(found)
+    bias = ball.self_check(found, allow_jpeg=th.allow_jpeg_ball)
     m["self_check"] = bias
     m["radius_vs_marker_rel"] = [r.radius_px / r.predicted_radius_px - 1.0 for r in found]
     m["sector_bias_px"] = [r.sector_bias_px for r in found]
@@ -282,7 +284,12 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
     m["center_sigma_px"] = [r.center_sigma_px for r in found]
     m["jpeg_ratio"] = [r.jpeg_ratio for r in found]
     # findings about the capture (a soft view, JPEG's pixels) say what to do themselves
-    self_told = sum(len(ball.capture_findings(r)) for r in found)
+    self_told = sum(len(ball.capture_findings(r, th.allow_jpeg_ball)) for r in found)
+    lossy = [r.name for r in found if r.jpeg_ratio < ball.JPEG_THRESHOLD]
+    if th.allow_jpeg_ball and lossy:
+        guide.append(f"{len(lossy)} ball view{'s' if len(lossy) > 1 else ''} went through JPEG, allowed by "
+                     f"--allow-jpeg: on simulated views through JPEG at quality 90, 18 of 50 were off the targets "
+                     f"(radius up to 0.33 px) and 7 of those passed every other check")
     if bias:
         fails.append(f"the outline looks biased ({len(bias)} finding{'s' if len(bias) > 1 else ''})")
         guide += bias

@@ -82,7 +82,8 @@ def cmd_calibrate(args) -> int:
 
     _check_numbers(args)
     check_output(args.out, args.overwrite)  # before the steps run (or the cameras open), not after
-    th = Thresholds(**({"reprojection_px": args.max_reprojection} if args.max_reprojection else {}))
+    th = Thresholds(**({"reprojection_px": args.max_reprojection} if args.max_reprojection else {}),
+                    allow_jpeg_ball=bool(getattr(args, "allow_jpeg", False)))
     t0 = time.perf_counter()
     if args.non_interactive:
         # a --board file replaces the set's board; a single flag replaces only its own field of it
@@ -242,6 +243,9 @@ def add_parser(subparsers, sim_subparsers=None) -> None:
     p.add_argument("--probe", choices=["mirror_ball", "fisheye"], help="probe type (interactive mode; default mirror_ball)")
     _number(p, "--max-reprojection", float, "PX", "pass threshold of the intrinsics' RMS reprojection error, "
                                                   "pixels (when not given: 0.5)")
+    p.add_argument("--allow-jpeg", action="store_true",
+                   help="let ball views whose pixels went through JPEG (a webcam's MJPG) pass the ball step's "
+                        "check, with a warning: they can put the ball off by tenths of a pixel")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an earlier calibration output at --out (one holding calibration.json; a folder "
                         "with captured views/ or anything else is never replaced)")
