@@ -185,8 +185,10 @@ def test_a_wrong_ball_offset_is_answered_with_the_one_the_views_measure(small_se
     assert said and "set ball_offset_m to that" in said[0]
 
 
-def test_ball_views_that_went_through_jpeg_fail_the_ball_step_with_what_to_do(small_set, tmp_path, capsys):
-    # the frames a webcam sends as MJPG, saved as PNG: the file is lossless, its pixels are not
+def _with_jpeg_ball_views(small_set, tmp_path, quality: int):
+    """A copy of the set whose ball views went through JPEG at ``quality`` and were saved again as
+    PNG (the frames a webcam sends as MJPG: the file is lossless, its pixels are not); (the copy,
+    its ball views)."""
     from benchmarks.ball_hazards import degrade
     from processing.formats.image_files import read_ldr_image, write_png
 
@@ -194,7 +196,12 @@ def test_ball_views_that_went_through_jpeg_fail_the_ball_step_with_what_to_do(sm
     shutil.copytree(small_set, bad)
     views = json.loads((bad / "calibration_set.json").read_text())["views"]["ball"]
     for rel in views:
-        write_png(bad / rel, degrade(read_ldr_image(bad / rel), jpeg=90))
+        write_png(bad / rel, degrade(read_ldr_image(bad / rel), jpeg=quality))
+    return bad, views
+
+
+def test_ball_views_that_went_through_jpeg_fail_the_ball_step_with_what_to_do(small_set, tmp_path, capsys):
+    bad, views = _with_jpeg_ball_views(small_set, tmp_path, 90)
     rc, out, err = _run(capsys, "calibrate", "--non-interactive", str(bad), "--out", str(tmp_path / "cal"))
     step = json.loads((tmp_path / "cal" / "report.json").read_text())["steps"]["ball"]
     assert rc != 0 and step["status"] == "fail"
@@ -230,14 +237,7 @@ def test_the_interactive_wizard_says_at_once_that_a_ball_view_went_through_jpeg(
 
 
 def test_allow_jpeg_lets_jpeg_ball_views_pass_with_a_warning(small_set, tmp_path, capsys):
-    from benchmarks.ball_hazards import degrade
-    from processing.formats.image_files import read_ldr_image, write_png
-
-    bad = tmp_path / "set"
-    shutil.copytree(small_set, bad)
-    views = json.loads((bad / "calibration_set.json").read_text())["views"]["ball"]
-    for rel in views:
-        write_png(bad / rel, degrade(read_ldr_image(bad / rel), jpeg=95))
+    bad, _ = _with_jpeg_ball_views(small_set, tmp_path, 95)
     _run(capsys, "calibrate", "--non-interactive", str(bad), "--out", str(tmp_path / "cal"), "--allow-jpeg")
     step = json.loads((tmp_path / "cal" / "report.json").read_text())["steps"]["ball"]
     assert all(r < 0.8 for r in step["metrics"]["jpeg_ratio"])   # seen, and allowed
