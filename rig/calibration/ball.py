@@ -48,8 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.ndimage import convolve1d
 
-from processing.formats.jpeg_trace import THRESHOLD as JPEG_THRESHOLD
-from processing.formats.jpeg_trace import jpeg_trace
+from processing.formats.jpeg_trace import JpegTrace, jpeg_trace
 from processing.probe.geometry import MirrorBall
 from rig.calibration import ball_rim, ball_silhouette
 from rig.calibration import outline_cone as cone
@@ -86,21 +85,21 @@ class BallResult:
                                                               # each of its poses, nearest ball_offset_m first
     jpeg_ratio: float = float("nan")  # processing.formats.jpeg_trace: under its THRESHOLD the pixels went through JPEG
 
+    @property
+    def went_through_jpeg(self) -> bool:
+        """Whether the view's pixels show JPEG's block grid (``jpeg_ratio`` under its threshold)."""
+        return JpegTrace(self.jpeg_ratio, (0, 0)).found
 
-def marker_poses(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinhole", name: str = "",
-                 inverse: np.ndarray | None = None, refine: bool = False) -> list[tuple[np.ndarray, np.ndarray, float]]:
+
+def marker_poses(image: np.ndarray, spec: BoardSpec, K, dist, model: str = "pinhole", name: str = ""
+                 ) -> list[tuple[np.ndarray, np.ndarray, float]]:
     """Both marker-to-camera poses (R, t, corners' reprojection RMS in px) that IPPE finds for the ball
-    marker's corners, the better-fitting first. A small marker, or one far off, is nearly ambiguous:
-    its two poses reproject its corners about equally well yet tilt it differently, and the ball's
-    offset from the marker turns with that tilt (up to 10-22 px apart on a 40 px ball a metre off).
-
-    refine: the corners as the square's four edges meet in linear light (``refined_marker_corners``;
-    ``inverse`` the camera's inverse response, None: sRGB) instead of OpenCV's sub-pixel corners."""
-    codes = to_gray(image)
-    c = _detect_marker(codes, spec, name)
-    if refine:
-        c = refined_marker_corners(linear_table(inverse)[codes], codes < ball_silhouette.SATURATED, c)
-    return _poses_from_corners(c, spec, K, dist, model, name)
+    marker's OpenCV corners, the better-fitting first. A small marker, or one far off, is nearly
+    ambiguous: its two poses reproject its corners about equally well yet tilt it differently, and the
+    ball's offset from the marker turns with that tilt (up to 10-22 px apart on a 40 px ball a metre
+    off). (``locate_ball`` also poses the marker from its corners refined in linear light,
+    ``refined_marker_corners``.)"""
+    return _poses_from_corners(_detect_marker(to_gray(image), spec, name), spec, K, dist, model, name)
 
 
 def _detect_marker(codes: np.ndarray, spec: BoardSpec, name: str) -> np.ndarray:
@@ -686,9 +685,10 @@ CENTRE_SIGMA_BINS = 90
 # window along half the rim (the median then read 0.18 on a 0.78 ball)
 REFLECTIVITY_SPREAD = 0.15
 # the blur sigma on the marker's printed edges: 0.25-0.46 px on the 390 benchmark views as rendered, 0.43-0.51
-# on the 100 through a lens's PSF. On sets 300-309 (50 views, 62 px ball) blurred further in linear light, 6 views were off the
-# targets at 0.67 px (a Gaussian) and 8 at 0.73 px (a 1 px defocus disk), 1-2 of them missed, against 1 and
-# none as rendered; at 1.06 px (a 1.5 px disk) 12, 3 missed: a horizon a few pixels inside merges with the rim
+# on the 100 through a lens's PSF. On sets 300-309 (50 views, 62 px ball) blurred further in linear light, 6
+# views were off the targets at 0.67 px (a Gaussian) and 8 at 0.73 px (a 1 px defocus disk), 1-2 of them
+# missed, against 1 and none as rendered; at 1.06 px (a 1.5 px disk) 12, 3 missed: a horizon a few pixels
+# inside merges with the rim
 BLUR_LIMIT_PX = 0.9
 _SIDES = ("right", "lower right", "lower", "lower left", "left", "upper left", "upper", "upper right")
 
@@ -708,7 +708,7 @@ def capture_findings(r: BallResult, allow_jpeg: bool = False) -> list[str]:
         out.append(f"{r.name}: the view is soft (the marker's edges blur by {r.blur_px:.2f} px, over "
                    f"{BLUR_LIMIT_PX} px; sharp views measure 0.25-0.5): reflections a few pixels inside the rim "
                    f"merge with it; focus on the ball's rim (or stop the lens down) and hold the camera still")
-    if r.jpeg_ratio < JPEG_THRESHOLD and not allow_jpeg:
+    if r.went_through_jpeg and not allow_jpeg:
         out.append(f"{r.name}: the view's pixels went through JPEG or another 8x8 block codec (MJPG, a video "
                    f"stream): on its block grid they keep {r.jpeg_ratio:.2f} of the fine detail they have "
                    f"elsewhere, and its blocks move the rim by tenths of a pixel; save the ball views losslessly "

@@ -285,7 +285,7 @@ def _ball_step(cset, probe_res, th: Thresholds, cal: dict, say) -> StepResult:
     m["jpeg_ratio"] = [r.jpeg_ratio for r in found]
     # findings about the capture (a soft view, JPEG's pixels) say what to do themselves
     self_told = sum(len(ball.capture_findings(r, th.allow_jpeg_ball)) for r in found)
-    lossy = [r.name for r in found if r.jpeg_ratio < ball.JPEG_THRESHOLD]
+    lossy = [r.name for r in found if r.went_through_jpeg]
     if th.allow_jpeg_ball and lossy:
         guide.append(f"{len(lossy)} ball view{'s' if len(lossy) > 1 else ''} went through JPEG, allowed by "
                      f"--allow-jpeg: on simulated views through JPEG at quality 90, 18 of 50 were off the targets "
